@@ -1,0 +1,31 @@
+"""torchgpe: differentiable contact features and uncertain-pose estimation during contact.
+
+Data flow: ``geometry`` (support-function bodies) -> ``contact`` (growth distance).
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .contact import GrowthDistance, GrowthDistanceResult, growth_distance
+from .geometry import (SupportCompound, SupportGeometry, axis_angle_to_quaternion,
+                       identity_pose, pose_apply, pose_compose, quaternion_to_matrix,
+                       random_quaternion)
+
+try:
+    __version__ = version("torchgpe")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0"
+
+__all__ = [
+    "SupportGeometry",
+    "SupportCompound",
+    "growth_distance",
+    "GrowthDistance",
+    "GrowthDistanceResult",
+    "quaternion_to_matrix",
+    "axis_angle_to_quaternion",
+    "pose_apply",
+    "pose_compose",
+    "random_quaternion",
+    "identity_pose",
+    "__version__",
+]

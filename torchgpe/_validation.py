@@ -1,0 +1,70 @@
+"""Input checks shared by the public API, and the one table of per-dtype tolerances.
+
+Every public function validates at its boundary and raises a ``ValueError`` that names the
+offending argument, so that kernels can assume well-formed, fixed-rank input.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["TOLERANCES", "check_float_tensor", "check_same_dtype_device", "tolerance"]
+
+#: Per-dtype numerical settings, the single place where they live.
+#:
+#: ``residual``: growth-distance Newton stops when ``||F|| <= residual`` (F has unit scale).
+#: ``step``: a full Newton step shorter than this, at a residual within 50x ``residual``,
+#: also counts as converged (the MINPACK ``xtol`` test, for ill-conditioned sharp bodies).
+#: ``degenerate``: relative size below which centre distances count as coincident.
+TOLERANCES: dict[torch.dtype, dict[str, float]] = {
+    torch.float32: {"residual": 2e-5, "step": 3e-6, "degenerate": 1e-6},
+    torch.float64: {"residual": 1e-10, "step": 1e-12, "degenerate": 1e-13},
+}
+
+
+def tolerance(dtype: torch.dtype, key: str) -> float:
+    """Look up ``key`` of :data:`TOLERANCES` for ``dtype``."""
+    return TOLERANCES[dtype][key]
+
+
+def check_float_tensor(name: str, value, *, last_dims: tuple[int | None, ...] | None = None,
+                       min_ndim: int | None = None) -> torch.Tensor:
+    """Return ``value`` as a tensor after checking type, dtype, finiteness and trailing shape.
+
+    Args:
+        name: argument name used in error messages.
+        value: a ``torch.Tensor`` (anything else is rejected: we never guess a dtype).
+        last_dims: required trailing dimensions; ``None`` entries match any size.
+        min_ndim: minimum number of dimensions.
+    """
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    if value.dtype not in TOLERANCES:
+        raise ValueError(
+            f"{name} must have dtype torch.float32 or torch.float64, got {value.dtype}")
+    if last_dims is not None:
+        k = len(last_dims)
+        shape = tuple(value.shape)
+        ok = len(shape) >= k and all(
+            want is None or got == want for want, got in zip(last_dims, shape[len(shape) - k:]))
+        if not ok:
+            want = "(..., " + ", ".join("*" if d is None else str(d) for d in last_dims) + ")"
+            raise ValueError(f"{name} must have shape {want}, got {shape}")
+    if min_ndim is not None and value.ndim < min_ndim:
+        raise ValueError(f"{name} must have at least {min_ndim} dimensions, got shape "
+                         f"{tuple(value.shape)}")
+    if not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{name} contains non-finite values (NaN or inf)")
+    return value
+
+
+def check_same_dtype_device(reference_name: str, reference: torch.Tensor, **others: torch.Tensor):
+    """Raise if any of ``others`` differs from ``reference`` in dtype or device."""
+    for name, t in others.items():
+        if t.dtype != reference.dtype:
+            raise ValueError(
+                f"{name} has dtype {t.dtype} but {reference_name} has dtype {reference.dtype}; "
+                "convert one of them (e.g. geometry.to(torch.float64))")
+        if t.device != reference.device:
+            raise ValueError(
+                f"{name} is on {t.device} but {reference_name} is on {reference.device}")

@@ -1,0 +1,338 @@
+"""Growth distance between posed support-function bodies (paper Sec. III-C/D).
+
+``growth_distance`` validates, broadcasts and flattens; ``GrowthDistance`` (an
+``autograd.Function``) runs the batched Newton solve and differentiates it implicitly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .._validation import check_float_tensor, check_same_dtype_device, tolerance
+from ..geometry._support import support_jvp_params, support_terms, support_vjp_params
+from ..geometry.pose import quaternion_to_matrix
+from ..geometry.support_geometry import SupportCompound, SupportGeometry
+from ._solver import newton_direction, solution_terms, solve_growth_distance
+
+__all__ = ["GrowthDistance", "GrowthDistanceResult", "growth_distance"]
+
+
+def _mv(M, v):
+    return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def _dot(a, b):
+    return (a * b).sum(-1)
+
+
+def _outer(a, b):
+    return a.unsqueeze(-1) * b.unsqueeze(-2)
+
+
+def _sum_to(t, like):
+    """Reduce a per-element gradient to the shape of a broadcast (shared) input."""
+    if t is None or t.shape == like.shape:
+        return t
+    return t.sum(0).reshape(like.shape)
+
+
+# Number of solver statistics and saved tensors returned by GrowthDistance.forward after
+# (x, sig). The saved ones are returned as outputs because new-style Functions pass state
+# from forward to setup_context only through outputs.
+_N_STATS = 3
+_N_SAVED = 16
+
+
+class GrowthDistance(torch.autograd.Function):
+    """Growth-distance root of eq. 7 with implicit derivatives (eq. 9). Low-level.
+
+    Prefer :func:`growth_distance`. Inputs are flat batches (B = batch size)::
+
+        dhat (B x 3)       unit (c_i - c_j)/|c_i - c_j|, c = growth centres in the world
+        R_i, R_j (B x 3 x 3) rotations
+        V_i, V_j           centred vertices, (n x 3) shared or (B x n x 3)
+        p_i, p_j           exponents, (1,) shared or (B,)
+        x0 (B x 3)         unit initial normals (not differentiated)
+        max_iterations, tol
+
+    Outputs ``x (B x 3)`` (unit normal from i to j), ``sig (B,)`` (= sigma/|c_i - c_j|),
+    then non-differentiable ``iterations, residual, converged`` and saved intermediates.
+    Gradients of non-converged elements are zero (they are flagged, never silently used).
+    """
+
+    @staticmethod
+    def forward(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, max_iterations, tol):
+        sol = solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0,
+                                    max_iterations=max_iterations, tol=tol)
+        with torch.no_grad():
+            T_i, xl_i, T_j, xl_j, y, Ainv = solution_terms(R_i, V_i, p_i, R_j, V_j, p_j,
+                                                           sol.x, sol.sig)
+        saved = (y, Ainv, xl_i, T_i.h, T_i.s, T_i.H, T_i.w, T_i.e, T_i.lu,
+                 xl_j, T_j.h, T_j.s, T_j.H, T_j.w, T_j.e, T_j.lu)
+        return (sol.x, sol.sig, sol.iterations, sol.residual, sol.converged) + saved
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        dhat, R_i, V_i, p_i, R_j, V_j, p_j, _, _, _ = inputs
+        x, sig, _, _, conv = output[:5]
+        saved = output[5:]
+        ctx.mark_non_differentiable(*output[2:])
+        ctx.save_for_backward(R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, *saved)
+        ctx.save_for_forward(R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, *saved)
+
+    @staticmethod
+    def _unpack(tensors):
+        from ..geometry._support import SupportTerms
+
+        (R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, y, Ainv,
+         xl_i, hi, si, Hi, wi, ei, lui, xl_j, hj, sj, Hj, wj, ej, luj) = tensors
+        return (R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, y, Ainv,
+                xl_i, SupportTerms(hi, si, Hi, wi, ei, lui),
+                xl_j, SupportTerms(hj, sj, Hj, wj, ej, luj))
+
+    # Implicit backward (eq. 9). With G(z, theta) = [sig*y(x; theta) + dhat; |x|^2 - 1] = 0
+    # at z* = (x*, sig*): dz*/dtheta = -J^{-1} dG/dtheta, so for an output cotangent g,
+    #     theta_bar = -(dG/dtheta)^T u,   J^T u = g.
+    # J^T = [[A, 2x], [y^T, 0]] with A x = 0 gives, through A_hat = A + lam x x^T,
+    #     u1 = A_hat^{-1} g_x + c x,   c = (g_sig - y . A_hat^{-1} g_x) / (x . y)
+    # (u2 is not needed: the |x|^2 - 1 row does not depend on theta). The vjp of
+    # y(x; theta) = R_i s_i(R_i^T x) - R_j s_j(-R_j^T x) with respect to R, V, p is analytic.
+    @staticmethod
+    def backward(ctx, g_x, g_sig, *unused):
+        (R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, y, Ainv,
+         xl_i, T_i, xl_j, T_j) = GrowthDistance._unpack(ctx.saved_tensors)
+        if g_x is None:
+            g_x = torch.zeros_like(x)
+        if g_sig is None:
+            g_sig = torch.zeros_like(sig)
+        b = _mv(Ainv, g_x)
+        c = (g_sig - _dot(y, b)) / _dot(x, y)
+        u1 = b + c.unsqueeze(-1) * x
+        cot = torch.where(conv.unsqueeze(-1), -u1, torch.zeros_like(u1))  # cotangent of G1
+        need = ctx.needs_input_grad
+        cy_i = sig.unsqueeze(-1) * cot
+        cy_j = -cy_i
+        g_i = (cy_i.unsqueeze(-2) @ R_i).squeeze(-2)  # R_i^T cy_i
+        g_j = (cy_j.unsqueeze(-2) @ R_j).squeeze(-2)
+        gR_i = _outer(cy_i, T_i.s) + _outer(x, _mv(T_i.H, g_i)) if need[1] else None
+        gR_j = _outer(cy_j, T_j.s) - _outer(x, _mv(T_j.H, g_j)) if need[4] else None
+        gV_i, gp_i = support_vjp_params(V_i, p_i, xl_i, T_i, g_i, need[2], need[3])
+        gV_j, gp_j = support_vjp_params(V_j, p_j, xl_j, T_j, g_j, need[5], need[6])
+        return (cot if need[0] else None, gR_i, gV_i, gp_i, gR_j, gV_j, gp_j,
+                None, None, None)
+
+    # Forward mode: dz* = -J^{-1} (dG/dtheta . dtheta), the same closed-form solve as a
+    # Newton step (``newton_direction``), with the analytic jvp of y(x; theta).
+    @staticmethod
+    def jvp(ctx, d_dhat, dR_i, dV_i, dp_i, dR_j, dV_j, dp_j, *unused):
+        (R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, y, Ainv,
+         xl_i, T_i, xl_j, T_j) = GrowthDistance._unpack(ctx.saved_tensors)
+        dy = torch.zeros_like(x)
+        for sign, R, V, p, xl, T, dR, dV, dp in (
+                (1.0, R_i, V_i, p_i, xl_i, T_i, dR_i, dV_i, dp_i),
+                (-1.0, R_j, V_j, p_j, xl_j, T_j, dR_j, dV_j, dp_j)):
+            ds_local = support_jvp_params(V, p, xl, T, dV, dp)
+            if dR is not None:
+                dxl = sign * (x.unsqueeze(-2) @ dR).squeeze(-2)  # d(sign R^T x)
+                term = _mv(T.H, dxl)
+                ds_local = term if ds_local is None else ds_local + term
+            if ds_local is not None:
+                dy = dy + sign * _mv(R, ds_local)
+            if dR is not None:
+                dy = dy + sign * _mv(dR, T.s)
+        r = sig.unsqueeze(-1) * dy
+        if d_dhat is not None:
+            r = r + d_dhat
+        dx, dsig = newton_direction(Ainv, x, y, r)
+        zero = ~conv
+        dx = torch.where(zero.unsqueeze(-1), torch.zeros_like(dx), dx)
+        dsig = torch.where(zero, torch.zeros_like(dsig), dsig)
+        return (dx, dsig) + (None,) * (_N_STATS + _N_SAVED)
+
+    @staticmethod
+    def vmap(info, in_dims, *args):
+        # Fold the vmapped dimension into the flat batch: every per-element input becomes
+        # (S*B, ...); shared vertices/exponents are expanded. Outputs come back as (S, B, ...).
+        S = info.batch_size
+        dhat, d_dim = args[0], in_dims[0]
+        B = dhat.shape[1] if d_dim is not None else dhat.shape[0]
+        if d_dim is not None:
+            dhat = dhat.movedim(d_dim, 0)
+        per_elem_rank = {0: 2, 1: 3, 2: 3, 3: 1, 4: 3, 5: 3, 6: 1, 7: 2}
+        folded = []
+        for k, (a, d) in enumerate(zip(args[:8], in_dims[:8])):
+            a = a.movedim(d, 0) if d is not None else a.unsqueeze(0).expand((S,) + a.shape)
+            rank = per_elem_rank[k]
+            if a.ndim - 1 < rank:  # shared vertices (n,3) -> (S, B, n, 3)
+                a = a.unsqueeze(1).expand((S, B) + a.shape[1:])
+            elif a.shape[1] == 1 and B != 1:  # shared p (1,) -> (S, B)
+                a = a.expand((S, B) + a.shape[2:])
+            folded.append(a.reshape((S * B,) + a.shape[2:]))
+        outs = GrowthDistance.apply(*folded, *args[8:])
+        outs = tuple(o.reshape((S, B) + o.shape[1:]) for o in outs)
+        return outs, (0,) * len(outs)
+
+
+@dataclass
+class GrowthDistanceResult:
+    """Contact features between two bodies, shaped ``batch (+ pieces_i) (+ pieces_j)``.
+
+    Attributes:
+        sigma: (...) growth factor; ``< 1`` means penetration, ``> 1`` separation.
+        normal: (... x 3) unit normal from body i towards body j: body i's support point in
+            ``+normal`` (and body j's in ``-normal``) is the contact.
+        point: (... x 3) where the bodies, scaled by ``sigma`` about their centres, meet.
+        witness_i, witness_j: (... x 3) support points of the unscaled bodies.
+        converged: (...) bool. False also marks coincident centres, where ``sigma = 0`` is
+            exact but the normal is undefined (and gradients are zero).
+        iterations: (...) int64 Newton iterations.
+        residual: (...) final ``||F||`` of eq. 7 scaled by the centre distance.
+    """
+
+    sigma: torch.Tensor
+    normal: torch.Tensor
+    point: torch.Tensor
+    witness_i: torch.Tensor
+    witness_j: torch.Tensor
+    converged: torch.Tensor
+    iterations: torch.Tensor
+    residual: torch.Tensor
+
+    @property
+    def gap(self) -> torch.Tensor:
+        """``sigma - 1``: negative when the bodies penetrate."""
+        return self.sigma - 1.0
+
+
+def _pieces(name: str, geom):
+    """(m x n x 3) centred vertices, (m,) p, (m x 3) centres, and whether it is a compound."""
+    if isinstance(geom, SupportGeometry):
+        geom.check_p()
+        return (geom.centered_vertices.unsqueeze(0), geom.p.reshape(1),
+                geom.center.unsqueeze(0), False)
+    if isinstance(geom, SupportCompound):
+        geom.check_p()
+        V, p, c = geom.stacked()
+        return V, p, c, True
+    raise ValueError(f"{name} must be a SupportGeometry or SupportCompound, got "
+                     f"{type(geom).__name__}")
+
+
+def _check_pose(name: str, pose, ref: torch.Tensor) -> torch.Tensor:
+    check_float_tensor(name, pose, last_dims=(7,))
+    check_same_dtype_device("the geometry", ref, **{name: pose})
+    if bool((pose[..., 3:].detach().norm(dim=-1) == 0).any()):
+        raise ValueError(f"{name} has a zero quaternion (entries 3:7 must be nonzero)")
+    return pose
+
+
+def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, *,
+                    max_iterations: int = 50, tol: float | None = None,
+                    initial_normal: torch.Tensor | None = None) -> GrowthDistanceResult:
+    """Growth distance and contact features between two posed bodies (eq. 7).
+
+    Solves eq. 7 by batched trust-region-dogleg Newton under ``no_grad`` and differentiates
+    the solution implicitly (eq. 9): gradients (reverse and forward mode) flow from every
+    field of the result to both poses, both bodies' vertices and both ``p``.
+
+    Args:
+        geom_i, geom_j: ``SupportGeometry`` or ``SupportCompound``.
+        pose_i, pose_j: (... x 7) poses ``(x, y, z, qw, qx, qy, qz)``; leading dims broadcast.
+        max_iterations: Newton iteration cap.
+        tol: residual threshold; default from ``torchgpe._validation.TOLERANCES``.
+        initial_normal: optional (... x 3) warm start for the normal (broadcast to the
+            result shape); default: the direction from centre i to centre j.
+
+    Returns:
+        :class:`GrowthDistanceResult` with shape ``batch (+ (m_i,)) (+ (m_j,))``, a piece
+        dimension for each compound.
+    """
+    V_i, p_i, c_i, comp_i = _pieces("geom_i", geom_i)
+    V_j, p_j, c_j, comp_j = _pieces("geom_j", geom_j)
+    check_same_dtype_device("geom_i", V_i, geom_j=V_j)
+    _check_pose("pose_i", pose_i, V_i)
+    _check_pose("pose_j", pose_j, V_i)
+    if int(max_iterations) != max_iterations or max_iterations < 1:
+        raise ValueError(f"max_iterations must be a positive integer, got {max_iterations}")
+    dtype = V_i.dtype
+    tol = tolerance(dtype, "residual") if tol is None else float(tol)
+    if not tol > 0:
+        raise ValueError(f"tol must be positive, got {tol}")
+
+    batch = torch.broadcast_shapes(pose_i.shape[:-1], pose_j.shape[:-1])
+    m_i, m_j = V_i.shape[0], V_j.shape[0]
+    full = batch + (m_i, m_j)
+    B = 1
+    for d in full:
+        B *= d
+
+    R_i = quaternion_to_matrix(pose_i[..., 3:])
+    R_j = quaternion_to_matrix(pose_j[..., 3:])
+    cw_i = pose_i[..., None, :3] + _mv(R_i.unsqueeze(-3), c_i)  # (..., m_i, 3)
+    cw_j = pose_j[..., None, :3] + _mv(R_j.unsqueeze(-3), c_j)
+    cw_i = cw_i.unsqueeze(-2).expand(full + (3,)).reshape(B, 3)
+    cw_j = cw_j.unsqueeze(-3).expand(full + (3,)).reshape(B, 3)
+    Ri = R_i[..., None, None, :, :].expand(full + (3, 3)).reshape(B, 3, 3)
+    Rj = R_j[..., None, None, :, :].expand(full + (3, 3)).reshape(B, 3, 3)
+
+    def per_pair(V, p, m, axis):
+        if m == 1:
+            return V[0], p
+        piece = torch.arange(m, device=V.device)
+        shape = [1] * len(full)
+        shape[len(batch) + axis] = m
+        piece = piece.reshape(shape).expand(full).reshape(B)
+        return V[piece], p[piece]
+
+    Vi, pi = per_pair(V_i, p_i, m_i, 0)
+    Vj, pj = per_pair(V_j, p_j, m_j, 1)
+
+    dvec = cw_i - cw_j
+    dd = _dot(dvec, dvec)
+    scale = max(float(V_i.detach().abs().max()), float(V_j.detach().abs().max()))
+    degenerate = dd <= (tolerance(dtype, "degenerate") * scale) ** 2
+    dist = torch.where(degenerate, torch.zeros_like(dd),
+                       torch.sqrt(torch.where(degenerate, torch.ones_like(dd), dd)))
+    fallback = torch.zeros_like(dvec)
+    fallback[:, 0] = -1.0
+    dhat = torch.where(degenerate.unsqueeze(-1), fallback,
+                       dvec / torch.where(degenerate, torch.ones_like(dist), dist).unsqueeze(-1))
+
+    if initial_normal is not None:
+        check_float_tensor("initial_normal", initial_normal, last_dims=(3,))
+        x0 = initial_normal.detach().to(dtype)
+        x0 = x0.expand(full + (3,)) if x0.ndim <= len(full) + 1 else x0
+        try:
+            x0 = x0.expand(full + (3,)).reshape(B, 3)
+        except RuntimeError:
+            raise ValueError(f"initial_normal of shape {tuple(initial_normal.shape)} does not "
+                             f"broadcast to the result shape {tuple(full)} + (3,)") from None
+        n0 = x0.norm(dim=-1, keepdim=True)
+        x0 = torch.where(n0 > 0, x0 / torch.where(n0 > 0, n0, torch.ones_like(n0)), -dhat.detach())
+    else:
+        x0 = -dhat.detach()
+
+    outs = GrowthDistance.apply(dhat, Ri, Vi, pi, Rj, Vj, pj, x0, int(max_iterations), tol)
+    x, sig, iters, res, conv = outs[:5]
+    conv = conv & ~degenerate
+    sigma = dist * sig
+
+    xl_i = (x.unsqueeze(-2) @ Ri).squeeze(-2)
+    xl_j = -(x.unsqueeze(-2) @ Rj).squeeze(-2)
+    arm_i = _mv(Ri, support_terms(Vi, pi, xl_i).s)
+    arm_j = _mv(Rj, support_terms(Vj, pj, xl_j).s)
+    witness_i = cw_i + arm_i
+    witness_j = cw_j + arm_j
+    point = cw_i + sigma.unsqueeze(-1) * arm_i
+
+    out_shape = batch + ((m_i,) if comp_i else ()) + ((m_j,) if comp_j else ())
+
+    def shaped(t):
+        return t.reshape(out_shape + t.shape[1:])
+
+    return GrowthDistanceResult(
+        sigma=shaped(sigma), normal=shaped(x), point=shaped(point),
+        witness_i=shaped(witness_i), witness_j=shaped(witness_j),
+        converged=shaped(conv), iterations=shaped(iters), residual=shaped(res))

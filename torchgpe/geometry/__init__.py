@@ -1,0 +1,18 @@
+"""Geometry: convex bodies from a prescribed support function, and SE(3) poses."""
+
+from .pose import (axis_angle_to_quaternion, identity_pose, pose_apply, pose_compose,
+                   quaternion_multiply, quaternion_to_matrix, random_quaternion)
+from .support_geometry import SupportCompound, SupportGeometry, fibonacci_sphere
+
+__all__ = [
+    "SupportGeometry",
+    "SupportCompound",
+    "fibonacci_sphere",
+    "quaternion_to_matrix",
+    "quaternion_multiply",
+    "axis_angle_to_quaternion",
+    "pose_apply",
+    "pose_compose",
+    "random_quaternion",
+    "identity_pose",
+]

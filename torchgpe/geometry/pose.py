@@ -1,0 +1,96 @@
+"""SE(3) poses as ``(..., 7)`` tensors ``(x, y, z, qw, qx, qy, qz)``, quaternions w-x-y-z.
+
+The convention matches pytorch-kinematics, MuJoCo and trimesh. Quaternions need not be unit:
+every function here normalises them, so gradients with respect to ``q`` are tangent to the
+unit sphere.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = [
+    "quaternion_to_matrix",
+    "quaternion_multiply",
+    "axis_angle_to_quaternion",
+    "pose_compose",
+    "pose_apply",
+    "random_quaternion",
+    "identity_pose",
+]
+
+
+def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices of quaternions.
+
+    Args:
+        q: (... x 4) w-x-y-z quaternions, any nonzero norm.
+
+    Returns:
+        (... x 3 x 3) rotation matrices.
+    """
+    q = q / q.norm(dim=-1, keepdim=True)
+    w, x, y, z = q.unbind(-1)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    rows = (
+        1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+        2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+        2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
+    )
+    return torch.stack(rows, dim=-1).reshape(q.shape[:-1] + (3, 3))
+
+
+def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product ``a * b`` of (... x 4) w-x-y-z quaternions (broadcast)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack((
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ), dim=-1)
+
+
+def axis_angle_to_quaternion(rotvec: torch.Tensor) -> torch.Tensor:
+    """Quaternions (... x 4) of rotation vectors (... x 3); smooth through zero."""
+    angle2 = (rotvec * rotvec).sum(-1, keepdim=True)
+    small = angle2 < 1e-12
+    angle = torch.sqrt(torch.where(small, torch.ones_like(angle2), angle2))
+    half = 0.5 * angle
+    # sin(a/2)/a with its Taylor series near zero (double-where keeps gradients finite)
+    k = torch.where(small, 0.5 - angle2 / 48.0, torch.sin(half) / angle)
+    w = torch.where(small, 1.0 - angle2 / 8.0, torch.cos(half))
+    return torch.cat((w, k * rotvec), dim=-1)
+
+
+def pose_apply(pose: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Map (... x 3) points from the body frame to the world by (... x 7) poses."""
+    R = quaternion_to_matrix(pose[..., 3:])
+    return pose[..., :3] + (R @ points.unsqueeze(-1)).squeeze(-1)
+
+
+def pose_compose(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The pose ``a * b`` (first ``b``, then ``a``) of (... x 7) poses (broadcast)."""
+    qa = a[..., 3:] / a[..., 3:].norm(dim=-1, keepdim=True)
+    pos = pose_apply(a, b[..., :3])
+    q = quaternion_multiply(qa, b[..., 3:] / b[..., 3:].norm(dim=-1, keepdim=True))
+    return torch.cat((pos, q), dim=-1)
+
+
+def random_quaternion(shape: tuple[int, ...], *, generator: torch.Generator | None = None,
+                      dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+    """Uniformly distributed unit quaternions (shape x 4), ``qw >= 0``."""
+    q = torch.randn(tuple(shape) + (4,), generator=generator, dtype=dtype, device=device)
+    q = q / q.norm(dim=-1, keepdim=True)
+    return torch.where(q[..., :1] < 0, -q, q)
+
+
+def identity_pose(shape: tuple[int, ...] = (), *, dtype: torch.dtype = torch.float64,
+                  device=None) -> torch.Tensor:
+    """Identity poses (shape x 7)."""
+    out = torch.zeros(tuple(shape) + (7,), dtype=dtype, device=device)
+    out[..., 3] = 1.0
+    return out

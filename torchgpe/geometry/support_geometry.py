@@ -1,0 +1,316 @@
+"""Convex bodies given by a prescribed support function (paper Sec. III-A/B)."""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .._validation import check_float_tensor, check_same_dtype_device
+from ._support import support_terms
+from .pose import quaternion_to_matrix
+
+__all__ = ["SupportGeometry", "SupportCompound", "fibonacci_sphere"]
+
+
+def _as_float_tensor(name: str, value, dtype=None) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        t = value
+    else:
+        arr = np.asarray(value)
+        if arr.dtype.kind not in "fiu":
+            raise ValueError(f"{name} must be numeric, got dtype {arr.dtype}")
+        t = torch.as_tensor(arr, dtype=dtype or torch.float64)
+    return t
+
+
+def _interior_margin(vertices: np.ndarray, center: np.ndarray) -> float:
+    """Signed distance from ``center`` to the boundary of the hull (positive inside)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        hull = ConvexHull(vertices)
+    except (QhullError, ValueError) as err:
+        raise ValueError(
+            "vertices must span a 3-D convex hull (they are coplanar, collinear or too few): "
+            f"{str(err).splitlines()[0] if str(err) else err}") from None
+    normals, offsets = hull.equations[:, :3], hull.equations[:, 3]
+    return float(-(normals @ center + offsets).max())
+
+
+def fibonacci_sphere(n: int, *, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """``n`` nearly uniform unit directions (n x 3)."""
+    i = torch.arange(n, dtype=dtype) + 0.5
+    phi = torch.acos(1 - 2 * i / n)
+    theta = math.pi * (1 + 5 ** 0.5) * i
+    return torch.stack((torch.cos(theta) * torch.sin(phi), torch.sin(theta) * torch.sin(phi),
+                        torch.cos(phi)), dim=-1)
+
+
+class SupportGeometry(nn.Module):
+    r"""A smooth convex body with support function (eq. 4)
+
+    .. math:: h(x) = c^T x + \Big(\sum_i \max((v_i - c)^T x, 0)^p\Big)^{1/p}
+
+    about a growth centre ``c`` that lies strictly inside the hull of the vertices ``v_i``.
+    The body is the hull of the vertices, smoothed (and slightly inflated) by ``p``; it tends
+    to the sharp polytope as ``p`` grows. Growth distances (``torchgpe.growth_distance``)
+    scale bodies about their centres.
+
+    Args:
+        vertices: (n x 3) vertices in the body frame, float32 or float64.
+        p: the exponent, ``p > 2``. Stable for ``p`` up to several hundred.
+        learnable: if True, ``vertices`` and ``p`` are ``nn.Parameter``\ s, else buffers.
+        center: growth centre in the body frame: ``None`` for the body-frame origin, the
+            string ``"centroid"`` for the mean of the vertices (always inside a 3-D hull), or
+            a (3,) tensor. Raises ``ValueError`` if it is not strictly inside the hull.
+
+    Attributes:
+        vertices: (n x 3) tensor.
+        p: () tensor, the exponent itself.
+        center: (3,) buffer.
+    """
+
+    def __init__(self, vertices, p=10.0, *, learnable: bool = False, center=None):
+        super().__init__()
+        vertices = _as_float_tensor("vertices", vertices)
+        check_float_tensor("vertices", vertices, last_dims=(3,))
+        if vertices.ndim != 2:
+            raise ValueError(f"vertices must have shape (n, 3), got {tuple(vertices.shape)}")
+        if vertices.shape[0] < 4:
+            raise ValueError(f"vertices must hold at least 4 points, got {vertices.shape[0]}")
+        p_t = _as_float_tensor("p", p, dtype=vertices.dtype)
+        if p_t.numel() != 1:
+            raise ValueError(f"p must be a scalar, got shape {tuple(p_t.shape)}")
+        p_t = p_t.reshape(()).to(vertices.dtype)
+        if not bool(torch.isfinite(p_t)) or float(p_t) <= 2.0:
+            raise ValueError(f"p must be a finite number > 2 (eq. 4 needs p > 2), got {float(p_t)}")
+        verts_np = vertices.detach().cpu().double().numpy()
+        if isinstance(center, str):
+            if center != "centroid":
+                raise ValueError(f"center must be None, 'centroid' or a (3,) tensor, got {center!r}")
+            c = vertices.detach().mean(0)
+        elif center is None:
+            c = torch.zeros(3, dtype=vertices.dtype, device=vertices.device)
+        else:
+            c = _as_float_tensor("center", center, dtype=vertices.dtype)
+            check_float_tensor("center", c, last_dims=(3,))
+            if c.ndim != 1:
+                raise ValueError(f"center must have shape (3,), got {tuple(c.shape)}")
+            c = c.detach().to(vertices.dtype)
+        scale = float(np.abs(verts_np - c.cpu().double().numpy()).max())
+        margin = _interior_margin(verts_np, c.cpu().double().numpy())
+        if not margin > 1e-9 * scale:
+            raise ValueError(
+                "the growth centre (center=None means the body-frame origin) must lie strictly "
+                f"inside the convex hull of vertices; its distance inside is {margin:.3g}. "
+                "Pass center='centroid', a (3,) interior point, or re-centre the vertices.")
+        vertices = vertices.detach().clone()
+        if learnable:
+            self.vertices = nn.Parameter(vertices)
+            self.p = nn.Parameter(p_t.detach().clone())
+        else:
+            self.register_buffer("vertices", vertices)
+            self.register_buffer("p", p_t.detach().clone())
+        self.register_buffer("center", c.clone())
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def box(cls, half_extents, p=10.0, **kwargs) -> "SupportGeometry":
+        """Box with (3,) ``half_extents``, centred at the origin (8 vertices)."""
+        he = _as_float_tensor("half_extents", half_extents)
+        if he.shape != (3,) or not bool((he > 0).all()):
+            raise ValueError(f"half_extents must be 3 positive numbers, got {he.tolist()}")
+        signs = torch.tensor([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
+                             dtype=he.dtype)
+        return cls(signs * he, p, **kwargs)
+
+    @classmethod
+    def prism(cls, sides: int, radius: float, half_height: float, p=10.0, *,
+              dtype: torch.dtype = torch.float64, **kwargs) -> "SupportGeometry":
+        """Right prism over a regular ``sides``-gon of circumradius ``radius`` along z.
+
+        It has ``2 * sides`` vertices, the first at angle 0 in the x-y plane.
+        """
+        if int(sides) != sides or sides < 3:
+            raise ValueError(f"sides must be an integer >= 3, got {sides}")
+        if not (radius > 0 and half_height > 0):
+            raise ValueError(f"radius and half_height must be positive, got {radius}, {half_height}")
+        ang = torch.arange(int(sides), dtype=dtype) * (2 * math.pi / sides)
+        ring = torch.stack((radius * torch.cos(ang), radius * torch.sin(ang)), dim=-1)
+        top = torch.cat((ring, torch.full((int(sides), 1), half_height, dtype=dtype)), -1)
+        bottom = torch.cat((ring, torch.full((int(sides), 1), -half_height, dtype=dtype)), -1)
+        return cls(torch.cat((top, bottom)), p, **kwargs)
+
+    @classmethod
+    def from_points(cls, points, p=10.0, **kwargs) -> "SupportGeometry":
+        """Body from a point cloud (k x 3), keeping only its convex-hull vertices."""
+        from scipy.spatial import ConvexHull, QhullError
+
+        pts = _as_float_tensor("points", points)
+        check_float_tensor("points", pts, last_dims=(3,))
+        if pts.ndim != 2:
+            raise ValueError(f"points must have shape (k, 3), got {tuple(pts.shape)}")
+        try:
+            idx = ConvexHull(pts.detach().cpu().double().numpy()).vertices
+        except (QhullError, ValueError):
+            raise ValueError("points must span a 3-D convex hull") from None
+        return cls(pts[torch.as_tensor(np.sort(idx))], p, **kwargs)
+
+    @classmethod
+    def from_mesh(cls, mesh, p=10.0, *, dtype: torch.dtype = torch.float64,
+                  **kwargs) -> "SupportGeometry":
+        """Body from the convex hull of a ``trimesh.Trimesh``'s vertices."""
+        if not hasattr(mesh, "vertices"):
+            raise ValueError(f"mesh must be a trimesh.Trimesh, got {type(mesh).__name__}")
+        return cls.from_points(torch.as_tensor(np.asarray(mesh.vertices), dtype=dtype), p,
+                               **kwargs)
+
+    # ------------------------------------------------------------------ evaluation
+    @property
+    def num_vertices(self) -> int:
+        return self.vertices.shape[0]
+
+    @property
+    def centered_vertices(self) -> torch.Tensor:
+        """(n x 3) vertices relative to the growth centre (differentiable)."""
+        return self.vertices - self.center
+
+    def check_p(self) -> None:
+        """Raise ``ValueError`` if a learnable ``p`` has left the valid range ``p > 2``."""
+        p = float(self.p.detach())
+        if not p > 2.0 or not math.isfinite(p):
+            raise ValueError(f"p must stay > 2, but the geometry's p is {p}; "
+                             "lower the learning rate or constrain p")
+
+    def _evaluate(self, x: torch.Tensor, pose: torch.Tensor | None, hessian: bool):
+        check_float_tensor("x", x, last_dims=(3,))
+        check_same_dtype_device("vertices", self.vertices, x=x)
+        self.check_p()
+        if pose is not None:
+            check_float_tensor("pose", pose, last_dims=(7,))
+            check_same_dtype_device("vertices", self.vertices, pose=pose)
+            shape = torch.broadcast_shapes(x.shape[:-1], pose.shape[:-1])
+            R = quaternion_to_matrix(pose[..., 3:]).expand(shape + (3, 3))
+            x_local = (x.unsqueeze(-2).expand(shape + (1, 3)) @ R).squeeze(-2)
+        else:
+            shape, R, x_local = x.shape[:-1], None, x
+        if bool((x_local.detach().norm(dim=-1) == 0).any()):
+            raise ValueError("x must be nonzero directions")
+        flat = x_local.reshape(-1, 3)
+        T = support_terms(self.centered_vertices, self.p.reshape(1), flat, hessian=hessian)
+        h, s = T.h.reshape(shape), T.s.reshape(shape + (3,))
+        H = T.H.reshape(shape + (3, 3)) if hessian else None
+        return shape, R, h, s, H
+
+    def support(self, x: torch.Tensor, pose: torch.Tensor | None = None) -> torch.Tensor:
+        """Support function ``h`` (eq. 4), or ``h_bar(q, x)`` (eq. 6) with a pose.
+
+        Args:
+            x: (... x 3) directions (any nonzero length; ``h`` is 1-homogeneous).
+            pose: optional (... x 7) body poses, broadcast against ``x``.
+
+        Returns:
+            (...) support values.
+        """
+        shape, R, h, _, _ = self._evaluate(x, pose, False)
+        c = self.center if pose is None else pose[..., :3] + (R @ self.center.unsqueeze(-1))[..., 0]
+        return h + (x * c).sum(-1)
+
+    def support_point(self, x: torch.Tensor, pose: torch.Tensor | None = None) -> torch.Tensor:
+        """Support point ``s = dh/dx`` (eq. 5), or ``s_bar(q, x)`` (eq. 6): (... x 3)."""
+        shape, R, _, s, _ = self._evaluate(x, pose, False)
+        if pose is None:
+            return s + self.center
+        return pose[..., :3] + (R @ (s + self.center).unsqueeze(-1)).squeeze(-1)
+
+    def support_point_jacobian(self, x: torch.Tensor,
+                               pose: torch.Tensor | None = None) -> torch.Tensor:
+        """``ds/dx`` (... x 3 x 3): symmetric, positive semidefinite, with ``(ds/dx) x = 0``."""
+        shape, R, _, _, H = self._evaluate(x, pose, True)
+        if pose is None:
+            return H
+        return R @ H @ R.transpose(-1, -2)
+
+    def surface_points(self, n: int = 2000, pose: torch.Tensor | None = None) -> torch.Tensor:
+        """Support points over ``n`` directions: a sampling of the surface (n x 3)."""
+        d = fibonacci_sphere(n, dtype=self.vertices.dtype).to(self.vertices.device)
+        return self.support_point(d, pose)
+
+    def extra_repr(self) -> str:
+        return (f"num_vertices={self.num_vertices}, p={float(self.p):.4g}, "
+                f"learnable={isinstance(self.vertices, nn.Parameter)}")
+
+
+class SupportCompound(nn.Module):
+    """A union of convex ``SupportGeometry`` pieces in one body frame (paper Sec. IV-A).
+
+    Pieces may have different vertex counts; ``growth_distance`` between two compounds
+    computes the features of every pair of pieces in one batched call.
+
+    Args:
+        pieces: sequence of ``SupportGeometry`` sharing dtype and device. Each piece has
+            its own growth centre (typically ``center="centroid"``).
+    """
+
+    def __init__(self, pieces: Sequence[SupportGeometry]):
+        super().__init__()
+        pieces = list(pieces)
+        if not pieces:
+            raise ValueError("pieces must hold at least one SupportGeometry")
+        for k, piece in enumerate(pieces):
+            if not isinstance(piece, SupportGeometry):
+                raise ValueError(f"pieces[{k}] must be a SupportGeometry, got {type(piece).__name__}")
+            check_same_dtype_device("pieces[0].vertices", pieces[0].vertices,
+                                    **{f"pieces[{k}].vertices": piece.vertices})
+        self.pieces = nn.ModuleList(pieces)
+
+    @classmethod
+    def from_point_sets(cls, point_sets, p=10.0, *, center="centroid",
+                        learnable: bool = False) -> "SupportCompound":
+        """One piece per (k_i x 3) point set, each the smoothed hull of its points."""
+        return cls([SupportGeometry.from_points(pts, p, center=center, learnable=learnable)
+                    for pts in point_sets])
+
+    @classmethod
+    def from_meshes(cls, meshes, p=10.0, *, center="centroid", learnable: bool = False,
+                    dtype: torch.dtype = torch.float64) -> "SupportCompound":
+        """One piece per convex ``trimesh.Trimesh`` (e.g. a convex decomposition)."""
+        return cls([SupportGeometry.from_mesh(m, p, center=center, learnable=learnable,
+                                              dtype=dtype) for m in meshes])
+
+    def __len__(self) -> int:
+        return len(self.pieces)
+
+    @property
+    def num_pieces(self) -> int:
+        return len(self.pieces)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.pieces[0].vertices.dtype
+
+    def stacked(self):
+        """Pieces as padded tensors.
+
+        Returns:
+            vertices (m x n_max x 3), centred on each piece's centre and padded with zero
+            vertices (a zero vertex adds ``max(0, 0)^p = 0`` to eq. 4, so padding is exact);
+            p (m,); centers (m x 3).
+        """
+        n_max = max(pc.num_vertices for pc in self.pieces)
+        verts = []
+        for pc in self.pieces:
+            v = pc.centered_vertices
+            if v.shape[0] < n_max:
+                v = torch.cat((v, v.new_zeros(n_max - v.shape[0], 3)))
+            verts.append(v)
+        return (torch.stack(verts), torch.stack([pc.p for pc in self.pieces]),
+                torch.stack([pc.center for pc in self.pieces]))
+
+    def check_p(self) -> None:
+        for pc in self.pieces:
+            pc.check_p()
