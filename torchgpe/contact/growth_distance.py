@@ -261,9 +261,14 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
     if not tol > 0:
         raise ValueError(f"tol must be positive, got {tol}")
 
-    batch = torch.broadcast_shapes(pose_i.shape[:-1], pose_j.shape[:-1])
+    try:
+        batch = torch.broadcast_shapes(pose_i.shape[:-1], pose_j.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"pose_i batch shape {tuple(pose_i.shape[:-1])} and pose_j batch shape "
+                         f"{tuple(pose_j.shape[:-1])} do not broadcast") from None
     m_i, m_j = V_i.shape[0], V_j.shape[0]
     full = batch + (m_i, m_j)
+    out_shape = batch + ((m_i,) if comp_i else ()) + ((m_j,) if comp_j else ())
     B = 1
     for d in full:
         B *= d
@@ -303,12 +308,11 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
     if initial_normal is not None:
         check_float_tensor("initial_normal", initial_normal, last_dims=(3,))
         x0 = initial_normal.detach().to(dtype)
-        x0 = x0.expand(full + (3,)) if x0.ndim <= len(full) + 1 else x0
         try:
-            x0 = x0.expand(full + (3,)).reshape(B, 3)
+            x0 = x0.expand(out_shape + (3,)).reshape(B, 3)
         except RuntimeError:
             raise ValueError(f"initial_normal of shape {tuple(initial_normal.shape)} does not "
-                             f"broadcast to the result shape {tuple(full)} + (3,)") from None
+                             f"broadcast to the result shape {tuple(out_shape)} + (3,)") from None
         n0 = x0.norm(dim=-1, keepdim=True)
         x0 = torch.where(n0 > 0, x0 / torch.where(n0 > 0, n0, torch.ones_like(n0)), -dhat.detach())
     else:
@@ -326,8 +330,6 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
     witness_i = cw_i + arm_i
     witness_j = cw_j + arm_j
     point = cw_i + sigma.unsqueeze(-1) * arm_i
-
-    out_shape = batch + ((m_i,) if comp_i else ()) + ((m_j,) if comp_j else ())
 
     def shaped(t):
         return t.reshape(out_shape + t.shape[1:])

@@ -1,0 +1,28 @@
+"""Shared test helpers: seeded generators, random poses and bodies (no global state)."""
+
+from __future__ import annotations
+
+import torch
+
+import torchgpe as tg
+
+DTYPES = (torch.float32, torch.float64)
+BATCH_SHAPES = ((), (1,), (20,), (3, 4))
+
+
+def make_generator(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def random_pose(shape, gen, *, scale=1.0, offset=(0.0, 0.0, 0.0), dtype=torch.float64):
+    pos = scale * torch.randn(tuple(shape) + (3,), generator=gen, dtype=dtype)
+    pos = pos + torch.tensor(offset, dtype=dtype)
+    return torch.cat((pos, tg.random_quaternion(tuple(shape), generator=gen, dtype=dtype)), -1)
+
+
+def random_body(gen, *, n=10, p=8.0, elongation=(1.0, 1.0, 1.0), dtype=torch.float64, **kw):
+    """Hull of ``n`` random points on an (elongated) sphere, centred at the origin."""
+    pts = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    pts = pts / pts.norm(dim=-1, keepdim=True) * torch.tensor(elongation, dtype=torch.float64)
+    pts = pts - pts.mean(0)
+    return tg.SupportGeometry.from_points(pts.to(dtype), p, center="centroid", **kw)
