@@ -1,24 +1,27 @@
 """Batched trust-region-dogleg Newton for the growth-distance root (paper eq. 7-8).
 
-Everything here runs under ``torch.no_grad`` on flat batches; see ``growth_distance.py`` for
-the public wrapper and the implicit-function-theorem derivatives.
+Everything here runs under ``torch.no_grad``; ``growth_distance.py`` holds the public
+wrapper and the implicit-function-theorem derivatives.
 
-The residual is eq. 7 divided by the centre distance ``|p_i - p_j|``::
+The residual is eq. 7 divided by the centre distance ``|c_i - c_j|``::
 
     F(x, sig) = [ sig * y(x) + dhat ;  |x|^2 - 1 ],     y(x) = R_i s_i(R_i^T x) - R_j s_j(-R_j^T x)
 
-where ``dhat = (c_i - c_j)/|c_i - c_j|`` and ``sig = sigma / |c_i - c_j|``. Scaling by the
-distance makes near-coincident centres as well conditioned as any other case. ``y(x)`` is
-0-homogeneous in ``x``, so after every accepted step ``x`` is projected back onto the unit
-sphere; this zeroes the second block of ``F`` and never increases ``|F|``.
+with ``dhat = (c_i - c_j)/|c_i - c_j|`` and ``sig = sigma / |c_i - c_j|``, so that near-
+coincident centres are as well conditioned as any other case. ``y`` is 0-homogeneous in
+``x``: after every step ``x`` is projected back onto the unit sphere, which zeroes the second
+block of ``F`` and never increases ``|F|``. The iteration runs in body i's frame (one
+rotation per iteration instead of two); ``|F|`` is rotation invariant.
 
-Because ``H_i x = 0`` for 1-homogeneous support functions, the Jacobian (eq. 8)
-``J = [[A, y], [2 x^T, 0]]`` with ``A = sig (H_i + H_j)`` (world frame) is solved in closed
-form through the positive definite ``A_hat = A + lam x x^T`` (``lam > 0``)::
+Because ``H x = 0`` for 1-homogeneous support functions, the Jacobian (eq. 8)
+``J = [[A, y], [2 x^T, 0]]``, ``A = sig (H_i + H_j)``, is solved in closed form through the
+positive definite ``A_hat = A + lam x x^T`` (``lam > 0``)::
 
     J [dx; ds] = -[r; 0]   <=>   ds = -(x.r)/(x.y),   dx = -A_hat^{-1} (r + y ds)
 
-which needs only a 3x3 inverse per element (adjugate formula, fully vectorised).
+Layout: for speed on CPU the kernels here are *component-major*: vectors are (3 x B),
+matrices (3 x 3 x B), per-element vertex sets (n x 3 x B); small-dimension arithmetic is
+written out so that every torch op is a long contiguous loop over the batch.
 """
 
 from __future__ import annotations
@@ -30,135 +33,182 @@ import torch
 from .._validation import tolerance
 from ..geometry._support import SupportTerms, support_terms
 
-__all__ = ["SolveResult", "solve_growth_distance", "body_terms", "inv3", "bordered_inverse",
-           "newton_direction"]
+__all__ = ["SolveResult", "solve_growth_distance", "solution_terms", "bordered_inverse",
+           "newton_direction", "sym_from_matrix"]
 
 _ETA = 1e-4  # minimum actual/predicted reduction ratio to accept a step
+_DELTA0 = 0.25
 _DELTA_MAX = 4.0
+_STEP_RESIDUAL_FACTOR = 50.0  # residual allowance of the MINPACK-style step test
+_DIRECT_BUDGET = 20  # iterations before an element is re-solved by continuation in p
+_STAGE_BUDGET = 20
+_STAGE_TOL = 1e-3
+_P0 = 8.0
+_P_FACTOR = 2.5
+_COMPACT_FRACTION = 0.15  # drop finished elements once they are this share of the batch
 
 
 class SolveResult(NamedTuple):
-    x: torch.Tensor  # (B, 3) unit normal
+    x: torch.Tensor  # (B, 3) unit normal (world)
     sig: torch.Tensor  # (B,) sigma / |c_i - c_j|
     iterations: torch.Tensor  # (B,) int64
     residual: torch.Tensor  # (B,) ||F||
     converged: torch.Tensor  # (B,) bool
 
 
-def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    return (M @ v.unsqueeze(-1)).squeeze(-1)
+# ---------------------------------------------------------------- small-dimension algebra
+# Vectors are 3-tuples of (B,) tensors (or (3 x B) tensors: both index as v[k]); symmetric
+# 3x3 matrices are 6-tuples (m00, m01, m02, m11, m12, m22); general ones 9-tuples, row-major.
+# Every op is then one contiguous loop over the batch, which is far faster on CPU than
+# broadcasting over tiny trailing dimensions.
+_SYM = ((0, 1, 2), (1, 3, 4), (2, 4, 5))  # S[a][b] -> index into the 6-tuple
 
 
-def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a * b).sum(-1)
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def body_terms(V, p, R, x, sign: float, hessian: bool):
-    """Support terms of a posed body at world direction ``sign * x``.
-
-    Returns the local terms, the local direction, the world support point ``R s`` (without
-    translation) and, with ``hessian``, the world Jacobian ``R H R^T`` of ``s`` w.r.t. the
-    local direction mapped to the world.
-    """
-    xl = (x.unsqueeze(-2) @ R).squeeze(-2)
-    if sign < 0:
-        xl = -xl
-    T = support_terms(V, p, xl, hessian=hessian)
-    s_w = _mv(R, T.s)
-    H_w = R @ T.H @ R.transpose(-1, -2) if hessian else None
-    return T, xl, s_w, H_w
+def _vec(f, *vs):
+    return tuple(f(*(v[k] for v in vs)) for k in range(3))
 
 
-def inv3(M: torch.Tensor) -> torch.Tensor:
-    """Inverse of (B x 3 x 3) matrices by the adjugate formula, and their determinants."""
-    c0, c1, c2 = M[..., :, 0], M[..., :, 1], M[..., :, 2]
-    r0 = torch.linalg.cross(c1, c2)
-    r1 = torch.linalg.cross(c2, c0)
-    r2 = torch.linalg.cross(c0, c1)
-    det = _dot(c0, r0)
-    return torch.stack((r0, r1, r2), dim=-2) / det[..., None, None], det
+def _sym_mv(S, v):
+    return tuple(S[_SYM[a][0]] * v[0] + S[_SYM[a][1]] * v[1] + S[_SYM[a][2]] * v[2]
+                 for a in range(3))
 
 
-def bordered_inverse(A: torch.Tensor, x: torch.Tensor):
-    """``(A + lam x x^T)^{-1}`` with ``lam = trace(A)/3`` (A symmetric PSD, A x = 0)."""
-    tr = A.diagonal(dim1=-2, dim2=-1).sum(-1)
-    lam = torch.clamp(tr / 3.0, min=torch.finfo(A.dtype).tiny)
-    Ahat = A + lam[..., None, None] * (x.unsqueeze(-1) * x.unsqueeze(-2))
-    return inv3(Ahat)
+def _mat_mv(M, v):
+    return tuple(M[3 * a] * v[0] + M[3 * a + 1] * v[1] + M[3 * a + 2] * v[2] for a in range(3))
 
 
-def newton_direction(Ainv: torch.Tensor, x: torch.Tensor, y: torch.Tensor, r: torch.Tensor):
-    """Solve ``J [dx; ds] = -[r; 0]`` given ``Ainv = A_hat^{-1}`` (see module docstring)."""
+def _mat_mtv(M, v):
+    return tuple(M[a] * v[0] + M[3 + a] * v[1] + M[6 + a] * v[2] for a in range(3))
+
+
+def _sym_congruence(M, S):
+    """``M S M^T`` (6-tuple) for a general M (9-tuple) and symmetric S (6-tuple)."""
+    T = [M[3 * a] * S[_SYM[0][b]] + M[3 * a + 1] * S[_SYM[1][b]] + M[3 * a + 2] * S[_SYM[2][b]]
+         for a in range(3) for b in range(3)]
+    return tuple(T[3 * a] * M[3 * b] + T[3 * a + 1] * M[3 * b + 1] + T[3 * a + 2] * M[3 * b + 2]
+                 for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+
+
+def _sym_inv(S):
+    """Inverse (6-tuple) and determinant of a symmetric 3x3 matrix (adjugate formula)."""
+    s00, s01, s02, s11, s12, s22 = S
+    c00 = s11 * s22 - s12 * s12
+    c01 = s02 * s12 - s01 * s22
+    c02 = s01 * s12 - s02 * s11
+    det = s00 * c00 + s01 * c01 + s02 * c02
+    r = 1.0 / det
+    return ((c00 * r, c01 * r, c02 * r, (s00 * s22 - s02 * s02) * r,
+             (s01 * s02 - s00 * s12) * r, (s00 * s11 - s01 * s01) * r), det)
+
+
+def bordered_inverse(A, x):
+    """``(A + lam x x^T)^{-1}`` (6-tuple), ``lam = trace(A)/3``, for symmetric PSD ``A``
+    (6-tuple) with ``A x = 0``; also returns the determinant of ``A + lam x x^T``."""
+    lam = torch.clamp((A[0] + A[3] + A[5]) / 3.0, min=torch.finfo(x[0].dtype).tiny)
+    lx = (lam * x[0], lam * x[1], lam * x[2])
+    return _sym_inv(tuple(A[k] + lx[a] * x[b] for k, (a, b) in enumerate(
+        ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))))
+
+
+def newton_direction(Ainv, x, y, r):
+    """Solve ``J [dx; ds] = -[r; 0]`` given ``Ainv = A_hat^{-1}`` (module docstring)."""
     ds = -_dot(x, r) / _dot(x, y)
-    dx = -_mv(Ainv, r + y * ds.unsqueeze(-1))
+    dx = _sym_mv(Ainv, tuple(-(r[k] + y[k] * ds) for k in range(3)))
     return dx, ds
 
 
-def _take(t, idx):
-    return t if t is None or t.shape[0] == 1 or t.ndim == 0 else t[idx]
+def sym_from_matrix(M):
+    """6-tuple of a (3 x 3 x B) component-major symmetric matrix."""
+    return (M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2])
 
 
-def _take_v(V, idx):
-    return V if V.ndim == 2 else V[idx]
+# ---------------------------------------------------------------- support kernel (no grad)
+class _Body(NamedTuple):
+    V: torch.Tensor  # (n, 3) shared or (n, 3, B)
+    VV: torch.Tensor  # (6, n) shared or (n, 6, B): unique vertex outer products
+    p: torch.Tensor | float  # float (shared) or (B,)
 
 
+_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def _make_body(V, p) -> _Body:
+    """Component-major body data from (n x 3) / (B x n x 3) vertices and (1,) / (B,) p."""
+    if V.ndim == 2:
+        VV = torch.stack([V[:, a] * V[:, b] for a, b in _PAIRS]).contiguous()
+    else:
+        V = V.permute(1, 2, 0).contiguous()  # (n, 3, B)
+        VV = torch.stack([V[:, a] * V[:, b] for a, b in _PAIRS], dim=1)
+    p = float(p) if p.numel() == 1 else p
+    return _Body(V, VV, p)
+
+
+def _take_body(body: _Body, keep) -> _Body:
+    if body.V.ndim == 2 and not isinstance(body.p, torch.Tensor):
+        return body
+    V, VV = (body.V, body.VV) if body.V.ndim == 2 else (body.V[..., keep], body.VV[..., keep])
+    p = body.p[keep] if isinstance(body.p, torch.Tensor) else body.p
+    return _Body(V, VV, p)
+
+
+def _clamp_p(body: _Body, p_max: float) -> _Body:
+    p = min(body.p, p_max) if not isinstance(body.p, torch.Tensor) else body.p.clamp(max=p_max)
+    return _Body(body.V, body.VV, p)
+
+
+def _support(body: _Body, x):
+    """Support point (3-tuple) and ds/dx (6-tuple) at local directions x (3-tuple).
+
+    Log-domain eq. 4: exponents are floored at ``zmin`` so that no ``exp`` underflows (slow
+    on CPUs, and irrelevant: such terms are below 1e-260 in float64). For ``p < 3`` inactive
+    vertices are removed by an exact mask, since ``u^(p-2)`` of the floored ``u`` is not
+    negligible there; for ``p >= 3`` the floor already makes them vanish.
+    """
+    V, p = body.V, body.p
+    dtype = x[0].dtype
+    zmin = -600.0 if dtype == torch.float64 else -80.0
+    tiny = 1e-290 if dtype == torch.float64 else 1e-35
+    if V.ndim == 2:
+        a = V @ torch.stack(x)
+    else:
+        a = V[:, 0] * x[0] + V[:, 1] * x[1] + V[:, 2] * x[2]
+    la = torch.log(a.clamp_min(tiny))
+    lM = la.amax(0)
+    z = (la - lM).mul_(p).clamp_min_(zmin)
+    lh = lM + torch.log(torch.exp_(z).sum(0)) / p
+    lu = la.sub_(lh)
+    e = torch.exp_(lu.mul_(p - 2.0).clamp_min_(zmin))
+    p_min = p if not isinstance(p, torch.Tensor) else float(p.min())
+    if p_min < 3.0:
+        e.mul_((a > 0).to(dtype))
+    inv_h = torch.exp(-lh)
+    w = a.mul_(e).mul_(inv_h)  # u^(p-1) = u^(p-2) * a / h
+    if V.ndim == 2:
+        s = (V.T @ w).unbind(0)
+        M = (body.VV @ e).unbind(0)
+    else:
+        s = (w[:, None] * V).sum(0).unbind(0)
+        M = (e[:, None] * body.VV).sum(0).unbind(0)
+    c = (p - 1.0) * inv_h
+    H = tuple((M[k] - s[a_] * s[b_]) * c for k, (a_, b_) in enumerate(_PAIRS))
+    return s, H
+
+
+# ---------------------------------------------------------------- the solver
 @torch.no_grad()
 def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterations: int,
                           tol: float) -> SolveResult:
     """Solve eq. 7 for a flat batch, with continuation in ``p`` for sharp bodies.
 
     A direct dogleg solve is tried first. Elements that do not converge within a short
-    budget are solved again along ``p_k = min(p, P0 * 4^k)``, each stage warm-started from
-    the previous one, which keeps large ``p`` (nearly polytopic bodies, where the support
-    point is almost piecewise constant in ``x``) robust. Intermediate stages use a loose
+    budget are solved again along ``p_k = min(p, P0 * 2.5^k)``, each stage warm-started from
+    the previous one, which keeps large ``p`` (nearly polytopic bodies, whose support point
+    is almost piecewise constant in ``x``) robust. Intermediate stages use a loose
     tolerance; only the final stage, at the requested ``p``, decides convergence.
-    Arguments as in :func:`dogleg_solve`; ``iterations`` counts all stages.
-    """
-    first_budget = min(max_iterations, _DIRECT_BUDGET)
-    sol = dogleg_solve(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0,
-                       max_iterations=first_budget, tol=tol)
-    p_max = max(float(p_i.max()), float(p_j.max()))
-    retry = ~sol.converged
-    if p_max <= _P0 or not bool(retry.any()):
-        return sol
-    idx = retry.nonzero().squeeze(-1)
-    sub = lambda t: t if t.shape[0] == 1 or t.ndim == 0 else t[idx]  # noqa: E731
-    sub_v = lambda V: V if V.ndim == 2 else V[idx]  # noqa: E731
-    args = (dhat[idx], R_i[idx], sub_v(V_i), sub(p_i), R_j[idx], sub_v(V_j), sub(p_j))
-    x = x0[idx]
-    total = sol.iterations[idx].clone()
-    stage_p = _P0
-    while True:
-        last = stage_p >= p_max
-        pi = torch.clamp(args[3], max=stage_p)
-        pj = torch.clamp(args[6], max=stage_p)
-        budget = max_iterations if last else _STAGE_BUDGET
-        st = dogleg_solve(args[0], args[1], args[2], pi, args[4], args[5], pj, x,
-                          max_iterations=budget, tol=tol if last else _STAGE_TOL)
-        total = total + st.iterations
-        x = st.x
-        if last:
-            break
-        stage_p *= _P_FACTOR
-    out = SolveResult(sol.x.clone(), sol.sig.clone(), sol.iterations.clone(),
-                      sol.residual.clone(), sol.converged.clone())
-    out.x[idx], out.sig[idx], out.iterations[idx] = st.x, st.sig, total
-    out.residual[idx], out.converged[idx] = st.residual, st.converged
-    return out
-
-
-_STEP_RESIDUAL_FACTOR = 50.0
-_DIRECT_BUDGET = 20
-_STAGE_BUDGET = 20
-_STAGE_TOL = 1e-3
-_P0 = 8.0
-_P_FACTOR = 2.5
-
-
-@torch.no_grad()
-def dogleg_solve(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterations: int,
-                 tol: float) -> SolveResult:
-    """Solve eq. 7 for a flat batch by trust-region dogleg from ``x0``.
 
     Args:
         dhat: (B x 3) unit vectors ``(c_i - c_j)/|c_i - c_j|``.
@@ -166,12 +216,52 @@ def dogleg_solve(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterations: int,
         V_i, V_j: centred vertices, (n x 3) shared or (B x n x 3).
         p_i, p_j: exponents (1,) or (B,).
         x0: (B x 3) unit initial normals (pointing from body i towards body j).
-        max_iterations: iteration cap.
+        max_iterations: iteration cap (of the final stage).
         tol: convergence threshold on ``||F||``.
+
+    Returns:
+        :class:`SolveResult`; ``iterations`` counts all stages.
     """
-    B = dhat.shape[0]
-    dtype, device = dhat.dtype, dhat.device
+    # body i's frame: x_l = R_i^T x, body j rotated by R_ij = R_i^T R_j
+    Rij = (R_i.transpose(1, 2) @ R_j).reshape(-1, 9).T.contiguous()  # (9, B) row-major
+    RiT = R_i.transpose(1, 2)
+    d_l = (RiT @ dhat.unsqueeze(-1)).squeeze(-1).T.contiguous()
+    x_l = (RiT @ x0.unsqueeze(-1)).squeeze(-1).T.contiguous()
+    bi, bj = _make_body(V_i, p_i), _make_body(V_j, p_j)
+
+    first = min(max_iterations, _DIRECT_BUDGET)
+    x, sig, it, res, conv = _dogleg(d_l, Rij, bi, bj, x_l, first, tol)
+    p_max = max(float(p_i.max()), float(p_j.max()))
+    retry = ~conv
+    if p_max > _P0 and bool(retry.any()):
+        idx = retry.nonzero().squeeze(-1)
+        sub = (d_l[:, idx], Rij[:, idx], _take_body(bi, idx), _take_body(bj, idx))
+        xs, total, stage_p = x_l[:, idx], it[idx], _P0
+        while True:
+            last = stage_p >= p_max
+            out = _dogleg(sub[0], sub[1], _clamp_p(sub[2], stage_p), _clamp_p(sub[3], stage_p),
+                          xs, max_iterations if last else _STAGE_BUDGET,
+                          tol if last else _STAGE_TOL)
+            total = total + out[2]
+            xs = out[0]
+            if last:
+                break
+            stage_p *= _P_FACTOR
+        x[:, idx], sig[idx], it[idx], res[idx], conv[idx] = out[0], out[1], total, out[3], out[4]
+    x_world = (R_i @ x.T.unsqueeze(-1)).squeeze(-1)
+    return SolveResult(x_world, sig, it, res, conv)
+
+
+def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
+    """Trust-region dogleg on eq. 7 in body i's frame.
+
+    ``d`` (3 x B), ``Rij`` (9 x B), ``x0`` (3 x B). Returns (x (3 x B), sig, it, res, conv).
+    """
+    B = d.shape[1]
+    dtype, device = d.dtype, d.device
     eps = torch.finfo(dtype).eps
+    tiny = torch.finfo(dtype).tiny
+    step_tol = tolerance(dtype, "step")
 
     out_x = x0.clone()
     out_sig = torch.zeros(B, dtype=dtype, device=device)
@@ -179,127 +269,145 @@ def dogleg_solve(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterations: int,
     out_res = torch.full((B,), float("inf"), dtype=dtype, device=device)
     out_conv = torch.zeros(B, dtype=torch.bool, device=device)
 
-    def evaluate(idx, x, t, ell):
-        Vi, pi, Rj = _take_v(V_i, idx), _take(p_i, idx), R_j[idx]
-        _, _, si, Hi = body_terms(Vi, pi, R_i[idx], x, 1.0, True)
-        _, _, sj, Hj = body_terms(_take_v(V_j, idx), _take(p_j, idx), Rj, x, -1.0, True)
-        y = (si - sj) / ell.unsqueeze(-1)
-        A = (t / ell)[:, None, None] * (Hi + Hj)
-        F = t.unsqueeze(-1) * y + dhat[idx]
-        return y, A, F
+    def raw_y(x, R, bi, bj):
+        si, Hi = _support(bi, x)
+        sj, Hj = _support(bj, tuple(-v for v in _mat_mtv(R, x)))
+        return _vec(torch.sub, si, _mat_mv(R, sj)), Hi, _sym_congruence(R, Hj)
 
-    idx = torch.arange(B, device=device)
-    x = x0
-    # initial scale and growth factor: ell = h_K(x0) so that t = O(1)
-    _, _, si, _ = body_terms(V_i, p_i, R_i, x, 1.0, False)
-    _, _, sj, _ = body_terms(V_j, p_j, R_j, x, -1.0, False)
-    y0 = si - sj
-    ell = torch.clamp(_dot(x, y0), min=torch.finfo(dtype).tiny)
-    ytil = y0 / ell.unsqueeze(-1)
-    t = torch.clamp(-_dot(ytil, dhat) / _dot(ytil, ytil), min=eps)
-    y, A, F = evaluate(idx, x, t, ell)
+    def evaluate(x, t, ell, R, dd, bi, bj):
+        y, Hi, Hj = raw_y(x, R, bi, bj)
+        inv_ell = 1.0 / ell
+        y = tuple(torch.nan_to_num(v * inv_ell) for v in y)
+        c = t * inv_ell
+        A = tuple((Hi[k] + Hj[k]) * c for k in range(6))
+        return y, A, tuple(t * y[k] + dd[k] for k in range(3))
+
+    R = tuple(Rij.unbind(0))
+    dd = tuple(d.unbind(0))
+    x = tuple(x0.unbind(0))
+    y0, _, _ = raw_y(x, R, bi, bj)
+    ell = torch.clamp(_dot(x, y0), min=tiny)  # h_K(x0): makes t = O(1)
+    t = torch.clamp(-_dot(y0, dd) * ell / _dot(y0, y0), min=eps)
+    y, A, F = evaluate(x, t, ell, R, dd, bi, bj)
     fn2 = _dot(F, F)
-    delta = torch.full((B,), 0.5, dtype=dtype, device=device)
-
-    # MINPACK-style step test: a full Newton step below ``step_tol`` at a small residual
-    # means the iterate is as exact as the floating-point conditioning allows.
-    step_tol = tolerance(dtype, "step")
+    delta = torch.full((B,), _DELTA0, dtype=dtype, device=device)
     small_newton = torch.zeros(B, dtype=torch.bool, device=device)
+    idx = torch.arange(B, device=device)
+    alive = torch.ones(B, dtype=torch.bool, device=device)
+
     for it in range(max_iterations + 1):
         res = fn2.sqrt()
         done = ((res <= tol) | (small_newton & (res <= _STEP_RESIDUAL_FACTOR * tol))) & (t > 0)
-        finished = done | (it == max_iterations) | (delta < 10 * eps) | ~torch.isfinite(fn2)
-        if bool(finished.any()):
-            f_idx = idx[finished]
-            out_x[f_idx] = x[finished]
-            out_sig[f_idx] = t[finished] / ell[finished]
-            out_res[f_idx] = res[finished]
-            out_conv[f_idx] = done[finished]
+        stop = alive & (done | (it == max_iterations) | (delta < 10 * eps)
+                        | ~torch.isfinite(fn2))
+        if bool(stop.any()):
+            f_idx = idx[stop]
+            out_x[:, f_idx] = torch.stack(x)[:, stop]
+            out_sig[f_idx] = (t / ell)[stop]
+            out_res[f_idx] = res[stop]
+            out_conv[f_idx] = done[stop]
             out_it[f_idx] = it
-            keep = ~finished
-            if not bool(keep.any()):
+            alive = alive & ~stop
+            n_alive = int(alive.sum())
+            if n_alive == 0:
                 break
-            idx, x, t, ell, y, A, F, fn2, delta = (
-                v[keep] for v in (idx, x, t, ell, y, A, F, fn2, delta))
-            small_newton = small_newton[keep]
+            if alive.numel() - n_alive >= _COMPACT_FRACTION * alive.numel():
+                keep = alive.nonzero().squeeze(-1)
+                idx, t, ell, fn2, delta, small_newton = (
+                    v[keep] for v in (idx, t, ell, fn2, delta, small_newton))
+                x, y, F, dd, A, R = (tuple(c[keep] for c in v) for v in (x, y, F, dd, A, R))
+                bi, bj = _take_body(bi, keep), _take_body(bj, keep)
+                alive = torch.ones(keep.numel(), dtype=torch.bool, device=device)
 
-        # --- dogleg step for the model |F + J p|^2 ----------------------------------------
+        # --- dogleg step for the model |F + J p|^2 ------------------------------------
         Ainv, det = bordered_inverse(A, x)
         dxN, dtN = newton_direction(Ainv, x, y, F)
-        gx = _mv(A, F)  # J^T F (the F2 block is zero after projection)
+        gx = _sym_mv(A, F)  # J^T F (the |x|^2 - 1 block is zero after projection)
         gt = _dot(y, F)
-        Jg_top = _mv(A, gx) + y * gt.unsqueeze(-1)
-        Jg_bot = 2.0 * _dot(x, gx)
+        Jg = _vec(lambda a, b: a + b * gt, _sym_mv(A, gx), y)
+        Jg_b = 2.0 * _dot(x, gx)
         g2 = _dot(gx, gx) + gt * gt
-        Jg2 = _dot(Jg_top, Jg_top) + Jg_bot * Jg_bot
-        alpha = g2 / torch.clamp(Jg2, min=torch.finfo(dtype).tiny)
+        alpha = g2 / torch.clamp(_dot(Jg, Jg) + Jg_b * Jg_b, min=tiny)
         gnorm = torch.sqrt(g2)
         nC = alpha * gnorm
         nN = torch.sqrt(_dot(dxN, dxN) + dtN * dtN)
         newton_ok = torch.isfinite(nN) & (det > 0)
         use_newton = newton_ok & (nN <= delta)
         small_newton = use_newton & (nN <= step_tol)
-        use_sd = ~use_newton & ((nC >= delta) | ~newton_ok)
-        # steepest descent clipped to the trust region (or the full Cauchy step)
-        sd_scale = torch.where(nC >= delta, delta / torch.clamp(gnorm, min=torch.finfo(dtype).tiny),
-                               alpha)
-        # dogleg segment from Cauchy point to Newton point, |pC + tau (pN - pC)| = delta
-        pCx, pCt = -alpha.unsqueeze(-1) * gx, -alpha * gt
-        ddx = torch.where(newton_ok.unsqueeze(-1), dxN, torch.zeros_like(dxN)) - pCx
-        ddt = torch.where(newton_ok, dtN, torch.zeros_like(dtN)) - pCt
+        clip = nC >= delta
+        use_sd = ~use_newton & (clip | ~newton_ok)
+        sd_scale = torch.where(clip, delta / torch.clamp(gnorm, min=tiny), alpha)
+        # dogleg segment from the Cauchy point to the Newton point: |pC + tau dd| = delta
+        nok = newton_ok.to(dtype)
+        dxN = tuple(torch.nan_to_num(v) * nok for v in dxN)
+        dtN = torch.nan_to_num(dtN) * nok
+        pCx, pCt = tuple(-alpha * v for v in gx), -alpha * gt
+        ddx = _vec(torch.sub, dxN, pCx)
+        ddt = dtN - pCt
         qa = _dot(ddx, ddx) + ddt * ddt
         qb = 2.0 * (_dot(pCx, ddx) + pCt * ddt)
         qc = _dot(pCx, pCx) + pCt * pCt - delta * delta
         disc = torch.clamp(qb * qb - 4 * qa * qc, min=0.0)
-        tau = torch.clamp((-qb + disc.sqrt()) / torch.clamp(2 * qa, min=torch.finfo(dtype).tiny),
-                          0.0, 1.0)
-        px = torch.where(use_newton.unsqueeze(-1), dxN,
-                         torch.where(use_sd.unsqueeze(-1), -sd_scale.unsqueeze(-1) * gx,
-                                     pCx + tau.unsqueeze(-1) * ddx))
-        pt = torch.where(use_newton, dtN, torch.where(use_sd, -sd_scale * gt, pCt + tau * ddt))
-        px = torch.nan_to_num(px)
-        pt = torch.nan_to_num(pt)
+        tau = torch.clamp((-qb + disc.sqrt()) / torch.clamp(2 * qa, min=tiny), 0.0, 1.0)
+        # blend the three candidate steps with exact 0/1 weights
+        wN, wS = use_newton.to(dtype), use_sd.to(dtype)
+        wD = 1.0 - wN - wS
+        cS = sd_scale * wS
+        tauD = tau * wD
+        px = tuple(torch.nan_to_num(dxN[k] * wN - cS * gx[k] + (pCx[k] + tau * ddx[k]) * wD)
+                   for k in range(3))
+        pt = torch.nan_to_num(dtN * wN - cS * gt + pCt * wD + tauD * ddt)
         step = torch.sqrt(_dot(px, px) + pt * pt)
 
-        model_top = F + _mv(A, px) + y * pt.unsqueeze(-1)
-        model_bot = 2.0 * _dot(x, px)
-        pred = fn2 - (_dot(model_top, model_top) + model_bot * model_bot)
+        model = tuple(F[k] + m + y[k] * pt for k, m in enumerate(_sym_mv(A, px)))
+        model_b = 2.0 * _dot(x, px)
+        pred = fn2 - (_dot(model, model) + model_b * model_b)
 
-        # --- trial point (projected), evaluated with Hessians so accepted steps reuse them -
-        xt = x + px
-        xt = xt / torch.clamp(xt.norm(dim=-1, keepdim=True), min=torch.finfo(dtype).tiny)
+        # --- trial point (projected), evaluated with ds/dx so an accepted step reuses it
+        xt = _vec(torch.add, x, px)
+        inv_n = torch.rsqrt(torch.clamp(_dot(xt, xt), min=tiny))
+        xt = tuple(v * inv_n for v in xt)
         tt = t + pt
-        yt, At, Ft = evaluate(idx, xt, tt, ell)
+        yt, At, Ft = evaluate(xt, tt, ell, R, dd, bi, bj)
         fn2t = _dot(Ft, Ft)
-        rho = (fn2 - fn2t) / torch.clamp(pred, min=torch.finfo(dtype).tiny)
+        rho = (fn2 - fn2t) / torch.clamp(pred, min=tiny)
         ok = torch.isfinite(fn2t) & (tt > 0)
         rho = torch.where(ok, rho, torch.full_like(rho, -1.0))
         accept = rho > _ETA
+        grow = (rho > 0.75) & (step >= 0.99 * delta)
         delta = torch.where(rho < 0.25, 0.25 * step,
-                            torch.where((rho > 0.75) & (step >= 0.99 * delta),
-                                        torch.clamp(2 * delta, max=_DELTA_MAX), delta))
-        a1 = accept.unsqueeze(-1)
-        x = torch.where(a1, xt, x)
-        t = torch.where(accept, tt, t)
-        y = torch.where(a1, yt, y)
-        F = torch.where(a1, Ft, F)
-        A = torch.where(a1.unsqueeze(-1), At, A)
+                            torch.where(grow, torch.clamp(2 * delta, max=_DELTA_MAX), delta))
+        acc = accept.to(dtype)
+        x = tuple(torch.lerp(a, b, acc) for a, b in zip(x, xt))
+        inv_n = torch.rsqrt(_dot(x, x))  # the 0/1 blend keeps x unit; renormalise rounding
+        x = tuple(v * inv_n for v in x)
+        t = torch.lerp(t, tt, acc)
+        y = tuple(torch.lerp(a, b, acc) for a, b in zip(y, yt))
+        F = tuple(torch.lerp(a, torch.nan_to_num(b), acc) for a, b in zip(F, Ft))
+        A = tuple(torch.lerp(a, torch.nan_to_num(b), acc) for a, b in zip(A, At))
         fn2 = torch.where(accept, fn2t, fn2)
 
-    return SolveResult(out_x, out_sig, out_it, out_res, out_conv)
+    return out_x, out_sig, out_it, out_res, out_conv
 
 
+# ---------------------------------------------------------------- at the solution
 def solution_terms(R_i, V_i, p_i, R_j, V_j, p_j, x, sig):
     """Support terms and the bordered inverse at a solution, for the implicit derivatives.
 
-    Returns (T_i, xl_i, T_j, xl_j, y, Ainv) where ``y = R_i s_i - R_j s_j`` and ``Ainv`` is
+    Batch-major inputs ((B x 3) etc.). Returns ``(T_i, xl_i, T_j, xl_j, y, Ainv)`` with
+    local terms (:class:`SupportTerms`), local directions ``xl_i = R_i^T x`` and
+    ``xl_j = -R_j^T x``, ``y = R_i s_i - R_j s_j`` (B x 3) and ``Ainv`` (B x 6: the entries
+    00, 01, 02, 11, 12, 22 of a symmetric matrix), the
     ``A_hat^{-1}`` of ``J = [[sig (H_i + H_j), y], [2 x^T, 0]]`` in the variables (x, sig).
     """
-    T_i, xl_i, si, Hi = body_terms(V_i, p_i, R_i, x, 1.0, True)
-    T_j, xl_j, sj, Hj = body_terms(V_j, p_j, R_j, x, -1.0, True)
-    A = sig[:, None, None] * (Hi + Hj)
-    Ainv, _ = bordered_inverse(A, x)
-    return T_i, xl_i, T_j, xl_j, si - sj, Ainv
+    xl_i = (x.unsqueeze(-2) @ R_i).squeeze(-2)
+    xl_j = -(x.unsqueeze(-2) @ R_j).squeeze(-2)
+    T_i = support_terms(V_i, p_i, xl_i, hessian=True)
+    T_j = support_terms(V_j, p_j, xl_j, hessian=True)
+    y = (R_i @ T_i.s.unsqueeze(-1) - R_j @ T_j.s.unsqueeze(-1)).squeeze(-1)
+    A = sig[:, None, None] * (R_i @ T_i.H @ R_i.transpose(1, 2) + R_j @ T_j.H @ R_j.transpose(1, 2))
+    Ainv, _ = bordered_inverse(sym_from_matrix(A.permute(1, 2, 0)), x.T)
+    return T_i, xl_i, T_j, xl_j, y, torch.stack(Ainv, dim=-1)  # (B, 6) symmetric entries
 
 
-__all__ += ["solution_terms", "SupportTerms"]
+__all__ += ["SupportTerms"]

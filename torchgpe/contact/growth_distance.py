@@ -14,7 +14,7 @@ from .._validation import check_float_tensor, check_same_dtype_device, tolerance
 from ..geometry._support import support_jvp_params, support_terms, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
-from ._solver import newton_direction, solution_terms, solve_growth_distance
+from ._solver import _sym_mv, newton_direction, solution_terms, solve_growth_distance
 
 __all__ = ["GrowthDistance", "GrowthDistanceResult", "growth_distance"]
 
@@ -107,7 +107,7 @@ class GrowthDistance(torch.autograd.Function):
             g_x = torch.zeros_like(x)
         if g_sig is None:
             g_sig = torch.zeros_like(sig)
-        b = _mv(Ainv, g_x)
+        b = torch.stack(_sym_mv(Ainv.unbind(-1), g_x.unbind(-1)), dim=-1)
         c = (g_sig - _dot(y, b)) / _dot(x, y)
         u1 = b + c.unsqueeze(-1) * x
         cot = torch.where(conv.unsqueeze(-1), -u1, torch.zeros_like(u1))  # cotangent of G1
@@ -145,7 +145,8 @@ class GrowthDistance(torch.autograd.Function):
         r = sig.unsqueeze(-1) * dy
         if d_dhat is not None:
             r = r + d_dhat
-        dx, dsig = newton_direction(Ainv, x, y, r)
+        dx, dsig = newton_direction(Ainv.unbind(-1), x.unbind(-1), y.unbind(-1), r.unbind(-1))
+        dx = torch.stack(dx, dim=-1)
         zero = ~conv
         dx = torch.where(zero.unsqueeze(-1), torch.zeros_like(dx), dx)
         dsig = torch.where(zero, torch.zeros_like(dsig), dsig)
@@ -204,6 +205,24 @@ class GrowthDistanceResult:
     def gap(self) -> torch.Tensor:
         """``sigma - 1``: negative when the bodies penetrate."""
         return self.sigma - 1.0
+
+
+def _ellipsoid_guess(dhat, R_i, V_i, R_j, V_j):
+    """Initial normals: the exact answer if both bodies were their second-moment ellipsoids.
+
+    For ``K = {y : y^T Q^{-1} y <= 1}`` the boundary point in direction ``e`` has normal
+    ``Q^{-1} e``; ``Q = Q_i + Q_j`` with ``Q = R (V^T V / n) R^T`` approximates the
+    Minkowski difference of the two bodies.
+    """
+    def moment(V, R):
+        S = V.transpose(-1, -2) @ V / V.shape[-2]
+        return R @ S @ R.transpose(-1, -2)
+
+    Q = moment(V_i, R_i) + moment(V_j, R_j)
+    x0 = -torch.linalg.solve(Q, dhat.unsqueeze(-1)).squeeze(-1)
+    n = x0.norm(dim=-1, keepdim=True)
+    good = torch.isfinite(n) & (n > 0)
+    return torch.where(good, x0 / torch.where(good, n, torch.ones_like(n)), -dhat)
 
 
 def _pieces(name: str, geom):
@@ -316,7 +335,7 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
         n0 = x0.norm(dim=-1, keepdim=True)
         x0 = torch.where(n0 > 0, x0 / torch.where(n0 > 0, n0, torch.ones_like(n0)), -dhat.detach())
     else:
-        x0 = -dhat.detach()
+        x0 = _ellipsoid_guess(dhat.detach(), Ri.detach(), Vi.detach(), Rj.detach(), Vj.detach())
 
     outs = GrowthDistance.apply(dhat, Ri, Vi, pi, Rj, Vj, pj, x0, int(max_iterations), tol)
     x, sig, iters, res, conv = outs[:5]
