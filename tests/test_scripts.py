@@ -1,0 +1,41 @@
+"""Examples, figure script and benchmark run end to end (short forms)."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run(*args, timeout=300):
+    out = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True,
+                         timeout=timeout)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout
+
+
+def test_demo_prints_distances_and_gradients():
+    out = run("examples/demo_growth_distance.py")
+    assert "sigma =" in out and "d sigma / d position_j" in out and "converged = True" in out
+
+
+def test_fit_geometry_learns(tmp_path):
+    out = run("examples/fit_geometry.py", "--steps", "30", "--probes", "64")
+    lines = [ln for ln in out.splitlines() if ln.startswith("step")]
+    first, last = (float(ln.split("loss")[1].split()[0]) for ln in (lines[0], lines[-1]))
+    assert last < 0.2 * first
+
+
+def test_figures(tmp_path):
+    run("experiments/figures_support_function.py", "--out", str(tmp_path))
+    for name in ("fig1_support_functions.png", "fig2_smoothing.png"):
+        assert (tmp_path / name).stat().st_size > 10_000
+
+
+def test_benchmark_quick(tmp_path):
+    pytest.importorskip("coal")
+    out = run("benchmarks/bench_growth_distance.py", "--quick", "--out", str(tmp_path))
+    assert "ratio vs coal" in out
+    assert (tmp_path / "bench_growth_distance_quick.csv").exists()
