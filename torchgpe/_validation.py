@@ -18,7 +18,7 @@ __all__ = ["TOLERANCES", "check_float_tensor", "check_same_dtype_device", "toler
 #: ``degenerate``: relative size below which centre distances count as coincident.
 TOLERANCES: dict[torch.dtype, dict[str, float]] = {
     torch.float32: {"residual": 2e-5, "step": 3e-6, "degenerate": 1e-6},
-    torch.float64: {"residual": 1e-10, "step": 1e-12, "degenerate": 1e-13},
+    torch.float64: {"residual": 1e-12, "step": 1e-13, "degenerate": 1e-13},
 }
 
 

@@ -45,7 +45,8 @@ _STAGE_BUDGET = 20
 _STAGE_TOL = 1e-3
 _P0 = 8.0
 _P_FACTOR = 2.5
-_COMPACT_FRACTION = 0.15  # drop finished elements once they are this share of the batch
+_COMPACT_FRACTION = 0.15
+_FLOAT32_PRESOLVE = True  # float64 solves start with float32 iterations  # drop finished elements once they are this share of the batch
 
 
 class SolveResult(NamedTuple):
@@ -147,6 +148,11 @@ def _make_body(V, p) -> _Body:
     return _Body(V, VV, p)
 
 
+def _to_float32(body: _Body) -> _Body:
+    p = body.p.float() if isinstance(body.p, torch.Tensor) else body.p
+    return _Body(body.V.float(), body.VV.float(), p)
+
+
 def _take_body(body: _Body, keep) -> _Body:
     if body.V.ndim == 2 and not isinstance(body.p, torch.Tensor):
         return body
@@ -230,7 +236,19 @@ def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterati
     bi, bj = _make_body(V_i, p_i), _make_body(V_j, p_j)
 
     first = min(max_iterations, _DIRECT_BUDGET)
+    it32 = 0
+    if d_l.dtype == torch.float64 and _FLOAT32_PRESOLVE:
+        # most iterations run in float32 (half the memory traffic, cheaper exp/log); the
+        # float64 iterations that follow start in Newton's quadratic region and decide
+        # convergence at the float64 tolerance
+        x32, _, it32, _, _ = _dogleg(d_l.float(), Rij.float(), _to_float32(bi),
+                                     _to_float32(bj), x_l.float(), first,
+                                     tolerance(torch.float32, "residual"))
+        x32 = x32.double()
+        good = torch.isfinite(x32).all(0) & (it32 > 0)  # keep exact warm starts exact
+        x_l = torch.where(good, x32 / x32.norm(dim=0), x_l)
     x, sig, it, res, conv = _dogleg(d_l, Rij, bi, bj, x_l, first, tol)
+    it = it + it32
     p_max = max(float(p_i.max()), float(p_j.max()))
     retry = ~conv
     if p_max > _P0 and bool(retry.any()):
@@ -274,8 +292,8 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
         sj, Hj = _support(bj, tuple(-v for v in _mat_mtv(R, x)))
         return _vec(torch.sub, si, _mat_mv(R, sj)), Hi, _sym_congruence(R, Hj)
 
-    def evaluate(x, t, ell, R, dd, bi, bj):
-        y, Hi, Hj = raw_y(x, R, bi, bj)
+    def evaluate(x, t, ell, R, dd, bi, bj, raw=None):
+        y, Hi, Hj = raw_y(x, R, bi, bj) if raw is None else raw
         inv_ell = 1.0 / ell
         y = tuple(torch.nan_to_num(v * inv_ell) for v in y)
         c = t * inv_ell
@@ -285,10 +303,11 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
     R = tuple(Rij.unbind(0))
     dd = tuple(d.unbind(0))
     x = tuple(x0.unbind(0))
-    y0, _, _ = raw_y(x, R, bi, bj)
+    raw = raw_y(x, R, bi, bj)
+    y0 = raw[0]
     ell = torch.clamp(_dot(x, y0), min=tiny)  # h_K(x0): makes t = O(1)
     t = torch.clamp(-_dot(y0, dd) * ell / _dot(y0, y0), min=eps)
-    y, A, F = evaluate(x, t, ell, R, dd, bi, bj)
+    y, A, F = evaluate(x, t, ell, R, dd, bi, bj, raw)
     fn2 = _dot(F, F)
     delta = torch.full((B,), _DELTA0, dtype=dtype, device=device)
     small_newton = torch.zeros(B, dtype=torch.bool, device=device)

@@ -207,6 +207,18 @@ class GrowthDistanceResult:
         return self.sigma - 1.0
 
 
+def _differentiable(tensors) -> bool:
+    """Whether any derivative (reverse, forward or functorch) may be taken of the result."""
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return True
+    if torch.autograd.forward_ad._current_level >= 0:
+        return True
+    try:
+        return torch._C._functorch.peek_interpreter_stack() is not None
+    except AttributeError:  # pragma: no cover - older torch: stay on the safe side
+        return True
+
+
 def _ellipsoid_guess(dhat, R_i, V_i, R_j, V_j):
     """Initial normals: the exact answer if both bodies were their second-moment ellipsoids.
 
@@ -337,8 +349,13 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
     else:
         x0 = _ellipsoid_guess(dhat.detach(), Ri.detach(), Vi.detach(), Rj.detach(), Vj.detach())
 
-    outs = GrowthDistance.apply(dhat, Ri, Vi, pi, Rj, Vj, pj, x0, int(max_iterations), tol)
-    x, sig, iters, res, conv = outs[:5]
+    inputs = (dhat, Ri, Vi, pi, Rj, Vj, pj)
+    if _differentiable(inputs):
+        outs = GrowthDistance.apply(*inputs, x0, int(max_iterations), tol)
+        x, sig, iters, res, conv = outs[:5]
+    else:  # inference: no implicit-derivative set-up
+        x, sig, iters, res, conv = solve_growth_distance(
+            *inputs, x0, max_iterations=int(max_iterations), tol=tol)
     conv = conv & ~degenerate
     sigma = dist * sig
 
