@@ -69,8 +69,9 @@ class GrowthDistance(torch.autograd.Function):
         with torch.no_grad():
             T_i, xl_i, T_j, xl_j, y, Ainv = solution_terms(R_i, V_i, p_i, R_j, V_j, p_j,
                                                            sol.x, sol.sig)
-        saved = (y, Ainv, xl_i, T_i.h, T_i.s, T_i.H, T_i.w, T_i.e, T_i.lu,
-                 xl_j, T_j.h, T_j.s, T_j.H, T_j.w, T_j.e, T_j.lu)
+        # per-vertex terms are (n x B); outputs must be batch-first (for the vmap rule)
+        saved = (y, Ainv, xl_i, T_i.h, T_i.s, T_i.H, T_i.w.T, T_i.e.T, T_i.lu.T,
+                 xl_j, T_j.h, T_j.s, T_j.H, T_j.w.T, T_j.e.T, T_j.lu.T)
         return (sol.x, sol.sig, sol.iterations, sol.residual, sol.converged) + saved
 
     @staticmethod
@@ -89,8 +90,8 @@ class GrowthDistance(torch.autograd.Function):
         (R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, y, Ainv,
          xl_i, hi, si, Hi, wi, ei, lui, xl_j, hj, sj, Hj, wj, ej, luj) = tensors
         return (R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, y, Ainv,
-                xl_i, SupportTerms(hi, si, Hi, wi, ei, lui),
-                xl_j, SupportTerms(hj, sj, Hj, wj, ej, luj))
+                xl_i, SupportTerms(hi, si, Hi, wi.T, ei.T, lui.T),
+                xl_j, SupportTerms(hj, sj, Hj, wj.T, ej.T, luj.T))
 
     # Implicit backward (eq. 9). With G(z, theta) = [sig*y(x; theta) + dhat; |x|^2 - 1] = 0
     # at z* = (x*, sig*): dz*/dtheta = -J^{-1} dG/dtheta, so for an output cotangent g,

@@ -13,8 +13,8 @@ Notation (per element, ``a_k = max(v_k . x, 0)``)::
     H   = ds/dx = (p-1)/h (sum_k e_k v_k v_k^T - s s^T)     (symmetric, H x = 0)
 
 ``h`` is computed as ``M * (sum_k (a_k/M)^p)^(1/p)`` with ``M = max_k a_k``, so nothing
-overflows for large ``p``. Inactive vertices (``a_k = 0``) are masked with the "double
-``where``" pattern so that autograd through these formulas stays finite (no ``0 * inf``).
+overflows for large ``p``. Inactive vertices (``a_k = 0``) get finite stand-in values that
+are then masked out, so that autograd through these formulas stays finite (no ``0 * inf``).
 """
 
 from __future__ import annotations
@@ -27,36 +27,40 @@ __all__ = ["SupportTerms", "support_terms", "support_vjp_params", "support_jvp_p
 
 
 class SupportTerms(NamedTuple):
-    """Support function value and intermediates at a batch of (local) directions."""
+    """Support function value and intermediates at a batch of (local) directions.
+
+    Per-vertex fields are vertex-major (n x B): reductions over vertices and the products
+    with shared (n x 3) vertices are then long contiguous loops / plain GEMMs.
+    """
 
     h: torch.Tensor  # (B,)
     s: torch.Tensor  # (B, 3)
     H: torch.Tensor | None  # (B, 3, 3) or None
-    w: torch.Tensor  # (B, n)   u^(p-1)
-    e: torch.Tensor  # (B, n)   u^(p-2), zero for inactive vertices
-    lu: torch.Tensor  # (B, n)  log u, finite (arbitrary) for inactive vertices
+    w: torch.Tensor  # (n, B)  u^(p-1)
+    e: torch.Tensor  # (n, B)  u^(p-2), zero for inactive vertices
+    lu: torch.Tensor  # (n, B) log u, finite (arbitrary) for inactive vertices
 
 
 def _dots(V: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """``v_k . x`` for every vertex: (B, n)."""
+    """``v_k . x`` for every vertex and element: (n, B)."""
     if V.ndim == 2:
-        return x @ V.transpose(0, 1)
-    return torch.bmm(V, x.unsqueeze(-1)).squeeze(-1)
+        return V @ x.T
+    return torch.einsum("bnk,bk->nb", V, x)
 
 
 def _weighted_sum(weights: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
-    """``sum_k weights_k v_k``: (B, 3)."""
+    """``sum_k weights_k v_k`` for (n x B) weights: (B, 3)."""
     if V.ndim == 2:
-        return weights @ V
-    return torch.bmm(weights.unsqueeze(-2), V).squeeze(-2)
+        return weights.T @ V
+    return torch.einsum("nb,bnk->bk", weights, V)
 
 
 def _weighted_outer(weights: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
-    """``sum_k weights_k v_k v_k^T``: (B, 3, 3)."""
+    """``sum_k weights_k v_k v_k^T`` for (n x B) weights: (B, 3, 3)."""
     if V.ndim == 2:
         outer = (V.unsqueeze(-1) * V.unsqueeze(-2)).reshape(V.shape[0], 9)
-        return (weights @ outer).reshape(-1, 3, 3)
-    return torch.bmm(V.transpose(1, 2) * weights.unsqueeze(-2), V)
+        return (weights.T @ outer).reshape(-1, 3, 3)
+    return torch.bmm(V.transpose(1, 2) * weights.T.unsqueeze(-2), V)
 
 
 def support_terms(V: torch.Tensor, p: torch.Tensor, x: torch.Tensor,
@@ -70,19 +74,17 @@ def support_terms(V: torch.Tensor, p: torch.Tensor, x: torch.Tensor,
         hessian: also return ``H = ds/dx``.
     """
     ax = _dots(V, x)
-    active = ax > 0
-    la = torch.log(torch.where(active, ax, torch.ones_like(ax)))
-    neg_inf = torch.full_like(la, float("-inf"))
-    lM = torch.where(active, la, neg_inf).amax(-1, keepdim=True)
-    la = torch.where(active, la, lM)  # finite stand-in, masked out below
-    pp = p.unsqueeze(-1)
-    r_p = torch.where(active, torch.exp(pp * (la - lM)), torch.zeros_like(la))
-    lh = lM + torch.log(r_p.sum(-1, keepdim=True)) / pp
+    inactive = ax <= 0
+    la = torch.log(ax.masked_fill(inactive, 1.0))  # 0 for inactive vertices
+    lM = la.masked_fill(inactive, float("-inf")).amax(0)
+    la = la + inactive.to(la.dtype) * lM  # finite stand-in (lM), masked out below
+    r_p = torch.exp(p * (la - lM)).masked_fill(inactive, 0.0)
+    lh = lM + torch.log(r_p.sum(0)) / p
     lu = la - lh
-    e = torch.where(active, torch.exp((pp - 2.0) * lu), torch.zeros_like(lu))
+    e = torch.exp((p - 2.0) * lu).masked_fill(inactive, 0.0)
     w = e * torch.exp(lu)
     s = _weighted_sum(w, V)
-    h = torch.exp(lh.squeeze(-1))
+    h = torch.exp(lh)
     H = None
     if hessian:
         H = ((p - 1.0) / h)[:, None, None] * (
@@ -95,6 +97,12 @@ def _reduce_to(t: torch.Tensor, shape: torch.Size) -> torch.Tensor:
     if t.shape == shape:
         return t
     return t.sum(0).reshape(shape)
+
+
+def _moments_p(V, T: SupportTerms):
+    """``m = sum_k w_k log(u_k) v_k`` (B x 3) and ``L = sum_k u_k^p log(u_k)`` (B,)."""
+    wl = T.w * T.lu  # zero for inactive vertices since w = 0 there
+    return _weighted_sum(wl, V), (wl * torch.exp(T.lu)).sum(0)
 
 
 def support_vjp_params(V: torch.Tensor, p: torch.Tensor, x: torch.Tensor, T: SupportTerms,
@@ -113,18 +121,14 @@ def support_vjp_params(V: torch.Tensor, p: torch.Tensor, x: torch.Tensor, T: Sup
     pm1 = p - 1.0
     sg = (T.s * g).sum(-1)
     if need_V:
-        vg = _dots(V, g)
-        coef = (pm1 / T.h).unsqueeze(-1) * (T.e * vg - sg.unsqueeze(-1) * T.w)
+        coef = (pm1 / T.h) * (T.e * _dots(V, g) - sg * T.w)  # (n, B)
         if V.ndim == 2:
-            gV = coef.transpose(0, 1) @ x + T.w.transpose(0, 1) @ g
+            gV = coef @ x + T.w @ g
         else:
-            gV = coef.unsqueeze(-1) * x.unsqueeze(-2) + T.w.unsqueeze(-1) * g.unsqueeze(-2)
+            gV = coef.T.unsqueeze(-1) * x.unsqueeze(-2) + T.w.T.unsqueeze(-1) * g.unsqueeze(-2)
     if need_p:
-        wl = T.w * T.lu  # zero for inactive vertices since w = 0 there
-        m = _weighted_sum(wl, V)
-        L = (wl * torch.exp(T.lu)).sum(-1)
-        gp = (g * m).sum(-1) - pm1 / p * L * sg
-        gp = _reduce_to(gp, p.shape)
+        m, L = _moments_p(V, T)
+        gp = _reduce_to((g * m).sum(-1) - pm1 / p * L * sg, p.shape)
     return gV, gp
 
 
@@ -141,14 +145,11 @@ def support_jvp_params(V: torch.Tensor, p: torch.Tensor, x: torch.Tensor, T: Sup
     pm1 = p - 1.0
     if dV is not None:
         dvx = _dots(dV, x)
-        q = (pm1 / T.h).unsqueeze(-1) * T.e
-        out = (_weighted_sum(q * dvx, V)
-               - ((pm1 / T.h) * (T.w * dvx).sum(-1)).unsqueeze(-1) * T.s
+        out = ((pm1 / T.h).unsqueeze(-1) * (_weighted_sum(T.e * dvx, V)
+                                             - (T.w * dvx).sum(0).unsqueeze(-1) * T.s)
                + _weighted_sum(T.w, dV))
     if dp is not None:
-        wl = T.w * T.lu
-        m = _weighted_sum(wl, V)
-        L = (wl * torch.exp(T.lu)).sum(-1)
+        m, L = _moments_p(V, T)
         term = dp.unsqueeze(-1) * (m - (pm1 / p * L).unsqueeze(-1) * T.s)
         out = term if out is None else out + term
     return out
