@@ -363,3 +363,19 @@ def test_input_errors():
         tg.growth_distance(a, ok, a, pose_at(), initial_normal=torch.ones(2, 3, 3, dtype=F64))
     with pytest.raises(ValueError, match="do not broadcast"):
         tg.growth_distance(a, ok.expand(3, 7), a, ok.expand(4, 7))
+
+
+def test_float32_presolve_of_large_float64_batches_is_exact(monkeypatch):
+    import importlib
+    solver = importlib.import_module("torchgpe.contact._solver")
+    gen = make_generator(25)
+    a, b = random_body(gen, n=9, p=12.0), random_body(gen, n=11, p=30.0, elongation=(2, 1, 1))
+    n = solver._FLOAT32_PRESOLVE_MIN_BATCH
+    pi, pj = random_pose((n,), gen), random_pose((n,), gen)
+    with_presolve = tg.growth_distance(a, pi, b, pj)
+    monkeypatch.setattr(solver, "_FLOAT32_PRESOLVE_MIN_BATCH", 10 ** 9)
+    direct = tg.growth_distance(a, pi, b, pj)
+    assert with_presolve.converged.all() and direct.converged.all()
+    torch.testing.assert_close(with_presolve.sigma, direct.sigma, rtol=1e-11, atol=0)
+    torch.testing.assert_close(with_presolve.normal, direct.normal, rtol=0, atol=1e-9)
+    assert (with_presolve.residual <= 1e-12).all()

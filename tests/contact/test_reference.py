@@ -41,7 +41,7 @@ def test_matches_cvxpy_reference(seed, p_i, p_j, elongated):
     ci, cj = tg.pose_apply(pi, a.center), tg.pose_apply(pj, b.center)
     ref = reference_growth_distance(_np(a.centered_vertices), p_i, _np(Ri), _np(ci),
                                     _np(b.centered_vertices), p_j, _np(Rj), _np(cj))
-    np.testing.assert_allclose(float(r.sigma), ref["sigma"], rtol=2e-6)
+    np.testing.assert_allclose(float(r.sigma.detach()), ref["sigma"], rtol=2e-6)
     np.testing.assert_allclose(_np(r.normal), ref["normal"], atol=2e-5)
     # witness points amplify normal errors by ds/dx (large on elongated, sharp bodies), and
     # the reference's normal is the less accurate one: ours attains the larger dual value

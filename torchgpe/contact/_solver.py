@@ -45,8 +45,10 @@ _STAGE_BUDGET = 20
 _STAGE_TOL = 1e-3
 _P0 = 8.0
 _P_FACTOR = 2.5
-_COMPACT_FRACTION = 0.15
-_FLOAT32_PRESOLVE = True  # float64 solves start with float32 iterations  # drop finished elements once they are this share of the batch
+_COMPACT_FRACTION = 0.15  # drop finished elements once they are this share of the batch
+# float64 solves of at least this many pairs start with float32 iterations (below it the
+# cost is per-op overhead, which a second stage only adds to)
+_FLOAT32_PRESOLVE_MIN_BATCH = 2048
 
 
 class SolveResult(NamedTuple):
@@ -237,7 +239,7 @@ def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterati
 
     first = min(max_iterations, _DIRECT_BUDGET)
     it32 = 0
-    if d_l.dtype == torch.float64 and _FLOAT32_PRESOLVE:
+    if d_l.dtype == torch.float64 and d_l.shape[1] >= _FLOAT32_PRESOLVE_MIN_BATCH:
         # most iterations run in float32 (half the memory traffic, cheaper exp/log); the
         # float64 iterations that follow start in Newton's quadratic region and decide
         # convergence at the float64 tolerance
