@@ -58,13 +58,12 @@ def check_float_tensor(name: str, value, *, last_dims: tuple[int | None, ...] | 
     return value
 
 
-def check_same_dtype_device(reference_name: str, reference: torch.Tensor, **others: torch.Tensor):
-    """Raise if any of ``others`` differs from ``reference`` in dtype or device."""
+def check_same_dtype_device(ref_name: str, ref: torch.Tensor, /, **others: torch.Tensor):
+    """Raise if any of ``others`` differs from ``ref`` in dtype or device."""
     for name, t in others.items():
-        if t.dtype != reference.dtype:
+        if t.dtype != ref.dtype:
             raise ValueError(
-                f"{name} has dtype {t.dtype} but {reference_name} has dtype {reference.dtype}; "
+                f"{name} has dtype {t.dtype} but {ref_name} has dtype {ref.dtype}; "
                 "convert one of them (e.g. geometry.to(torch.float64))")
-        if t.device != reference.device:
-            raise ValueError(
-                f"{name} is on {t.device} but {reference_name} is on {reference.device}")
+        if t.device != ref.device:
+            raise ValueError(f"{name} is on {t.device} but {ref_name} is on {ref.device}")

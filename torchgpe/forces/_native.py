@@ -1,0 +1,206 @@
+"""Batched log-barrier Newton solver for the contact-force SOCP, with implicit derivatives.
+
+After the change of variables ``g_k = (mu f_n, f_t1, f_t2)`` every friction cone is the
+standard second-order cone ``g0 >= ||(g1, g2)||``, and eq. 10 (with the quadratic penalty
+form of the complementarity constraint) reads::
+
+    min_g  1/2 g^T Q g - c^T g + tau * sum_k phi(g_k),   phi(g) = -log(g0^2 - g1^2 - g2^2)
+
+``tau = 0`` is the exact SOCP; the barrier method follows the central path from a large
+``tau`` down to ``tau_final`` (a duality gap of ``2 m tau``). A positive ``smoothing``
+stops the path there on purpose: the solution is then a smooth function of the data
+(the "smoothed friction cone" of the paper, Sec. IV-B.2).
+
+The derivatives come from the optimality condition ``Q g - c + tau grad phi(g) = 0``::
+
+    H dg = dc - dQ g,   H = Q + tau hess phi(g)
+
+so ``g_bar -> c_bar = H^{-1} g_bar``, ``Q_bar = -c_bar g^T``, with the Cholesky factor of
+``H`` saved from the last Newton step.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+__all__ = ["BarrierResult", "barrier_solve", "BarrierSOCP"]
+
+
+class BarrierResult(NamedTuple):
+    g: torch.Tensor  # (B, 3m)
+    chol: torch.Tensor  # (B, 3m, 3m) Cholesky factor of H at the solution
+    iterations: torch.Tensor  # (B,) Newton steps
+    converged: torch.Tensor  # (B,) bool
+
+
+def _cone_parts(g):
+    B, n = g.shape
+    G = g.reshape(B, n // 3, 3)
+    return G[..., 0], G[..., 1:]
+
+
+def _barrier_terms(g, need_hessian: bool):
+    """phi, grad phi (B, 3m) and the block-diagonal hess phi (B, m, 3, 3) of all cones."""
+    g0, g1 = _cone_parts(g)
+    delta = g0 * g0 - (g1 * g1).sum(-1)  # (B, m)
+    Jg = torch.cat((g0.unsqueeze(-1), -g1), -1)  # (B, m, 3)
+    phi = -torch.log(delta).sum(-1)
+    grad = (-2.0 / delta).unsqueeze(-1) * Jg
+    hess = None
+    if need_hessian:
+        J = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=g.dtype, device=g.device))
+        hess = (2.0 / delta)[..., None, None] * J + (4.0 / delta ** 2)[..., None, None] * (
+            Jg.unsqueeze(-1) * Jg.unsqueeze(-2))
+    return phi, grad.reshape(g.shape), hess, delta
+
+
+def _block_diag(blocks):
+    """(B, m, 3, 3) blocks -> (B, 3m, 3m)."""
+    B, m = blocks.shape[:2]
+    out = blocks.new_zeros(B, m, 3, m, 3)
+    idx = torch.arange(m, device=blocks.device)
+    out[:, idx, :, idx, :] = blocks.transpose(0, 1)
+    return out.reshape(B, 3 * m, 3 * m)
+
+
+def _max_step(g, dg):
+    """Largest alpha in (0, inf] keeping g + alpha dg in every cone, per element (B,)."""
+    g0, g1 = _cone_parts(g)
+    d0, d1 = _cone_parts(dg)
+    # (g0 + a d0)^2 - |g1 + a d1|^2 = 0 and g0 + a d0 >= 0
+    a = d0 * d0 - (d1 * d1).sum(-1)
+    b = 2 * (g0 * d0 - (g1 * d1).sum(-1))
+    c = g0 * g0 - (g1 * g1).sum(-1)
+    disc = b * b - 4 * a * c
+    sq = torch.sqrt(torch.clamp(disc, min=0.0))
+    inf = torch.full_like(a, float("inf"))
+    tiny = torch.finfo(g.dtype).tiny
+    # the smallest positive root of a t^2 + b t + c (c > 0 inside the cone)
+    r1 = torch.where(a.abs() > tiny, (-b - sq) / (2 * a), -c / torch.where(b.abs() > tiny, b, -inf))
+    r2 = torch.where(a.abs() > tiny, (-b + sq) / (2 * a), inf)
+    cand = torch.stack((r1, r2), -1)
+    cand = torch.where((cand > 0) & torch.isfinite(cand), cand, inf.unsqueeze(-1))
+    root = torch.where(disc >= 0, cand.min(-1).values, inf)
+    # also keep g0 + a d0 > 0 (the roots above may belong to the negative cone)
+    neg = torch.where(d0 < 0, -g0 / d0, inf)
+    return torch.minimum(root, neg).min(-1).values
+
+
+@torch.no_grad()
+def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton: int = 200,
+                  tau_factor: float = 0.1, newton_tol: float = 1e-4,
+                  final_tol: float = 1e-13) -> BarrierResult:
+    """Solve ``min 1/2 g^T Q g - c^T g + tau phi(g)`` along ``tau -> tau_end``.
+
+    Args:
+        Q: (B, 3m, 3m) symmetric positive definite.
+        c: (B, 3m).
+        tau_final: final barrier weight relative to the problem's scale ``tr(Q)/3m * F^2``
+            (force scale ``F = |c| / (tr(Q)/3m)``), used when ``smoothing == 0``.
+        smoothing: if positive, the final barrier weight itself (absolute): the problem
+            then has this fixed smoothing, independent of the data.
+    """
+    B, n = c.shape
+    m = n // 3
+    dtype = c.dtype
+    trQ = Q.diagonal(dim1=-2, dim2=-1).sum(-1) / n
+    F = torch.clamp(c.norm(dim=-1) / trQ, min=1e-12) + 1e-300  # force scale
+    scale = trQ * F * F
+    g = torch.zeros_like(c)
+    g.view(B, m, 3)[..., 0] = F.unsqueeze(-1)
+    tau = scale.clone()  # start on the central path at tau ~ the objective's scale
+    tau_end = torch.full_like(scale, smoothing) if smoothing > 0 else tau_final * scale
+    tau = torch.maximum(tau, tau_end)
+    it = torch.zeros(B, dtype=torch.int64, device=c.device)
+    done = torch.zeros(B, dtype=torch.bool, device=c.device)
+    chol = torch.zeros_like(Q)
+
+    def objective(g, tau):
+        phi, _, _, delta = _barrier_terms(g, False)
+        val = 0.5 * (g * (Q @ g.unsqueeze(-1)).squeeze(-1)).sum(-1) - (c * g).sum(-1)
+        return torch.where((delta > 0).all(-1), val + tau * phi,
+                           torch.full_like(val, float("inf")))
+
+    for _ in range(max_newton):
+        phi, gphi, hphi, _ = _barrier_terms(g, True)
+        grad = (Q @ g.unsqueeze(-1)).squeeze(-1) - c + tau.unsqueeze(-1) * gphi
+        H = Q + tau[:, None, None] * _block_diag(hphi)
+        L, info = torch.linalg.cholesky_ex(H)
+        dg = -torch.cholesky_solve(grad.unsqueeze(-1), L).squeeze(-1)
+        dec2 = -(grad * dg).sum(-1)  # Newton decrement squared
+        last_stage = tau <= tau_end * (1 + 1e-12)
+        # loose centring on the way, tight at the final weight (Newton is quadratic there)
+        centred = dec2 <= torch.where(last_stage, final_tol, newton_tol * tau / scale) * scale
+        newly_done = centred & last_stage & ~done
+        chol = torch.where(newly_done[:, None, None], L, chol)
+        # finish with the full Newton step: quadratic convergence squares the error
+        full = newly_done & (_max_step(g, dg) > 1.0)
+        g = torch.where(full.unsqueeze(-1), g + dg, g)
+        done = done | newly_done
+        if bool(done.all()):
+            break
+        # centred but not at the end: shrink tau (long steps along the central path)
+        shrink = centred & ~last_stage & ~done
+        tau = torch.where(shrink, torch.maximum(tau * tau_factor, tau_end), tau)
+        step = ~centred & ~done & (info == 0)
+        # damped Newton: feasible step, then backtracking on the barrier objective
+        alpha = torch.clamp(0.99 * _max_step(g, dg), max=1.0)
+        f0 = objective(g, tau)
+        # near the centre the decrease is below the objective's rounding: Newton is in its
+        # quadratic region there, so only feasibility is required
+        tiny_dec = dec2 <= 1e-9 * scale
+        for _ in range(30):
+            trial = g + alpha.unsqueeze(-1) * dg
+            ok = (objective(trial, tau) <= f0 - 0.25 * alpha * dec2) | (
+                tiny_dec & torch.isfinite(objective(trial, tau)))
+            if bool((ok | ~step).all()):
+                break
+            alpha = torch.where(ok | ~step, alpha, 0.5 * alpha)
+        g = torch.where(step.unsqueeze(-1), g + alpha.unsqueeze(-1) * dg, g)
+        it = it + step.to(torch.int64)
+    return BarrierResult(g, chol, it, done)
+
+
+class BarrierSOCP(torch.autograd.Function):
+    """``g*(Q, c)`` of the barrier problem, differentiated implicitly (module docstring).
+
+    Inputs ``Q (B, 3m, 3m)``, ``c (B, 3m)``, then ``tau_final``, ``smoothing`` (floats) and
+    ``max_newton``. Outputs ``g (B, 3m)``, then non-differentiable ``converged (B,)``, the
+    Cholesky factor at the solution and the Newton step counts. The barrier weight at the
+    end of an exact solve (``smoothing == 0``) scales with the data; its derivative is
+    O(tau_final) and is neglected.
+    """
+
+    @staticmethod
+    def forward(Q, c, tau_final, smoothing, max_newton):
+        res = barrier_solve(Q, c, tau_final=tau_final, smoothing=smoothing,
+                            max_newton=max_newton)
+        return res.g, res.converged, res.chol, res.iterations
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        g, conv, chol, it = output
+        ctx.mark_non_differentiable(conv, chol, it)
+        ctx.save_for_backward(g, conv, chol)
+        ctx.save_for_forward(g, conv, chol)
+
+    @staticmethod
+    def backward(ctx, g_bar, *unused):
+        g, conv, chol = ctx.saved_tensors
+        u = torch.cholesky_solve(g_bar.unsqueeze(-1), chol).squeeze(-1)
+        u = torch.where(conv.unsqueeze(-1), u, torch.zeros_like(u))
+        return -u.unsqueeze(-1) * g.unsqueeze(-2), u, None, None, None
+
+    @staticmethod
+    def jvp(ctx, dQ, dc, *unused):
+        g, conv, chol = ctx.saved_tensors
+        rhs = torch.zeros_like(g)
+        if dc is not None:
+            rhs = rhs + dc
+        if dQ is not None:
+            rhs = rhs - (dQ @ g.unsqueeze(-1)).squeeze(-1)
+        dg = torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1)
+        dg = torch.where(conv.unsqueeze(-1), dg, torch.zeros_like(dg))
+        return dg, None, None, None

@@ -1,0 +1,191 @@
+"""The low-level problem (paper eq. 10) as a differentiable layer."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cvxpy as cp
+import torch
+from torch import nn
+
+from .._validation import check_float_tensor, check_same_dtype_device
+from ._native import BarrierSOCP
+
+__all__ = ["ContactForceLayer", "ForceSolveError", "ForceSolveInfo"]
+
+SOLVERS = ("native", "MOREAU", "DIFFCP")
+
+
+class ForceSolveError(RuntimeError):
+    """A force solve did not converge (raised instead of returning NaN or a wrong answer)."""
+
+
+class ForceSolveInfo(NamedTuple):
+    converged: torch.Tensor  # (...) bool
+    iterations: torch.Tensor | None  # (...) Newton steps (native backend only)
+
+
+class ContactForceLayer(nn.Module):
+    r"""Contact forces in friction cones that best explain a measurement (eq. 10).
+
+    For ``m`` contacts and an ``n``-dimensional measurement it solves, per batch element,
+
+    .. math::
+        \min_f \tfrac12 \|\gamma - P f\|^2_{\Sigma^{-1}} + \tfrac12 \sum_k w_k \|f_k\|^2
+        + \tfrac{\epsilon}{2}\|f\|^2 \quad \text{s.t.} \quad \mu_k f_{k,n} \ge \|f_{k,t}\|
+
+    with ``f_k = [f_n, f_t1, f_t2]``. The weights ``w_k >= 0`` are the quadratic-penalty form
+    of the complementarity constraint ``(g_k)^+ f_k = 0`` (e.g. ``w_k = k2 * relu(g_k)^2``),
+    ``Sigma`` a measurement noise covariance, and ``epsilon`` a tiny ridge that makes the
+    optimum unique (hence differentiable) when ``P`` has fewer rows than ``3m``.
+
+    Args:
+        num_contacts: ``m``.
+        num_measurements: ``n``.
+        friction: ``mu > 0``, a float or ``m`` floats.
+        solver: ``"native"`` (batched log-barrier Newton in PyTorch, implicit derivatives),
+            ``"MOREAU"`` or ``"DIFFCP"`` (cvxpylayers backends).
+        smoothing: barrier weight of the smoothed friction cone; 0 solves the exact SOCP.
+            Native and DIFFCP only (it adds ``-smoothing * sum_k log det`` of the cones).
+        covariance: optional (n x n) SPD ``Sigma``; the problem is whitened by its Cholesky
+            factor.
+        regularization: ``epsilon`` (absolute).
+        cone_solver: cone solver used by DIFFCP (default ``"CLARABEL"``).
+
+    Call ``layer(P, gamma, w)`` with ``P (..., n, 3m)``, ``gamma (..., n)``, ``w (..., m)``;
+    leading dims broadcast. Returns ``f (..., 3m)`` in the input dtype (the solve runs in
+    float64), or ``(f, ForceSolveInfo)`` with ``return_info=True``. A solve that does not
+    converge raises :class:`ForceSolveError`.
+    """
+
+    def __init__(self, num_contacts: int, num_measurements: int, friction, *,
+                 solver: str = "native", smoothing: float = 0.0, covariance=None,
+                 regularization: float = 1e-9, cone_solver: str = "CLARABEL"):
+        super().__init__()
+        if int(num_contacts) != num_contacts or num_contacts < 1:
+            raise ValueError(f"num_contacts must be a positive integer, got {num_contacts}")
+        if int(num_measurements) != num_measurements or num_measurements < 1:
+            raise ValueError(f"num_measurements must be a positive integer, got {num_measurements}")
+        mu = torch.as_tensor(friction, dtype=torch.float64).reshape(-1)
+        if mu.numel() == 1:
+            mu = mu.expand(int(num_contacts)).clone()
+        if mu.numel() != num_contacts:
+            raise ValueError(f"friction must be a float or {num_contacts} floats, got {mu.numel()}")
+        if not bool(torch.isfinite(mu).all()) or not bool((mu > 0).all()):
+            raise ValueError(f"friction must be finite and > 0, got {mu.tolist()}")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if not smoothing >= 0:
+            raise ValueError(f"smoothing must be >= 0, got {smoothing}")
+        if smoothing > 0 and solver == "MOREAU":
+            raise ValueError("smoothing needs exponential cones: use solver='native' or 'DIFFCP'")
+        if not regularization >= 0:
+            raise ValueError(f"regularization must be >= 0, got {regularization}")
+        self.m, self.n = int(num_contacts), int(num_measurements)
+        self.solver, self.smoothing = solver, float(smoothing)
+        self.regularization, self.cone_solver = float(regularization), cone_solver
+        self.register_buffer("friction", mu)
+        scale = torch.ones(self.m, 3, dtype=torch.float64)
+        scale[:, 0] = mu
+        self.register_buffer("_cone_scale", scale.reshape(-1))  # g = D f
+        if covariance is not None:
+            cov = torch.as_tensor(covariance, dtype=torch.float64)
+            if cov.shape != (self.n, self.n):
+                raise ValueError(f"covariance must have shape ({self.n}, {self.n}), got "
+                                 f"{tuple(cov.shape)}")
+            Lc, info = torch.linalg.cholesky_ex(0.5 * (cov + cov.T))
+            if int(info) != 0 or not bool(torch.isfinite(cov).all()):
+                raise ValueError("covariance must be symmetric positive definite")
+            self.register_buffer("whitener", torch.linalg.inv(Lc))  # ||W r||^2 = r^T S^-1 r
+        else:
+            self.whitener = None
+        self._layer = self._build_cvxpy_layer() if solver != "native" else None
+
+    # ------------------------------------------------------------------ cvxpylayers
+    def _build_cvxpy_layer(self):
+        from cvxpylayers.torch import CvxpyLayer
+
+        # A fresh Problem for every layer: two MOREAU layers built from one cp.Problem
+        # silently return wrong answers (regression-tested).
+        m, n = self.m, self.n
+        mu = self.friction.numpy()
+        f = cp.Variable(3 * m)
+        P = cp.Parameter((n, 3 * m))
+        gamma = cp.Parameter(n)
+        sw = cp.Parameter(3 * m, nonneg=True)
+        obj = 0.5 * cp.sum_squares(gamma - P @ f) + 0.5 * cp.sum_squares(cp.multiply(sw, f))
+        cons = [cp.SOC(mu[k] * f[3 * k], f[3 * k + 1:3 * k + 3]) for k in range(m)]
+        if self.smoothing > 0:
+            barrier = 0
+            for k in range(m):
+                g0 = mu[k] * f[3 * k]
+                # log(g0^2 - |g1|^2) = log(g0 - |g1|^2 / g0) + log(g0), both concave
+                barrier += cp.log(g0 - cp.quad_over_lin(f[3 * k + 1:3 * k + 3], g0)) + cp.log(g0)
+            obj = obj - self.smoothing * barrier
+        problem = cp.Problem(cp.Minimize(obj), cons)
+        if not problem.is_dpp():  # pragma: no cover - guarded by construction
+            raise RuntimeError("internal error: the force problem is not DPP")
+        return CvxpyLayer(problem, parameters=[P, gamma, sw], variables=[f], solver=self.solver)
+
+    # ------------------------------------------------------------------ call
+    def forward(self, P: torch.Tensor, gamma: torch.Tensor, w: torch.Tensor, *,
+                return_info: bool = False):
+        m3, n = 3 * self.m, self.n
+        check_float_tensor("P", P, last_dims=(n, m3))
+        check_float_tensor("gamma", gamma, last_dims=(n,))
+        check_float_tensor("w", w, last_dims=(self.m,))
+        check_same_dtype_device("P", P, gamma=gamma, w=w)
+        if bool((w < 0).any()):
+            raise ValueError("w must be >= 0 (penalty weights)")
+        dtype = P.dtype
+        try:
+            batch = torch.broadcast_shapes(P.shape[:-2], gamma.shape[:-1], w.shape[:-1])
+        except RuntimeError:
+            raise ValueError(f"batch shapes of P {tuple(P.shape[:-2])}, gamma "
+                             f"{tuple(gamma.shape[:-1])} and w {tuple(w.shape[:-1])} do not "
+                             "broadcast") from None
+        P64 = P.to(torch.float64).expand(batch + (n, m3)).reshape(-1, n, m3)
+        g64 = gamma.to(torch.float64).expand(batch + (n,)).reshape(-1, n)
+        w64 = w.to(torch.float64).expand(batch + (self.m,)).reshape(-1, self.m)
+        if self.whitener is not None:
+            P64 = self.whitener @ P64
+            g64 = (self.whitener @ g64.unsqueeze(-1)).squeeze(-1)
+        w_rep = w64.repeat_interleave(3, dim=-1) + self.regularization
+        if self.solver == "native":
+            f, conv, iters = self._solve_native(P64, g64, w_rep)
+        else:
+            f, conv, iters = self._solve_cvxpy(P64, g64, w_rep)
+        if not bool(conv.all()):
+            raise ForceSolveError(
+                f"the {self.solver} force solve did not converge for {int((~conv).sum())} of "
+                f"{conv.numel()} problems")
+        f = f.reshape(batch + (m3,)).to(dtype)
+        if return_info:
+            return f, ForceSolveInfo(conv.reshape(batch),
+                                     None if iters is None else iters.reshape(batch))
+        return f
+
+    def _solve_native(self, P, gamma, w_rep):
+        D_inv = 1.0 / self._cone_scale
+        Q = P.transpose(-1, -2) @ P + torch.diag_embed(w_rep)
+        Q = D_inv[:, None] * Q * D_inv[None, :]
+        c = D_inv * (P.transpose(-1, -2) @ gamma.unsqueeze(-1)).squeeze(-1)
+        g, conv, _, iters = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing, 300)
+        return g * D_inv, conv, iters
+
+    def _solve_cvxpy(self, P, gamma, w_rep):
+        args = {"solve_method": self.cone_solver} if self.solver == "DIFFCP" else {}
+        needs_grad = torch.is_grad_enabled() and (P.requires_grad or gamma.requires_grad
+                                                  or w_rep.requires_grad)
+        if self.solver == "DIFFCP" and needs_grad:
+            args["mode"] = "dense"  # the default lsqr backward is ~5e-4 inaccurate
+        try:
+            (f,) = self._layer(P, gamma, torch.sqrt(w_rep), solver_args=args)
+        except Exception as err:  # cvxpy.SolverError, diffcp failures, ...
+            raise ForceSolveError(f"the {self.solver} force solve failed: {err}") from err
+        conv = torch.isfinite(f).all(-1)
+        return f, conv, None
+
+    def extra_repr(self) -> str:
+        return (f"num_contacts={self.m}, num_measurements={self.n}, solver={self.solver!r}, "
+                f"smoothing={self.smoothing}")
