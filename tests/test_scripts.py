@@ -39,3 +39,9 @@ def test_benchmark_quick(tmp_path):
     out = run("benchmarks/bench_growth_distance.py", "--quick", "--out", str(tmp_path))
     assert "ratio vs coal" in out
     assert (tmp_path / "bench_growth_distance_quick.csv").exists()
+
+
+def test_force_layer_benchmark_quick(tmp_path):
+    out = run("benchmarks/bench_force_layer.py", "--quick", "--out", str(tmp_path))
+    assert "of MOREAU" in out
+    assert (tmp_path / "bench_force_layer_quick.csv").exists()

@@ -128,6 +128,12 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
         grad = (Q @ g.unsqueeze(-1)).squeeze(-1) - c + tau.unsqueeze(-1) * gphi
         H = Q + tau[:, None, None] * _block_diag(hphi)
         L, info = torch.linalg.cholesky_ex(H)
+        if bool((info != 0).any()):  # lost definiteness to rounding at tiny tau: shift it
+            eye = torch.eye(n, dtype=dtype, device=c.device)
+            bad = (info != 0)[:, None, None]
+            shift = 1e-12 * H.diagonal(dim1=-2, dim2=-1).amax(-1) + 1e-10 * trQ
+            L2, info2 = torch.linalg.cholesky_ex(H + shift[:, None, None] * eye)
+            L, info = torch.where(bad, L2, L), torch.where(info != 0, info2, info)
         dg = -torch.cholesky_solve(grad.unsqueeze(-1), L).squeeze(-1)
         dec2 = -(grad * dg).sum(-1)  # Newton decrement squared
         last_stage = tau <= tau_end * (1 + 1e-12)

@@ -43,14 +43,17 @@ class ContactForceLayer(nn.Module):
         num_contacts: ``m``.
         num_measurements: ``n``.
         friction: ``mu > 0``, a float or ``m`` floats.
-        solver: ``"native"`` (batched log-barrier Newton in PyTorch, implicit derivatives),
-            ``"MOREAU"`` or ``"DIFFCP"`` (cvxpylayers backends).
+        solver: ``"MOREAU"`` (default: the fastest backend measured by
+            ``benchmarks/bench_force_layer.py``), ``"DIFFCP"`` (cvxpylayers backends), or
+            ``"native"`` (batched log-barrier Newton in PyTorch with implicit derivatives:
+            the most accurate, about 1e-9 from a tight Clarabel solve, but slower so far).
         smoothing: barrier weight of the smoothed friction cone; 0 solves the exact SOCP.
             Native and DIFFCP only (it adds ``-smoothing * sum_k log det`` of the cones).
         covariance: optional (n x n) SPD ``Sigma``; the problem is whitened by its Cholesky
             factor.
         regularization: ``epsilon`` (absolute).
         cone_solver: cone solver used by DIFFCP (default ``"CLARABEL"``).
+        max_iterations: Newton-step cap of the native backend.
 
     Call ``layer(P, gamma, w)`` with ``P (..., n, 3m)``, ``gamma (..., n)``, ``w (..., m)``;
     leading dims broadcast. Returns ``f (..., 3m)`` in the input dtype (the solve runs in
@@ -59,8 +62,9 @@ class ContactForceLayer(nn.Module):
     """
 
     def __init__(self, num_contacts: int, num_measurements: int, friction, *,
-                 solver: str = "native", smoothing: float = 0.0, covariance=None,
-                 regularization: float = 1e-9, cone_solver: str = "CLARABEL"):
+                 solver: str = "MOREAU", smoothing: float = 0.0, covariance=None,
+                 regularization: float = 1e-9, cone_solver: str = "CLARABEL",
+                 max_iterations: int = 300):
         super().__init__()
         if int(num_contacts) != num_contacts or num_contacts < 1:
             raise ValueError(f"num_contacts must be a positive integer, got {num_contacts}")
@@ -84,6 +88,9 @@ class ContactForceLayer(nn.Module):
         self.m, self.n = int(num_contacts), int(num_measurements)
         self.solver, self.smoothing = solver, float(smoothing)
         self.regularization, self.cone_solver = float(regularization), cone_solver
+        if int(max_iterations) != max_iterations or max_iterations < 1:
+            raise ValueError(f"max_iterations must be a positive integer, got {max_iterations}")
+        self.max_iterations = int(max_iterations)
         self.register_buffer("friction", mu)
         scale = torch.ones(self.m, 3, dtype=torch.float64)
         scale[:, 0] = mu
@@ -120,7 +127,8 @@ class ContactForceLayer(nn.Module):
             for k in range(m):
                 g0 = mu[k] * f[3 * k]
                 # log(g0^2 - |g1|^2) = log(g0 - |g1|^2 / g0) + log(g0), both concave
-                barrier += cp.log(g0 - cp.quad_over_lin(f[3 * k + 1:3 * k + 3], g0)) + cp.log(g0)
+                inner = cp.sum(g0 - cp.quad_over_lin(f[3 * k + 1:3 * k + 3], g0))  # scalar
+                barrier += cp.log(inner) + cp.log(g0)
             obj = obj - self.smoothing * barrier
         problem = cp.Problem(cp.Minimize(obj), cons)
         if not problem.is_dpp():  # pragma: no cover - guarded by construction
@@ -170,7 +178,8 @@ class ContactForceLayer(nn.Module):
         Q = P.transpose(-1, -2) @ P + torch.diag_embed(w_rep)
         Q = D_inv[:, None] * Q * D_inv[None, :]
         c = D_inv * (P.transpose(-1, -2) @ gamma.unsqueeze(-1)).squeeze(-1)
-        g, conv, _, iters = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing, 300)
+        g, conv, _, iters = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
+                                            self.max_iterations)
         return g * D_inv, conv, iters
 
     def _solve_cvxpy(self, P, gamma, w_rep):

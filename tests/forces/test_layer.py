@@ -1,0 +1,182 @@
+"""ContactForceLayer: agreement with a direct cvxpy solve, derivatives, errors."""
+
+import copy
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+from torch.autograd import gradcheck
+
+from torchgpe.forces import ContactForceLayer, ForceSolveError
+from _helpers import make_generator
+
+F64 = torch.float64
+MU = 0.5
+
+
+def instance(seed, B=6, m=3, n=9, inactive=True, noise=0.05):
+    """Random measurement maps and measurements from forces inside, on and at the cones."""
+    gen = make_generator(seed)
+    P = torch.randn(B, n, 3 * m, generator=gen, dtype=F64)
+    f = torch.zeros(B, m, 3, dtype=F64)
+    f[..., 0] = 1.0 + 4.0 * torch.rand(B, m, generator=gen, dtype=F64)
+    ang = 6.28 * torch.rand(B, m, generator=gen, dtype=F64)
+    ratio = torch.rand(B, m, generator=gen, dtype=F64) * 1.6 * MU  # some slide (> mu)
+    f[..., 1], f[..., 2] = f[..., 0] * ratio * ang.cos(), f[..., 0] * ratio * ang.sin()
+    w = torch.zeros(B, m, dtype=F64)
+    if inactive:
+        w[:, -1] = 1e4  # an inactive contact: forced to the apex
+    gamma = (P @ f.reshape(B, -1, 1)).squeeze(-1) + noise * torch.randn(B, n, generator=gen,
+                                                                         dtype=F64)
+    return P, gamma, w
+
+
+def direct(P, gamma, w, mu=MU, eps=1e-9):
+    """The same problem solved by cvxpy/Clarabel at tight tolerances, one at a time."""
+    out = []
+    m = w.shape[-1]
+    for Pk, gk, wk in zip(P.numpy(), gamma.numpy(), w.numpy()):
+        f = cp.Variable(3 * m)
+        sw = np.sqrt(np.repeat(wk, 3) + eps)
+        prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(gk - Pk @ f)
+                                      + 0.5 * cp.sum_squares(cp.multiply(sw, f))),
+                          [cp.SOC(mu * f[3 * k], f[3 * k + 1:3 * k + 3]) for k in range(m)])
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+        out.append(f.value)
+    return torch.tensor(np.array(out), dtype=F64)
+
+
+# tolerances are the measured accuracies: the tight Clarabel reference itself is good to
+# about 1e-6; MOREAU and DIFFCP at their default settings to about 1e-4
+@pytest.mark.parametrize("solver, tol", [("native", 1e-5), ("MOREAU", 2e-4), ("DIFFCP", 2e-4)])
+def test_agrees_with_direct_cvxpy(solver, tol):
+    P, gamma, w = instance(40)
+    layer = ContactForceLayer(3, 9, MU, solver=solver)
+    f = layer(P, gamma, w)
+    torch.testing.assert_close(f, direct(P, gamma, w), rtol=0, atol=tol)
+    assert f.shape == (6, 9)
+
+
+def test_native_is_feasible_and_reports_iterations():
+    P, gamma, w = instance(41, B=20)
+    f, info = ContactForceLayer(3, 9, MU, solver="native")(P, gamma, w, return_info=True)
+    fk = f.reshape(20, 3, 3)
+    assert (fk[..., 1:].norm(dim=-1) <= MU * fk[..., 0] + 1e-9).all()
+    assert info.converged.all() and (info.iterations > 0).all()
+    # the heavily penalised contact carries almost nothing
+    assert fk[:, -1].abs().max() < 0.01 * fk[:, :-1, 0].max()
+
+
+def _smooth_instance():
+    # all contacts sticking strictly inside their cones: the solution map is smooth
+    P, gamma, w = instance(42, B=2, m=2, n=6, inactive=False, noise=0.0)
+    f = torch.tensor([[2.0, 0.2, -0.1, 3.0, -0.3, 0.2]], dtype=F64).expand(2, 6)
+    gamma = (P @ f.unsqueeze(-1)).squeeze(-1)
+    return P, gamma, torch.full((2, 2), 0.1, dtype=F64)
+
+
+def test_native_gradcheck():
+    P, gamma, w = _smooth_instance()
+    layer = ContactForceLayer(2, 6, MU, solver="native")
+    args = tuple(t.clone().requires_grad_() for t in (P, gamma, w))
+    assert gradcheck(layer, args, atol=1e-6, rtol=1e-5)
+    assert gradcheck(layer, args, atol=1e-6, rtol=1e-5, check_forward_ad=True,
+                     check_backward_ad=False, check_undefined_grad=False,
+                     check_batched_grad=False)
+
+
+@pytest.mark.parametrize("solver", ["native", "MOREAU", "DIFFCP"])
+def test_gradients_match_finite_differences_of_a_tight_direct_solve(solver):
+    P, gamma, w = _smooth_instance()
+    layer = ContactForceLayer(2, 6, MU, solver=solver)
+    weights = torch.linspace(-1.0, 2.0, 6, dtype=F64)
+    g = gamma.clone().requires_grad_()
+    (layer(P, g, w) * weights).sum().backward()
+    fd = torch.zeros_like(gamma)
+    h = 1e-3  # the problem is smooth here; central differences are O(h^2)
+    for i in range(6):
+        e = torch.zeros_like(gamma)
+        e[:, i] = h
+        fd[:, i] = ((direct(P, gamma + e, w) - direct(P, gamma - e, w)) * weights).sum(-1) / (2 * h)
+    tol = dict(rtol=1e-5, atol=1e-6) if solver == "native" else dict(rtol=2e-3, atol=1e-4)
+    torch.testing.assert_close(g.grad, fd, **tol)
+
+
+def test_two_moreau_layers_do_not_share_a_problem():
+    # regression: a second MOREAU layer built from the same cp.Problem returned wrong
+    # answers; every layer builds its own Problem
+    P, gamma, w = instance(43)
+    a = ContactForceLayer(3, 9, MU, solver="MOREAU")
+    b = ContactForceLayer(3, 9, MU, solver="MOREAU")
+    ref = direct(P, gamma, w)
+    torch.testing.assert_close(a(P, gamma, w), ref, rtol=0, atol=2e-4)
+    torch.testing.assert_close(b(P, gamma, w), ref, rtol=0, atol=2e-4)
+    assert a._layer is not b._layer
+
+
+@pytest.mark.parametrize("solver", ["native", "MOREAU"])
+def test_float32_in_float32_out_and_broadcasting(solver):
+    P, gamma, w = instance(44, B=4)
+    layer = ContactForceLayer(3, 9, MU, solver=solver)
+    f32 = layer(P.float(), gamma.float(), w.float())
+    assert f32.dtype == torch.float32
+    f = layer(P[:1], gamma.reshape(2, 2, 9), w[0])  # (1,) x (2, 2) x () batch
+    assert f.shape == (2, 2, 9)
+
+
+def test_covariance_is_whitened():
+    P, gamma, w = instance(45, B=3)
+    gen = make_generator(46)
+    A = torch.randn(9, 9, generator=gen, dtype=F64)
+    cov = A @ A.T + 0.5 * torch.eye(9, dtype=F64)
+    Lw = torch.linalg.inv(torch.linalg.cholesky(cov))
+    f = ContactForceLayer(3, 9, MU, solver="native", covariance=cov)(P, gamma, w)
+    ref = direct(Lw @ P, (Lw @ gamma.unsqueeze(-1)).squeeze(-1), w)
+    torch.testing.assert_close(f, ref, rtol=0, atol=1e-5)
+
+
+def test_smoothing_native_matches_diffcp_and_vanishes():
+    P, gamma, w = instance(47, B=3)
+    smooth = ContactForceLayer(3, 9, MU, solver="native", smoothing=1e-2)(P, gamma, w)
+    ref = ContactForceLayer(3, 9, MU, solver="DIFFCP", smoothing=1e-2)(P, gamma, w)
+    torch.testing.assert_close(smooth, ref, rtol=0, atol=1e-4)
+    fk = smooth.reshape(3, 3, 3)
+    assert (fk[..., 1:].norm(dim=-1) < MU * fk[..., 0]).all()  # strictly inside
+    exact = ContactForceLayer(3, 9, MU, solver="native")(P, gamma, w)
+    small = ContactForceLayer(3, 9, MU, solver="native", smoothing=1e-7)(P, gamma, w)
+    assert (small - exact).abs().max() < 0.1 * (smooth - exact).abs().max()
+
+
+def test_default_backend_is_moreau():
+    assert ContactForceLayer(2, 6, MU).solver == "MOREAU"
+
+
+def test_errors_and_failures():
+    P, gamma, w = instance(48, B=2)
+    layer = ContactForceLayer(3, 9, MU, solver="native")
+    with pytest.raises(ValueError, match=r"P must have shape \(\.\.\., 9, 9\)"):
+        layer(P[..., :6], gamma, w)
+    with pytest.raises(ValueError, match="gamma must have shape"):
+        layer(P, gamma[..., :5], w)
+    with pytest.raises(ValueError, match="w must be >= 0"):
+        layer(P, gamma, -w - 1)
+    with pytest.raises(ValueError, match="non-finite"):
+        layer(P, gamma * float("nan"), w)
+    with pytest.raises(ValueError, match="do not broadcast"):
+        layer(P, gamma.expand(3, 2, 9)[:, :1].expand(3, 3, 9), w)
+    with pytest.raises(ValueError, match="w has dtype"):
+        layer(P, gamma, w.float())
+    with pytest.raises(ValueError, match="friction"):
+        ContactForceLayer(3, 9, 0.0)
+    with pytest.raises(ValueError, match="friction"):
+        ContactForceLayer(3, 9, [0.5, 0.5])
+    with pytest.raises(ValueError, match="solver"):
+        ContactForceLayer(3, 9, MU, solver="SCS")
+    with pytest.raises(ValueError, match="smoothing"):
+        ContactForceLayer(3, 9, MU, solver="MOREAU", smoothing=0.1)
+    with pytest.raises(ValueError, match="covariance"):
+        ContactForceLayer(3, 9, MU, covariance=-torch.eye(9, dtype=F64))
+    with pytest.raises(ForceSolveError, match="did not converge"):
+        ContactForceLayer(3, 9, MU, solver="native", max_iterations=2)(P, gamma, w)
+    assert copy.deepcopy(layer)(P, gamma, w).shape == (2, 9)
