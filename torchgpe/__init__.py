@@ -1,11 +1,13 @@
 """torchgpe: differentiable contact features and uncertain-pose estimation during contact.
 
-Data flow: ``geometry`` (support-function bodies) -> ``contact`` (growth distance).
+Data flow: ``geometry`` (support-function bodies) -> ``contact`` (growth distance) ->
+``forces`` (measurement maps, the contact-force layer).
 """
 
 from importlib.metadata import PackageNotFoundError, version
 
 from .contact import GrowthDistance, GrowthDistanceResult, growth_distance
+from .forces import ContactForceLayer, ForceSolveError, contact_frame, wrench_map
 from .geometry import (SupportCompound, SupportGeometry, axis_angle_to_quaternion,
                        identity_pose, pose_apply, pose_compose, quaternion_to_matrix,
                        random_quaternion)
@@ -21,6 +23,10 @@ __all__ = [
     "growth_distance",
     "GrowthDistance",
     "GrowthDistanceResult",
+    "ContactForceLayer",
+    "ForceSolveError",
+    "contact_frame",
+    "wrench_map",
     "quaternion_to_matrix",
     "axis_angle_to_quaternion",
     "pose_apply",
