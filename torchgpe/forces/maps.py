@@ -13,7 +13,7 @@ import torch
 from .._validation import check_float_tensor, check_same_dtype_device
 from ..geometry.pose import quaternion_to_matrix
 
-__all__ = ["contact_frame", "wrench_map"]
+__all__ = ["contact_frame", "wrench_map", "joint_torque_map"]
 
 
 def contact_frame(normal: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
@@ -102,3 +102,42 @@ def wrench_map(point: torch.Tensor, force_normal: torch.Tensor, sensor_pose: tor
     force_rows = RsT @ C
     torque_rows = RsT @ cross
     return -torch.cat((force_rows, torque_rows), dim=-2)
+
+
+def joint_torque_map(chain, q: torch.Tensor, link: str, point_local: torch.Tensor,
+                     force_normal: torch.Tensor, reference: torch.Tensor | None = None):
+    """``P_k`` (B x N x 3): contact force ``[f_n, f_t1, f_t2]`` -> joint torques ``J_c^T f``.
+
+    ``tau = J_c(q)^T f_w`` with ``J_c`` the (3 x N) world-frame translational Jacobian of the
+    contact point on ``link`` and ``f_w = C(n) f_k`` the contact force on the link (world).
+    Joints after ``link`` get zero rows.
+
+    Args:
+        chain: a ``pytorch_kinematics.SerialChain`` (e.g. from
+            ``torchgpe.forces.robots.panda_urdf()``), in the dtype of ``q``.
+        q: (B x N) joint angles (pytorch-kinematics takes one batch dimension).
+        link: name of the link carrying the contact.
+        point_local: (B x 3) or (3,) contact point in that link's frame.
+        force_normal: (B x 3) or (3,) direction of the normal force on the link (world).
+    """
+    import pytorch_kinematics as pk
+
+    check_float_tensor("q", q, min_ndim=2)
+    if q.ndim != 2:
+        raise ValueError(f"q must have shape (B, N) (one batch dimension), got {tuple(q.shape)}")
+    check_float_tensor("point_local", point_local, last_dims=(3,))
+    check_same_dtype_device("q", q, point_local=point_local, force_normal=force_normal)
+    names = chain.get_joint_parameter_names()
+    sub = pk.SerialChain(chain, link, chain._root.name if hasattr(chain, "_root") else "").to(
+        dtype=q.dtype, device=q.device)
+    k = len(sub.get_joint_parameter_names())
+    if sub.get_joint_parameter_names() != names[:k]:  # pragma: no cover - serial chains
+        raise ValueError(f"link {link!r} is not on the chain's joint path")
+    B = q.shape[0]
+    loc = point_local.expand(B, 3)
+    J = sub.jacobian(q[:, :k], locations=loc)[:, :3]  # (B, 3, k), world frame
+    C = contact_frame(force_normal.expand(B, 3), reference)
+    out = J.transpose(-1, -2) @ C  # (B, k, 3)
+    if k < len(names):
+        out = torch.cat((out, out.new_zeros(B, len(names) - k, 3)), dim=1)
+    return out
