@@ -9,7 +9,7 @@ from torch.autograd import gradcheck
 from torch.func import jacfwd, jacrev
 
 import torchgpe as tg
-from _helpers import BATCH_SHAPES, make_generator, random_body, random_pose
+from _helpers import make_generator, random_body, random_pose
 
 F64 = torch.float64
 

@@ -31,13 +31,6 @@ def _outer(a, b):
     return a.unsqueeze(-1) * b.unsqueeze(-2)
 
 
-def _sum_to(t, like):
-    """Reduce a per-element gradient to the shape of a broadcast (shared) input."""
-    if t is None or t.shape == like.shape:
-        return t
-    return t.sum(0).reshape(like.shape)
-
-
 # Number of solver statistics and saved tensors returned by GrowthDistance.forward after
 # (x, sig). The saved ones are returned as outputs because new-style Functions pass state
 # from forward to setup_context only through outputs.
