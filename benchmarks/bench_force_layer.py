@@ -13,13 +13,13 @@ Writes experiments/results/bench_force_layer.{csv,md}.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import time
 
 import numpy as np
 import torch
 
+from _results import write_results
 from torchgpe.forces import ContactForceLayer
 
 
@@ -81,19 +81,10 @@ def main():
                 print(f"m={m} batch={batch:4d} {solver:7s} fwd+bwd {t * 1e3:9.2f} ms  "
                       f"x{t / base:6.2f} of MOREAU  |f - f_native| {row['max_abs_diff_to_native']:.1e}",
                       flush=True)
-    os.makedirs(args.out, exist_ok=True)
-    name = "bench_force_layer" + ("_quick" if args.quick else "")
-    with open(os.path.join(args.out, name + ".csv"), "w", newline="") as fh:
-        wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        wr.writeheader()
-        wr.writerows(rows)
-    with open(os.path.join(args.out, name + ".md"), "w") as fh:
-        fh.write("| m | batch | solver | fwd+bwd ms | / MOREAU | max abs f diff to native |\n"
-                 "|---|---|---|---|---|---|\n")
-        for r in rows:
-            fh.write(f"| {r['m']} | {r['batch']} | {r['solver']} | {r['fwd_bwd_ms']:.2f} | "
-                     f"{r['ratio_to_moreau']:.2f} | {r['max_abs_diff_to_native']:.1e} |\n")
-
+    write_results(args.out, "bench_force_layer" + ("_quick" if args.quick else ""), rows, [
+        ("m", "m", "d"), ("batch", "batch", "d"), ("solver", "solver", "s"),
+        ("fwd+bwd ms", "fwd_bwd_ms", ".2f"), ("/ MOREAU", "ratio_to_moreau", ".2f"),
+        ("max abs f diff to native", "max_abs_diff_to_native", ".1e")])
 
 if __name__ == "__main__":
     main()

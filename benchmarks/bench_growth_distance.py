@@ -13,7 +13,6 @@ Writes ``experiments/results/bench_growth_distance.{csv,md}``.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import time
 
@@ -21,6 +20,7 @@ import numpy as np
 import torch
 
 import torchgpe as tg
+from _results import write_results
 
 
 def make_problem(batch: int, dtype, p: float, seed: int = 0):
@@ -134,22 +134,14 @@ def main():
                 print(f"threads={threads} {dname:7s} batch={batch:6d}  fwd {fwd * 1e6:9.2f} us/pair"
                       f"  fwd+bwd {fb * 1e6:9.2f} us/pair  ratio vs coal {fb / coal_s:7.2f}"
                       f"  converged {conv:.4f}  iters {iters:.1f}", flush=True)
-    os.makedirs(args.out, exist_ok=True)
-    name = "bench_growth_distance" + ("_quick" if args.quick else "")
-    with open(os.path.join(args.out, name + ".csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    with open(os.path.join(args.out, name + ".md"), "w") as f:
-        f.write(f"Growth distance, box (8 vertices) vs hexagonal prism (12), p = {args.p:g}; "
-                f"coal GJK on the same polytopes: {coal_s * 1e6:.2f} us/pair.\n\n")
-        f.write("| threads | dtype | batch | forward us/pair | fwd+bwd us/pair | fwd+bwd / coal |"
-                " converged | iterations |\n|---|---|---|---|---|---|---|---|\n")
-        for r in rows:
-            f.write(f"| {r['threads']} | {r['dtype']} | {r['batch']} | {r['forward_us']:.2f} | "
-                    f"{r['forward_backward_us']:.2f} | {r['ratio_fb_over_coal']:.2f} | "
-                    f"{r['converged']:.4f} | {r['mean_iterations']:.1f} |\n")
-
+    write_results(
+        args.out, "bench_growth_distance" + ("_quick" if args.quick else ""), rows,
+        [("threads", "threads", "d"), ("dtype", "dtype", "s"), ("batch", "batch", "d"),
+         ("forward us/pair", "forward_us", ".2f"), ("fwd+bwd us/pair", "forward_backward_us", ".2f"),
+         ("fwd+bwd / coal", "ratio_fb_over_coal", ".2f"), ("converged", "converged", ".4f"),
+         ("iterations", "mean_iterations", ".1f")],
+        preamble=f"Growth distance, box (8 vertices) vs hexagonal prism (12), p = {args.p:g}; "
+                 f"coal GJK on the same polytopes: {coal_s * 1e6:.2f} us/pair.")
 
 if __name__ == "__main__":
     main()

@@ -1,0 +1,25 @@
+"""Shared writer of benchmark tables: one CSV and one Markdown file per run."""
+
+from __future__ import annotations
+
+import csv
+import os
+
+
+def write_results(out_dir: str, name: str, rows: list[dict], columns, preamble: str = ""):
+    """Write ``rows`` to ``out_dir/name.csv`` (all keys) and ``name.md``.
+
+    ``columns`` lists ``(header, key, format)`` for the Markdown table.
+    """
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, name + ".csv"), "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    with open(os.path.join(out_dir, name + ".md"), "w") as fh:
+        if preamble:
+            fh.write(preamble + "\n\n")
+        fh.write("| " + " | ".join(h for h, _, _ in columns) + " |\n")
+        fh.write("|" + "---|" * len(columns) + "\n")
+        for r in rows:
+            fh.write("| " + " | ".join(format(r[k], f) for _, k, f in columns) + " |\n")
