@@ -45,3 +45,10 @@ def test_force_layer_benchmark_quick(tmp_path):
     out = run("benchmarks/bench_force_layer.py", "--quick", "--out", str(tmp_path))
     assert "of MOREAU" in out
     assert (tmp_path / "bench_force_layer_quick.csv").exists()
+
+
+def test_contact_force_demo():
+    out = run("examples/demo_contact_forces.py")
+    assert "predicted force/torque reading" in out
+    err = float(out.split("net contact force error:")[1].split()[0])
+    assert err < 0.02
