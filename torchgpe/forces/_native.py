@@ -90,7 +90,7 @@ def _max_step(g, dg):
 
 @torch.no_grad()
 def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton: int = 200,
-                  tau_factor: float = 0.1, newton_tol: float = 1e-4,
+                  tau_factor: float = 0.01, newton_tol: float = 1e-4,
                   final_tol: float = 1e-13) -> BarrierResult:
     """Solve ``min 1/2 g^T Q g - c^T g + tau phi(g)`` along ``tau -> tau_end``.
 
@@ -153,14 +153,14 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
         step = ~centred & ~done & (info == 0)
         # damped Newton: feasible step, then backtracking on the barrier objective
         alpha = torch.clamp(0.99 * _max_step(g, dg), max=1.0)
-        f0 = objective(g, tau)
+        Qg = (Q @ g.unsqueeze(-1)).squeeze(-1)
+        f0 = 0.5 * (g * Qg).sum(-1) - (c * g).sum(-1) + tau * phi
         # near the centre the decrease is below the objective's rounding: Newton is in its
         # quadratic region there, so only feasibility is required
         tiny_dec = dec2 <= 1e-9 * scale
         for _ in range(30):
-            trial = g + alpha.unsqueeze(-1) * dg
-            ok = (objective(trial, tau) <= f0 - 0.25 * alpha * dec2) | (
-                tiny_dec & torch.isfinite(objective(trial, tau)))
+            f_trial = objective(g + alpha.unsqueeze(-1) * dg, tau)
+            ok = (f_trial <= f0 - 0.25 * alpha * dec2) | (tiny_dec & torch.isfinite(f_trial))
             if bool((ok | ~step).all()):
                 break
             alpha = torch.where(ok | ~step, alpha, 0.5 * alpha)
