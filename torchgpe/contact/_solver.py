@@ -60,73 +60,83 @@ class SolveResult(NamedTuple):
 
 
 # ---------------------------------------------------------------- small-dimension algebra
-# Vectors are 3-tuples of (B,) tensors (or (3 x B) tensors: both index as v[k]); symmetric
-# 3x3 matrices are 6-tuples (m00, m01, m02, m11, m12, m22); general ones 9-tuples, row-major.
-# Every op is then one contiguous loop over the batch, which is far faster on CPU than
-# broadcasting over tiny trailing dimensions.
-_SYM = ((0, 1, 2), (1, 3, 4), (2, 4, 5))  # S[a][b] -> index into the 6-tuple
+# Component-major stacks: vectors (3, B), symmetric 3x3 matrices (6, B) holding the entries
+# (00, 01, 02, 11, 12, 22), general 3x3 matrices (9, B) row-major. Each helper is a handful
+# of torch ops whatever the batch size, and every op is a contiguous loop over the batch.
+_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_SYM33 = ((0, 1, 2), (1, 3, 4), (2, 4, 5))  # (a, b) -> index into the 6 entries
+_SYM_OF_9 = (0, 1, 2, 4, 5, 8)  # the 6 entries inside a row-major 3x3
+_IDX = {}
+
+
+def _index(name, values, device):
+    key = (name, device)
+    if key not in _IDX:
+        _IDX[key] = torch.tensor(values, device=device)
+    return _IDX[key]
 
 
 def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    return (a * b).sum(0)
 
 
-def _vec(f, *vs):
-    return tuple(f(*(v[k] for v in vs)) for k in range(3))
+def _sym33(S):
+    """(6, B) -> (3, 3, B)."""
+    return S[_index("sym33", _SYM33, S.device)]
 
 
 def _sym_mv(S, v):
-    return tuple(S[_SYM[a][0]] * v[0] + S[_SYM[a][1]] * v[1] + S[_SYM[a][2]] * v[2]
-                 for a in range(3))
+    return (_sym33(S) * v.unsqueeze(0)).sum(1)
 
 
 def _mat_mv(M, v):
-    return tuple(M[3 * a] * v[0] + M[3 * a + 1] * v[1] + M[3 * a + 2] * v[2] for a in range(3))
+    return (M.view(3, 3, -1) * v.unsqueeze(0)).sum(1)
 
 
 def _mat_mtv(M, v):
-    return tuple(M[a] * v[0] + M[3 + a] * v[1] + M[6 + a] * v[2] for a in range(3))
+    return (M.view(3, 3, -1) * v.unsqueeze(1)).sum(0)
 
 
 def _sym_congruence(M, S):
-    """``M S M^T`` (6-tuple) for a general M (9-tuple) and symmetric S (6-tuple)."""
-    T = [M[3 * a] * S[_SYM[0][b]] + M[3 * a + 1] * S[_SYM[1][b]] + M[3 * a + 2] * S[_SYM[2][b]]
-         for a in range(3) for b in range(3)]
-    return tuple(T[3 * a] * M[3 * b] + T[3 * a + 1] * M[3 * b + 1] + T[3 * a + 2] * M[3 * b + 2]
-                 for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+    """``M S M^T`` (6, B) for a general M (9, B) and symmetric S (6, B)."""
+    M33 = M.view(3, 3, -1)
+    T = (M33.unsqueeze(2) * _sym33(S).unsqueeze(0)).sum(1)  # T[a, c] = sum_k M[a, k] S[k, c]
+    out = (T.unsqueeze(1) * M33.unsqueeze(0)).sum(2)  # out[a, b] = sum_c T[a, c] M[b, c]
+    return out.reshape(9, -1)[_index("sym_of_9", _SYM_OF_9, S.device)]
+
+
+_COF = ((3, 5, 4, 4), (2, 4, 1, 5), (1, 4, 2, 3), (0, 5, 2, 2), (1, 2, 0, 4), (0, 3, 1, 1))
 
 
 def _sym_inv(S):
-    """Inverse (6-tuple) and determinant of a symmetric 3x3 matrix (adjugate formula)."""
-    s00, s01, s02, s11, s12, s22 = S
-    c00 = s11 * s22 - s12 * s12
-    c01 = s02 * s12 - s01 * s22
-    c02 = s01 * s12 - s02 * s11
-    det = s00 * c00 + s01 * c01 + s02 * c02
-    r = 1.0 / det
-    return ((c00 * r, c01 * r, c02 * r, (s00 * s22 - s02 * s02) * r,
-             (s01 * s02 - s00 * s12) * r, (s00 * s11 - s01 * s01) * r), det)
+    """Inverse (6, B) and determinant (B,) of symmetric 3x3 matrices (adjugate formula)."""
+    i = _index("cof", _COF, S.device)
+    c = S[i[:, 0]] * S[i[:, 1]] - S[i[:, 2]] * S[i[:, 3]]  # cofactors, same layout
+    det = (S[:3] * c[:3]).sum(0)
+    return c / det, det
 
 
 def bordered_inverse(A, x):
-    """``(A + lam x x^T)^{-1}`` (6-tuple), ``lam = trace(A)/3``, for symmetric PSD ``A``
-    (6-tuple) with ``A x = 0``; also returns the determinant of ``A + lam x x^T``."""
-    lam = torch.clamp((A[0] + A[3] + A[5]) / 3.0, min=torch.finfo(x[0].dtype).tiny)
-    lx = (lam * x[0], lam * x[1], lam * x[2])
-    return _sym_inv(tuple(A[k] + lx[a] * x[b] for k, (a, b) in enumerate(
-        ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))))
+    """``(A + lam x x^T)^{-1}`` (6, B), ``lam = trace(A)/3``, for symmetric PSD ``A`` (6, B)
+    with ``A x = 0``; also returns the determinant of ``A + lam x x^T``."""
+    lam = torch.clamp((A[0] + A[3] + A[5]) / 3.0, min=torch.finfo(x.dtype).tiny)
+    i = _index("pairs", _PAIRS, x.device)
+    return _sym_inv(A + lam * (x[i[:, 0]] * x[i[:, 1]]))
 
 
 def newton_direction(Ainv, x, y, r):
-    """Solve ``J [dx; ds] = -[r; 0]`` given ``Ainv = A_hat^{-1}`` (module docstring)."""
+    """Solve ``J [dx; ds] = -[r; 0]`` given ``Ainv = A_hat^{-1}`` (module docstring).
+
+    All inputs are component-major stacks: Ainv (6, B), x, y, r (3, B).
+    """
     ds = -_dot(x, r) / _dot(x, y)
-    dx = _sym_mv(Ainv, tuple(-(r[k] + y[k] * ds) for k in range(3)))
+    dx = -_sym_mv(Ainv, r + y * ds)
     return dx, ds
 
 
 def sym_from_matrix(M):
-    """6-tuple of a (3 x 3 x B) component-major symmetric matrix."""
-    return (M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2])
+    """(6, B) entries of a (3 x 3 x B) component-major symmetric matrix."""
+    return M.reshape(9, -1)[_index("sym_of_9", _SYM_OF_9, M.device)]
 
 
 # ---------------------------------------------------------------- support kernel (no grad)
@@ -134,9 +144,6 @@ class _Body(NamedTuple):
     V: torch.Tensor  # (n, 3) shared or (n, 3, B)
     VV: torch.Tensor  # (6, n) shared or (n, 6, B): unique vertex outer products
     p: torch.Tensor | float  # float (shared) or (B,)
-
-
-_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 def _make_body(V, p) -> _Body:
@@ -169,7 +176,7 @@ def _clamp_p(body: _Body, p_max: float) -> _Body:
 
 
 def _support(body: _Body, x):
-    """Support point (3-tuple) and ds/dx (6-tuple) at local directions x (3-tuple).
+    """Support point (3, B) and ds/dx (6, B) at local directions x (3, B).
 
     Log-domain eq. 4: exponents are floored at ``zmin`` so that no ``exp`` underflows (slow
     on CPUs, and irrelevant: such terms are below 1e-260 in float64). For ``p < 3`` inactive
@@ -181,9 +188,9 @@ def _support(body: _Body, x):
     zmin = -600.0 if dtype == torch.float64 else -80.0
     tiny = 1e-290 if dtype == torch.float64 else 1e-35
     if V.ndim == 2:
-        a = V @ torch.stack(x)
+        a = V @ x
     else:
-        a = V[:, 0] * x[0] + V[:, 1] * x[1] + V[:, 2] * x[2]
+        a = (V * x.unsqueeze(0)).sum(1)
     la = torch.log(a.clamp_min(tiny))
     lM = la.amax(0)
     z = (la - lM).mul_(p).clamp_min_(zmin)
@@ -196,13 +203,13 @@ def _support(body: _Body, x):
     inv_h = torch.exp(-lh)
     w = a.mul_(e).mul_(inv_h)  # u^(p-1) = u^(p-2) * a / h
     if V.ndim == 2:
-        s = (V.T @ w).unbind(0)
-        M = (body.VV @ e).unbind(0)
+        s = V.T @ w
+        M = body.VV @ e
     else:
-        s = (w[:, None] * V).sum(0).unbind(0)
-        M = (e[:, None] * body.VV).sum(0).unbind(0)
-    c = (p - 1.0) * inv_h
-    H = tuple((M[k] - s[a_] * s[b_]) * c for k, (a_, b_) in enumerate(_PAIRS))
+        s = (w[:, None] * V).sum(0)
+        M = (e[:, None] * body.VV).sum(0)
+    i = _index("pairs", _PAIRS, x.device)
+    H = (M - s[i[:, 0]] * s[i[:, 1]]) * ((p - 1.0) * inv_h)
     return s, H
 
 
@@ -275,7 +282,7 @@ def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterati
 def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
     """Trust-region dogleg on eq. 7 in body i's frame.
 
-    ``d`` (3 x B), ``Rij`` (9 x B), ``x0`` (3 x B). Returns (x (3 x B), sig, it, res, conv).
+    ``d`` (3, B), ``Rij`` (9, B), ``x0`` (3, B). Returns (x (3, B), sig, it, res, conv).
     """
     B = d.shape[1]
     dtype, device = d.dtype, d.device
@@ -291,20 +298,18 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
 
     def raw_y(x, R, bi, bj):
         si, Hi = _support(bi, x)
-        sj, Hj = _support(bj, tuple(-v for v in _mat_mtv(R, x)))
-        return _vec(torch.sub, si, _mat_mv(R, sj)), Hi, _sym_congruence(R, Hj)
+        sj, Hj = _support(bj, -_mat_mtv(R, x))
+        return si - _mat_mv(R, sj), Hi, _sym_congruence(R, Hj)
 
     def evaluate(x, t, ell, R, dd, bi, bj, raw=None):
         y, Hi, Hj = raw_y(x, R, bi, bj) if raw is None else raw
         inv_ell = 1.0 / ell
-        y = tuple(torch.nan_to_num(v * inv_ell) for v in y)
+        y = torch.nan_to_num(y * inv_ell)
         c = t * inv_ell
-        A = tuple((Hi[k] + Hj[k]) * c for k in range(6))
-        return y, A, tuple(t * y[k] + dd[k] for k in range(3))
+        A = (Hi + Hj) * c
+        return y, A, t * y + dd
 
-    R = tuple(Rij.unbind(0))
-    dd = tuple(d.unbind(0))
-    x = tuple(x0.unbind(0))
+    R, dd, x = Rij, d, x0
     raw = raw_y(x, R, bi, bj)
     y0 = raw[0]
     ell = torch.clamp(_dot(x, y0), min=tiny)  # h_K(x0): makes t = O(1)
@@ -323,7 +328,7 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
                         | ~torch.isfinite(fn2))
         if bool(stop.any()):
             f_idx = idx[stop]
-            out_x[:, f_idx] = torch.stack(x)[:, stop]
+            out_x[:, f_idx] = x[:, stop]
             out_sig[f_idx] = (t / ell)[stop]
             out_res[f_idx] = res[stop]
             out_conv[f_idx] = done[stop]
@@ -336,7 +341,7 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
                 keep = alive.nonzero().squeeze(-1)
                 idx, t, ell, fn2, delta, small_newton = (
                     v[keep] for v in (idx, t, ell, fn2, delta, small_newton))
-                x, y, F, dd, A, R = (tuple(c[keep] for c in v) for v in (x, y, F, dd, A, R))
+                x, y, F, dd, A, R = (v[:, keep] for v in (x, y, F, dd, A, R))
                 bi, bj = _take_body(bi, keep), _take_body(bj, keep)
                 alive = torch.ones(keep.numel(), dtype=torch.bool, device=device)
 
@@ -345,7 +350,7 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
         dxN, dtN = newton_direction(Ainv, x, y, F)
         gx = _sym_mv(A, F)  # J^T F (the |x|^2 - 1 block is zero after projection)
         gt = _dot(y, F)
-        Jg = _vec(lambda a, b: a + b * gt, _sym_mv(A, gx), y)
+        Jg = _sym_mv(A, gx) + y * gt
         Jg_b = 2.0 * _dot(x, gx)
         g2 = _dot(gx, gx) + gt * gt
         alpha = g2 / torch.clamp(_dot(Jg, Jg) + Jg_b * Jg_b, min=tiny)
@@ -360,10 +365,10 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
         sd_scale = torch.where(clip, delta / torch.clamp(gnorm, min=tiny), alpha)
         # dogleg segment from the Cauchy point to the Newton point: |pC + tau dd| = delta
         nok = newton_ok.to(dtype)
-        dxN = tuple(torch.nan_to_num(v) * nok for v in dxN)
+        dxN = torch.nan_to_num(dxN) * nok
         dtN = torch.nan_to_num(dtN) * nok
-        pCx, pCt = tuple(-alpha * v for v in gx), -alpha * gt
-        ddx = _vec(torch.sub, dxN, pCx)
+        pCx, pCt = -alpha * gx, -alpha * gt
+        ddx = dxN - pCx
         ddt = dtN - pCt
         qa = _dot(ddx, ddx) + ddt * ddt
         qb = 2.0 * (_dot(pCx, ddx) + pCt * ddt)
@@ -375,19 +380,18 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
         wD = 1.0 - wN - wS
         cS = sd_scale * wS
         tauD = tau * wD
-        px = tuple(torch.nan_to_num(dxN[k] * wN - cS * gx[k] + (pCx[k] + tau * ddx[k]) * wD)
-                   for k in range(3))
+        px = torch.nan_to_num(dxN * wN - cS * gx + (pCx + tau * ddx) * wD)
         pt = torch.nan_to_num(dtN * wN - cS * gt + pCt * wD + tauD * ddt)
         step = torch.sqrt(_dot(px, px) + pt * pt)
 
-        model = tuple(F[k] + m + y[k] * pt for k, m in enumerate(_sym_mv(A, px)))
+        model = F + _sym_mv(A, px) + y * pt
         model_b = 2.0 * _dot(x, px)
         pred = fn2 - (_dot(model, model) + model_b * model_b)
 
         # --- trial point (projected), evaluated with ds/dx so an accepted step reuses it
-        xt = _vec(torch.add, x, px)
+        xt = x + px
         inv_n = torch.rsqrt(torch.clamp(_dot(xt, xt), min=tiny))
-        xt = tuple(v * inv_n for v in xt)
+        xt = xt * inv_n
         tt = t + pt
         yt, At, Ft = evaluate(xt, tt, ell, R, dd, bi, bj)
         fn2t = _dot(Ft, Ft)
@@ -399,13 +403,13 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
         delta = torch.where(rho < 0.25, 0.25 * step,
                             torch.where(grow, torch.clamp(2 * delta, max=_DELTA_MAX), delta))
         acc = accept.to(dtype)
-        x = tuple(torch.lerp(a, b, acc) for a, b in zip(x, xt))
+        x = torch.lerp(x, xt, acc)
         inv_n = torch.rsqrt(_dot(x, x))  # the 0/1 blend keeps x unit; renormalise rounding
-        x = tuple(v * inv_n for v in x)
+        x = x * inv_n
         t = torch.lerp(t, tt, acc)
-        y = tuple(torch.lerp(a, b, acc) for a, b in zip(y, yt))
-        F = tuple(torch.lerp(a, torch.nan_to_num(b), acc) for a, b in zip(F, Ft))
-        A = tuple(torch.lerp(a, torch.nan_to_num(b), acc) for a, b in zip(A, At))
+        y = torch.lerp(y, yt, acc)
+        F = torch.lerp(F, torch.nan_to_num(Ft), acc)
+        A = torch.lerp(A, torch.nan_to_num(At), acc)
         fn2 = torch.where(accept, fn2t, fn2)
 
     return out_x, out_sig, out_it, out_res, out_conv
@@ -427,8 +431,8 @@ def solution_terms(R_i, V_i, p_i, R_j, V_j, p_j, x, sig):
     T_j = support_terms(V_j, p_j, xl_j, hessian=True)
     y = (R_i @ T_i.s.unsqueeze(-1) - R_j @ T_j.s.unsqueeze(-1)).squeeze(-1)
     A = sig[:, None, None] * (R_i @ T_i.H @ R_i.transpose(1, 2) + R_j @ T_j.H @ R_j.transpose(1, 2))
-    Ainv, _ = bordered_inverse(sym_from_matrix(A.permute(1, 2, 0)), x.T)
-    return T_i, xl_i, T_j, xl_j, y, torch.stack(Ainv, dim=-1)  # (B, 6) symmetric entries
+    Ainv, _ = bordered_inverse(sym_from_matrix(A.permute(1, 2, 0)), x.T.contiguous())
+    return T_i, xl_i, T_j, xl_j, y, Ainv.T.contiguous()  # (B, 6) symmetric entries
 
 
 __all__ += ["SupportTerms"]

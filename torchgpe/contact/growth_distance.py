@@ -101,7 +101,7 @@ class GrowthDistance(torch.autograd.Function):
             g_x = torch.zeros_like(x)
         if g_sig is None:
             g_sig = torch.zeros_like(sig)
-        b = torch.stack(_sym_mv(Ainv.unbind(-1), g_x.unbind(-1)), dim=-1)
+        b = _sym_mv(Ainv.T, g_x.T).T
         c = (g_sig - _dot(y, b)) / _dot(x, y)
         u1 = b + c.unsqueeze(-1) * x
         cot = torch.where(conv.unsqueeze(-1), -u1, torch.zeros_like(u1))  # cotangent of G1
@@ -139,8 +139,8 @@ class GrowthDistance(torch.autograd.Function):
         r = sig.unsqueeze(-1) * dy
         if d_dhat is not None:
             r = r + d_dhat
-        dx, dsig = newton_direction(Ainv.unbind(-1), x.unbind(-1), y.unbind(-1), r.unbind(-1))
-        dx = torch.stack(dx, dim=-1)
+        dx, dsig = newton_direction(Ainv.T, x.T, y.T, r.T)
+        dx = dx.T.contiguous()
         zero = ~conv
         dx = torch.where(zero.unsqueeze(-1), torch.zeros_like(dx), dx)
         dsig = torch.where(zero, torch.zeros_like(dsig), dsig)
