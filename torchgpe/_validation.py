@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["TOLERANCES", "check_float_tensor", "check_same_dtype_device", "tolerance"]
+__all__ = ["TOLERANCES", "check_float_tensor", "check_same_dtype_device", "tolerance",
+           "all_true"]
 
 #: Per-dtype numerical settings, the single place where they live.
 #:
@@ -25,6 +26,20 @@ TOLERANCES: dict[torch.dtype, dict[str, float]] = {
 def tolerance(dtype: torch.dtype, key: str) -> float:
     """Look up ``key`` of :data:`TOLERANCES` for ``dtype``."""
     return TOLERANCES[dtype][key]
+
+
+def all_true(condition: torch.Tensor) -> bool:
+    """``bool(condition.all())``, or True where values cannot be inspected (under vmap).
+
+    Value checks are then skipped: torch.func.vmap forbids data-dependent control flow,
+    and the same checks ran (or will run) on the unbatched call.
+    """
+    try:
+        return bool(condition.all())
+    except RuntimeError as err:
+        if "vmap" in str(err):
+            return True
+        raise
 
 
 def check_float_tensor(name: str, value, *, last_dims: tuple[int | None, ...] | None = None,
@@ -53,7 +68,7 @@ def check_float_tensor(name: str, value, *, last_dims: tuple[int | None, ...] | 
     if min_ndim is not None and value.ndim < min_ndim:
         raise ValueError(f"{name} must have at least {min_ndim} dimensions, got shape "
                          f"{tuple(value.shape)}")
-    if not bool(torch.isfinite(value).all()):
+    if not all_true(torch.isfinite(value)):
         raise ValueError(f"{name} contains non-finite values (NaN or inf)")
     return value
 

@@ -379,3 +379,17 @@ def test_float32_presolve_of_large_float64_batches_is_exact(monkeypatch):
     torch.testing.assert_close(with_presolve.sigma, direct.sigma, rtol=1e-11, atol=0)
     torch.testing.assert_close(with_presolve.normal, direct.normal, rtol=0, atol=1e-9)
     assert (with_presolve.residual <= 1e-12).all()
+
+
+def test_vmap_matches_the_batched_call():
+    from torch.func import vmap
+    gen = make_generator(26)
+    a, b = random_body(gen, p=7.0), random_body(gen, p=9.0)
+    pi, pj = random_pose((6,), gen), random_pose((6,), gen, offset=(1.0, 0, 0))
+    batched = tg.growth_distance(a, pi, b, pj)
+    mapped = vmap(lambda x, y: tg.growth_distance(a, x, b, y).sigma)(pi, pj)
+    torch.testing.assert_close(mapped, batched.sigma)
+    grads = vmap(torch.func.grad(lambda y: tg.growth_distance(a, pi[0], b, y).sigma))(pj)
+    pj_r = pj.clone().requires_grad_()
+    (ref,) = torch.autograd.grad(tg.growth_distance(a, pi[0], b, pj_r).sigma.sum(), pj_r)
+    torch.testing.assert_close(grads, ref)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .._validation import check_float_tensor, check_same_dtype_device, tolerance
+from .._validation import all_true, check_float_tensor, check_same_dtype_device, tolerance
 from ..geometry._support import support_jvp_params, support_terms, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
@@ -248,7 +248,7 @@ def _pieces(name: str, geom):
 def _check_pose(name: str, pose, ref: torch.Tensor) -> torch.Tensor:
     check_float_tensor(name, pose, last_dims=(7,))
     check_same_dtype_device("the geometry", ref, **{name: pose})
-    if bool((pose[..., 3:].detach().norm(dim=-1) == 0).any()):
+    if not all_true(pose[..., 3:].detach().norm(dim=-1) > 0):
         raise ValueError(f"{name} has a zero quaternion (entries 3:7 must be nonzero)")
     return pose
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .._validation import check_float_tensor, check_same_dtype_device
+from .._validation import all_true, check_float_tensor, check_same_dtype_device
 from ._support import support_terms
 from .pose import quaternion_to_matrix
 
@@ -198,7 +198,7 @@ class SupportGeometry(nn.Module):
             x_local = (x.unsqueeze(-2).expand(shape + (1, 3)) @ R).squeeze(-2)
         else:
             shape, R, x_local = x.shape[:-1], None, x
-        if bool((x_local.detach().norm(dim=-1) == 0).any()):
+        if not all_true(x_local.detach().norm(dim=-1) > 0):
             raise ValueError("x must be nonzero directions")
         flat = x_local.reshape(-1, 3)
         T = support_terms(self.centered_vertices, self.p.reshape(1), flat, hessian=hessian)
