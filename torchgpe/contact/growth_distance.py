@@ -31,9 +31,10 @@ def _outer(a, b):
     return a.unsqueeze(-1) * b.unsqueeze(-2)
 
 
-# Number of solver statistics and saved tensors returned by GrowthDistance.forward after
-# (x, sig). The saved ones are returned as outputs because new-style Functions pass state
+# Numbers of differentiable outputs, solver statistics and saved tensors returned by
+# GrowthDistance.forward. The saved ones are returned as outputs because new-style Functions pass state
 # from forward to setup_context only through outputs.
+_N_DIFF = 4  # x, sig, arm_i, arm_j
 _N_STATS = 3
 _N_SAVED = 16
 
@@ -51,7 +52,9 @@ class GrowthDistance(torch.autograd.Function):
         max_iterations, tol
 
     Outputs ``x (B x 3)`` (unit normal from i to j), ``sig (B,)`` (= sigma/|c_i - c_j|),
-    then non-differentiable ``iterations, residual, converged`` and saved intermediates.
+    the arms ``R_i s_i(R_i^T x)`` and ``R_j s_j(-R_j^T x)`` (B x 3: witness points minus
+    centres), then non-differentiable ``iterations, residual, converged`` and saved
+    intermediates.
     Gradients of non-converged elements are zero (they are flagged, never silently used).
     """
 
@@ -62,17 +65,20 @@ class GrowthDistance(torch.autograd.Function):
         with torch.no_grad():
             T_i, xl_i, T_j, xl_j, y, Ainv = solution_terms(R_i, V_i, p_i, R_j, V_j, p_j,
                                                            sol.x, sol.sig)
+            arm_i, arm_j = _mv(R_i, T_i.s), _mv(R_j, T_j.s)
         # per-vertex terms are (n x B); outputs must be batch-first (for the vmap rule)
         saved = (y, Ainv, xl_i, T_i.h, T_i.s, T_i.H, T_i.w.T, T_i.e.T, T_i.lu.T,
                  xl_j, T_j.h, T_j.s, T_j.H, T_j.w.T, T_j.e.T, T_j.lu.T)
-        return (sol.x, sol.sig, sol.iterations, sol.residual, sol.converged) + saved
+        return (sol.x, sol.sig, arm_i, arm_j,
+                sol.iterations, sol.residual, sol.converged) + saved
 
     @staticmethod
     def setup_context(ctx, inputs, output):
         dhat, R_i, V_i, p_i, R_j, V_j, p_j, _, _, _ = inputs
-        x, sig, _, _, conv = output[:5]
-        saved = output[5:]
-        ctx.mark_non_differentiable(*output[2:])
+        x, sig = output[:2]
+        conv = output[_N_DIFF + 2]
+        saved = output[_N_DIFF + _N_STATS:]
+        ctx.mark_non_differentiable(*output[_N_DIFF:])
         ctx.save_for_backward(R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, *saved)
         ctx.save_for_forward(R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, *saved)
 
@@ -91,23 +97,31 @@ class GrowthDistance(torch.autograd.Function):
     #     theta_bar = -(dG/dtheta)^T u,   J^T u = g.
     # J^T = [[A, 2x], [y^T, 0]] with A x = 0 gives, through A_hat = A + lam x x^T,
     #     u1 = A_hat^{-1} g_x + c x,   c = (g_sig - y . A_hat^{-1} g_x) / (x . y)
-    # (u2 is not needed: the |x|^2 - 1 row does not depend on theta). The vjp of
-    # y(x; theta) = R_i s_i(R_i^T x) - R_j s_j(-R_j^T x) with respect to R, V, p is analytic.
+    # (u2 is not needed: the |x|^2 - 1 row does not depend on theta). The arms
+    # a_i = R_i s_i(R_i^T x), a_j = R_j s_j(-R_j^T x) (witness points minus centres) depend on
+    # x, whose cotangent gains R_i H_i R_i^T g_ai - R_j H_j R_j^T g_aj, and directly on theta;
+    # y = a_i - a_j, so both reach R, V, p through the same analytic vjp of the arms.
     @staticmethod
-    def backward(ctx, g_x, g_sig, *unused):
+    def backward(ctx, g_x, g_sig, g_ai, g_aj, *unused):
         (R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, y, Ainv,
          xl_i, T_i, xl_j, T_j) = GrowthDistance._unpack(ctx.saved_tensors)
-        if g_x is None:
-            g_x = torch.zeros_like(x)
-        if g_sig is None:
-            g_sig = torch.zeros_like(sig)
+        zeros = torch.zeros_like(x)
+        g_x = zeros if g_x is None else g_x
+        g_sig = torch.zeros_like(sig) if g_sig is None else g_sig
+        g_ai = zeros if g_ai is None else g_ai
+        g_aj = zeros if g_aj is None else g_aj
+        la_i = (g_ai.unsqueeze(-2) @ R_i).squeeze(-2)  # R_i^T g_ai
+        la_j = (g_aj.unsqueeze(-2) @ R_j).squeeze(-2)
+        g_x = g_x + _mv(R_i, _mv(T_i.H, la_i)) - _mv(R_j, _mv(T_j.H, la_j))
         b = _sym_mv(Ainv.T, g_x.T).T
         c = (g_sig - _dot(y, b)) / _dot(x, y)
         u1 = b + c.unsqueeze(-1) * x
-        cot = torch.where(conv.unsqueeze(-1), -u1, torch.zeros_like(u1))  # cotangent of G1
+        conv1 = conv.unsqueeze(-1)
+        cot = torch.where(conv1, -u1, zeros)  # cotangent of G1
         need = ctx.needs_input_grad
-        cy_i = sig.unsqueeze(-1) * cot
-        cy_j = -cy_i
+        # total cotangents on the two arms at fixed x
+        cy_i = torch.where(conv1, sig.unsqueeze(-1) * cot + g_ai, zeros)
+        cy_j = torch.where(conv1, -sig.unsqueeze(-1) * cot + g_aj, zeros)
         g_i = (cy_i.unsqueeze(-2) @ R_i).squeeze(-2)  # R_i^T cy_i
         g_j = (cy_j.unsqueeze(-2) @ R_j).squeeze(-2)
         gR_i = _outer(cy_i, T_i.s) + _outer(x, _mv(T_i.H, g_i)) if need[1] else None
@@ -118,25 +132,27 @@ class GrowthDistance(torch.autograd.Function):
                 None, None, None)
 
     # Forward mode: dz* = -J^{-1} (dG/dtheta . dtheta), the same closed-form solve as a
-    # Newton step (``newton_direction``), with the analytic jvp of y(x; theta).
+    # Newton step (``newton_direction``), with the analytic jvp of the arms; then
+    # d a_i = (d a_i at fixed x) + R_i H_i R_i^T dx and d a_j = ... - R_j H_j R_j^T dx.
     @staticmethod
     def jvp(ctx, d_dhat, dR_i, dV_i, dp_i, dR_j, dV_j, dp_j, *unused):
         (R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, y, Ainv,
          xl_i, T_i, xl_j, T_j) = GrowthDistance._unpack(ctx.saved_tensors)
-        dy = torch.zeros_like(x)
+        d_arm = []
         for sign, R, V, p, xl, T, dR, dV, dp in (
                 (1.0, R_i, V_i, p_i, xl_i, T_i, dR_i, dV_i, dp_i),
                 (-1.0, R_j, V_j, p_j, xl_j, T_j, dR_j, dV_j, dp_j)):
+            da = torch.zeros_like(x)
             ds_local = support_jvp_params(V, p, xl, T, dV, dp)
             if dR is not None:
                 dxl = sign * (x.unsqueeze(-2) @ dR).squeeze(-2)  # d(sign R^T x)
                 term = _mv(T.H, dxl)
                 ds_local = term if ds_local is None else ds_local + term
+                da = da + _mv(dR, T.s)
             if ds_local is not None:
-                dy = dy + sign * _mv(R, ds_local)
-            if dR is not None:
-                dy = dy + sign * _mv(dR, T.s)
-        r = sig.unsqueeze(-1) * dy
+                da = da + _mv(R, ds_local)
+            d_arm.append(da)
+        r = sig.unsqueeze(-1) * (d_arm[0] - d_arm[1])
         if d_dhat is not None:
             r = r + d_dhat
         dx, dsig = newton_direction(Ainv.T, x.T, y.T, r.T)
@@ -144,7 +160,11 @@ class GrowthDistance(torch.autograd.Function):
         zero = ~conv
         dx = torch.where(zero.unsqueeze(-1), torch.zeros_like(dx), dx)
         dsig = torch.where(zero, torch.zeros_like(dsig), dsig)
-        return (dx, dsig) + (None,) * (_N_STATS + _N_SAVED)
+        d_ai = d_arm[0] + _mv(R_i, _mv(T_i.H, (dx.unsqueeze(-2) @ R_i).squeeze(-2)))
+        d_aj = d_arm[1] - _mv(R_j, _mv(T_j.H, (dx.unsqueeze(-2) @ R_j).squeeze(-2)))
+        d_ai = torch.where(zero.unsqueeze(-1), torch.zeros_like(d_ai), d_ai)
+        d_aj = torch.where(zero.unsqueeze(-1), torch.zeros_like(d_aj), d_aj)
+        return (dx, dsig, d_ai, d_aj) + (None,) * (_N_STATS + _N_SAVED)
 
     @staticmethod
     def vmap(info, in_dims, *args):
@@ -345,18 +365,18 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
 
     inputs = (dhat, Ri, Vi, pi, Rj, Vj, pj)
     if _differentiable(inputs):
-        outs = GrowthDistance.apply(*inputs, x0, int(max_iterations), tol)
-        x, sig, iters, res, conv = outs[:5]
+        x, sig, arm_i, arm_j, iters, res, conv = GrowthDistance.apply(
+            *inputs, x0, int(max_iterations), tol)[:_N_DIFF + _N_STATS]
     else:  # inference: no implicit-derivative set-up
         x, sig, iters, res, conv = solve_growth_distance(
             *inputs, x0, max_iterations=int(max_iterations), tol=tol)
+        xl_i = (x.unsqueeze(-2) @ Ri).squeeze(-2)
+        xl_j = -(x.unsqueeze(-2) @ Rj).squeeze(-2)
+        arm_i = _mv(Ri, support_terms(Vi, pi, xl_i).s)
+        arm_j = _mv(Rj, support_terms(Vj, pj, xl_j).s)
     conv = conv & ~degenerate
     sigma = dist * sig
 
-    xl_i = (x.unsqueeze(-2) @ Ri).squeeze(-2)
-    xl_j = -(x.unsqueeze(-2) @ Rj).squeeze(-2)
-    arm_i = _mv(Ri, support_terms(Vi, pi, xl_i).s)
-    arm_j = _mv(Rj, support_terms(Vj, pj, xl_j).s)
     witness_i = cw_i + arm_i
     witness_j = cw_j + arm_j
     point = cw_i + sigma.unsqueeze(-1) * arm_i
