@@ -180,3 +180,31 @@ def test_errors_and_failures():
     with pytest.raises(ForceSolveError, match="did not converge"):
         ContactForceLayer(3, 9, MU, solver="native", max_iterations=2)(P, gamma, w)
     assert copy.deepcopy(layer)(P, gamma, w).shape == (2, 9)
+
+
+def test_native_gradients_with_inactive_and_sliding_contacts():
+    # one sticking contact, one pushed onto its cone's boundary (sliding), one heavily
+    # penalised at the apex: the cases where a log-barrier derivative is hard to get right
+    gen = make_generator(49)
+    P = torch.randn(1, 12, 9, generator=gen, dtype=F64)
+    f = torch.tensor([[2.0, 0.3, -0.2, 3.0, 1.5, 0.0, 1.0, 0.1, 0.1]], dtype=F64)
+    gamma = (P @ f.unsqueeze(-1)).squeeze(-1) + P[:, :, 3:6] @ torch.tensor([0.0, 0.8, 0.0],
+                                                                            dtype=F64)
+    w = torch.tensor([[0.0, 0.0, 1e4]], dtype=F64)
+    sol = direct(P, gamma, w).reshape(3, 3)
+    assert abs(sol[1, 1:].norm() - MU * sol[1, 0]) < 1e-6  # sliding
+    assert sol[2].abs().max() < 2e-3  # at the apex
+    weights = torch.linspace(-1.0, 2.0, 9, dtype=F64)
+    h = 1e-4
+    fd = torch.zeros_like(gamma)
+    for i in range(12):
+        e = torch.zeros_like(gamma)
+        e[:, i] = h
+        fd[:, i] = ((direct(P, gamma + e, w) - direct(P, gamma - e, w)) * weights).sum(-1) / (2 * h)
+    grads = {}
+    for solver in ("native", "MOREAU"):
+        g = gamma.clone().requires_grad_()
+        (ContactForceLayer(3, 12, MU, solver=solver)(P, g, w) * weights).sum().backward()
+        grads[solver] = g.grad
+    torch.testing.assert_close(grads["native"], fd, rtol=0, atol=1e-4)
+    torch.testing.assert_close(grads["native"], grads["MOREAU"], rtol=0, atol=1e-4)

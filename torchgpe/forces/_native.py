@@ -15,8 +15,9 @@ The derivatives come from the optimality condition ``Q g - c + tau grad phi(g) =
 
     H dg = dc - dQ g,   H = Q + tau hess phi(g)
 
-so ``g_bar -> c_bar = H^{-1} g_bar``, ``Q_bar = -c_bar g^T``, with the Cholesky factor of
-``H`` saved from the last Newton step.
+so ``g_bar -> c_bar = H^{-1} g_bar``, ``Q_bar = -c_bar g^T``. ``H`` is solved through a
+well-conditioned augmented system (:func:`sensitivity_solve`): next to a cone's boundary
+``H`` itself has a condition number of order ``1/tau``.
 """
 
 from __future__ import annotations
@@ -25,12 +26,15 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["BarrierResult", "barrier_solve", "BarrierSOCP"]
+__all__ = ["BarrierResult", "barrier_solve", "BarrierSOCP", "sensitivity_solve"]
 
 
 class BarrierResult(NamedTuple):
     g: torch.Tensor  # (B, 3m)
-    chol: torch.Tensor  # (B, 3m, 3m) Cholesky factor of H at the solution
+    chol: torch.Tensor  # (B, 3m, 3m) Cholesky factor of D H D at the solution
+    dscale: torch.Tensor  # (B, 3m) the Jacobi scaling D = diag(H)^(-1/2)
+    g_diff: torch.Tensor  # (B, 3m) the centred point used for the derivatives
+    tau: torch.Tensor  # (B,) its barrier weight
     iterations: torch.Tensor  # (B,) Newton steps
     converged: torch.Tensor  # (B,) bool
 
@@ -91,7 +95,7 @@ def _max_step(g, dg):
 @torch.no_grad()
 def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton: int = 200,
                   tau_factor: float = 0.01, newton_tol: float = 1e-4,
-                  final_tol: float = 1e-13) -> BarrierResult:
+                  final_tol: float = 1e-13, diff_tau: float = 1e-10) -> BarrierResult:
     """Solve ``min 1/2 g^T Q g - c^T g + tau phi(g)`` along ``tau -> tau_end``.
 
     Args:
@@ -101,6 +105,11 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
             (force scale ``F = |c| / (tr(Q)/3m)``), used when ``smoothing == 0``.
         smoothing: if positive, the final barrier weight itself (absolute): the problem
             then has this fixed smoothing, independent of the data.
+        diff_tau: relative barrier weight of the centred point kept for the derivatives of
+            an exact solve (returned as ``g_diff``, ``tau``): at the final weight the
+            distance of active cones to their boundary is below float64 resolution, while
+            here the sensitivities are accurate and differ from the exact SOCP's by
+            O(diff_tau).
     """
     B, n = c.shape
     m = n // 3
@@ -113,9 +122,14 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
     tau = scale.clone()  # start on the central path at tau ~ the objective's scale
     tau_end = torch.full_like(scale, smoothing) if smoothing > 0 else tau_final * scale
     tau = torch.maximum(tau, tau_end)
+    tau_diff = torch.maximum(diff_tau * scale, tau_end) if smoothing <= 0 else tau_end
+    g_diff = torch.zeros_like(c)
+    tau_kept = tau_end.clone()
+    kept = torch.zeros(B, dtype=torch.bool, device=c.device)
     it = torch.zeros(B, dtype=torch.int64, device=c.device)
     done = torch.zeros(B, dtype=torch.bool, device=c.device)
     chol = torch.zeros_like(Q)
+    dscale = torch.ones_like(c)
 
     def objective(g, tau):
         phi, _, _, delta = _barrier_terms(g, False)
@@ -127,20 +141,31 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
         phi, gphi, hphi, _ = _barrier_terms(g, True)
         grad = (Q @ g.unsqueeze(-1)).squeeze(-1) - c + tau.unsqueeze(-1) * gphi
         H = Q + tau[:, None, None] * _block_diag(hphi)
-        L, info = torch.linalg.cholesky_ex(H)
+        # Jacobi scaling: cones next to their boundary make H's diagonal span many orders
+        # of magnitude, which a plain Cholesky factorisation does not survive
+        d = torch.rsqrt(H.diagonal(dim1=-2, dim2=-1))
+        Hs = d.unsqueeze(-1) * H * d.unsqueeze(-2)
+        L, info = torch.linalg.cholesky_ex(Hs)
         if bool((info != 0).any()):  # lost definiteness to rounding at tiny tau: shift it
             eye = torch.eye(n, dtype=dtype, device=c.device)
-            bad = (info != 0)[:, None, None]
-            shift = 1e-12 * H.diagonal(dim1=-2, dim2=-1).amax(-1) + 1e-10 * trQ
-            L2, info2 = torch.linalg.cholesky_ex(H + shift[:, None, None] * eye)
-            L, info = torch.where(bad, L2, L), torch.where(info != 0, info2, info)
-        dg = -torch.cholesky_solve(grad.unsqueeze(-1), L).squeeze(-1)
+            L2, info2 = torch.linalg.cholesky_ex(Hs + 1e-12 * eye)
+            L, info = torch.where((info != 0)[:, None, None], L2, L), torch.where(
+                info != 0, info2, info)
+        dg = -d * torch.cholesky_solve((d * grad).unsqueeze(-1), L).squeeze(-1)
         dec2 = -(grad * dg).sum(-1)  # Newton decrement squared
         last_stage = tau <= tau_end * (1 + 1e-12)
         # loose centring on the way, tight at the final weight (Newton is quadratic there)
-        centred = dec2 <= torch.where(last_stage, final_tol, newton_tol * tau / scale) * scale
+        tight = tau <= tau_diff * (1 + 1e-12)  # the stages whose points are kept
+        centred = dec2 <= torch.where(tight, final_tol, newton_tol * tau / scale) * scale
+        keep_now = centred & ~kept & tight
+        # keep the point after one more full Newton step (quadratic convergence)
+        g_full = torch.where((_max_step(g, dg) > 1.0).unsqueeze(-1), g + dg, g)
+        g_diff = torch.where(keep_now.unsqueeze(-1), g_full, g_diff)
+        tau_kept = torch.where(keep_now, tau, tau_kept)
+        kept = kept | keep_now
         newly_done = centred & last_stage & ~done
         chol = torch.where(newly_done[:, None, None], L, chol)
+        dscale = torch.where(newly_done.unsqueeze(-1), d, dscale)
         # finish with the full Newton step: quadratic convergence squares the error
         full = newly_done & (_max_step(g, dg) > 1.0)
         g = torch.where(full.unsqueeze(-1), g + dg, g)
@@ -166,7 +191,41 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
             alpha = torch.where(ok | ~step, alpha, 0.5 * alpha)
         g = torch.where(step.unsqueeze(-1), g + alpha.unsqueeze(-1) * dg, g)
         it = it + step.to(torch.int64)
-    return BarrierResult(g, chol, it, done)
+    g_diff = torch.where(kept.unsqueeze(-1), g_diff, g)
+    return BarrierResult(g, chol, dscale, g_diff, tau_kept, it, done)
+
+
+def sensitivity_solve(Q, g, tau, rhs):
+    """Solve ``H u = rhs`` with ``H = Q + tau hess phi(g)`` at a barrier solution.
+
+    Near a cone's boundary ``hess phi`` has a rank-one part ``beta v v^T`` with ``beta`` of
+    order ``lambda^2 / tau`` (``lambda`` the cone's multiplier), so ``H`` is far too badly
+    conditioned to factorise at small ``tau``. Splitting it off gives the equivalent,
+    well-conditioned augmented (KKT-like) system::
+
+        [[M, V], [V^T, -diag(1/beta)]] [u; nu] = [rhs; 0],   M = Q + tau * blockdiag(2 diag(-1, 1, 1) / delta)
+
+    whose limit as ``tau -> 0`` is the sensitivity system of the exact SOCP.
+    """
+    B, n = g.shape
+    m = n // 3
+    g0, g1 = _cone_parts(g)
+    delta = g0 * g0 - (g1 * g1).sum(-1)  # (B, m)
+    Jg = torch.cat((g0.unsqueeze(-1), -g1), -1)  # (B, m, 3)
+    nrm2 = (Jg * Jg).sum(-1)
+    beta = 4.0 * tau.unsqueeze(-1) * nrm2 / (delta * delta)
+    v = Jg / nrm2.sqrt().unsqueeze(-1)
+    Jd = torch.tensor([-1.0, 1.0, 1.0], dtype=g.dtype, device=g.device)
+    blocks = (2.0 * tau.unsqueeze(-1) / delta)[..., None, None] * torch.diag(Jd)
+    M = Q + _block_diag(blocks)
+    V = g.new_zeros(B, m, 3, m)
+    idx = torch.arange(m, device=g.device)
+    V[:, idx, :, idx] = v.transpose(0, 1)
+    V = V.reshape(B, n, m)
+    K = torch.cat((torch.cat((M, V), -1),
+                   torch.cat((V.transpose(-1, -2), torch.diag_embed(-1.0 / beta)), -1)), -2)
+    sol = torch.linalg.solve(K, torch.cat((rhs, rhs.new_zeros(B, m)), -1))
+    return sol[:, :n]
 
 
 class BarrierSOCP(torch.autograd.Function):
@@ -174,39 +233,41 @@ class BarrierSOCP(torch.autograd.Function):
 
     Inputs ``Q (B, 3m, 3m)``, ``c (B, 3m)``, then ``tau_final``, ``smoothing`` (floats) and
     ``max_newton``. Outputs ``g (B, 3m)``, then non-differentiable ``converged (B,)``, the
-    Cholesky factor at the solution and the Newton step counts. The barrier weight at the
-    end of an exact solve (``smoothing == 0``) scales with the data; its derivative is
-    O(tau_final) and is neglected.
+    Newton step counts, and the centred point and barrier weight used for the derivatives
+    (see ``diff_tau`` of :func:`barrier_solve`). The barrier weight at the end of an
+    exact solve (``smoothing == 0``) scales with the data; the derivatives hold it fixed,
+    which is the ``tau -> 0`` limit that approximates the exact SOCP's derivative.
     """
 
     @staticmethod
     def forward(Q, c, tau_final, smoothing, max_newton):
         res = barrier_solve(Q, c, tau_final=tau_final, smoothing=smoothing,
                             max_newton=max_newton)
-        return res.g, res.converged, res.chol, res.iterations
+        return res.g, res.converged, res.iterations, res.g_diff, res.tau
 
     @staticmethod
     def setup_context(ctx, inputs, output):
-        g, conv, chol, it = output
-        ctx.mark_non_differentiable(conv, chol, it)
-        ctx.save_for_backward(g, conv, chol)
-        ctx.save_for_forward(g, conv, chol)
+        Q = inputs[0]
+        _, conv, it, g_diff, tau = output
+        ctx.mark_non_differentiable(conv, it, g_diff, tau)
+        ctx.save_for_backward(Q, g_diff, conv, tau)
+        ctx.save_for_forward(Q, g_diff, conv, tau)
 
     @staticmethod
     def backward(ctx, g_bar, *unused):
-        g, conv, chol = ctx.saved_tensors
-        u = torch.cholesky_solve(g_bar.unsqueeze(-1), chol).squeeze(-1)
+        Q, g, conv, tau = ctx.saved_tensors
+        u = sensitivity_solve(Q, g, tau, g_bar)
         u = torch.where(conv.unsqueeze(-1), u, torch.zeros_like(u))
         return -u.unsqueeze(-1) * g.unsqueeze(-2), u, None, None, None
 
     @staticmethod
     def jvp(ctx, dQ, dc, *unused):
-        g, conv, chol = ctx.saved_tensors
+        Q, g, conv, tau = ctx.saved_tensors
         rhs = torch.zeros_like(g)
         if dc is not None:
             rhs = rhs + dc
         if dQ is not None:
             rhs = rhs - (dQ @ g.unsqueeze(-1)).squeeze(-1)
-        dg = torch.cholesky_solve(rhs.unsqueeze(-1), chol).squeeze(-1)
+        dg = sensitivity_solve(Q, g, tau, rhs)
         dg = torch.where(conv.unsqueeze(-1), dg, torch.zeros_like(dg))
-        return dg, None, None, None
+        return dg, None, None, None, None

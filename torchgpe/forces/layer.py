@@ -178,7 +178,7 @@ class ContactForceLayer(nn.Module):
         Q = P.transpose(-1, -2) @ P + torch.diag_embed(w_rep)
         Q = D_inv[:, None] * Q * D_inv[None, :]
         c = D_inv * (P.transpose(-1, -2) @ gamma.unsqueeze(-1)).squeeze(-1)
-        g, conv, _, iters = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
+        g, conv, iters, _, _ = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
                                             self.max_iterations)
         return g * D_inv, conv, iters
 
