@@ -155,9 +155,11 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
         dec2 = -(grad * dg).sum(-1)  # Newton decrement squared
         last_stage = tau <= tau_end * (1 + 1e-12)
         # loose centring on the way, tight at the final weight (Newton is quadratic there)
-        tight = tau <= tau_diff * (1 + 1e-12)  # the stages whose points are kept
+        # tight centring only where a point is kept: the derivative stage and the last one
+        at_diff = ~kept & (tau <= tau_diff * (1 + 1e-12))
+        tight = at_diff | last_stage
         centred = dec2 <= torch.where(tight, final_tol, newton_tol * tau / scale) * scale
-        keep_now = centred & ~kept & tight
+        keep_now = centred & at_diff
         # keep the point after one more full Newton step (quadratic convergence)
         g_full = torch.where((_max_step(g, dg) > 1.0).unsqueeze(-1), g + dg, g)
         g_diff = torch.where(keep_now.unsqueeze(-1), g_full, g_diff)
