@@ -31,8 +31,6 @@ __all__ = ["BarrierResult", "barrier_solve", "BarrierSOCP", "sensitivity_solve"]
 
 class BarrierResult(NamedTuple):
     g: torch.Tensor  # (B, 3m)
-    chol: torch.Tensor  # (B, 3m, 3m) Cholesky factor of D H D at the solution
-    dscale: torch.Tensor  # (B, 3m) the Jacobi scaling D = diag(H)^(-1/2)
     g_diff: torch.Tensor  # (B, 3m) the centred point used for the derivatives
     tau: torch.Tensor  # (B,) its barrier weight
     iterations: torch.Tensor  # (B,) Newton steps
@@ -128,8 +126,6 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
     kept = torch.zeros(B, dtype=torch.bool, device=c.device)
     it = torch.zeros(B, dtype=torch.int64, device=c.device)
     done = torch.zeros(B, dtype=torch.bool, device=c.device)
-    chol = torch.zeros_like(Q)
-    dscale = torch.ones_like(c)
 
     def objective(g, tau):
         phi, _, _, delta = _barrier_terms(g, False)
@@ -166,8 +162,6 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
         tau_kept = torch.where(keep_now, tau, tau_kept)
         kept = kept | keep_now
         newly_done = centred & last_stage & ~done
-        chol = torch.where(newly_done[:, None, None], L, chol)
-        dscale = torch.where(newly_done.unsqueeze(-1), d, dscale)
         # finish with the full Newton step: quadratic convergence squares the error
         full = newly_done & (_max_step(g, dg) > 1.0)
         g = torch.where(full.unsqueeze(-1), g + dg, g)
@@ -194,7 +188,7 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
         g = torch.where(step.unsqueeze(-1), g + alpha.unsqueeze(-1) * dg, g)
         it = it + step.to(torch.int64)
     g_diff = torch.where(kept.unsqueeze(-1), g_diff, g)
-    return BarrierResult(g, chol, dscale, g_diff, tau_kept, it, done)
+    return BarrierResult(g, g_diff, tau_kept, it, done)
 
 
 def sensitivity_solve(Q, g, tau, rhs):
