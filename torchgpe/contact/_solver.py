@@ -33,8 +33,8 @@ import torch
 from .._validation import tolerance
 from ..geometry._support import SupportTerms, support_terms
 
-__all__ = ["SolveResult", "solve_growth_distance", "solution_terms", "bordered_inverse",
-           "newton_direction", "sym_from_matrix"]
+__all__ = ["SolveResult", "SupportTerms", "solve_growth_distance", "posed_support_terms",
+           "solution_terms", "bordered_inverse", "newton_direction", "sym_from_matrix"]
 
 _ETA = 1e-4  # minimum actual/predicted reduction ratio to accept a step
 _DELTA0 = 0.25
@@ -416,23 +416,31 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
 
 
 # ---------------------------------------------------------------- at the solution
-def solution_terms(R_i, V_i, p_i, R_j, V_j, p_j, x, sig):
-    """Support terms and the bordered inverse at a solution, for the implicit derivatives.
+def posed_support_terms(R_i, V_i, p_i, R_j, V_j, p_j, x, hessian: bool):
+    """Both bodies' support terms at the contact normal ``x`` (B x 3), batch-major.
 
-    Batch-major inputs ((B x 3) etc.). Returns ``(T_i, xl_i, T_j, xl_j, y, Ainv)`` with
-    local terms (:class:`SupportTerms`), local directions ``xl_i = R_i^T x`` and
-    ``xl_j = -R_j^T x``, ``y = R_i s_i - R_j s_j`` (B x 3) and ``Ainv`` (B x 6: the entries
-    00, 01, 02, 11, 12, 22 of a symmetric matrix), the
-    ``A_hat^{-1}`` of ``J = [[sig (H_i + H_j), y], [2 x^T, 0]]`` in the variables (x, sig).
+    Returns ``(T_i, xl_i, arm_i, T_j, xl_j, arm_j)``: local terms (:class:`SupportTerms`),
+    local directions ``xl_i = R_i^T x`` and ``xl_j = -R_j^T x``, and the arms
+    ``arm = R s`` (B x 3), the witness points minus the growth centres.
     """
     xl_i = (x.unsqueeze(-2) @ R_i).squeeze(-2)
     xl_j = -(x.unsqueeze(-2) @ R_j).squeeze(-2)
-    T_i = support_terms(V_i, p_i, xl_i, hessian=True)
-    T_j = support_terms(V_j, p_j, xl_j, hessian=True)
-    y = (R_i @ T_i.s.unsqueeze(-1) - R_j @ T_j.s.unsqueeze(-1)).squeeze(-1)
+    T_i = support_terms(V_i, p_i, xl_i, hessian=hessian)
+    T_j = support_terms(V_j, p_j, xl_j, hessian=hessian)
+    arm_i = (R_i @ T_i.s.unsqueeze(-1)).squeeze(-1)
+    arm_j = (R_j @ T_j.s.unsqueeze(-1)).squeeze(-1)
+    return T_i, xl_i, arm_i, T_j, xl_j, arm_j
+
+
+def solution_terms(R_i, V_i, p_i, R_j, V_j, p_j, x, sig):
+    """:func:`posed_support_terms` with Hessians, and the bordered inverse at a solution.
+
+    Returns ``(T_i, xl_i, arm_i, T_j, xl_j, arm_j, Ainv)``; ``Ainv`` (B x 6: the entries
+    00, 01, 02, 11, 12, 22 of a symmetric matrix) is the ``A_hat^{-1}`` of
+    ``J = [[sig (H_i + H_j), y], [2 x^T, 0]]`` in the variables (x, sig), ``y = arm_i - arm_j``.
+    """
+    terms = posed_support_terms(R_i, V_i, p_i, R_j, V_j, p_j, x, hessian=True)
+    T_i, T_j = terms[0], terms[3]
     A = sig[:, None, None] * (R_i @ T_i.H @ R_i.transpose(1, 2) + R_j @ T_j.H @ R_j.transpose(1, 2))
     Ainv, _ = bordered_inverse(sym_from_matrix(A.permute(1, 2, 0)), x.T.contiguous())
-    return T_i, xl_i, T_j, xl_j, y, Ainv.T.contiguous()  # (B, 6) symmetric entries
-
-
-__all__ += ["SupportTerms"]
+    return terms + (Ainv.T.contiguous(),)

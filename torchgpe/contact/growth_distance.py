@@ -11,10 +11,11 @@ from dataclasses import dataclass
 import torch
 
 from .._validation import all_true, check_float_tensor, check_same_dtype_device, tolerance
-from ..geometry._support import support_jvp_params, support_terms, support_vjp_params
+from ..geometry._support import support_jvp_params, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
-from ._solver import _sym_mv, newton_direction, solution_terms, solve_growth_distance
+from ._solver import (_sym_mv, newton_direction, posed_support_terms, solution_terms,
+                      solve_growth_distance)
 
 __all__ = ["GrowthDistance", "GrowthDistanceResult", "growth_distance"]
 
@@ -63,9 +64,9 @@ class GrowthDistance(torch.autograd.Function):
         sol = solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0,
                                     max_iterations=max_iterations, tol=tol)
         with torch.no_grad():
-            T_i, xl_i, T_j, xl_j, y, Ainv = solution_terms(R_i, V_i, p_i, R_j, V_j, p_j,
-                                                           sol.x, sol.sig)
-            arm_i, arm_j = _mv(R_i, T_i.s), _mv(R_j, T_j.s)
+            T_i, xl_i, arm_i, T_j, xl_j, arm_j, Ainv = solution_terms(
+                R_i, V_i, p_i, R_j, V_j, p_j, sol.x, sol.sig)
+            y = arm_i - arm_j
         # per-vertex terms are (n x B); outputs must be batch-first (for the vmap rule)
         saved = (y, Ainv, xl_i, T_i.h, T_i.s, T_i.H, T_i.w.T, T_i.e.T, T_i.lu.T,
                  xl_j, T_j.h, T_j.s, T_j.H, T_j.w.T, T_j.e.T, T_j.lu.T)
@@ -370,10 +371,7 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
     else:  # inference: no implicit-derivative set-up
         x, sig, iters, res, conv = solve_growth_distance(
             *inputs, x0, max_iterations=int(max_iterations), tol=tol)
-        xl_i = (x.unsqueeze(-2) @ Ri).squeeze(-2)
-        xl_j = -(x.unsqueeze(-2) @ Rj).squeeze(-2)
-        arm_i = _mv(Ri, support_terms(Vi, pi, xl_i).s)
-        arm_j = _mv(Rj, support_terms(Vj, pj, xl_j).s)
+        _, _, arm_i, _, _, arm_j = posed_support_terms(Ri, Vi, pi, Rj, Vj, pj, x, hessian=False)
     conv = conv & ~degenerate
     sigma = dist * sig
 
