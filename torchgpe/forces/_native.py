@@ -135,7 +135,8 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
 
     for _ in range(max_newton):
         phi, gphi, hphi, _ = _barrier_terms(g, True)
-        grad = (Q @ g.unsqueeze(-1)).squeeze(-1) - c + tau.unsqueeze(-1) * gphi
+        Qg = (Q @ g.unsqueeze(-1)).squeeze(-1)
+        grad = Qg - c + tau.unsqueeze(-1) * gphi
         H = Q + tau[:, None, None] * _block_diag(hphi)
         # Jacobi scaling: cones next to their boundary make H's diagonal span many orders
         # of magnitude, which a plain Cholesky factorisation does not survive
@@ -149,22 +150,21 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
                 info != 0, info2, info)
         dg = -d * torch.cholesky_solve((d * grad).unsqueeze(-1), L).squeeze(-1)
         dec2 = -(grad * dg).sum(-1)  # Newton decrement squared
+        max_step = _max_step(g, dg)
         last_stage = tau <= tau_end * (1 + 1e-12)
-        # loose centring on the way, tight at the final weight (Newton is quadratic there)
-        # tight centring only where a point is kept: the derivative stage and the last one
+        # loose centring on the way, tight only where a point is kept (the derivative stage
+        # and the last one), where Newton is quadratic
         at_diff = ~kept & (tau <= tau_diff * (1 + 1e-12))
         tight = at_diff | last_stage
         centred = dec2 <= torch.where(tight, final_tol, newton_tol * tau / scale) * scale
         keep_now = centred & at_diff
-        # keep the point after one more full Newton step (quadratic convergence)
-        g_full = torch.where((_max_step(g, dg) > 1.0).unsqueeze(-1), g + dg, g)
+        # kept points take one more full Newton step: quadratic convergence squares the error
+        g_full = torch.where((max_step > 1.0).unsqueeze(-1), g + dg, g)
         g_diff = torch.where(keep_now.unsqueeze(-1), g_full, g_diff)
         tau_kept = torch.where(keep_now, tau, tau_kept)
         kept = kept | keep_now
         newly_done = centred & last_stage & ~done
-        # finish with the full Newton step: quadratic convergence squares the error
-        full = newly_done & (_max_step(g, dg) > 1.0)
-        g = torch.where(full.unsqueeze(-1), g + dg, g)
+        g = torch.where(newly_done.unsqueeze(-1), g_full, g)
         done = done | newly_done
         if bool(done.all()):
             break
@@ -173,8 +173,8 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
         tau = torch.where(shrink, torch.maximum(tau * tau_factor, tau_end), tau)
         step = ~centred & ~done & (info == 0)
         # damped Newton: feasible step, then backtracking on the barrier objective
-        alpha = torch.clamp(0.99 * _max_step(g, dg), max=1.0)
-        Qg = (Q @ g.unsqueeze(-1)).squeeze(-1)
+        # (g, Qg and max_step are unchanged for the elements that step)
+        alpha = torch.clamp(0.99 * max_step, max=1.0)
         f0 = 0.5 * (g * Qg).sum(-1) - (c * g).sum(-1) + tau * phi
         # near the centre the decrease is below the objective's rounding: Newton is in its
         # quadratic region there, so only feasibility is required
