@@ -97,8 +97,7 @@ def wrench_map(point: torch.Tensor, force_normal: torch.Tensor, sensor_pose: tor
     Rs = quaternion_to_matrix(sensor_pose[..., 3:])
     RsT = Rs.transpose(-1, -2)
     r = point - sensor_pose[..., :3]
-    cross = torch.linalg.cross(r.unsqueeze(-1).expand(r.shape + (3,)).transpose(-1, -2),
-                               C.transpose(-1, -2), dim=-1).transpose(-1, -2)  # r x columns
+    cross = torch.linalg.cross(r.unsqueeze(-2), C.transpose(-1, -2)).transpose(-1, -2)  # r x C
     force_rows = RsT @ C
     torque_rows = RsT @ cross
     return -torch.cat((force_rows, torque_rows), dim=-2)
