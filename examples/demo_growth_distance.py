@@ -20,8 +20,8 @@ def main():
                              for x in (0.15, 0.075, 0.04)]).requires_grad_()
 
     res = tg.growth_distance(box, pose_box, hexa, pose_hexa)
-    (grad_pose,) = torch.autograd.grad(res.sigma.sum(), pose_hexa, retain_graph=True)
-    res.sigma.sum().backward()
+    res.sigma.sum().backward()  # one backward pass reaches the poses and the box
+    grad_pose = pose_hexa.grad
 
     torch.set_printoptions(precision=4, sci_mode=False)
     for k in range(3):
