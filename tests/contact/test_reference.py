@@ -53,7 +53,9 @@ def test_matches_cvxpy_reference(seed, p_i, p_j, elongated):
         hj = np_support(_np(b.centered_vertices), p_j, -_np(Rj).T @ n)[0]
         return e @ n / (hi + hj)
     assert dual_value(_np(r.normal)) >= dual_value(ref["normal"]) - 1e-12
-    w_tol = 1e-4 if elongated else 2e-5
+    # the reference (Clarabel) is accurate relative to the bodies' size
+    scale = max(1.0, float(np.abs(ref["witness_j"]).max()), float(np.abs(ref["witness_i"]).max()))
+    w_tol = (1e-4 if elongated else 2e-5) * scale
     np.testing.assert_allclose(_np(r.witness_i), ref["witness_i"], atol=w_tol)
     np.testing.assert_allclose(_np(r.witness_j), ref["witness_j"], atol=w_tol)
     # gradients by the envelope theorem (no Newton, no IFT in the reference)

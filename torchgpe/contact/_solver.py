@@ -214,6 +214,24 @@ def _support(body: _Body, x):
 
 
 # ---------------------------------------------------------------- the solver
+def ellipsoid_guess(dhat, R_i, V_i, R_j, V_j):
+    """Initial normals: the exact answer if both bodies were their second-moment ellipsoids.
+
+    For ``K = {y : y^T Q^{-1} y <= 1}`` the boundary point in direction ``e`` has normal
+    ``Q^{-1} e``; ``Q = Q_i + Q_j`` with ``Q = R (V^T V / n) R^T`` approximates the
+    Minkowski difference of the two bodies.
+    """
+    def moment(V, R):
+        S = V.transpose(-1, -2) @ V / V.shape[-2]
+        return R @ S @ R.transpose(-1, -2)
+
+    Q = moment(V_i, R_i) + moment(V_j, R_j)
+    x0 = -torch.linalg.solve(Q, dhat.unsqueeze(-1)).squeeze(-1)
+    n = x0.norm(dim=-1, keepdim=True)
+    good = torch.isfinite(n) & (n > 0)
+    return torch.where(good, x0 / torch.where(good, n, torch.ones_like(n)), -dhat)
+
+
 @torch.no_grad()
 def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterations: int,
                           tol: float) -> SolveResult:
@@ -223,7 +241,9 @@ def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterati
     budget are solved again along ``p_k = min(p, P0 * 2.5^k)``, each stage warm-started from
     the previous one, which keeps large ``p`` (nearly polytopic bodies, whose support point
     is almost piecewise constant in ``x``) robust. Intermediate stages use a loose
-    tolerance; only the final stage, at the requested ``p``, decides convergence.
+    tolerance; only the final stage, at the requested ``p``, decides convergence. The
+    continuation starts from the ellipsoid guess (:func:`ellipsoid_guess`), not from
+    ``x0``: a warm start that failed the direct solve is no better a start than that.
 
     Args:
         dhat: (B x 3) unit vectors ``(c_i - c_j)/|c_i - c_j|``.
@@ -263,7 +283,11 @@ def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterati
     if p_max > _P0 and bool(retry.any()):
         idx = retry.nonzero().squeeze(-1)
         sub = (d_l[:, idx], Rij[:, idx], _take_body(bi, idx), _take_body(bj, idx))
-        xs, total, stage_p = x_l[:, idx], it[idx], _P0
+        Vi_r = V_i if V_i.ndim == 2 else V_i[idx]
+        Vj_r = V_j if V_j.ndim == 2 else V_j[idx]
+        cold = ellipsoid_guess(dhat[idx], R_i[idx], Vi_r, R_j[idx], Vj_r)
+        xs = (RiT[idx] @ cold.unsqueeze(-1)).squeeze(-1).T.contiguous()
+        total, stage_p = it[idx], _P0
         while True:
             last = stage_p >= p_max
             out = _dogleg(sub[0], sub[1], _clamp_p(sub[2], stage_p), _clamp_p(sub[3], stage_p),

@@ -14,7 +14,7 @@ from .._validation import all_true, check_float_tensor, check_same_dtype_device,
 from ..geometry._support import support_jvp_params, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
-from ._solver import (_sym_mv, newton_direction, posed_support_terms, solution_terms,
+from ._solver import (_sym_mv, ellipsoid_guess, newton_direction, posed_support_terms, solution_terms,
                       solve_growth_distance)
 
 __all__ = ["GrowthDistance", "GrowthDistanceResult", "growth_distance"]
@@ -234,24 +234,6 @@ def _differentiable(tensors) -> bool:
         return True
 
 
-def _ellipsoid_guess(dhat, R_i, V_i, R_j, V_j):
-    """Initial normals: the exact answer if both bodies were their second-moment ellipsoids.
-
-    For ``K = {y : y^T Q^{-1} y <= 1}`` the boundary point in direction ``e`` has normal
-    ``Q^{-1} e``; ``Q = Q_i + Q_j`` with ``Q = R (V^T V / n) R^T`` approximates the
-    Minkowski difference of the two bodies.
-    """
-    def moment(V, R):
-        S = V.transpose(-1, -2) @ V / V.shape[-2]
-        return R @ S @ R.transpose(-1, -2)
-
-    Q = moment(V_i, R_i) + moment(V_j, R_j)
-    x0 = -torch.linalg.solve(Q, dhat.unsqueeze(-1)).squeeze(-1)
-    n = x0.norm(dim=-1, keepdim=True)
-    good = torch.isfinite(n) & (n > 0)
-    return torch.where(good, x0 / torch.where(good, n, torch.ones_like(n)), -dhat)
-
-
 def _pieces(name: str, geom):
     """(m x n x 3) centred vertices, (m,) p, (m x 3) centres, and whether it is a compound."""
     if isinstance(geom, SupportGeometry):
@@ -362,7 +344,7 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
         n0 = x0.norm(dim=-1, keepdim=True)
         x0 = torch.where(n0 > 0, x0 / torch.where(n0 > 0, n0, torch.ones_like(n0)), -dhat.detach())
     else:
-        x0 = _ellipsoid_guess(dhat.detach(), Ri.detach(), Vi.detach(), Rj.detach(), Vj.detach())
+        x0 = ellipsoid_guess(dhat.detach(), Ri.detach(), Vi.detach(), Rj.detach(), Vj.detach())
 
     inputs = (dhat, Ri, Vi, pi, Rj, Vj, pj)
     if _differentiable(inputs):

@@ -26,6 +26,8 @@ from typing import NamedTuple
 
 import torch
 
+_WARM_TAU = 1e-2  # relative barrier weight a warm start begins at (measured best of 1e-6..1e-2)
+
 __all__ = ["BarrierResult", "barrier_solve", "BarrierSOCP", "sensitivity_solve"]
 
 
@@ -93,7 +95,8 @@ def _max_step(g, dg):
 @torch.no_grad()
 def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton: int = 200,
                   tau_factor: float = 0.01, newton_tol: float = 1e-4,
-                  final_tol: float = 1e-13, diff_tau: float = 1e-10) -> BarrierResult:
+                  final_tol: float = 1e-13, diff_tau: float = 1e-10,
+                  initial: torch.Tensor | None = None) -> BarrierResult:
     """Solve ``min 1/2 g^T Q g - c^T g + tau phi(g)`` along ``tau -> tau_end``.
 
     Args:
@@ -108,6 +111,10 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
             distance of active cones to their boundary is below float64 resolution, while
             here the sensitivities are accurate and differ from the exact SOCP's by
             O(diff_tau).
+        initial: optional (B, 3m) warm start (e.g. the solution of a nearby problem). Where
+            it lies strictly inside every cone, Newton starts there at a barrier weight
+            ``max(tau_end, 1e-2 * scale)`` instead of on the central path's far end;
+            elsewhere the cold start is used.
     """
     B, n = c.shape
     m = n // 3
@@ -120,6 +127,15 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
     tau = scale.clone()  # start on the central path at tau ~ the objective's scale
     tau_end = torch.full_like(scale, smoothing) if smoothing > 0 else tau_final * scale
     tau = torch.maximum(tau, tau_end)
+    if initial is not None:
+        # pull the start a little into every cone: Newton is slow right at a boundary
+        initial = initial.clone()
+        initial.view(B, m, 3)[..., 0] += 1e-3 * F.unsqueeze(-1)
+        w0, w1 = _cone_parts(initial)
+        inside = ((w0 * w0 - (w1 * w1).sum(-1)) > 1e-12 * (F * F).unsqueeze(-1)) & (w0 > 0)
+        warm = inside.all(-1) & torch.isfinite(initial).all(-1)
+        g = torch.where(warm.unsqueeze(-1), initial.to(dtype), g)
+        tau = torch.where(warm, torch.maximum(tau_end, _WARM_TAU * scale), tau)
     tau_diff = torch.maximum(diff_tau * scale, tau_end) if smoothing <= 0 else tau_end
     g_diff = torch.zeros_like(c)
     tau_kept = tau_end.clone()
@@ -227,8 +243,8 @@ def sensitivity_solve(Q, g, tau, rhs):
 class BarrierSOCP(torch.autograd.Function):
     """``g*(Q, c)`` of the barrier problem, differentiated implicitly (module docstring).
 
-    Inputs ``Q (B, 3m, 3m)``, ``c (B, 3m)``, then ``tau_final``, ``smoothing`` (floats) and
-    ``max_newton``. Outputs ``g (B, 3m)``, then non-differentiable ``converged (B,)``, the
+    Inputs ``Q (B, 3m, 3m)``, ``c (B, 3m)``, then ``tau_final``, ``smoothing`` (floats),
+    ``max_newton`` and an optional warm start ``initial (B, 3m)`` (not differentiated). Outputs ``g (B, 3m)``, then non-differentiable ``converged (B,)``, the
     Newton step counts, and the centred point and barrier weight used for the derivatives
     (see ``diff_tau`` of :func:`barrier_solve`). The barrier weight at the end of an
     exact solve (``smoothing == 0``) scales with the data; the derivatives hold it fixed,
@@ -236,9 +252,10 @@ class BarrierSOCP(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(Q, c, tau_final, smoothing, max_newton):
+    def forward(Q, c, tau_final, smoothing, max_newton, initial=None):
         res = barrier_solve(Q, c, tau_final=tau_final, smoothing=smoothing,
-                            max_newton=max_newton)
+                            max_newton=max_newton,
+                            initial=None if initial is None else initial.detach())
         return res.g, res.converged, res.iterations, res.g_diff, res.tau
 
     @staticmethod
@@ -254,7 +271,7 @@ class BarrierSOCP(torch.autograd.Function):
         Q, g, conv, tau = ctx.saved_tensors
         u = sensitivity_solve(Q, g, tau, g_bar)
         u = torch.where(conv.unsqueeze(-1), u, torch.zeros_like(u))
-        return -u.unsqueeze(-1) * g.unsqueeze(-2), u, None, None, None
+        return -u.unsqueeze(-1) * g.unsqueeze(-2), u, None, None, None, None
 
     @staticmethod
     def jvp(ctx, dQ, dc, *unused):

@@ -58,7 +58,9 @@ class ContactForceLayer(nn.Module):
     Call ``layer(P, gamma, w)`` with ``P (..., n, 3m)``, ``gamma (..., n)``, ``w (..., m)``;
     leading dims broadcast. Returns ``f (..., 3m)`` in the input dtype (the solve runs in
     float64), or ``(f, ForceSolveInfo)`` with ``return_info=True``. A solve that does not
-    converge raises :class:`ForceSolveError`.
+    converge raises :class:`ForceSolveError`. The native backend also takes
+    ``initial_forces (..., 3m)``, a warm start (e.g. the forces of a nearby problem in an
+    outer iteration); it changes the path, not the answer.
     """
 
     def __init__(self, num_contacts: int, num_measurements: int, friction, *,
@@ -137,7 +139,7 @@ class ContactForceLayer(nn.Module):
 
     # ------------------------------------------------------------------ call
     def forward(self, P: torch.Tensor, gamma: torch.Tensor, w: torch.Tensor, *,
-                return_info: bool = False):
+                initial_forces: torch.Tensor | None = None, return_info: bool = False):
         m3, n = 3 * self.m, self.n
         check_float_tensor("P", P, last_dims=(n, m3))
         check_float_tensor("gamma", gamma, last_dims=(n,))
@@ -160,7 +162,11 @@ class ContactForceLayer(nn.Module):
             g64 = (self.whitener @ g64.unsqueeze(-1)).squeeze(-1)
         w_rep = w64.repeat_interleave(3, dim=-1) + self.regularization
         if self.solver == "native":
-            f, conv, iters = self._solve_native(P64, g64, w_rep)
+            f0 = None
+            if initial_forces is not None:
+                check_float_tensor("initial_forces", initial_forces, last_dims=(m3,))
+                f0 = initial_forces.detach().to(torch.float64).expand(batch + (m3,)).reshape(-1, m3)
+            f, conv, iters = self._solve_native(P64, g64, w_rep, f0)
         else:
             f, conv, iters = self._solve_cvxpy(P64, g64, w_rep)
         if not bool(conv.all()):
@@ -173,13 +179,17 @@ class ContactForceLayer(nn.Module):
                                      None if iters is None else iters.reshape(batch))
         return f
 
-    def _solve_native(self, P, gamma, w_rep):
+    def _solve_native(self, P, gamma, w_rep, f0=None):
         D_inv = 1.0 / self._cone_scale
         Q = P.transpose(-1, -2) @ P + torch.diag_embed(w_rep)
         Q = D_inv[:, None] * Q * D_inv[None, :]
         c = D_inv * (P.transpose(-1, -2) @ gamma.unsqueeze(-1)).squeeze(-1)
+        g0 = None if f0 is None else f0 * self._cone_scale
         g, conv, iters, _, _ = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
-                                            self.max_iterations)
+                                                 self.max_iterations, g0)
+        if g0 is not None and not bool(conv.all()):  # a poor warm start: solve cold
+            g, conv, iters, _, _ = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
+                                                     self.max_iterations, None)
         return g * D_inv, conv, iters
 
     def _solve_cvxpy(self, P, gamma, w_rep):

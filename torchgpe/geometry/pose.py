@@ -29,15 +29,17 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     Returns:
         (... x 3 x 3) rotation matrices.
     """
-    q = q / q.norm(dim=-1, keepdim=True)
+    # sqrt(2)-scaled components make every entry a sum of products with no python-scalar
+    # factor: under forward-mode AD a dual-times-scalar op takes a slow path (~0.2 ms each)
+    q = q * (q.new_tensor(2.0).sqrt() / q.norm(dim=-1, keepdim=True))
     w, x, y, z = q.unbind(-1)
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
     wx, wy, wz = w * x, w * y, w * z
     rows = (
-        1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
-        2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
-        2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
+        1 - (yy + zz), xy - wz, xz + wy,
+        xy + wz, 1 - (xx + zz), yz - wx,
+        xz - wy, yz + wx, 1 - (xx + yy),
     )
     return torch.stack(rows, dim=-1).reshape(q.shape[:-1] + (3, 3))
 

@@ -161,6 +161,41 @@ class SupportGeometry(nn.Module):
         return cls(pts[torch.as_tensor(np.sort(idx))], p, **kwargs)
 
     @classmethod
+    def fit_polytope(cls, points, p=10.0, **kwargs) -> "SupportGeometry":
+        r"""Body that best matches a sharp polytope's support function at this ``p``.
+
+        Eq. 4 over a polytope's vertices overshoots the polytope's support by a factor
+        between about 1 (vertex directions) and ``k^(1/p)`` (the normal of a facet with
+        ``k`` vertices). Scaling the vertices about the growth centre by
+        ``k_max^(-1/(2p))`` splits that error evenly: the smooth body's support is within a
+        relative ``k_max^(1/(2p)) - 1`` of the polytope's in every direction (faces slightly
+        outside, corners slightly rounded inside). This is the nominal model the
+        estimation experiments use.
+
+        Args:
+            points: (k x 3) points whose hull is the polytope; only hull vertices are kept.
+            p: the exponent.
+            **kwargs: as for the constructor (``center`` defaults to ``"centroid"``).
+        """
+        from scipy.spatial import ConvexHull
+
+        kwargs.setdefault("center", "centroid")
+        body = cls.from_points(points, p, **kwargs)
+        v = body.vertices.detach().cpu().double().numpy()
+        hull = ConvexHull(v)
+        eq = np.round(hull.equations / np.abs(hull.equations).max(), 9)
+        k_max = 0
+        for plane in np.unique(eq, axis=0):
+            on = np.abs(v @ plane[:3] + plane[3] * np.abs(hull.equations).max()) <= 1e-9 * (
+                1 + np.abs(v).max())
+            k_max = max(k_max, int(on.sum()))
+        scale = k_max ** (-1.0 / (2.0 * float(body.p)))
+        c = body.center
+        fitted = (body.vertices.detach() - c) * scale + c
+        kwargs["center"] = c
+        return cls(fitted, p, **kwargs)
+
+    @classmethod
     def from_mesh(cls, mesh, p=10.0, *, dtype: torch.dtype = torch.float64,
                   **kwargs) -> "SupportGeometry":
         """Body from the convex hull of a ``trimesh.Trimesh``'s vertices."""
