@@ -1,12 +1,16 @@
 """torchgpe: differentiable contact features and uncertain-pose estimation during contact.
 
 Data flow: ``geometry`` (support-function bodies) -> ``contact`` (growth distance) ->
-``forces`` (measurement maps, the contact-force layer).
+``forces`` (measurement maps, the contact-force layer) -> ``estimation`` (the bi-level
+estimator and its particle-filter baseline).
 """
 
 from importlib.metadata import PackageNotFoundError, version
 
 from .contact import GrowthDistance, GrowthDistanceResult, growth_distance
+from .estimation import (ContactModel, EstimationResult, GaussNewtonEstimator,
+                         ParticleFilterEstimator, PlanarGraspOffset, WristForceTorqueSensor,
+                         make_estimator, uniform_prior)
 from .forces import ContactForceLayer, ForceSolveError, contact_frame, wrench_map
 from .geometry import (SupportCompound, SupportGeometry, axis_angle_to_quaternion,
                        identity_pose, pose_apply, pose_compose, quaternion_to_matrix,
@@ -27,6 +31,14 @@ __all__ = [
     "ForceSolveError",
     "contact_frame",
     "wrench_map",
+    "ContactModel",
+    "PlanarGraspOffset",
+    "WristForceTorqueSensor",
+    "GaussNewtonEstimator",
+    "ParticleFilterEstimator",
+    "EstimationResult",
+    "make_estimator",
+    "uniform_prior",
     "quaternion_to_matrix",
     "axis_angle_to_quaternion",
     "pose_apply",

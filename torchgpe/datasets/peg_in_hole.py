@@ -1,0 +1,330 @@
+"""Peg-in-hole touch data from MuJoCo, the independent simulator (paper Sec. V-A).
+
+A peg (rectangular prism, 8 vertices, or hexagonal prism, 12 vertices) is held in a
+parallel gripper at an unknown grasp offset ``xi = (dx, dz, theta)``: a translation in the
+finger plane (gripper x-z) and a rotation about the finger-closing axis (gripper y), see
+:class:`torchgpe.estimation.PlanarGraspOffset`. The hole is a block whose opening is
+``clearance`` larger than the peg on every side, built from 4 (rectangular) or 6
+(hexagonal) convex wall pieces.
+
+MuJoCo simulates the *sharp* geometry. The gripper has a free joint welded (soft
+equality) to a mocap target; the peg is a rigid child body of the gripper, and a
+force/torque sensor sits at a site on the peg body at the wrist (the gripper origin, in
+gripper axes), so it reads the wrench between peg and gripper (MuJoCo's sign, the one of
+:func:`torchgpe.forces.wrench_map`). Gravity is off.
+
+Each touch is a guarded move, as a position-controlled arm would make it: the mocap target
+descends (or moves sideways) from a commanded approach pose until the sensed force passes
+a threshold, then holds and the scene settles quasi-statically. The estimator gets the
+sensor readings and the settled gripper poses (what the arm's encoders report), never the
+grasp offset. Requires ``mujoco`` (the ``experiments`` extra).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..estimation.parameterization import PlanarGraspOffset
+from ..geometry.pose import axis_angle_to_quaternion, pose_compose
+
+__all__ = ["PegInHoleSpec", "rect_peg", "hex_peg", "Touch", "PegDataset", "generate_datasets",
+           "simulate_touches", "scene_xml", "sample_offsets", "nominal_model", "offset_prior",
+           "peg_world_pose", "hole_pose"]
+
+WRIST_TO_PEG = 0.06  # nominal peg centre below the wrist (gripper origin), metres
+
+
+@dataclass(frozen=True)
+class Touch:
+    """A guarded move: tilt the gripper, place the peg tip, move along ``direction``.
+
+    Attributes:
+        tilt: (3,) axis-angle of the gripper in the world (radians).
+        tip: (3,) world position where the nominal peg's lowest point starts the move.
+        direction: (3,) unit direction of the move.
+    """
+
+    tilt: tuple[float, float, float]
+    tip: tuple[float, float, float]
+    direction: tuple[float, float, float] = (0.0, 0.0, -1.0)
+
+
+@dataclass
+class PegInHoleSpec:
+    """Sharp peg and hole geometry (metres) and the touch protocol.
+
+    Attributes:
+        name: ``"rect"`` or ``"hex"``.
+        peg_vertices: (n, 3) peg vertices about the peg centre.
+        hole_pieces: list of (k, 3) convex wall pieces (world), the hole's top at z = 0.
+        touches: the three guarded moves.
+        friction: Coulomb friction of every MuJoCo geom (also the estimator's ``mu``).
+        nominal: (7,) nominal peg pose in the gripper frame.
+    """
+
+    name: str
+    peg_vertices: np.ndarray
+    hole_pieces: list[np.ndarray]
+    touches: list[Touch]
+    friction: float = 0.5
+    nominal: np.ndarray = field(default_factory=lambda: np.array(
+        [0.0, 0.0, -WRIST_TO_PEG, 1.0, 0.0, 0.0, 0.0]))
+
+    def parameterization(self, dtype=torch.float64) -> PlanarGraspOffset:
+        return PlanarGraspOffset(torch.tensor(self.nominal, dtype=dtype), closing_axis=1)
+
+
+def _prism_ring(sides: int, radius: float, angle0: float = 0.0) -> np.ndarray:
+    ang = angle0 + np.arange(sides) * 2 * np.pi / sides
+    return np.stack((radius * np.cos(ang), radius * np.sin(ang)), -1)
+
+
+def _extrude(ring: np.ndarray, z0: float, z1: float) -> np.ndarray:
+    k = len(ring)
+    return np.concatenate((np.c_[ring, np.full(k, z1)], np.c_[ring, np.full(k, z0)]))
+
+
+def _box(lo, hi) -> np.ndarray:
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                     for z in (lo[2], hi[2])], dtype=float)
+
+
+def _touches(reach_x: float, reach_y: float, tilt_deg: float) -> list[Touch]:
+    t = math.radians(tilt_deg)
+    return [
+        # tilted about the closing axis, the low edge lands on the +x wall's top
+        Touch(tilt=(0.0, t, 0.0), tip=(reach_x, 0.0, 0.008)),
+        # the other way round, on the -x wall
+        Touch(tilt=(0.0, -t, 0.0), tip=(-reach_x, 0.0, 0.008)),
+        # tilted about x and y, one corner lands on the +y wall (a tilt about x alone
+        # puts an edge parallel to x down, which any grasp rotation tips onto a corner)
+        Touch(tilt=(-t, 0.6 * t, 0.0), tip=(0.0, reach_y, 0.008)),
+    ]
+
+
+def rect_peg(clearance: float = 1e-3, half_extents=(0.02, 0.015, 0.05), outer: float = 0.06,
+             depth: float = 0.04, tilt_deg: float = 10.0) -> PegInHoleSpec:
+    """Rectangular peg (8 vertices) and a hole of 4 box-shaped wall pieces."""
+    a, b, h = half_extents
+    peg = _box((-a, -b, -h), (a, b, h))
+    ha, hb = a + clearance, b + clearance
+    pieces = [
+        _box((ha, -outer, -depth), (outer, outer, 0.0)),
+        _box((-outer, -outer, -depth), (-ha, outer, 0.0)),
+        _box((-ha, hb, -depth), (ha, outer, 0.0)),
+        _box((-ha, -outer, -depth), (ha, -hb, 0.0)),
+    ]
+    return PegInHoleSpec("rect", peg, pieces, _touches(ha + 0.008, hb + 0.008, tilt_deg))
+
+
+def hex_peg(clearance: float = 1e-3, radius: float = 0.02, half_height: float = 0.05,
+            outer: float = 0.07, depth: float = 0.04, tilt_deg: float = 10.0) -> PegInHoleSpec:
+    """Hexagonal peg (12 vertices) and a hole of 6 trapezoidal wall pieces."""
+    peg = _extrude(_prism_ring(6, radius), -half_height, half_height)
+    inradius = radius * math.cos(math.pi / 6) + clearance
+    inner = _prism_ring(6, inradius / math.cos(math.pi / 6))
+    outer_ring = _prism_ring(6, outer)
+    pieces = []
+    for k in range(6):
+        quad = np.stack((inner[k], inner[(k + 1) % 6], outer_ring[(k + 1) % 6], outer_ring[k]))
+        pieces.append(_extrude(quad, -depth, 0.0))
+    # the peg's corner points along +x, its flat side faces +y
+    return PegInHoleSpec("hex", peg, pieces,
+                         _touches(radius + clearance + 0.008, inradius + 0.008, tilt_deg))
+
+
+# ---------------------------------------------------------------------------- MuJoCo scene
+def _mesh_xml(name: str, verts: np.ndarray) -> str:
+    return f'<mesh name="{name}" vertex="{" ".join(f"{v:.9g}" for v in verts.ravel())}"/>'
+
+
+def _quat_str(q) -> str:
+    return " ".join(f"{v:.12g}" for v in q)
+
+
+def scene_xml(spec: PegInHoleSpec, grasp_offset: np.ndarray, timestep: float = 0.001) -> str:
+    """MJCF of the scene with the peg held at ``grasp_offset`` (7,) in the gripper frame."""
+    mu = spec.friction
+    assets = [_mesh_xml("peg", spec.peg_vertices)]
+    assets += [_mesh_xml(f"hole{k}", v) for k, v in enumerate(spec.hole_pieces)]
+    walls = "\n".join(f'<geom name="hole{k}" type="mesh" mesh="hole{k}" friction="{mu} 0.005 0.0001" solref="0.004 1"/>'
+                      for k in range(len(spec.hole_pieces)))
+    inv = _invert(grasp_offset)
+    return f"""
+<mujoco model="peg_in_hole_{spec.name}">
+  <option gravity="0 0 0" timestep="{timestep}" cone="elliptic" impratio="10"/>
+  <asset>{''.join(assets)}</asset>
+  <worldbody>
+    {walls}
+    <body name="target" mocap="true"/>
+    <body name="gripper">
+      <freejoint/>
+      <inertial pos="0 0 0" mass="5.0" diaginertia="1 1 1"/>
+      <body name="peg" pos="{_quat_str(grasp_offset[:3])}" quat="{_quat_str(grasp_offset[3:])}">
+        <geom name="peg" type="mesh" mesh="peg" mass="0.1" friction="{mu} 0.005 0.0001" solref="0.004 1"/>
+        <site name="ft" pos="{_quat_str(inv[:3])}" quat="{_quat_str(inv[3:])}"/>
+      </body>
+    </body>
+  </worldbody>
+  <equality><weld body1="gripper" body2="target" solref="0.02 1"/></equality>
+  <sensor><force site="ft"/><torque site="ft"/></sensor>
+</mujoco>"""
+
+
+def _invert(pose: np.ndarray) -> np.ndarray:
+    w, x, y, z = pose[3:]
+    qc = np.array([w, -x, -y, -z])
+    return np.concatenate((-_np_quat_mat(qc) @ pose[:3], qc))
+
+
+def _np_quat_mat(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _approach_pose(spec: PegInHoleSpec, touch: Touch) -> np.ndarray:
+    """Gripper pose that puts the *nominal* peg's lowest point at ``touch.tip``."""
+    q = axis_angle_to_quaternion(torch.tensor(touch.tilt, dtype=torch.float64)).numpy()
+    R = _np_quat_mat(q)
+    Rn = _np_quat_mat(spec.nominal[3:])
+    pts = (R @ (Rn @ spec.peg_vertices.T + spec.nominal[:3, None])).T  # gripper origin at 0
+    centre_low = pts[np.abs(pts[:, 2] - pts[:, 2].min()) < 1e-6].mean(0)  # lowest edge/face
+    return np.concatenate((np.asarray(touch.tip) - centre_low, q))
+
+
+def simulate_touches(spec: PegInHoleSpec, xi: np.ndarray, *, force_threshold: float = 20.0,
+                     speed: float = 0.002, settle_s: float = 0.5, max_travel: float = 0.02):
+    """Three guarded touches with the peg held at grasp offset ``xi`` (3,).
+
+    Returns ``(gamma (T, 6), gripper_poses (T, 7), commanded (T, 7), num_contacts (T,))``:
+    the settled force/torque readings, the settled gripper poses, the commanded (held)
+    mocap poses, and MuJoCo's contact counts.
+    """
+    import mujoco
+
+    offset = spec.parameterization()(torch.as_tensor(xi, dtype=torch.float64)).numpy()
+    model = mujoco.MjModel.from_xml_string(scene_xml(spec, offset))
+    dt = model.opt.timestep
+    gammas, poses, commanded, ncon = [], [], [], []
+    for touch in spec.touches:
+        data = mujoco.MjData(model)
+        start = _approach_pose(spec, touch)
+        data.qpos[:7] = start
+        data.mocap_pos[0], data.mocap_quat[0] = start[:3], start[3:]
+        mujoco.mj_forward(model, data)
+        d = np.asarray(touch.direction, dtype=float)
+        travelled = 0.0
+        while np.linalg.norm(data.sensordata[:3]) < force_threshold:
+            if travelled > max_travel:
+                raise RuntimeError(f"touch {touch} made no contact within {max_travel} m")
+            data.mocap_pos[0] = data.mocap_pos[0] + speed * dt * d
+            travelled += speed * dt
+            mujoco.mj_step(model, data)
+        for _ in range(int(settle_s / dt)):
+            mujoco.mj_step(model, data)
+        gammas.append(data.sensordata[:6].copy())
+        q = data.qpos[3:7] / np.linalg.norm(data.qpos[3:7])
+        poses.append(np.concatenate((data.qpos[:3], q)))
+        commanded.append(np.concatenate((data.mocap_pos[0], data.mocap_quat[0])))
+        ncon.append(data.ncon)
+    return np.stack(gammas), np.stack(poses), np.stack(commanded), np.array(ncon)
+
+
+@dataclass
+class PegDataset:
+    """``N`` datasets of one peg: truths and noise-free readings (float64 tensors).
+
+    Attributes:
+        xi: (N, 3) true grasp offsets.
+        gamma: (N, T, 6) readings without noise.
+        gripper_poses: (N, T, 7) settled gripper poses.
+        commanded: (N, T, 7) commanded (mocap) poses.
+        num_contacts: (N, T) MuJoCo contact counts.
+    """
+
+    spec: PegInHoleSpec
+    xi: torch.Tensor
+    gamma: torch.Tensor
+    gripper_poses: torch.Tensor
+    commanded: torch.Tensor
+    num_contacts: torch.Tensor
+
+    def noisy_gamma(self, std: float, generator: torch.Generator) -> torch.Tensor:
+        """(N, T, 6) readings with i.i.d. Gaussian noise of standard deviation ``std``."""
+        noise = torch.randn(self.gamma.shape, generator=generator, dtype=self.gamma.dtype)
+        return self.gamma + std * noise
+
+
+def sample_offsets(n: int, generator: torch.Generator, *, max_shift: float = 3e-3,
+                   max_angle_deg: float = 3.0) -> torch.Tensor:
+    """(n, 3) grasp offsets uniform in ``±max_shift`` (m) and ``±max_angle_deg``."""
+    lim = torch.tensor([max_shift, max_shift, math.radians(max_angle_deg)], dtype=torch.float64)
+    return (2 * torch.rand(n, 3, generator=generator, dtype=torch.float64) - 1) * lim
+
+
+def generate_datasets(spec: PegInHoleSpec, n: int = 10, *, seed: int = 0,
+                      progress: bool = False) -> PegDataset:
+    """Simulate ``n`` datasets with random grasp offsets (see :func:`sample_offsets`).
+
+    The offsets come from their own random stream (``seed`` offset by 7919), so that an
+    estimator seeded with the same ``seed`` never draws the truth as a start.
+    """
+    gen = torch.Generator().manual_seed(7919 + seed)
+    xi = sample_offsets(n, gen)
+    it = range(n)
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(it, desc=f"MuJoCo {spec.name} touches", leave=False)
+    out = [simulate_touches(spec, xi[i].numpy()) for i in it]
+    g, p, c, k = (torch.as_tensor(np.stack(a)) for a in zip(*out))
+    return PegDataset(spec, xi, g, p, c, k)
+
+
+def hole_pose(dtype=torch.float64) -> torch.Tensor:
+    """The hole's pose (identity: its pieces are given in world coordinates)."""
+    return torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], dtype=dtype)
+
+
+def peg_world_pose(spec: PegInHoleSpec, xi: torch.Tensor, gripper_pose: torch.Tensor):
+    """(..., 7) world pose of the peg held at ``xi`` by a gripper at ``gripper_pose``."""
+    return pose_compose(gripper_pose, spec.parameterization(xi.dtype)(xi))
+
+
+# ---------------------------------------------------------------------------- estimation set-up
+MAX_SHIFT, MAX_ANGLE_DEG = 3e-3, 3.0  # support of the true grasp offsets (sample_offsets)
+
+
+def nominal_model(spec: PegInHoleSpec, *, p: float = 150.0, k1: float = 1e3, k2: float = 3e2,
+                  smoothing: float = 1e-3, dtype=torch.float64, learnable: bool = False):
+    """The estimator's :class:`~torchgpe.estimation.ContactModel` from the *nominal* geometry.
+
+    The peg and every hole piece are smooth bodies fitted to the sharp polytopes
+    (:meth:`SupportGeometry.fit_polytope`, exponent ``p``), which is all the estimator
+    knows of the geometry MuJoCo simulated. ``k1``, ``k2`` and ``smoothing`` are those of
+    :class:`~torchgpe.estimation.ContactModel`.
+    """
+    from ..estimation import ContactModel, WristForceTorqueSensor
+    from ..geometry import SupportCompound, SupportGeometry
+
+    peg = SupportGeometry.fit_polytope(torch.as_tensor(spec.peg_vertices, dtype=dtype), p,
+                                       learnable=learnable)
+    hole = SupportCompound([SupportGeometry.fit_polytope(torch.as_tensor(v, dtype=dtype), p)
+                            for v in spec.hole_pieces])
+    return ContactModel(peg, hole, spec.parameterization(dtype), WristForceTorqueSensor(),
+                        friction=spec.friction, k1=k1, k2=k2, smoothing=smoothing,
+                        environment_pose=hole_pose(dtype))
+
+
+def offset_prior(dtype=torch.float64):
+    """``(prior, bounds)``: uniform over the offsets' support, bounds three times wider."""
+    from ..estimation import uniform_prior
+
+    lim = torch.tensor([MAX_SHIFT, MAX_SHIFT, math.radians(MAX_ANGLE_DEG)], dtype=dtype)
+    return uniform_prior(-lim, lim), (-3 * lim, 3 * lim)

@@ -1,0 +1,19 @@
+"""Uncertain-pose estimation (paper Sec. IV): parameterizations, the model, the estimators.
+
+Data flow: a parameterization ``xi -> object pose`` and a measurement model
+(:class:`WristForceTorqueSensor`) make a :class:`ContactModel` (residuals of eq. 11, through
+``growth_distance`` and ``ContactForceLayer``), which :class:`GaussNewtonEstimator` or the
+:class:`ParticleFilterEstimator` baseline minimise over ``xi``.
+"""
+
+from .estimator import (EstimationResult, GaussNewtonEstimator, cost_gradient, cost_hessian,
+                        implicit_estimate, make_estimator, model_jacobian, uniform_prior)
+from .model import ContactModel, ModelOutput
+from .parameterization import PlanarGraspOffset
+from .particle_filter import ParticleFilterEstimator
+from .sensors import WristForceTorqueSensor
+
+__all__ = ["PlanarGraspOffset", "WristForceTorqueSensor", "ContactModel", "ModelOutput",
+           "GaussNewtonEstimator", "ParticleFilterEstimator", "EstimationResult",
+           "make_estimator", "uniform_prior", "model_jacobian", "cost_gradient",
+           "cost_hessian", "implicit_estimate"]

@@ -1,0 +1,332 @@
+"""Estimators for Problem 1: Gauss-Newton / Levenberg-Marquardt with multi-start (eq. 11).
+
+Both estimators take a :class:`~torchgpe.estimation.model.ContactModel` and are called the
+same way, ``estimator(frame_poses, gamma)``, so they are swapped by one argument (see
+:func:`make_estimator`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.autograd.forward_ad as fwAD
+from torch import nn
+
+from .._validation import check_float_tensor
+from .model import ContactModel, ModelOutput
+
+__all__ = ["EstimationResult", "GaussNewtonEstimator", "model_jacobian", "cost_gradient",
+           "cost_hessian", "implicit_estimate", "make_estimator", "uniform_prior"]
+
+
+@dataclass
+class EstimationResult:
+    """Estimates for a batch of problems, shaped ``batch (...)``.
+
+    Attributes:
+        xi: (..., n_xi) the estimate (differentiable, see :class:`GaussNewtonEstimator`).
+        forces: (..., T, 3m) contact forces at the estimate.
+        cost: (...) final high-level cost (eq. 11).
+        converged: (...) bool: the chosen start met the stopping test within the budget
+            and all its contact features converged.
+        iterations: (...) int64 iterations of the chosen start (filter rounds for a
+            particle filter).
+        start_costs: (..., S) final cost of every start (or the particle costs).
+    """
+
+    xi: torch.Tensor
+    forces: torch.Tensor
+    cost: torch.Tensor
+    converged: torch.Tensor
+    iterations: torch.Tensor
+    start_costs: torch.Tensor
+
+
+def uniform_prior(low, high):
+    """A sampler ``(shape, generator, dtype) -> (..., n_xi)`` uniform in the box [low, high]."""
+    low = torch.as_tensor(low, dtype=torch.float64)
+    high = torch.as_tensor(high, dtype=torch.float64)
+    if low.shape != high.shape or low.ndim != 1 or not bool((high > low).all()):
+        raise ValueError("low and high must be 1-D of equal length with high > low")
+
+    def sample(shape, generator=None, dtype=torch.float64):
+        u = torch.rand(tuple(shape) + low.shape, generator=generator, dtype=torch.float64)
+        return (low + (high - low) * u).to(dtype)
+
+    sample.low, sample.high = low, high
+    return sample
+
+
+def model_jacobian(model: ContactModel, xi: torch.Tensor, frame_poses: torch.Tensor,
+                   gamma: torch.Tensor, **kwargs) -> tuple[ModelOutput, torch.Tensor]:
+    """Residuals and their exact Jacobian ``J = dr/dxi`` (..., R, n_xi) by forward mode.
+
+    The ``n_xi`` tangents ride on a replicated batch, so one forward pass (one batched
+    growth-distance and one force solve) gives every column: the contact solvers are
+    overhead-bound, and a wider batch costs little more than a narrow one. Returns the
+    output of the first replica and ``J``.
+    """
+    n = model.num_parameters
+    eye = torch.eye(n, dtype=xi.dtype, device=xi.device)
+    xi_rep = xi.detach().unsqueeze(-2).expand(xi.shape[:-1] + (n, n)).contiguous()
+    tangent = eye.expand(xi_rep.shape).contiguous()
+    fp = frame_poses.unsqueeze(-3)
+    g = gamma.unsqueeze(-3)
+    init = kwargs.pop("initial_normal", None)
+    if init is not None:
+        init = init.unsqueeze(-5)
+    f0 = kwargs.pop("initial_forces", None)
+    if f0 is not None:
+        kwargs["initial_forces"] = f0.unsqueeze(-3)
+    k = xi.ndim - 1  # position of the tangent dimension in every output
+    with fwAD.dual_level():
+        # Every tensor enters as a dual number (zero tangents for the constants): in eager
+        # PyTorch an op that mixes a dual and a plain tensor takes a slow path, about 0.2 ms
+        # each, which made a Jacobian 25x dearer than its primal.
+        state = {name: _dual(t) for name, t in
+                 list(model.named_parameters()) + list(model.named_buffers())}
+        out = torch.func.functional_call(
+            model, state, (fwAD.make_dual(xi_rep, tangent), _dual(fp), _dual(g)),
+            {"initial_normal": init, **kwargs}, strict=False)
+        dr = fwAD.unpack_dual(out.residual).tangent
+        first = ModelOutput(*(fwAD.unpack_dual(t).primal.select(k, 0) for t in out))
+    if dr is None:  # the residuals do not depend on xi
+        dr = torch.zeros(out.residual.shape, dtype=xi.dtype, device=xi.device)
+    return first, dr.transpose(-1, -2)  # (..., n_tangent, R) -> (..., R, n_xi)
+
+
+def _dual(t):
+    if t is None or not t.is_floating_point():
+        return t
+    return fwAD.make_dual(t.detach(), torch.zeros_like(t))
+
+
+class GaussNewtonEstimator(nn.Module):
+    """Levenberg-Marquardt (damped Gauss-Newton) on eq. 11 with multi-start.
+
+    Every start of every problem runs in one batch: each iteration is one growth-distance
+    call and one force solve for all ``problems x starts x steps x contacts`` at once, with
+    the Jacobian from forward-mode implicit derivatives (:func:`model_jacobian`). The best
+    final cost over the starts wins.
+
+    Args:
+        model: the :class:`ContactModel`.
+        prior: sampler of initial ``xi`` (see :func:`uniform_prior`).
+        num_starts: starts per problem (the paper uses 3); the first is the prior's centre
+            when ``include_center``.
+        max_iterations: LM iteration cap.
+        tol: converged when an accepted step decreases the cost by less than ``tol``
+            relative, or a step is below ``step_tol`` (max-norm, in ``xi`` units), or the
+            damping saturates (no decrease is possible: a minimum to rounding).
+        damping: initial LM damping (relative to ``diag(J^T J)``).
+        include_center: start one of the starts at the prior's centre.
+        bounds: optional ``(low, high)`` box for ``xi``; trial points are projected onto it
+            (projected LM), e.g. a few times the prior's support.
+    """
+
+    def __init__(self, model: ContactModel, prior, *, num_starts: int = 3,
+                 max_iterations: int = 30, tol: float = 1e-8, step_tol: float = 1e-9,
+                 damping: float = 1e-3, include_center: bool = True, bounds=None):
+        super().__init__()
+        if int(num_starts) != num_starts or num_starts < 1:
+            raise ValueError(f"num_starts must be a positive integer, got {num_starts}")
+        if int(max_iterations) != max_iterations or max_iterations < 1:
+            raise ValueError(f"max_iterations must be a positive integer, got {max_iterations}")
+        if not (tol > 0 and step_tol > 0 and damping > 0):
+            raise ValueError("tol, step_tol and damping must be positive")
+        self.model, self.prior = model, prior
+        self.num_starts, self.max_iterations = int(num_starts), int(max_iterations)
+        self.tol, self.step_tol, self.damping = float(tol), float(step_tol), float(damping)
+        self.include_center = bool(include_center)
+        if bounds is not None:
+            lo, hi = (torch.as_tensor(b, dtype=model.dtype) for b in bounds)
+            if lo.shape != (model.num_parameters,) or hi.shape != lo.shape or not bool(
+                    (hi > lo).all()):
+                raise ValueError(f"bounds must be two ({model.num_parameters},) tensors with "
+                                 "high > low")
+            self.register_buffer("lower", lo)
+            self.register_buffer("upper", hi)
+        else:
+            self.lower = self.upper = None
+
+    def initial_starts(self, batch, generator=None) -> torch.Tensor:
+        xi0 = self.prior(tuple(batch) + (self.num_starts,), generator, self.model.dtype)
+        if self.include_center and hasattr(self.prior, "low"):
+            centre = (0.5 * (self.prior.low + self.prior.high)).to(xi0.dtype)
+            xi0[..., 0, :] = centre
+        return xi0
+
+    @torch.no_grad()
+    def solve(self, frame_poses, gamma, xi0):
+        """Run LM from ``xi0 (..., S, n_xi)``; returns per-start xi, cost, output, iters, conv."""
+        model = self.model
+        fp, g = frame_poses.unsqueeze(-3), gamma.unsqueeze(-3)
+        xi = xi0.clone()
+        out, J = model_jacobian(model, xi, fp, g)
+        lam = torch.full(xi.shape[:-1], self.damping, dtype=xi.dtype, device=xi.device)
+        done = torch.zeros(xi.shape[:-1], dtype=torch.bool, device=xi.device)
+        iters = torch.zeros(xi.shape[:-1], dtype=torch.int64, device=xi.device)
+        n = xi.shape[-1]
+        eye = torch.eye(n, dtype=xi.dtype, device=xi.device)
+        normals = out.normals
+        for _ in range(self.max_iterations):
+            JtJ = J.transpose(-1, -2) @ J
+            Jtr = (J.transpose(-1, -2) @ out.residual.unsqueeze(-1)).squeeze(-1)
+            D = JtJ.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12)
+            A = JtJ + lam[..., None, None] * torch.diag_embed(D) + 1e-14 * eye
+            step = -torch.linalg.solve(A, Jtr.unsqueeze(-1)).squeeze(-1)
+            step = torch.where(done.unsqueeze(-1), torch.zeros_like(step), step)
+            if self.lower is not None:
+                step = torch.minimum(torch.maximum(xi + step, self.lower), self.upper) - xi
+            trial, Jt = model_jacobian(model, xi + step, fp, g, initial_normal=normals,
+                                       initial_forces=out.forces)
+            predicted = -(step * Jtr).sum(-1) - 0.5 * (
+                step * (JtJ @ step.unsqueeze(-1)).squeeze(-1)).sum(-1)
+            actual = out.cost - trial.cost
+            accept = (actual > 0) & ~done & torch.isfinite(trial.cost)
+            rho = actual / predicted.clamp_min(1e-300)
+            lam = torch.where(accept & (rho > 0.75), lam / 3, lam)
+            lam = torch.where(accept & (rho < 0.25), lam * 2, lam)
+            lam = torch.where(~accept & ~done, lam * 4, lam).clamp(1e-12, _LAMBDA_MAX)
+            small_decrease = accept & (actual <= self.tol * out.cost)
+            tiny_step = step.abs().amax(-1) <= self.step_tol
+            xi = torch.where(accept.unsqueeze(-1), xi + step, xi)
+            out = ModelOutput(*(torch.where(_expand(accept, a), b, a) for a, b in zip(out, trial)))
+            J = torch.where(accept[..., None, None], Jt, J)
+            normals = out.normals
+            iters = iters + (~done).to(torch.int64)
+            done = done | small_decrease | tiny_step | (lam >= _LAMBDA_MAX)
+            if bool(done.all()):
+                break
+        return xi, out, iters, done
+
+    def forward(self, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
+                initial_xi: torch.Tensor | None = None,
+                generator: torch.Generator | None = None) -> EstimationResult:
+        """Estimate ``xi`` for a batch of problems.
+
+        Args:
+            frame_poses: (..., T, 7) holding-frame (gripper) poses per step.
+            gamma: (..., T, n) readings per step.
+            initial_xi: optional (..., S, n_xi) starts (default: ``num_starts`` from the
+                prior).
+            generator: for the prior's samples.
+        """
+        model = self.model
+        model.check_data(frame_poses, gamma)
+        batch = torch.broadcast_shapes(frame_poses.shape[:-2], gamma.shape[:-2])
+        if initial_xi is None:
+            xi0 = self.initial_starts(batch, generator)
+        else:
+            check_float_tensor("initial_xi", initial_xi, last_dims=(model.num_parameters,),
+                               min_ndim=2)
+            xi0 = initial_xi.detach().to(model.dtype).expand(
+                batch + initial_xi.shape[-2:])
+        xi, out, iters, done = self.solve(frame_poses, gamma, xi0)
+        best = out.cost.argmin(-1)  # (...)
+
+        def pick(t):
+            idx = best.reshape(best.shape + (1,) * (t.ndim - best.ndim))
+            idx = idx.expand(best.shape + (1,) + t.shape[best.ndim + 1:])
+            return t.gather(best.ndim, idx).squeeze(best.ndim)
+
+        xi_best = pick(xi)
+        xi_best = implicit_estimate(model, xi_best, frame_poses, gamma)
+        return EstimationResult(xi=xi_best, forces=pick(out.forces), cost=pick(out.cost),
+                                converged=pick(done & out.converged),
+                                iterations=pick(iters), start_costs=out.cost)
+
+
+_LAMBDA_MAX = 1e10
+
+
+def _expand(mask, t):
+    return mask.reshape(mask.shape + (1,) * (t.ndim - mask.ndim))
+
+
+def cost_gradient(model: ContactModel, xi, frame_poses, gamma, **kwargs):
+    """Exact ``grad_xi`` of the high-level cost, ``J^T r`` (..., n_xi), and the output."""
+    out, J = model_jacobian(model, xi, frame_poses, gamma, **kwargs)
+    return (J.transpose(-1, -2) @ out.residual.unsqueeze(-1)).squeeze(-1), out, J
+
+
+def cost_hessian(model: ContactModel, xi, frame_poses, gamma, step: float = 1e-6):
+    """``d^2 cost / d xi^2`` (..., n, n): central differences of the exact gradient.
+
+    All ``2 n`` shifted points are evaluated in one batched call.
+    """
+    n = xi.shape[-1]
+    eye = torch.eye(n, dtype=xi.dtype, device=xi.device)
+    shifts = torch.cat((eye, -eye)) * step  # (2n, n)
+    pts = xi.detach().unsqueeze(-2) + shifts
+    g, _, _ = cost_gradient(model, pts, frame_poses.unsqueeze(-3), gamma.unsqueeze(-3))
+    H = (g[..., :n, :] - g[..., n:, :]).transpose(-1, -2) / (2 * step)
+    return 0.5 * (H + H.transpose(-1, -2))
+
+
+class _ImplicitEstimate(torch.autograd.Function):
+    """Identity on ``xi*`` whose backward is the implicit derivative of ``grad C(xi*) = 0``.
+
+    ``d xi* / d theta = -H^{-1} d(grad C)/d theta`` for ``theta`` = the readings, the frame
+    poses and every parameter of the model that requires grad (geometry vertices and
+    ``p``, ...). With ``u = H^{-T} v`` the vector-Jacobian product is
+    ``-d/d theta (u . grad_xi C)``, and ``u . grad_xi C`` is the directional derivative of
+    ``C`` along ``u``, evaluated as a central difference of two *exact* cost evaluations, so
+    that only first-order autograd through the solvers is needed. ``H`` comes from
+    :func:`cost_hessian`.
+    """
+
+    @staticmethod
+    def forward(ctx, xi_star, frame_poses, gamma, model, step, *params):
+        ctx.model, ctx.step = model, step
+        ctx.save_for_backward(xi_star, frame_poses, gamma)
+        ctx.params = params
+        return xi_star.clone()
+
+    @staticmethod
+    def backward(ctx, v):
+        xi, frame_poses, gamma = ctx.saved_tensors
+        model, h = ctx.model, ctx.step
+        with torch.no_grad():
+            H = cost_hessian(model, xi, frame_poses, gamma, step=h)
+            u = torch.linalg.solve(H, v.unsqueeze(-1)).squeeze(-1)
+            scale = u.abs().amax(-1, keepdim=True).clamp_min(1e-300)
+            pts = xi.unsqueeze(-2) + torch.stack((u, -u), -2) * (h / scale).unsqueeze(-1)
+        fp = frame_poses.detach().requires_grad_(ctx.needs_input_grad[1])
+        g = gamma.detach().requires_grad_(ctx.needs_input_grad[2])
+        wanted = [t for t, need in ((fp, ctx.needs_input_grad[1]), (g, ctx.needs_input_grad[2]))
+                  if need]
+        params = [p for p in ctx.params]
+        with torch.enable_grad():
+            out = model(pts, fp.unsqueeze(-3), g.unsqueeze(-3))
+            directional = ((out.cost[..., 0] - out.cost[..., 1]) * (scale.squeeze(-1) / (2 * h)))
+            grads = torch.autograd.grad(directional.sum(), wanted + params, allow_unused=True)
+        grads = [None if gr is None else -gr for gr in grads]
+        it = iter(grads)
+        d_fp = next(it) if ctx.needs_input_grad[1] else None
+        d_g = next(it) if ctx.needs_input_grad[2] else None
+        return (None, d_fp, d_g, None, None) + tuple(it)
+
+
+def implicit_estimate(model: ContactModel, xi_star, frame_poses, gamma, *, step: float = 1e-6):
+    """``xi_star`` (value unchanged) carrying the implicit derivative of the optimum.
+
+    Gradients flow to ``frame_poses``, ``gamma`` and the model's parameters that require
+    grad, only when any of them does; otherwise ``xi_star`` is returned as is.
+    """
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not torch.is_grad_enabled() or not (params or frame_poses.requires_grad
+                                          or gamma.requires_grad):
+        return xi_star
+    return _ImplicitEstimate.apply(xi_star.detach(), frame_poses, gamma, model, step, *params)
+
+
+def make_estimator(model: ContactModel, prior, method: str = "gauss-newton", **kwargs):
+    """``"gauss-newton"`` (:class:`GaussNewtonEstimator`) or ``"particle-filter"``."""
+    if method == "gauss-newton":
+        return GaussNewtonEstimator(model, prior, **kwargs)
+    if method == "particle-filter":
+        from .particle_filter import ParticleFilterEstimator
+        return ParticleFilterEstimator(model, prior, **kwargs)
+    raise ValueError(f"method must be 'gauss-newton' or 'particle-filter', got {method!r}")

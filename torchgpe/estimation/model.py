@@ -1,0 +1,197 @@
+"""The measurement model of Problem 1: ``xi -> residuals`` through contact features and forces.
+
+For a parameter ``xi``, steps ``t = 1..T`` with holding-frame poses ``frame_pose[t]`` and
+readings ``gamma[t]``::
+
+    object pose   X_t = frame_pose[t] ∘ parameterization(xi)
+    features      growth distance of every object piece against every environment piece
+                  (m = m_obj * m_env contacts): gaps g_k = sigma_k - 1, points, normals
+    low level     f_t = argmin 1/2 ||gamma_t - P_t f||^2 + 1/2 sum_k w_k ||f_k||^2 (eq. 10),
+                  w_k = k2 * relu(g_k)^2, in the friction cones
+    residuals     r = [ L^{-1} (gamma_t - P_t f_t) ]_t  ++  [ sqrt(k1) relu(-g_k) ]_{t,k}
+
+so the high-level cost (eq. 11) is ``1/2 ||r||^2`` with ``Sigma = L L^T``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import torch
+from torch import nn
+
+from .._validation import check_float_tensor, check_same_dtype_device
+from ..contact.growth_distance import growth_distance
+from ..forces.layer import ContactForceLayer
+from ..geometry.pose import pose_compose
+from ..geometry.support_geometry import SupportCompound, SupportGeometry
+
+__all__ = ["ContactModel", "ModelOutput"]
+
+
+class ModelOutput(NamedTuple):
+    """One evaluation, shaped ``batch (..., T, ...)``.
+
+    Attributes:
+        residual: (..., R) stacked residuals, ``R = T * (n + m)``.
+        cost: (...) ``1/2 ||residual||^2``.
+        forces: (..., T, 3m) low-level contact forces ``[f_n, f_t1, f_t2]`` per contact.
+        predicted: (..., T, n) predicted readings ``P f``.
+        gaps: (..., T, m) growth-distance gaps ``sigma - 1``.
+        normals: (..., T, m_obj, m_env, 3) contact normals (object -> environment), the
+            shape ``initial_normal`` takes for warm starts.
+        converged: (...) bool, every growth distance converged.
+    """
+
+    residual: torch.Tensor
+    cost: torch.Tensor
+    forces: torch.Tensor
+    predicted: torch.Tensor
+    gaps: torch.Tensor
+    normals: torch.Tensor
+    converged: torch.Tensor
+
+
+def _as_compound(name: str, geom) -> SupportCompound:
+    if isinstance(geom, SupportCompound):
+        return geom
+    if isinstance(geom, SupportGeometry):
+        return SupportCompound([geom])
+    raise TypeError(f"{name} must be a SupportGeometry or SupportCompound, got "
+                    f"{type(geom).__name__}")
+
+
+class ContactModel(nn.Module):
+    """Residuals of the high-level problem (eq. 11) for a held object touching an environment.
+
+    Args:
+        object_geometry: ``SupportGeometry`` or ``SupportCompound`` in the object frame.
+        environment_geometry: ``SupportGeometry`` or ``SupportCompound`` in the environment
+            frame.
+        parameterization: ``nn.Module`` or callable ``xi (..., n_xi) -> (..., 7)`` object pose
+            in the holding frame (e.g. :class:`PlanarGraspOffset`); ``num_parameters``
+            attribute or the ``num_parameters`` argument gives ``n_xi``.
+        sensor: measurement model ``(point, force_normal, frame_pose) -> P (..., n, 3m)``
+            with a ``num_measurements`` attribute, e.g. :class:`WristForceTorqueSensor`.
+        friction: ``mu > 0`` of every contact.
+        k1: penetration penalty (eq. 11), on the dimensionless gap ``sigma - 1``.
+        k2: complementarity penalty, ``w_k = k2 * relu(g_k)^2`` (Sec. IV-B.2).
+        smoothing: barrier weight of the smoothed friction cone, in ``N^2`` units of the
+            force problem (0: exact cones).
+        covariance: optional (n x n) ``Sigma`` of one step's reading.
+        environment_pose: (7,) pose of the environment frame; default identity.
+        force_layer: optional prebuilt ``ContactForceLayer`` (default: native backend,
+            which has forward-mode derivatives for Gauss-Newton Jacobians).
+        num_parameters: ``n_xi`` when ``parameterization`` has no such attribute.
+    """
+
+    def __init__(self, object_geometry, environment_geometry, parameterization: Callable,
+                 sensor: nn.Module, *, friction: float = 0.5, k1: float = 1e3,
+                 k2: float = 1e5, smoothing: float = 1e-3, covariance=None,
+                 environment_pose: torch.Tensor | None = None,
+                 force_layer: ContactForceLayer | None = None, num_parameters: int | None = None):
+        super().__init__()
+        self.object_geometry = _as_compound("object_geometry", object_geometry)
+        self.environment_geometry = _as_compound("environment_geometry", environment_geometry)
+        check_same_dtype_device("object_geometry", self.object_geometry.stacked()[0],
+                                environment_geometry=self.environment_geometry.stacked()[0])
+        self.parameterization = parameterization
+        n_xi = num_parameters if num_parameters is not None else getattr(
+            parameterization, "num_parameters", None)
+        if n_xi is None or int(n_xi) != n_xi or n_xi < 1:
+            raise ValueError("num_parameters must be a positive integer (the parameterization "
+                             "has no num_parameters attribute)")
+        self.num_parameters = int(n_xi)
+        self.sensor = sensor
+        self.num_measurements = int(sensor.num_measurements)
+        for name, v in (("k1", k1), ("k2", k2), ("smoothing", smoothing)):
+            if not (v >= 0 and v < float("inf")):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        self.k1, self.k2 = float(k1), float(k2)
+        self.num_contacts = len(self.object_geometry) * len(self.environment_geometry)
+        if force_layer is None:
+            force_layer = ContactForceLayer(self.num_contacts, self.num_measurements, friction,
+                                            solver="native", smoothing=smoothing)
+        elif force_layer.m != self.num_contacts or force_layer.n != self.num_measurements:
+            raise ValueError(f"force_layer must have {self.num_contacts} contacts and "
+                             f"{self.num_measurements} measurements, got {force_layer.m}, "
+                             f"{force_layer.n}")
+        self.force_layer = force_layer
+        dtype = self.object_geometry.dtype
+        if environment_pose is None:
+            environment_pose = torch.tensor([0, 0, 0, 1, 0, 0, 0], dtype=dtype)
+        check_float_tensor("environment_pose", environment_pose, last_dims=(7,))
+        self.register_buffer("environment_pose", environment_pose.detach().to(dtype).clone())
+        if covariance is not None:
+            cov = torch.as_tensor(covariance, dtype=dtype)
+            n = self.num_measurements
+            if cov.shape != (n, n):
+                raise ValueError(f"covariance must have shape ({n}, {n}), got {tuple(cov.shape)}")
+            L, info = torch.linalg.cholesky_ex(0.5 * (cov + cov.T))
+            if int(info) != 0:
+                raise ValueError("covariance must be symmetric positive definite")
+            self.register_buffer("whitener", torch.linalg.inv(L))
+        else:
+            self.whitener = None
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.object_geometry.dtype
+
+    def check_data(self, frame_poses: torch.Tensor, gamma: torch.Tensor) -> None:
+        """Validate ``frame_poses (..., T, 7)`` and ``gamma (..., T, n)``."""
+        check_float_tensor("frame_poses", frame_poses, last_dims=(7,), min_ndim=2)
+        check_float_tensor("gamma", gamma, last_dims=(self.num_measurements,), min_ndim=2)
+        check_same_dtype_device("frame_poses", frame_poses, gamma=gamma)
+        if frame_poses.dtype != self.dtype:
+            raise TypeError(f"frame_poses has dtype {frame_poses.dtype}, the geometry "
+                            f"{self.dtype}")
+        if frame_poses.shape[-2] != gamma.shape[-2]:
+            raise ValueError(f"frame_poses has {frame_poses.shape[-2]} steps, gamma "
+                             f"{gamma.shape[-2]}")
+
+    def forward(self, xi: torch.Tensor, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
+                initial_normal: torch.Tensor | None = None,
+                initial_forces: torch.Tensor | None = None) -> ModelOutput:
+        """Evaluate the residuals.
+
+        Args:
+            xi: (..., n_xi) parameters; ``...`` broadcasts with the data's batch.
+            frame_poses: (..., T, 7) holding-frame poses per step.
+            gamma: (..., T, n) readings per step.
+            initial_normal: optional (..., T, m_obj, m_env, 3) warm start of the contact
+                features.
+            initial_forces: optional (..., T, 3m) warm start of the force solve.
+        """
+        check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
+        T = frame_poses.shape[-2]
+        X = pose_compose(frame_poses, self.parameterization(xi).unsqueeze(-2).expand(
+            torch.broadcast_shapes(xi.shape[:-1], frame_poses.shape[:-2]) + (T, 7)))
+        feats = growth_distance(self.object_geometry, X, self.environment_geometry,
+                                self.environment_pose, initial_normal=initial_normal)
+        lead = feats.sigma.shape[:-2]  # (..., T)
+        m = self.num_contacts
+        gap = feats.gap.reshape(lead + (m,))
+        normal = feats.normal.reshape(lead + (m, 3))
+        point = feats.point.reshape(lead + (m, 3))
+        # the environment pushes the object along -normal
+        P = self.sensor(point, -normal, frame_poses.expand(lead + (7,)))
+        g = gamma.expand(lead + (self.num_measurements,))
+        if self.whitener is not None:
+            P = self.whitener @ P
+            g = (self.whitener @ g.unsqueeze(-1)).squeeze(-1)
+        w = self.k2 * torch.relu(gap) ** 2
+        if initial_forces is not None and self.force_layer.solver == "native":
+            f = self.force_layer(P, g, w, initial_forces=initial_forces)
+        else:
+            f = self.force_layer(P, g, w)
+        pred = (P @ f.unsqueeze(-1)).squeeze(-1)
+        r_meas = (g - pred).flatten(-2)
+        r_pen = (self.k1 ** 0.5) * torch.relu(-gap).flatten(-2)
+        residual = torch.cat((r_meas, r_pen), -1)
+        if self.whitener is not None:
+            pred = torch.linalg.solve_triangular(self.whitener, pred.unsqueeze(-1),
+                                                 upper=False).squeeze(-1)
+        conv = feats.converged.reshape(lead + (m,)).all(-1).all(-1)
+        return ModelOutput(residual, 0.5 * (residual * residual).sum(-1), f, pred, gap,
+                           feats.normal.reshape(lead + feats.normal.shape[-3:]), conv)

@@ -1,0 +1,60 @@
+"""Parameterizations ``xi -> object pose`` of the uncertain pose.
+
+An estimator takes any ``nn.Module`` or callable mapping ``xi (..., n_xi)`` to an object pose
+``(..., 7)`` *in the frame it is attached to* (for a grasp: the gripper frame). The object's
+world pose at step ``t`` is then ``pose_compose(frame_pose[t], parameterization(xi))``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .._validation import check_float_tensor
+from ..geometry.pose import pose_compose
+
+__all__ = ["PlanarGraspOffset"]
+
+
+class PlanarGraspOffset(nn.Module):
+    r"""3-DoF grasp offset in a parallel gripper: ``xi = (t_a, t_b, theta)``.
+
+    The fingers close along the gripper axis ``closing_axis`` (default y); the object can
+    slide in the finger plane (the two other axes, in increasing index order: x and z for
+    the default) and turn about the closing axis. Its pose in the gripper frame is::
+
+        nominal ∘ Trans(t_a e_a + t_b e_b) ∘ Rot(closing_axis, theta)
+
+    Args:
+        nominal: (7,) nominal object pose in the gripper frame (``xi = 0``).
+        closing_axis: 0, 1 or 2.
+
+    Call with ``xi (..., 3)`` (metres, metres, radians); returns ``(..., 7)`` poses.
+    """
+
+    num_parameters = 3
+
+    def __init__(self, nominal: torch.Tensor, closing_axis: int = 1):
+        super().__init__()
+        check_float_tensor("nominal", nominal, last_dims=(7,))
+        if nominal.ndim != 1:
+            raise ValueError(f"nominal must have shape (7,), got {tuple(nominal.shape)}")
+        if closing_axis not in (0, 1, 2):
+            raise ValueError(f"closing_axis must be 0, 1 or 2, got {closing_axis}")
+        self.register_buffer("nominal", nominal.detach().clone())
+        self.closing_axis = int(closing_axis)
+        self.plane_axes = tuple(a for a in range(3) if a != closing_axis)
+
+    def forward(self, xi: torch.Tensor) -> torch.Tensor:
+        check_float_tensor("xi", xi, last_dims=(3,))
+        zero = torch.zeros_like(xi[..., 0])
+        t = [zero, zero, zero]
+        t[self.plane_axes[0]], t[self.plane_axes[1]] = xi[..., 0], xi[..., 1]
+        half = 0.5 * xi[..., 2]
+        q = [torch.cos(half), zero, zero, zero]
+        q[1 + self.closing_axis] = torch.sin(half)
+        offset = torch.stack(t + q, dim=-1)
+        return pose_compose(self.nominal.to(xi.dtype).expand(offset.shape), offset)
+
+    def extra_repr(self) -> str:
+        return f"closing_axis={self.closing_axis}"

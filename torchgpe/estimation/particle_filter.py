@@ -1,0 +1,122 @@
+"""Particle-filter baseline (the paper's PF, after its ref. [7]).
+
+Particles over ``xi`` are weighted by the likelihood of the readings under the same
+measurement model as the Gauss-Newton estimator (the same growth distance and the same
+low-level force solve per particle), then resampled and jittered. Every particle of every
+problem is evaluated in one batched call per round.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .._validation import check_float_tensor
+from .estimator import EstimationResult
+from .model import ContactModel
+
+__all__ = ["ParticleFilterEstimator"]
+
+
+class ParticleFilterEstimator(nn.Module):
+    """Sequential importance resampling over ``xi`` with annealed roughening.
+
+    Round ``k`` weights the particles by ``exp(-cost / temperature_k)`` (cost of eq. 11),
+    keeps the best particle seen so far, resamples systematically and jitters every
+    particle with Gaussian noise of standard deviation ``bandwidth_k`` per coordinate. Both
+    schedules shrink geometrically, from the prior's spread to ``final_fraction`` of it.
+
+    Args:
+        model: the :class:`ContactModel` (shared with :class:`GaussNewtonEstimator`).
+        prior: sampler of initial particles (see :func:`uniform_prior`); its ``low`` and
+            ``high`` set the initial bandwidth.
+        num_particles: particles per problem (the paper compares 25 and 50).
+        num_rounds: weighting/resampling rounds.
+        temperature: initial likelihood temperature, relative to the median cost of the
+            first round.
+        final_fraction: bandwidth of the last round relative to the first.
+        bounds: optional ``(low, high)`` box; particles are clipped to it.
+    """
+
+    def __init__(self, model: ContactModel, prior, *, num_particles: int = 50,
+                 num_rounds: int = 12, temperature: float = 1.0, final_fraction: float = 0.02,
+                 bounds=None):
+        super().__init__()
+        if int(num_particles) != num_particles or num_particles < 2:
+            raise ValueError(f"num_particles must be an integer >= 2, got {num_particles}")
+        if int(num_rounds) != num_rounds or num_rounds < 1:
+            raise ValueError(f"num_rounds must be a positive integer, got {num_rounds}")
+        if not (temperature > 0 and 0 < final_fraction <= 1):
+            raise ValueError("temperature must be > 0 and final_fraction in (0, 1]")
+        if not hasattr(prior, "low"):
+            raise ValueError("prior must carry low/high bounds (use uniform_prior)")
+        self.model, self.prior = model, prior
+        self.num_particles, self.num_rounds = int(num_particles), int(num_rounds)
+        self.temperature, self.final_fraction = float(temperature), float(final_fraction)
+        self.bounds = None if bounds is None else tuple(
+            torch.as_tensor(b, dtype=model.dtype) for b in bounds)
+
+    @torch.no_grad()
+    def forward(self, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
+                initial_xi: torch.Tensor | None = None,
+                generator: torch.Generator | None = None) -> EstimationResult:
+        """Estimate ``xi``; same call and result as :class:`GaussNewtonEstimator`.
+
+        ``initial_xi (..., N, n_xi)`` replaces the prior's initial particles.
+        """
+        model = self.model
+        model.check_data(frame_poses, gamma)
+        batch = torch.broadcast_shapes(frame_poses.shape[:-2], gamma.shape[:-2])
+        N, dtype = self.num_particles, model.dtype
+        if initial_xi is None:
+            xi = self.prior(tuple(batch) + (N,), generator, dtype)
+        else:
+            check_float_tensor("initial_xi", initial_xi, last_dims=(model.num_parameters,),
+                               min_ndim=2)
+            xi = initial_xi.detach().to(dtype).expand(batch + initial_xi.shape[-2:]).clone()
+            N = xi.shape[-2]
+        spread = (self.prior.high - self.prior.low).to(dtype) / 12 ** 0.5  # uniform std
+        decay = self.final_fraction ** (1.0 / max(self.num_rounds - 1, 1))
+        fp, g = frame_poses.unsqueeze(-3), gamma.unsqueeze(-3)
+        best_xi = best_cost = best_forces = None
+        temp = None
+        normals = forces = None
+        for k in range(self.num_rounds):
+            out = model(xi, fp, g, initial_normal=normals, initial_forces=forces)
+            cost = torch.where(out.converged, out.cost, torch.full_like(out.cost, float("inf")))
+            if temp is None:
+                temp = self.temperature * cost.median(-1, keepdim=True).values.clamp_min(1e-12)
+            i_best = cost.argmin(-1, keepdim=True)
+            c_best = cost.gather(-1, i_best).squeeze(-1)
+            x_best = xi.gather(-2, i_best.unsqueeze(-1).expand(batch + (1, xi.shape[-1]))).squeeze(-2)
+            f_idx = i_best.unsqueeze(-1).unsqueeze(-1).expand(batch + (1,) + out.forces.shape[-2:])
+            f_best = out.forces.gather(-3, f_idx).squeeze(-3)
+            if best_cost is None:
+                best_xi, best_cost, best_forces = x_best, c_best, f_best
+            else:
+                better = c_best < best_cost
+                best_xi = torch.where(better.unsqueeze(-1), x_best, best_xi)
+                best_forces = torch.where(better[..., None, None], f_best, best_forces)
+                best_cost = torch.minimum(c_best, best_cost)
+            if k == self.num_rounds - 1:
+                break
+            # weights, systematic resampling, annealed roughening
+            logw = -(cost - c_best.unsqueeze(-1)) / temp
+            w = torch.softmax(logw, -1)
+            u0 = torch.rand(batch + (1,), generator=generator, dtype=dtype)
+            pos = (u0 + torch.arange(N, dtype=dtype)) / N
+            idx = torch.searchsorted(w.cumsum(-1).contiguous(), pos.contiguous()).clamp_max(N - 1)
+            xi = xi.gather(-2, idx.unsqueeze(-1).expand(xi.shape))
+            normals = out.normals.gather(
+                -5, idx.reshape(idx.shape + (1, 1, 1, 1)).expand(out.normals.shape))
+            forces = out.forces.gather(-3, idx[..., None, None].expand(out.forces.shape))
+            bw = spread * decay ** k
+            noise = torch.randn(xi.shape, generator=generator, dtype=dtype)
+            xi = xi + noise * bw
+            if self.bounds is not None:
+                xi = torch.minimum(torch.maximum(xi, self.bounds[0]), self.bounds[1])
+            temp = temp * decay  # sharpen the likelihood as the particles concentrate
+        iters = torch.full(batch, self.num_rounds, dtype=torch.int64, device=xi.device)
+        return EstimationResult(xi=best_xi, forces=best_forces, cost=best_cost,
+                                converged=torch.isfinite(best_cost), iterations=iters,
+                                start_costs=cost)
