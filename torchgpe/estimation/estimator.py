@@ -123,11 +123,16 @@ class GaussNewtonEstimator(nn.Module):
         include_center: start one of the starts at the prior's centre.
         bounds: optional ``(low, high)`` box for ``xi``; trial points are projected onto it
             (projected LM), e.g. a few times the prior's support.
+        newton_polish: Newton steps on the exact gradient (with :func:`cost_hessian`) after
+            LM, kept where they do not raise the cost (beyond its rounding). LM stops at the resolution of the
+            cost; the polish drives the gradient to that of the solvers, which is what the
+            implicit derivative of ``xi*`` assumes (stationarity).
     """
 
     def __init__(self, model: ContactModel, prior, *, num_starts: int = 3,
-                 max_iterations: int = 30, tol: float = 1e-8, step_tol: float = 1e-9,
-                 damping: float = 1e-3, include_center: bool = True, bounds=None):
+                 max_iterations: int = 30, tol: float = 1e-6, step_tol: float = 1e-8,
+                 damping: float = 1e-1, include_center: bool = True, bounds=None,
+                 newton_polish: int = 0):
         super().__init__()
         if int(num_starts) != num_starts or num_starts < 1:
             raise ValueError(f"num_starts must be a positive integer, got {num_starts}")
@@ -139,6 +144,9 @@ class GaussNewtonEstimator(nn.Module):
         self.num_starts, self.max_iterations = int(num_starts), int(max_iterations)
         self.tol, self.step_tol, self.damping = float(tol), float(step_tol), float(damping)
         self.include_center = bool(include_center)
+        if int(newton_polish) != newton_polish or newton_polish < 0:
+            raise ValueError(f"newton_polish must be an integer >= 0, got {newton_polish}")
+        self.newton_polish = int(newton_polish)
         if bounds is not None:
             lo, hi = (torch.as_tensor(b, dtype=model.dtype) for b in bounds)
             if lo.shape != (model.num_parameters,) or hi.shape != lo.shape or not bool(
@@ -165,6 +173,7 @@ class GaussNewtonEstimator(nn.Module):
         xi = xi0.clone()
         out, J = model_jacobian(model, xi, fp, g)
         lam = torch.full(xi.shape[:-1], self.damping, dtype=xi.dtype, device=xi.device)
+        nu = torch.full_like(lam, 2.0)
         done = torch.zeros(xi.shape[:-1], dtype=torch.bool, device=xi.device)
         iters = torch.zeros(xi.shape[:-1], dtype=torch.int64, device=xi.device)
         n = xi.shape[-1]
@@ -186,9 +195,12 @@ class GaussNewtonEstimator(nn.Module):
             actual = out.cost - trial.cost
             accept = (actual > 0) & ~done & torch.isfinite(trial.cost)
             rho = actual / predicted.clamp_min(1e-300)
-            lam = torch.where(accept & (rho > 0.75), lam / 3, lam)
-            lam = torch.where(accept & (rho < 0.25), lam * 2, lam)
-            lam = torch.where(~accept & ~done, lam * 4, lam).clamp(1e-12, _LAMBDA_MAX)
+            # Nielsen's damping update: shrink by up to 3 after a good step, grow by a
+            # doubling factor after each rejection
+            shrink = torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3)
+            lam = torch.where(accept, lam * shrink, torch.where(done, lam, lam * nu))
+            nu = torch.where(accept, torch.full_like(nu, 2.0), torch.where(done, nu, 2 * nu))
+            lam = lam.clamp(1e-12, _LAMBDA_MAX)
             small_decrease = accept & (actual <= self.tol * out.cost)
             tiny_step = step.abs().amax(-1) <= self.step_tol
             xi = torch.where(accept.unsqueeze(-1), xi + step, xi)
@@ -200,6 +212,20 @@ class GaussNewtonEstimator(nn.Module):
             if bool(done.all()):
                 break
         return xi, out, iters, done
+
+    @torch.no_grad()
+    def _polish(self, xi, cost, forces, frame_poses, gamma):
+        for _ in range(self.newton_polish):
+            g, _, _ = cost_gradient(self.model, xi, frame_poses, gamma)
+            H = cost_hessian(self.model, xi, frame_poses, gamma)
+            step = -torch.linalg.solve(H, g.unsqueeze(-1)).squeeze(-1)
+            trial = self.model(xi + step, frame_poses, gamma)
+            # at the optimum the cost changes below its rounding: allow that much
+            ok = (trial.cost <= cost * (1 + 1e-10)) & torch.isfinite(trial.cost)
+            xi = torch.where(ok.unsqueeze(-1), xi + step, xi)
+            cost = torch.where(ok, trial.cost, cost)
+            forces = torch.where(ok[..., None, None], trial.forces, forces)
+        return xi, cost, forces
 
     def forward(self, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
                 initial_xi: torch.Tensor | None = None,
@@ -231,9 +257,11 @@ class GaussNewtonEstimator(nn.Module):
             idx = idx.expand(best.shape + (1,) + t.shape[best.ndim + 1:])
             return t.gather(best.ndim, idx).squeeze(best.ndim)
 
-        xi_best = pick(xi)
+        xi_best, cost, forces = pick(xi), pick(out.cost), pick(out.forces)
+        if self.newton_polish:
+            xi_best, cost, forces = self._polish(xi_best, cost, forces, frame_poses, gamma)
         xi_best = implicit_estimate(model, xi_best, frame_poses, gamma)
-        return EstimationResult(xi=xi_best, forces=pick(out.forces), cost=pick(out.cost),
+        return EstimationResult(xi=xi_best, forces=forces, cost=cost,
                                 converged=pick(done & out.converged),
                                 iterations=pick(iters), start_costs=out.cost)
 

@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import torch
 
-_WARM_TAU = 1e-2  # relative barrier weight a warm start begins at (measured best of 1e-6..1e-2)
+_WARM_BUDGET = 8  # Newton steps a warm start gets at the final barrier weight
 
 __all__ = ["BarrierResult", "barrier_solve", "BarrierSOCP", "sensitivity_solve"]
 
@@ -112,9 +112,9 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
             here the sensitivities are accurate and differ from the exact SOCP's by
             O(diff_tau).
         initial: optional (B, 3m) warm start (e.g. the solution of a nearby problem). Where
-            it lies strictly inside every cone, Newton starts there at a barrier weight
-            ``max(tau_end, 1e-2 * scale)`` instead of on the central path's far end;
-            elsewhere the cold start is used.
+            it lies strictly inside every cone, Newton starts there at the final barrier
+            weight; where that has not converged within 8 steps (a poor warm start) and
+            where it is not interior, the cold start is used.
     """
     B, n = c.shape
     m = n // 3
@@ -134,8 +134,9 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
         w0, w1 = _cone_parts(initial)
         inside = ((w0 * w0 - (w1 * w1).sum(-1)) > 1e-12 * (F * F).unsqueeze(-1)) & (w0 > 0)
         warm = inside.all(-1) & torch.isfinite(initial).all(-1)
+        g_cold, tau_cold = g.clone(), tau.clone()
         g = torch.where(warm.unsqueeze(-1), initial.to(dtype), g)
-        tau = torch.where(warm, torch.maximum(tau_end, _WARM_TAU * scale), tau)
+        tau = torch.where(warm, tau_end, tau)
     tau_diff = torch.maximum(diff_tau * scale, tau_end) if smoothing <= 0 else tau_end
     g_diff = torch.zeros_like(c)
     tau_kept = tau_end.clone()
@@ -149,7 +150,14 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
         return torch.where((delta > 0).all(-1), val + tau * phi,
                            torch.full_like(val, float("inf")))
 
-    for _ in range(max_newton):
+    for k in range(max_newton):
+        if initial is not None and k == _WARM_BUDGET:
+            # a warm start not centred within the budget was a poor one: start it cold
+            reset = warm & ~done
+            if bool(reset.any()):
+                g = torch.where(reset.unsqueeze(-1), g_cold, g)
+                tau = torch.where(reset, tau_cold, tau)
+                kept = kept & ~reset
         phi, gphi, hphi, _ = _barrier_terms(g, True)
         Qg = (Q @ g.unsqueeze(-1)).squeeze(-1)
         grad = Qg - c + tau.unsqueeze(-1) * gphi

@@ -189,7 +189,7 @@ class SupportGeometry(nn.Module):
             on = np.abs(v @ plane[:3] + plane[3] * np.abs(hull.equations).max()) <= 1e-9 * (
                 1 + np.abs(v).max())
             k_max = max(k_max, int(on.sum()))
-        scale = k_max ** (-1.0 / (2.0 * float(body.p)))
+        scale = k_max ** (-1.0 / (2.0 * float(body.p.detach())))
         c = body.center
         fitted = (body.vertices.detach() - c) * scale + c
         kwargs["center"] = c

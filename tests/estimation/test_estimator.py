@@ -1,0 +1,216 @@
+"""The bi-level estimator: model Jacobians, recovery of a known xi, implicit derivatives."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import torchgpe as tg
+from torchgpe.datasets import peg_in_hole as pih
+from torchgpe.estimation import (PlanarGraspOffset, cost_gradient, cost_hessian,
+                                 model_jacobian)
+
+from _problems import F64, XI_TRUE, make_model, synthetic_problem
+
+
+@pytest.fixture(scope="module")
+def problem():
+    spec, model = make_model()
+    data = [synthetic_problem(model, spec, XI_TRUE[i]) for i in range(XI_TRUE.shape[0])]
+    fp = torch.stack([d[0] for d in data])
+    gamma = torch.stack([d[1] for d in data])
+    return spec, model, fp, gamma
+
+
+def test_planar_grasp_offset():
+    nominal = torch.tensor([0.0, 0.0, -0.06, 1.0, 0.0, 0.0, 0.0], dtype=F64)
+    param = PlanarGraspOffset(nominal, closing_axis=1)
+    torch.testing.assert_close(param(torch.zeros(3, dtype=F64)), nominal)
+    pose = param(torch.tensor([0.01, 0.02, 0.3], dtype=F64))
+    torch.testing.assert_close(pose[:3], torch.tensor([0.01, 0.0, -0.04], dtype=F64))
+    R = tg.quaternion_to_matrix(pose[3:])
+    torch.testing.assert_close(R @ torch.tensor([0.0, 1.0, 0.0], dtype=F64),
+                               torch.tensor([0.0, 1.0, 0.0], dtype=F64))  # about y only
+    assert math.isclose(float(torch.acos((R.trace() - 1) / 2)), 0.3, rel_tol=1e-12)
+    xi = torch.randn(4, 3, dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(param, (xi,))
+    with pytest.raises(ValueError, match="closing_axis"):
+        PlanarGraspOffset(nominal, closing_axis=3)
+    with pytest.raises(ValueError, match="xi"):
+        param(torch.zeros(2, dtype=F64))
+
+
+def test_sensor_map_stacks_wrench_maps(gen):
+    sensor = tg.WristForceTorqueSensor()
+    pts = torch.randn(5, 4, 3, generator=gen, dtype=F64)
+    nrm = torch.nn.functional.normalize(torch.randn(5, 4, 3, generator=gen, dtype=F64), dim=-1)
+    fp = torch.cat((torch.randn(5, 3, generator=gen, dtype=F64),
+                    tg.random_quaternion((5,), generator=gen, dtype=F64)), -1)
+    P = sensor(pts, nrm, fp)
+    assert P.shape == (5, 6, 12)
+    for k in range(4):
+        torch.testing.assert_close(P[..., 3 * k:3 * k + 3], tg.wrench_map(pts[:, k], nrm[:, k], fp))
+
+
+def test_residuals_vanish_at_the_truth(problem):
+    _, model, fp, gamma = problem
+    out = model(XI_TRUE, fp, gamma)
+    assert bool(out.converged.all())
+    assert float(out.gaps.min()) > -1e-9
+    assert float(out.cost.max()) < 1e-10  # the ridge and barrier of the force problem
+    off = model(XI_TRUE + torch.tensor([5e-4, 0.0, 0.0], dtype=F64), fp, gamma)
+    assert bool((off.cost > 1e-5).all())
+
+
+def test_forward_mode_jacobian_matches_finite_differences(problem):
+    _, model, fp, gamma = problem
+    xi = XI_TRUE + torch.tensor([3e-4, -2e-4, 0.01], dtype=F64)
+    out, J = model_jacobian(model, xi, fp, gamma)
+    torch.testing.assert_close(out.residual, model(xi, fp, gamma).residual)
+    h = 1e-7
+    cols = []
+    for j in range(3):
+        e = torch.zeros(3, dtype=F64)
+        e[j] = h
+        cols.append((model(xi + e, fp, gamma).residual - model(xi - e, fp, gamma).residual)
+                    / (2 * h))
+    J_fd = torch.stack(cols, -1)
+    torch.testing.assert_close(J, J_fd, rtol=1e-4, atol=1e-4 * float(J_fd.abs().max()))
+
+
+def test_gauss_newton_recovers_a_known_offset(problem):
+    _, model, fp, gamma = problem
+    prior, bounds = pih.offset_prior()
+    est = tg.GaussNewtonEstimator(model, prior, bounds=bounds, max_iterations=50, tol=1e-12,
+                                  step_tol=1e-11)
+    res = est(fp, gamma, generator=torch.Generator().manual_seed(3))
+    assert res.xi.shape == (2, 3) and res.forces.shape == (2, 3, 3 * model.num_contacts)
+    assert res.start_costs.shape == (2, 3)
+    assert bool(res.converged.all())
+    # exact up to the ridge and barrier of the force problem (cost ~1e-11 at the truth)
+    err = (res.xi - XI_TRUE).abs()
+    assert float(err[:, :2].max()) < 2e-6 and float(err[:, 2].max()) < 2e-5
+    assert float(res.cost.max()) < 1e-10
+    # one problem alone gives the same estimate as in the batch
+    one = est(fp[1], gamma[1], generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(one.xi, res.xi[1], rtol=0, atol=1e-7)
+
+
+def test_particle_filter_shares_the_interface(problem):
+    _, model, fp, gamma = problem
+    prior, bounds = pih.offset_prior()
+    gn = tg.make_estimator(model, prior, "gauss-newton", bounds=bounds)
+    pf = tg.make_estimator(model, prior, "particle-filter", num_particles=25, bounds=bounds)
+    assert isinstance(pf, tg.ParticleFilterEstimator)
+    r_pf = pf(fp, gamma, generator=torch.Generator().manual_seed(1))
+    r_gn = gn(fp, gamma, generator=torch.Generator().manual_seed(1))
+    for r in (r_pf, r_gn):
+        assert r.xi.shape == (2, 3) and r.cost.shape == (2,)
+        assert bool(torch.isfinite(r.cost).all())
+    # the particle filter gets near the truth, Gauss-Newton to it
+    assert float((r_pf.xi[:, :2] - XI_TRUE[:, :2]).norm(dim=-1).max()) < 2e-3
+    assert float(r_gn.cost.max()) <= float(r_pf.cost.max())
+    with pytest.raises(ValueError, match="method"):
+        tg.make_estimator(model, prior, "annealing")
+
+
+def test_cost_gradient_and_hessian(problem):
+    _, model, fp, gamma = problem
+    xi = XI_TRUE[0] + torch.tensor([2e-4, 1e-4, -0.005], dtype=F64)
+    g, out, _ = cost_gradient(model, xi, fp[0], gamma[0])
+    h = 1e-7
+    g_fd = torch.stack([(model(xi + h * e, fp[0], gamma[0]).cost
+                         - model(xi - h * e, fp[0], gamma[0]).cost) / (2 * h)
+                        for e in torch.eye(3, dtype=F64)])
+    torch.testing.assert_close(g, g_fd, rtol=1e-5, atol=1e-7 * float(g_fd.abs().max()))
+    H = cost_hessian(model, xi, fp[0], gamma[0])
+    torch.testing.assert_close(H, H.transpose(-1, -2))
+    assert bool((torch.linalg.eigvalsh(H) > 0).all())
+
+
+def _estimate(model, fp, gamma, xi0):
+    prior, bounds = pih.offset_prior()
+    est = tg.GaussNewtonEstimator(model, prior, bounds=bounds, max_iterations=80, tol=1e-12,
+                                  step_tol=1e-12, newton_polish=3)
+    return est(fp, gamma, initial_xi=xi0.unsqueeze(-2))
+
+
+def test_implicit_derivative_matches_finite_differences_of_the_estimate():
+    """d xi* / d gamma and d xi* / d (peg vertices, p) against re-estimation."""
+    spec, model = make_model(learnable=True)
+    fp, gamma = synthetic_problem(model, spec, XI_TRUE[0])
+    gamma = gamma + 0.05 * torch.randn(gamma.shape, generator=torch.Generator().manual_seed(4),
+                                       dtype=F64)  # a real residual: second-order terms count
+    with torch.no_grad():
+        xi_star = _estimate(model, fp, gamma, XI_TRUE[0]).xi
+    g = gamma.clone().requires_grad_()
+    res = _estimate(model, fp, g, xi_star)
+    peg = model.object_geometry.pieces[0]
+    w = torch.tensor([1.0, -2.0, 30.0], dtype=F64)  # mixes metres and radians
+    loss = (res.xi * w).sum()
+    d_gamma, d_vert, d_p = torch.autograd.grad(loss, [g, peg.vertices, peg.p])
+
+    def fd(perturb, h):
+        vals = []
+        for s in (1.0, -1.0):
+            with torch.no_grad():
+                gam = perturb(s * h)
+                vals.append(float((_estimate(model, fp, gam, xi_star).xi * w).sum()))
+        return (vals[0] - vals[1]) / (2 * h)
+
+    for t, c in ((0, 2), (1, 4), (2, 0)):
+        def shift(d, t=t, c=c):
+            out = gamma.clone()
+            out[t, c] += d
+            return out
+        assert fd(shift, 1e-4) == pytest.approx(float(d_gamma[t, c]), rel=1e-4, abs=1e-9)
+
+    with torch.no_grad():
+        base = peg.vertices.clone()
+    vals = []
+    for s in (1.0, -1.0):
+        with torch.no_grad():
+            peg.vertices.copy_(base)
+            peg.vertices[5, 0] += s * 1e-5
+            vals.append(float((_estimate(model, fp, gamma, xi_star).xi * w).sum()))
+    with torch.no_grad():
+        peg.vertices.copy_(base)
+    assert (vals[0] - vals[1]) / 2e-5 == pytest.approx(float(d_vert[5, 0]), rel=1e-3, abs=1e-8)
+    with torch.no_grad():
+        p0 = peg.p.clone()
+    vals = []
+    for s in (1.0, -1.0):
+        with torch.no_grad():
+            peg.p.copy_(p0 + s * 1e-3)
+            vals.append(float((_estimate(model, fp, gamma, xi_star).xi * w).sum()))
+    with torch.no_grad():
+        peg.p.copy_(p0)
+    assert (vals[0] - vals[1]) / 2e-3 == pytest.approx(float(d_p), rel=1e-3, abs=1e-9)
+
+
+def test_bad_input_is_named(problem):
+    spec, model, fp, gamma = problem
+    prior, bounds = pih.offset_prior()
+    est = tg.GaussNewtonEstimator(model, prior)
+    with pytest.raises(ValueError, match="gamma"):
+        est(fp, gamma[..., :5])
+    with pytest.raises(ValueError, match="steps"):
+        est(fp[:, :2], gamma)
+    with pytest.raises(TypeError, match="frame_poses"):
+        est(fp.float(), gamma.float())
+    with pytest.raises(ValueError, match="num_starts"):
+        tg.GaussNewtonEstimator(model, prior, num_starts=0)
+    with pytest.raises(ValueError, match="bounds"):
+        tg.GaussNewtonEstimator(model, prior, bounds=(torch.zeros(3), torch.zeros(3)))
+    with pytest.raises(ValueError, match="num_particles"):
+        tg.ParticleFilterEstimator(model, prior, num_particles=1)
+    with pytest.raises(TypeError, match="object_geometry"):
+        tg.ContactModel("peg", model.environment_geometry, model.parameterization,
+                        model.sensor)
+    with pytest.raises(ValueError, match="k1"):
+        tg.ContactModel(model.object_geometry, model.environment_geometry,
+                        model.parameterization, model.sensor, k1=-1.0)
+    with pytest.raises(ValueError, match="initial_xi"):
+        est(fp, gamma, initial_xi=torch.zeros(2, 3, 2, dtype=F64))
