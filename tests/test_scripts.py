@@ -52,3 +52,29 @@ def test_contact_force_demo():
     assert "predicted force/torque reading" in out
     err = float(out.split("net contact force error:")[1].split()[0])
     assert err < 0.02
+
+
+def test_grasp_offset_example_is_accurate():
+    pytest.importorskip("mujoco")
+    out = run("examples/estimate_grasp_offset.py")
+    err = out.split("error:")[1].split()
+    assert float(err[0]) < 2.0 and float(err[2]) < 1.0  # mm, degrees at low noise
+    assert "converged=True" in out
+
+
+def test_peg_in_hole_quick(tmp_path):
+    pytest.importorskip("mujoco")
+    import csv
+    out = run("experiments/peg_in_hole.py", "--quick", "--out", str(tmp_path), timeout=600)
+    assert "Paper, Table I" in out
+    with open(tmp_path / "peg_in_hole_quick.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["shape", "noise", "method", "at_ms", "at_batched_ms", "ape",
+                             "are", "ac", "pos_err_mm", "rot_err_deg"]
+    assert len(rows) == 12 and {r["method"] for r in rows} == {"Ours", "PF25", "PF50"}
+    for r in rows:
+        assert all(float(r[k]) == float(r[k]) for k in ("ape", "are", "ac"))  # not NaN
+        if r["method"] == "Ours" and r["noise"] == "low":
+            assert float(r["pos_err_mm"]) < 2.0 and float(r["rot_err_deg"]) < 1.0
+    assert (tmp_path / "peg_in_hole_quick.png").stat().st_size > 10_000
+    assert (tmp_path / "peg_in_hole_quick.md").exists()
