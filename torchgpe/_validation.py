@@ -28,6 +28,16 @@ def tolerance(dtype: torch.dtype, key: str) -> float:
     return TOLERANCES[dtype][key]
 
 
+def scale(x: torch.Tensor, c: float) -> torch.Tensor:
+    """``c * x`` as ``x + (c - 1) x``.
+
+    Under forward-mode AD an op between a dual tensor and a python scalar (or any tensor
+    without a tangent) takes a slow path in eager PyTorch, about 0.2 ms each; this form
+    stays on the fast one. It rounds like ``c * x`` up to an ulp.
+    """
+    return torch.add(x, x, alpha=float(c) - 1.0)
+
+
 def all_true(condition: torch.Tensor) -> bool:
     """``bool(condition.all())``, or True where values cannot be inspected (under vmap).
 

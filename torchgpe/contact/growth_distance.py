@@ -219,7 +219,7 @@ class GrowthDistanceResult:
     @property
     def gap(self) -> torch.Tensor:
         """``sigma - 1``: negative when the bodies penetrate."""
-        return self.sigma - 1.0
+        return torch.neg(1.0 - self.sigma)  # (1 - x stays on forward AD's fast path)
 
 
 def _differentiable(tensors) -> bool:

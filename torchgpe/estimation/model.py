@@ -20,7 +20,7 @@ from typing import Callable, NamedTuple
 import torch
 from torch import nn
 
-from .._validation import check_float_tensor, check_same_dtype_device
+from .._validation import check_float_tensor, check_same_dtype_device, scale
 from ..contact.growth_distance import growth_distance
 from ..forces.layer import ContactForceLayer
 from ..geometry.pose import pose_compose
@@ -180,18 +180,18 @@ class ContactModel(nn.Module):
         if self.whitener is not None:
             P = self.whitener @ P
             g = (self.whitener @ g.unsqueeze(-1)).squeeze(-1)
-        w = self.k2 * torch.relu(gap) ** 2
+        w = scale(torch.relu(gap).square(), self.k2)
         if initial_forces is not None and self.force_layer.solver == "native":
             f = self.force_layer(P, g, w, initial_forces=initial_forces)
         else:
             f = self.force_layer(P, g, w)
         pred = (P @ f.unsqueeze(-1)).squeeze(-1)
         r_meas = (g - pred).flatten(-2)
-        r_pen = (self.k1 ** 0.5) * torch.relu(-gap).flatten(-2)
+        r_pen = scale(torch.relu(-gap).flatten(-2), self.k1 ** 0.5)
         residual = torch.cat((r_meas, r_pen), -1)
         if self.whitener is not None:
             pred = torch.linalg.solve_triangular(self.whitener, pred.unsqueeze(-1),
                                                  upper=False).squeeze(-1)
         conv = feats.converged.reshape(lead + (m,)).all(-1).all(-1)
-        return ModelOutput(residual, 0.5 * (residual * residual).sum(-1), f, pred, gap,
+        return ModelOutput(residual, scale((residual * residual).sum(-1), 0.5), f, pred, gap,
                            feats.normal.reshape(lead + feats.normal.shape[-3:]), conv)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .._validation import check_float_tensor
+from .._validation import check_float_tensor, scale
 from ..geometry.pose import pose_compose
 
 __all__ = ["PlanarGraspOffset"]
@@ -50,7 +50,7 @@ class PlanarGraspOffset(nn.Module):
         zero = torch.zeros_like(xi[..., 0])
         t = [zero, zero, zero]
         t[self.plane_axes[0]], t[self.plane_axes[1]] = xi[..., 0], xi[..., 1]
-        half = 0.5 * xi[..., 2]
+        half = scale(xi[..., 2], 0.5)
         q = [torch.cos(half), zero, zero, zero]
         q[1 + self.closing_axis] = torch.sin(half)
         offset = torch.stack(t + q, dim=-1)

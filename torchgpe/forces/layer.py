@@ -160,7 +160,7 @@ class ContactForceLayer(nn.Module):
         if self.whitener is not None:
             P64 = self.whitener @ P64
             g64 = (self.whitener @ g64.unsqueeze(-1)).squeeze(-1)
-        w_rep = w64.repeat_interleave(3, dim=-1) + self.regularization
+        w_rep = torch.neg(-self.regularization - w64.repeat_interleave(3, dim=-1))  # w + eps
         if self.solver == "native":
             f0 = None
             if initial_forces is not None:
@@ -180,11 +180,11 @@ class ContactForceLayer(nn.Module):
         return f
 
     def _solve_native(self, P, gamma, w_rep, f0=None):
-        D_inv = 1.0 / self._cone_scale
+        D_inv = torch.reciprocal(self._cone_scale)
         Q = P.transpose(-1, -2) @ P + torch.diag_embed(w_rep)
         Q = D_inv[:, None] * Q * D_inv[None, :]
         c = D_inv * (P.transpose(-1, -2) @ gamma.unsqueeze(-1)).squeeze(-1)
-        g0 = None if f0 is None else f0 * self._cone_scale
+        g0 = None if f0 is None else f0 * self._cone_scale.detach()
         g, conv, iters, _, _ = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
                                                  self.max_iterations, g0)
         if g0 is not None and not bool(conv.all()):  # a poor warm start: solve cold

@@ -58,11 +58,12 @@ def _frame_about_z(n: torch.Tensor, chart_only: bool = False) -> torch.Tensor:
     if chart_only:
         near_south = torch.zeros_like(near_south)
     # north chart (reference +z), with a safe denominator on the masked side
-    a = 1.0 / torch.where(near_south, torch.ones_like(nz), 1.0 + nz)
+    # (1 - x forms: they stay on forward-mode AD's fast path, see _validation.scale)
+    a = torch.reciprocal(torch.where(near_south, torch.ones_like(nz), 1.0 - torch.neg(nz)))
     t1 = torch.stack((1 - nx * nx * a, -nx * ny * a, -nx), -1)
     t2 = torch.stack((-nx * ny * a, 1 - ny * ny * a, -ny), -1)
     # south chart (reference -z) for normals next to -z
-    b = 1.0 / torch.where(near_south, 1.0 - nz, torch.ones_like(nz))
+    b = torch.reciprocal(torch.where(near_south, 1.0 - nz, torch.ones_like(nz)))
     s1 = torch.stack((1 - nx * nx * b, -nx * ny * b, nx), -1)
     s2 = torch.stack((nx * ny * b, -(1 - ny * ny * b), -ny), -1)
     m = near_south.unsqueeze(-1)

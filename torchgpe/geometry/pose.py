@@ -31,7 +31,8 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """
     # sqrt(2)-scaled components make every entry a sum of products with no python-scalar
     # factor: under forward-mode AD a dual-times-scalar op takes a slow path (~0.2 ms each)
-    q = q * (q.new_tensor(2.0).sqrt() / q.norm(dim=-1, keepdim=True))
+    n2 = (q * q).sum(-1, keepdim=True)
+    q = q * torch.rsqrt(torch.add(n2, n2, alpha=-0.5))  # sqrt(2) q / |q|
     w, x, y, z = q.unbind(-1)
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
