@@ -116,13 +116,23 @@ class GaussNewtonEstimator(nn.Module):
         num_starts: starts per problem (the paper uses 3); the first is the prior's centre
             when ``include_center``.
         max_iterations: LM iteration cap.
-        tol: converged when an accepted step decreases the cost by less than ``tol``
-            relative, or a step is below ``step_tol`` (max-norm, in ``xi`` units), or the
-            damping saturates (no decrease is possible: a minimum to rounding).
+        tol: converged when the Gauss-Newton model can lower the cost by at most ``tol``
+            relative (``1/2 g^T (J^T J)^-1 g <= tol * cost``, a gradient test in the
+            problem's own metric), or an accepted step lowers it by less than that, or a
+            step is below ``step_tol`` (max-norm, in ``xi`` units), or the damping
+            saturates (no decrease is possible: a minimum to rounding).
         damping: initial LM damping (relative to ``diag(J^T J)``).
         include_center: start one of the starts at the prior's centre.
         bounds: optional ``(low, high)`` box for ``xi``; trial points are projected onto it
             (projected LM), e.g. a few times the prior's support.
+        max_step: optional (n_xi,) largest step per coordinate (a box trust region); a
+            longer step is shortened along its direction. Keeps trial points, and with them
+            the contact solves, in plausible configurations; default: half the prior's
+            width when the prior has bounds.
+        drop_starts: stop a start once a converged start of the same problem has a cost
+            below the start's own cost minus the most its Gauss-Newton model can still
+            gain: locally it cannot win. Such a start keeps its cost in ``start_costs``
+            and is never reported as converged.
         newton_polish: Newton steps on the exact gradient (with :func:`cost_hessian`) after
             LM, kept where they do not raise the cost (beyond its rounding). LM stops at the resolution of the
             cost; the polish drives the gradient to that of the solvers, which is what the
@@ -130,9 +140,9 @@ class GaussNewtonEstimator(nn.Module):
     """
 
     def __init__(self, model: ContactModel, prior, *, num_starts: int = 3,
-                 max_iterations: int = 30, tol: float = 1e-6, step_tol: float = 1e-8,
+                 max_iterations: int = 30, tol: float = 1e-4, step_tol: float = 1e-8,
                  damping: float = 1e-1, include_center: bool = True, bounds=None,
-                 newton_polish: int = 0):
+                 newton_polish: int = 0, max_step=None, drop_starts: bool = True):
         super().__init__()
         if int(num_starts) != num_starts or num_starts < 1:
             raise ValueError(f"num_starts must be a positive integer, got {num_starts}")
@@ -147,6 +157,16 @@ class GaussNewtonEstimator(nn.Module):
         if int(newton_polish) != newton_polish or newton_polish < 0:
             raise ValueError(f"newton_polish must be an integer >= 0, got {newton_polish}")
         self.newton_polish = int(newton_polish)
+        self.drop_starts = bool(drop_starts)
+        if max_step is None and hasattr(prior, "low"):
+            max_step = 0.5 * (prior.high - prior.low)
+        if max_step is not None:
+            max_step = torch.as_tensor(max_step, dtype=model.dtype)
+            if max_step.shape != (model.num_parameters,) or not bool((max_step > 0).all()):
+                raise ValueError(f"max_step must be {model.num_parameters} positive numbers")
+            self.register_buffer("max_step", max_step)
+        else:
+            self.max_step = None
         if bounds is not None:
             lo, hi = (torch.as_tensor(b, dtype=model.dtype) for b in bounds)
             if lo.shape != (model.num_parameters,) or hi.shape != lo.shape or not bool(
@@ -175,6 +195,7 @@ class GaussNewtonEstimator(nn.Module):
         lam = torch.full(xi.shape[:-1], self.damping, dtype=xi.dtype, device=xi.device)
         nu = torch.full_like(lam, 2.0)
         done = torch.zeros(xi.shape[:-1], dtype=torch.bool, device=xi.device)
+        dropped = torch.zeros_like(done)
         iters = torch.zeros(xi.shape[:-1], dtype=torch.int64, device=xi.device)
         n = xi.shape[-1]
         eye = torch.eye(n, dtype=xi.dtype, device=xi.device)
@@ -185,7 +206,23 @@ class GaussNewtonEstimator(nn.Module):
             D = JtJ.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12)
             A = JtJ + lam[..., None, None] * torch.diag_embed(D) + 1e-14 * eye
             step = -torch.linalg.solve(A, Jtr.unsqueeze(-1)).squeeze(-1)
+            # the most the Gauss-Newton model can still gain: 1/2 g^T (J^T J)^-1 g
+            gn = torch.linalg.lstsq(JtJ + 1e-14 * torch.diag_embed(D), Jtr.unsqueeze(-1)).solution
+            model_gain = 0.5 * (Jtr * gn.squeeze(-1)).sum(-1)
+            done = done | (model_gain <= self.tol * out.cost)
+            if self.drop_starts and xi.ndim >= 2 and xi.shape[-2] > 1:
+                # a start whose cost, less all that its Gauss-Newton model can still gain,
+                # is above a converged start's cost cannot win: stop it
+                conv_cost = torch.where(done & ~dropped, out.cost,
+                                        torch.full_like(out.cost, float("inf")))
+                best = conv_cost.amin(-1, keepdim=True)
+                hopeless = ~done & (out.cost - model_gain > best * (1 + 1e-9))
+                dropped = dropped | hopeless
+                done = done | hopeless
             step = torch.where(done.unsqueeze(-1), torch.zeros_like(step), step)
+            if self.max_step is not None:  # a trust region on top of the damping
+                ratio = (step.abs() / self.max_step).amax(-1, keepdim=True)
+                step = step / ratio.clamp_min(1.0)
             if self.lower is not None:
                 step = torch.minimum(torch.maximum(xi + step, self.lower), self.upper) - xi
             trial, Jt = model_jacobian(model, xi + step, fp, g, initial_normal=normals,
@@ -211,7 +248,7 @@ class GaussNewtonEstimator(nn.Module):
             done = done | small_decrease | tiny_step | (lam >= _LAMBDA_MAX)
             if bool(done.all()):
                 break
-        return xi, out, iters, done
+        return xi, out, iters, done & ~dropped
 
     @torch.no_grad()
     def _polish(self, xi, cost, forces, frame_poses, gamma):
