@@ -81,8 +81,7 @@ def run(quick: bool, num_datasets: int, seed: int):
                 est = tg.make_estimator(model, prior, method, bounds=bounds, **kwargs)
                 # one batched call over all datasets (the amortized time)
                 t0 = time.perf_counter()
-                batched = est(data.gripper_poses, gamma,
-                              generator=torch.Generator().manual_seed(1000 + seed))
+                est(data.gripper_poses, gamma, generator=torch.Generator().manual_seed(1000 + seed))
                 at_batched = (time.perf_counter() - t0) / num_datasets
                 # each dataset alone: the metrics and the per-estimate time
                 xi, cost, times = [], [], []

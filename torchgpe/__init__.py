@@ -9,8 +9,8 @@ from importlib.metadata import PackageNotFoundError, version
 
 from .contact import GrowthDistance, GrowthDistanceResult, growth_distance
 from .estimation import (ContactModel, EstimationResult, GaussNewtonEstimator,
-                         ParticleFilterEstimator, PlanarGraspOffset, WristForceTorqueSensor,
-                         make_estimator, uniform_prior)
+                         JointTorqueSensor, ParticleFilterEstimator, PlanarGraspOffset,
+                         WristForceTorqueSensor, make_estimator, uniform_prior)
 from .forces import ContactForceLayer, ForceSolveError, contact_frame, wrench_map
 from .geometry import (SupportCompound, SupportGeometry, axis_angle_to_quaternion,
                        identity_pose, pose_apply, pose_compose, quaternion_to_matrix,
@@ -34,6 +34,7 @@ __all__ = [
     "ContactModel",
     "PlanarGraspOffset",
     "WristForceTorqueSensor",
+    "JointTorqueSensor",
     "GaussNewtonEstimator",
     "ParticleFilterEstimator",
     "EstimationResult",

@@ -151,7 +151,8 @@ def scene_xml(spec: PegInHoleSpec, grasp_offset: np.ndarray, timestep: float = 0
     mu = spec.friction
     assets = [_mesh_xml("peg", spec.peg_vertices)]
     assets += [_mesh_xml(f"hole{k}", v) for k, v in enumerate(spec.hole_pieces)]
-    walls = "\n".join(f'<geom name="hole{k}" type="mesh" mesh="hole{k}" friction="{mu} 0.005 0.0001" solref="0.004 1"/>'
+    contact = f'friction="{mu} 0.005 0.0001" solref="0.004 1"'  # stiff, nearly rigid
+    walls = "\n".join(f'<geom name="hole{k}" type="mesh" mesh="hole{k}" {contact}/>'
                       for k in range(len(spec.hole_pieces)))
     inv = _invert(grasp_offset)
     return f"""
@@ -165,7 +166,7 @@ def scene_xml(spec: PegInHoleSpec, grasp_offset: np.ndarray, timestep: float = 0
       <freejoint/>
       <inertial pos="0 0 0" mass="5.0" diaginertia="1 1 1"/>
       <body name="peg" pos="{_quat_str(grasp_offset[:3])}" quat="{_quat_str(grasp_offset[3:])}">
-        <geom name="peg" type="mesh" mesh="peg" mass="0.1" friction="{mu} 0.005 0.0001" solref="0.004 1"/>
+        <geom name="peg" type="mesh" mesh="peg" mass="0.1" {contact}/>
         <site name="ft" pos="{_quat_str(inv[:3])}" quat="{_quat_str(inv[3:])}"/>
       </body>
     </body>

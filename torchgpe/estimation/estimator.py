@@ -134,9 +134,9 @@ class GaussNewtonEstimator(nn.Module):
             gain: locally it cannot win. Such a start keeps its cost in ``start_costs``
             and is never reported as converged.
         newton_polish: Newton steps on the exact gradient (with :func:`cost_hessian`) after
-            LM, kept where they do not raise the cost (beyond its rounding). LM stops at the resolution of the
-            cost; the polish drives the gradient to that of the solvers, which is what the
-            implicit derivative of ``xi*`` assumes (stationarity).
+            LM, kept where they do not raise the cost (beyond its rounding). LM stops at the
+            resolution of the cost; the polish drives the gradient to that of the solvers,
+            which is what the implicit derivative of ``xi*`` assumes (stationarity).
     """
 
     def __init__(self, model: ContactModel, prior, *, num_starts: int = 3,

@@ -139,8 +139,13 @@ class ContactModel(nn.Module):
         return self.object_geometry.dtype
 
     def check_data(self, frame_poses: torch.Tensor, gamma: torch.Tensor) -> None:
-        """Validate ``frame_poses (..., T, 7)`` and ``gamma (..., T, n)``."""
-        check_float_tensor("frame_poses", frame_poses, last_dims=(7,), min_ndim=2)
+        """Validate ``frame_poses (..., T, d)`` and ``gamma (..., T, n)``.
+
+        ``d`` is the sensor's ``frame_dim``: 7 for poses (force/torque sensor), the number
+        of joints for a :class:`JointTorqueSensor`.
+        """
+        d = getattr(self.sensor, "frame_dim", 7)
+        check_float_tensor("frame_poses", frame_poses, last_dims=(d,), min_ndim=2)
         check_float_tensor("gamma", gamma, last_dims=(self.num_measurements,), min_ndim=2)
         check_same_dtype_device("frame_poses", frame_poses, gamma=gamma)
         if frame_poses.dtype != self.dtype:
@@ -157,7 +162,9 @@ class ContactModel(nn.Module):
 
         Args:
             xi: (..., n_xi) parameters; ``...`` broadcasts with the data's batch.
-            frame_poses: (..., T, 7) holding-frame poses per step.
+            frame_poses: (..., T, d) per-step data of the holding frame: its poses (d = 7),
+                or joint angles for a :class:`JointTorqueSensor` (its ``frame_pose``
+                gives the poses).
             gamma: (..., T, n) readings per step.
             initial_normal: optional (..., T, m_obj, m_env, 3) warm start of the contact
                 features.
@@ -165,7 +172,9 @@ class ContactModel(nn.Module):
         """
         check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
         T = frame_poses.shape[-2]
-        X = pose_compose(frame_poses, self.parameterization(xi).unsqueeze(-2).expand(
+        poses = self.sensor.frame_pose(frame_poses) if hasattr(self.sensor, "frame_pose") \
+            else frame_poses
+        X = pose_compose(poses, self.parameterization(xi).unsqueeze(-2).expand(
             torch.broadcast_shapes(xi.shape[:-1], frame_poses.shape[:-2]) + (T, 7)))
         feats = growth_distance(self.object_geometry, X, self.environment_geometry,
                                 self.environment_pose, initial_normal=initial_normal)
@@ -175,7 +184,7 @@ class ContactModel(nn.Module):
         normal = feats.normal.reshape(lead + (m, 3))
         point = feats.point.reshape(lead + (m, 3))
         # the environment pushes the object along -normal
-        P = self.sensor(point, -normal, frame_poses.expand(lead + (7,)))
+        P = self.sensor(point, -normal, frame_poses.expand(lead + frame_poses.shape[-1:]))
         g = gamma.expand(lead + (self.num_measurements,))
         if self.whitener is not None:
             P = self.whitener @ P

@@ -88,7 +88,8 @@ class ParticleFilterEstimator(nn.Module):
                 temp = self.temperature * cost.median(-1, keepdim=True).values.clamp_min(1e-12)
             i_best = cost.argmin(-1, keepdim=True)
             c_best = cost.gather(-1, i_best).squeeze(-1)
-            x_best = xi.gather(-2, i_best.unsqueeze(-1).expand(batch + (1, xi.shape[-1]))).squeeze(-2)
+            x_best = xi.gather(-2, i_best.unsqueeze(-1).expand(batch + (1, xi.shape[-1])))
+            x_best = x_best.squeeze(-2)
             f_idx = i_best.unsqueeze(-1).unsqueeze(-1).expand(batch + (1,) + out.forces.shape[-2:])
             f_best = out.forces.gather(-3, f_idx).squeeze(-3)
             if best_cost is None:

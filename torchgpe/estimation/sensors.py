@@ -6,10 +6,10 @@ import torch
 from torch import nn
 
 from .._validation import check_float_tensor
-from ..forces.maps import wrench_map
-from ..geometry.pose import pose_compose
+from ..forces.maps import joint_torque_map, wrench_map
+from ..geometry.pose import pose_compose, quaternion_to_matrix
 
-__all__ = ["WristForceTorqueSensor"]
+__all__ = ["WristForceTorqueSensor", "JointTorqueSensor"]
 
 
 class WristForceTorqueSensor(nn.Module):
@@ -17,13 +17,14 @@ class WristForceTorqueSensor(nn.Module):
 
     Its pose at each step is ``pose_compose(frame_pose, offset)``; readings follow MuJoCo's
     sign (:func:`torchgpe.forces.wrench_map`): force rows, then torque rows, in the sensor
-    frame.
+    frame. The per-step data it takes (``frames``) are the holding frame's poses (..., 7).
 
     Args:
         offset: (7,) sensor pose in the holding frame; default identity.
     """
 
     num_measurements = 6
+    frame_dim = 7
 
     def __init__(self, offset: torch.Tensor | None = None):
         super().__init__()
@@ -33,6 +34,10 @@ class WristForceTorqueSensor(nn.Module):
                 raise ValueError(f"offset must have shape (7,), got {tuple(offset.shape)}")
             offset = offset.detach().clone()
         self.register_buffer("offset", offset)
+
+    def frame_pose(self, frames: torch.Tensor) -> torch.Tensor:
+        """The holding frame's poses: the per-step data themselves."""
+        return frames
 
     def sensor_pose(self, frame_pose: torch.Tensor) -> torch.Tensor:
         if self.offset is None:
@@ -45,3 +50,53 @@ class WristForceTorqueSensor(nn.Module):
         s = self.sensor_pose(frame_pose).unsqueeze(-2)  # (..., 1, 7)
         Pk = wrench_map(point, force_normal, s.expand(point.shape[:-1] + (7,)))  # (..., m, 6, 3)
         return Pk.transpose(-3, -2).reshape(Pk.shape[:-3] + (6, 3 * Pk.shape[-3]))
+
+
+class JointTorqueSensor(nn.Module):
+    """Joint torques of a serial chain, from contacts on one of its links (``tau = J_c^T f``).
+
+    The per-step data (``frames``) are joint angles ``q (..., N)``; the holding frame is
+    ``link``, posed by forward kinematics, so an object attached to the link (or the link's
+    own geometry) follows ``q``. Through pytorch-kinematics (one batch dimension: leading
+    dimensions are flattened), see :func:`torchgpe.forces.joint_torque_map`.
+
+    Args:
+        chain: a ``pytorch_kinematics.SerialChain`` in the model's dtype (e.g. from
+            :func:`torchgpe.forces.robots.panda_urdf`).
+        link: name of the link that carries the contacts.
+    """
+
+    def __init__(self, chain, link: str):
+        super().__init__()
+        names = chain.get_joint_parameter_names()
+        if link not in chain.get_link_names():
+            raise ValueError(f"link {link!r} is not in the chain (links: {chain.get_link_names()})")
+        self.chain, self.link = chain, link
+        self.num_measurements = self.frame_dim = len(names)
+
+    def frame_pose(self, q: torch.Tensor) -> torch.Tensor:
+        """(..., 7) world pose of ``link`` at joint angles ``q (..., N)``."""
+        import pytorch_kinematics as pk
+
+        check_float_tensor("q", q, last_dims=(self.frame_dim,))
+        flat = q.reshape(-1, self.frame_dim)
+        T = self.chain.forward_kinematics(flat, end_only=False)[self.link].get_matrix()
+        pose = torch.cat((T[:, :3, 3], pk.matrix_to_quaternion(T[:, :3, :3])), -1)
+        return pose.reshape(q.shape[:-1] + (7,))
+
+    def forward(self, point: torch.Tensor, force_normal: torch.Tensor,
+                q: torch.Tensor) -> torch.Tensor:
+        """``P`` (..., N, 3m) from world points and normals (..., m, 3) and ``q (..., N)``."""
+        pose = self.frame_pose(q).unsqueeze(-2)  # (..., 1, 7)
+        R = quaternion_to_matrix(pose[..., 3:])
+        local = (R.transpose(-1, -2) @ (point - pose[..., :3]).unsqueeze(-1)).squeeze(-1)
+        m = point.shape[-2]
+        lead = point.shape[:-2]
+        qm = q.unsqueeze(-2).expand(lead + (m, self.frame_dim)).reshape(-1, self.frame_dim)
+        Pk = joint_torque_map(self.chain, qm, self.link, local.reshape(-1, 3),
+                              force_normal.reshape(-1, 3))  # (B m, N, 3)
+        Pk = Pk.reshape(lead + (m, self.frame_dim, 3))
+        return Pk.transpose(-3, -2).reshape(lead + (self.frame_dim, 3 * m))
+
+    def extra_repr(self) -> str:
+        return f"link={self.link!r}, joints={self.frame_dim}"
