@@ -142,31 +142,66 @@ def outline(points_xz):
     return np.vstack((v, v[:1]))
 
 
+def section_y0(vertices):
+    """(k, 2) x-z points spanning a convex polytope's section by the plane y = 0, or None.
+
+    The section is the hull of where the segments between vertex pairs meet the plane.
+    """
+    pts = []
+    for a in range(len(vertices)):
+        for b in range(a, len(vertices)):
+            ya, yb = vertices[a, 1], vertices[b, 1]
+            if abs(ya) < 1e-12:
+                pts.append(vertices[a, [0, 2]])
+            elif ya * yb < 0:
+                s = ya / (ya - yb)
+                pts.append((vertices[a] + s * (vertices[b] - vertices[a]))[[0, 2]])
+    if len(pts) < 3:
+        return None
+    pts = np.asarray(pts)
+    if np.linalg.matrix_rank(pts - pts.mean(0), tol=1e-9) < 2:
+        return None
+    return pts
+
+
 def figure(figure_data, path):
-    fig, axes = plt.subplots(1, len(figure_data), figsize=(5 * len(figure_data), 4.2))
-    for ax, (name, (spec, data, xi_est)) in zip(np.atleast_1d(axes), figure_data.items()):
-        i, t = 0, 0  # first dataset, first touch
-        for piece in spec.hole_pieces:
-            o = outline(piece[:, [0, 2]])
-            ax.fill(o[:, 0] * 1e3, o[:, 1] * 1e3, color="0.85", ec="0.5", lw=0.8)
+    """Touch 1 of the first dataset in the x-z plane (the hole cut at y = 0), and a zoom on
+    the contact, with the true and estimated peg poses."""
+    fig, axes = plt.subplots(2, len(figure_data), figsize=(5 * len(figure_data), 8.4),
+                             squeeze=False)
+    for col, (name, (spec, data, xi_est)) in enumerate(figure_data.items()):
+        i, t = 0, 0
         grip = data.gripper_poses[i, t]
-        for xi, style, lab in ((data.xi[i], dict(color="k", lw=1.6), "true"),
-                               (xi_est[i], dict(color="tab:red", lw=1.2, ls="--"), "estimate")):
+        outlines = []
+        for xi in (data.xi[i], xi_est[i]):
             pose = pih.peg_world_pose(spec, xi, grip)
             pts = tg.geometry.pose_apply(pose, torch.as_tensor(spec.peg_vertices)).numpy()
-            o = outline(pts[:, [0, 2]])
-            ax.plot(o[:, 0] * 1e3, o[:, 1] * 1e3, label=lab, **style)
-        ax.set_aspect("equal")
-        ax.set_xlim(-50, 80)
-        ax.set_ylim(-45, 110)
-        ax.set_xlabel("x (mm)")
-        ax.set_ylabel("z (mm)")
-        err = errors(xi_est[i], data.xi[i])
-        ax.set_title(f"{name} peg, touch 1 (x-z): error {1e3 * float(err[0]):.2f} mm, "
-                     f"{math.degrees(float(err[1])):.2f} deg", fontsize=9)
-        ax.legend(loc="upper left", fontsize=8)
+            outlines.append(1e3 * outline(pts[:, [0, 2]]))
+        low = outlines[0][np.argmin(outlines[0][:, 1])]
+        for row, (ax, half) in enumerate(((axes[0, col], None), (axes[1, col], 4.0))):
+            for piece in spec.hole_pieces:
+                sec = section_y0(piece)
+                if sec is not None:
+                    o = 1e3 * outline(sec)
+                    ax.fill(o[:, 0], o[:, 1], color="0.85", ec="0.5", lw=0.8)
+            ax.plot(*outlines[0].T, color="k", lw=1.6, label="true")
+            ax.plot(*outlines[1].T, color="tab:red", lw=1.2, ls="--", label="estimate")
+            ax.set_aspect("equal")
+            if half is None:
+                ax.set_xlim(-50, 80)
+                ax.set_ylim(-45, 110)
+                err = errors(xi_est[i], data.xi[i])
+                ax.set_title(f"{name} peg, touch 1, section y = 0: error {1e3 * float(err[0]):.2f}"
+                             f" mm, {math.degrees(float(err[1])):.2f} deg", fontsize=9)
+            else:
+                ax.set_xlim(low[0] - half, low[0] + half)
+                ax.set_ylim(low[1] - half, low[1] + half)
+                ax.set_title("zoom on the contact (+-4 mm)", fontsize=9)
+            ax.set_xlabel("x (mm)")
+            ax.set_ylabel("z (mm)")
+            ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
