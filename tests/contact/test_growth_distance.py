@@ -197,6 +197,22 @@ def test_warm_start_cuts_iterations():
     assert warm.iterations.float().mean() < 1.0
 
 
+def test_stale_warm_start_on_the_wrong_side_still_converges():
+    """A warm normal pointing from j to i (as after a large move) used to freeze Newton."""
+    gen = make_generator(21)
+    a, b = random_body(gen, p=12.0), random_body(gen, p=40.0)
+    pi, pj = random_pose((50,), gen), random_pose((50,), gen)
+    r = tg.growth_distance(a, pi, b, pj)
+    ci, cj = tg.pose_apply(pi, a.center), tg.pose_apply(pj, b.center)
+    backwards = torch.nn.functional.normalize(ci - cj, dim=-1)  # from j to i: no t > 0 there
+    stale = tg.growth_distance(a, pi, b, pj, initial_normal=backwards)
+    assert bool(stale.converged.all())
+    # restarted at -d, not rescued by the p-continuation: about as fast as a cold start
+    # (33 iterations on average before the restart, 11 with it)
+    assert float(stale.iterations.float().mean()) < 1.5 * float(r.iterations.float().mean()) + 2
+    torch.testing.assert_close(stale.sigma, r.sigma)
+
+
 # ----------------------------------------------------------------------------- compounds
 def test_compound_pairs_in_one_call_match_piecewise_calls():
     gen = make_generator(19)

@@ -336,6 +336,15 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
     R, dd, x = Rij, d, x0
     raw = raw_y(x, R, bi, bj)
     y0 = raw[0]
+    # A start with y.d >= 0 has no t > 0 to offer (t would clamp to 0, where the Jacobian in
+    # x vanishes and the iteration cannot move): a stale warm start. x = -d always has
+    # y.d = -x.y < 0, so restart those there.
+    dead = _dot(y0, dd) >= 0
+    if bool(dead.any()):
+        x = torch.where(dead, -dd, x)
+        out_x = x.clone()
+        raw = raw_y(x, R, bi, bj)
+        y0 = raw[0]
     ell = torch.clamp(_dot(x, y0), min=tiny)  # h_K(x0): makes t = O(1)
     t = torch.clamp(-_dot(y0, dd) * ell / _dot(y0, y0), min=eps)
     y, A, F = evaluate(x, t, ell, R, dd, bi, bj, raw)
