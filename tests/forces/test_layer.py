@@ -208,3 +208,48 @@ def test_native_gradients_with_inactive_and_sliding_contacts():
         grads[solver] = g.grad
     torch.testing.assert_close(grads["native"], fd, rtol=0, atol=1e-4)
     torch.testing.assert_close(grads["native"], grads["MOREAU"], rtol=0, atol=1e-4)
+
+
+TIGHT_CLARABEL = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12,
+                  "max_iter": 500}
+
+
+def _objective(P, gamma, w, f, eps=1e-9):
+    r = gamma - (P @ f.unsqueeze(-1)).squeeze(-1)
+    return 0.5 * (r * r).sum(-1) + 0.5 * ((w.repeat_interleave(3, -1) + eps) * f * f).sum(-1)
+
+
+def test_native_agrees_with_tight_diffcp():
+    """f to 1e-6 and gradients to 1e-5 against cvxpylayers' DIFFCP with Clarabel at 1e-12
+    tolerances, on 20 problems with sticking, sliding and apex (w = 1e4) contacts.
+
+    Where the two differ by more, DIFFCP's answer is the worse one: native has the lower
+    objective and is strictly feasible (Clarabel stops about 1e-5 short on a few problems).
+    """
+    weights = torch.linspace(-1.0, 2.0, 9, dtype=F64)
+    agree, total = 0, 0
+    for seed in range(50, 55):
+        P, gamma, w = instance(seed, B=4, m=3, n=12)
+        out = {}
+        for name, layer in (("native", ContactForceLayer(3, 12, MU, solver="native")),
+                            ("DIFFCP", ContactForceLayer(3, 12, MU, solver="DIFFCP",
+                                                         cone_solver_args=TIGHT_CLARABEL))):
+            Pg, gg = P.clone().requires_grad_(), gamma.clone().requires_grad_()
+            f = layer(Pg, gg, w)
+            (f * weights).sum().backward()
+            out[name] = (f.detach(), Pg.grad.flatten(1), gg.grad)
+        (f_n, dP_n, dg_n), (f_d, dP_d, dg_d) = out["native"], out["DIFFCP"]
+        df = (f_n - f_d).abs().amax(-1)
+        close = df <= 1e-6
+        agree, total = agree + int(close.sum()), total + close.numel()
+        torch.testing.assert_close(dg_n[close], dg_d[close], rtol=0, atol=1e-5)
+        torch.testing.assert_close(dP_n[close], dP_d[close], rtol=0, atol=1e-5)
+        # the rest: native is the better solution of the same problem
+        obj_n, obj_d = _objective(P, gamma, w, f_n), _objective(P, gamma, w, f_d)
+        assert bool((obj_n[~close] < obj_d[~close]).all())
+        G = f_n.reshape(4, 3, 3)
+        assert bool((G[..., 1:].norm(dim=-1) <= MU * G[..., 0]).all())  # strictly feasible
+        assert float(df.max()) < 3e-5
+    assert agree >= 0.75 * total
+    with pytest.raises(ValueError, match="cone_solver_args"):
+        ContactForceLayer(3, 12, MU, solver="native", cone_solver_args=TIGHT_CLARABEL)

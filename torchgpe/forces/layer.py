@@ -53,6 +53,9 @@ class ContactForceLayer(nn.Module):
             factor.
         regularization: ``epsilon`` (absolute).
         cone_solver: cone solver used by DIFFCP (default ``"CLARABEL"``).
+        cone_solver_args: settings passed to that cone solver on every DIFFCP call, e.g.
+            ``{"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}`` for
+            Clarabel, which makes DIFFCP agree with the native backend to about 1e-6.
         max_iterations: Newton-step cap of the native backend.
 
     Call ``layer(P, gamma, w)`` with ``P (..., n, 3m)``, ``gamma (..., n)``, ``w (..., m)``;
@@ -66,7 +69,7 @@ class ContactForceLayer(nn.Module):
     def __init__(self, num_contacts: int, num_measurements: int, friction, *,
                  solver: str = "MOREAU", smoothing: float = 0.0, covariance=None,
                  regularization: float = 1e-9, cone_solver: str = "CLARABEL",
-                 max_iterations: int = 300):
+                 cone_solver_args: dict | None = None, max_iterations: int = 300):
         super().__init__()
         if int(num_contacts) != num_contacts or num_contacts < 1:
             raise ValueError(f"num_contacts must be a positive integer, got {num_contacts}")
@@ -90,6 +93,9 @@ class ContactForceLayer(nn.Module):
         self.m, self.n = int(num_contacts), int(num_measurements)
         self.solver, self.smoothing = solver, float(smoothing)
         self.regularization, self.cone_solver = float(regularization), cone_solver
+        if cone_solver_args is not None and solver != "DIFFCP":
+            raise ValueError("cone_solver_args applies to solver='DIFFCP' only")
+        self.cone_solver_args = dict(cone_solver_args or {})
         if int(max_iterations) != max_iterations or max_iterations < 1:
             raise ValueError(f"max_iterations must be a positive integer, got {max_iterations}")
         self.max_iterations = int(max_iterations)
@@ -193,7 +199,8 @@ class ContactForceLayer(nn.Module):
         return g * D_inv, conv, iters
 
     def _solve_cvxpy(self, P, gamma, w_rep):
-        args = {"solve_method": self.cone_solver} if self.solver == "DIFFCP" else {}
+        args = ({"solve_method": self.cone_solver, **self.cone_solver_args}
+                if self.solver == "DIFFCP" else {})
         needs_grad = torch.is_grad_enabled() and (P.requires_grad or gamma.requires_grad
                                                   or w_rep.requires_grad)
         if self.solver == "DIFFCP" and needs_grad:
