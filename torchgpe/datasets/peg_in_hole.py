@@ -329,3 +329,42 @@ def offset_prior(dtype=torch.float64):
 
     lim = torch.tensor([MAX_SHIFT, MAX_SHIFT, math.radians(MAX_ANGLE_DEG)], dtype=dtype)
     return uniform_prior(-lim, lim), (-3 * lim, 3 * lim)
+
+
+def hole_mesh(spec: PegInHoleSpec):
+    """The hole block as one watertight ``trimesh.Trimesh`` (the union of its pieces).
+
+    The input for an automatic decomposition
+    (:meth:`SupportCompound.from_mesh_decomposition`), as for an arbitrary CAD part.
+    """
+    import trimesh
+
+    tops = [pc[np.isclose(pc[:, 2], pc[:, 2].max())] for pc in spec.hole_pieces]
+    z_top = max(float(pc[:, 2].max()) for pc in spec.hole_pieces)
+    z_bot = min(float(pc[:, 2].min()) for pc in spec.hole_pieces)
+    pts = np.concatenate([t[:, :2] for t in tops])
+    # the opening is the hole's inner polygon: the peg-facing corners of the pieces
+    r = np.linalg.norm(pts, axis=1)
+    inner = np.unique(np.round(pts[r < r.min() * 1.5 + 1e-9], 12), axis=0)
+    outer = np.unique(np.round(pts[r > r.max() * 0.8], 12), axis=0)
+
+    def ring(q):
+        return q[np.argsort(np.arctan2(q[:, 1], q[:, 0]))]
+
+    inner, outer = ring(inner), ring(outer)
+    if len(inner) != len(outer):
+        raise ValueError("hole_mesh needs as many outer as inner corners")
+    k = len(inner)
+    v = np.concatenate([np.c_[outer, np.full(k, z_top)], np.c_[inner, np.full(k, z_top)],
+                        np.c_[outer, np.full(k, z_bot)], np.c_[inner, np.full(k, z_bot)]])
+    O, I, Ob, Ib = 0, k, 2 * k, 3 * k
+    faces = []
+    for a in range(k):
+        b = (a + 1) % k
+        faces += [[O + a, O + b, I + b], [O + a, I + b, I + a]]          # top annulus
+        faces += [[Ob + a, Ib + b, Ob + b], [Ob + a, Ib + a, Ib + b]]    # bottom annulus
+        faces += [[O + a, Ob + a, Ob + b], [O + a, Ob + b, O + b]]       # outer wall
+        faces += [[I + a, I + b, Ib + b], [I + a, Ib + b, Ib + a]]       # inner wall
+    mesh = trimesh.Trimesh(v, np.array(faces), process=True)
+    trimesh.repair.fix_normals(mesh)
+    return mesh

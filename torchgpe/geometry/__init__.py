@@ -1,5 +1,6 @@
 """Geometry: convex bodies from a prescribed support function, and SE(3) poses."""
 
+from .decomposition import convex_decomposition
 from .pose import (axis_angle_to_quaternion, identity_pose, pose_apply, pose_compose,
                    quaternion_multiply, quaternion_to_matrix, random_quaternion)
 from .support_geometry import SupportCompound, SupportGeometry, fibonacci_sphere
@@ -8,6 +9,7 @@ __all__ = [
     "SupportGeometry",
     "SupportCompound",
     "fibonacci_sphere",
+    "convex_decomposition",
     "quaternion_to_matrix",
     "quaternion_multiply",
     "axis_angle_to_quaternion",

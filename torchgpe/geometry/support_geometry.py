@@ -317,6 +317,27 @@ class SupportCompound(nn.Module):
         return cls([SupportGeometry.from_mesh(m, p, center=center, learnable=learnable,
                                               dtype=dtype) for m in meshes])
 
+    @classmethod
+    def from_mesh_decomposition(cls, mesh, p=10.0, *, fit: bool = True,
+                                learnable: bool = False, dtype: torch.dtype = torch.float64,
+                                **decomposition) -> "SupportCompound":
+        """Pieces of a CoACD convex decomposition of ``mesh``, cached on disk.
+
+        Args:
+            mesh: a ``trimesh.Trimesh`` or ``(vertices, faces)``.
+            p: exponent of every piece.
+            fit: fit each piece to its polytope (:meth:`SupportGeometry.fit_polytope`)
+                rather than smoothing the raw hull (which inflates it).
+            **decomposition: arguments of :func:`torchgpe.geometry.convex_decomposition`
+                (``threshold``, ``max_convex_hull``, ``seed``, ``cache_dir``, ...).
+        """
+        from .decomposition import convex_decomposition
+
+        make = SupportGeometry.fit_polytope if fit else SupportGeometry.from_points
+        pieces = convex_decomposition(mesh, **decomposition)
+        return cls([make(torch.as_tensor(v, dtype=dtype), p, center="centroid",
+                         learnable=learnable) for v in pieces])
+
     def __len__(self) -> int:
         return len(self.pieces)
 
