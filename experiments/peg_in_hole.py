@@ -79,6 +79,8 @@ def run(quick: bool, num_datasets: int, seed: int):
             gamma = data.noisy_gamma(std, torch.Generator().manual_seed(seed + 17))
             for label, method, kwargs in METHODS:
                 est = tg.make_estimator(model, prior, method, bounds=bounds, **kwargs)
+                est(data.gripper_poses[0], gamma[0],  # warm-up, not timed
+                    generator=torch.Generator().manual_seed(999))
                 # one batched call over all datasets (the amortized time)
                 t0 = time.perf_counter()
                 est(data.gripper_poses, gamma, generator=torch.Generator().manual_seed(1000 + seed))

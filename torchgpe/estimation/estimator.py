@@ -343,11 +343,14 @@ class _ImplicitEstimate(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, xi_star, frame_poses, gamma, model, step, *params):
-        ctx.model, ctx.step = model, step
-        ctx.save_for_backward(xi_star, frame_poses, gamma)
-        ctx.params = params
+    def forward(xi_star, frame_poses, gamma, model, step, *params):
         return xi_star.clone()
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        xi_star, frame_poses, gamma, model, step = inputs[:5]
+        ctx.model, ctx.step = model, step  # a module and a float, no tensors on ctx
+        ctx.save_for_backward(xi_star, frame_poses, gamma)
 
     @staticmethod
     def backward(ctx, v):
@@ -362,7 +365,8 @@ class _ImplicitEstimate(torch.autograd.Function):
         g = gamma.detach().requires_grad_(ctx.needs_input_grad[2])
         wanted = [t for t, need in ((fp, ctx.needs_input_grad[1]), (g, ctx.needs_input_grad[2]))
                   if need]
-        params = [p for p in ctx.params]
+        # the inputs after ``step``: the model's parameters that require grad, in order
+        params = [p for p in model.parameters() if p.requires_grad]
         with torch.enable_grad():
             out = model(pts, fp.unsqueeze(-3), g.unsqueeze(-3))
             directional = ((out.cost[..., 0] - out.cost[..., 1]) * (scale.squeeze(-1) / (2 * h)))
