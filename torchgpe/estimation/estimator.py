@@ -179,9 +179,11 @@ class GaussNewtonEstimator(nn.Module):
             self.lower = self.upper = None
 
     def initial_starts(self, batch, generator=None) -> torch.Tensor:
+        device = self.model.environment_pose.device
         xi0 = self.prior(tuple(batch) + (self.num_starts,), generator, self.model.dtype)
+        xi0 = xi0.to(device)  # drawn where the generator lives (the CPU)
         if self.include_center and hasattr(self.prior, "low"):
-            centre = (0.5 * (self.prior.low + self.prior.high)).to(xi0.dtype)
+            centre = (0.5 * (self.prior.low + self.prior.high)).to(xi0.dtype).to(device)
             xi0[..., 0, :] = centre
         return xi0
 

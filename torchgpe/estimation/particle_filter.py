@@ -53,8 +53,16 @@ class ParticleFilterEstimator(nn.Module):
         self.model, self.prior = model, prior
         self.num_particles, self.num_rounds = int(num_particles), int(num_rounds)
         self.temperature, self.final_fraction = float(temperature), float(final_fraction)
-        self.bounds = None if bounds is None else tuple(
-            torch.as_tensor(b, dtype=model.dtype) for b in bounds)
+        if bounds is not None:
+            lo, hi = (torch.as_tensor(b, dtype=model.dtype) for b in bounds)
+            if lo.shape != (model.num_parameters,) or hi.shape != lo.shape or not bool(
+                    (hi > lo).all()):
+                raise ValueError(f"bounds must be two ({model.num_parameters},) tensors with "
+                                 "high > low")
+            self.register_buffer("lower", lo)
+            self.register_buffer("upper", hi)
+        else:
+            self.lower = self.upper = None
 
     @torch.no_grad()
     def forward(self, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
@@ -69,13 +77,13 @@ class ParticleFilterEstimator(nn.Module):
         batch = torch.broadcast_shapes(frame_poses.shape[:-2], gamma.shape[:-2])
         N, dtype = self.num_particles, model.dtype
         if initial_xi is None:
-            xi = self.prior(tuple(batch) + (N,), generator, dtype)
+            xi = self.prior(tuple(batch) + (N,), generator, dtype).to(frame_poses.device)
         else:
             check_float_tensor("initial_xi", initial_xi, last_dims=(model.num_parameters,),
                                min_ndim=2)
             xi = initial_xi.detach().to(dtype).expand(batch + initial_xi.shape[-2:]).clone()
             N = xi.shape[-2]
-        spread = (self.prior.high - self.prior.low).to(dtype) / 12 ** 0.5  # uniform std
+        spread = (self.prior.high - self.prior.low).to(dtype=dtype, device=xi.device) / 12 ** 0.5
         decay = self.final_fraction ** (1.0 / max(self.num_rounds - 1, 1))
         fp, g = frame_poses.unsqueeze(-3), gamma.unsqueeze(-3)
         best_xi = best_cost = best_forces = None
@@ -104,18 +112,19 @@ class ParticleFilterEstimator(nn.Module):
             # weights, systematic resampling, annealed roughening
             logw = -(cost - c_best.unsqueeze(-1)) / temp
             w = torch.softmax(logw, -1)
-            u0 = torch.rand(batch + (1,), generator=generator, dtype=dtype)
-            pos = (u0 + torch.arange(N, dtype=dtype)) / N
+            # random draws on the CPU (where the generator lives), then to the data's device
+            u0 = torch.rand(batch + (1,), generator=generator, dtype=dtype).to(xi.device)
+            pos = (u0 + torch.arange(N, dtype=dtype, device=xi.device)) / N
             idx = torch.searchsorted(w.cumsum(-1).contiguous(), pos.contiguous()).clamp_max(N - 1)
             xi = xi.gather(-2, idx.unsqueeze(-1).expand(xi.shape))
             normals = out.normals.gather(
                 -5, idx.reshape(idx.shape + (1, 1, 1, 1)).expand(out.normals.shape))
             forces = out.forces.gather(-3, idx[..., None, None].expand(out.forces.shape))
             bw = spread * decay ** k
-            noise = torch.randn(xi.shape, generator=generator, dtype=dtype)
+            noise = torch.randn(xi.shape, generator=generator, dtype=dtype).to(xi.device)
             xi = xi + noise * bw
-            if self.bounds is not None:
-                xi = torch.minimum(torch.maximum(xi, self.bounds[0]), self.bounds[1])
+            if self.lower is not None:
+                xi = torch.minimum(torch.maximum(xi, self.lower), self.upper)
             temp = temp * decay  # sharpen the likelihood as the particles concentrate
         iters = torch.full(batch, self.num_rounds, dtype=torch.int64, device=xi.device)
         return EstimationResult(xi=best_xi, forces=best_forces, cost=best_cost,
