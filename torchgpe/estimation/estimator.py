@@ -65,7 +65,8 @@ def model_jacobian(model: ContactModel, xi: torch.Tensor, frame_poses: torch.Ten
     The ``n_xi`` tangents ride on a replicated batch, so one forward pass (one batched
     growth-distance and one force solve) gives every column: the contact solvers are
     overhead-bound, and a wider batch costs little more than a narrow one. Returns the
-    output of the first replica and ``J``.
+    output of the first replica and ``J``. Values only: the model's parameters enter
+    detached (differentiate through the model itself, or :func:`implicit_estimate`).
     """
     n = model.num_parameters
     eye = torch.eye(n, dtype=xi.dtype, device=xi.device)
@@ -83,7 +84,7 @@ def model_jacobian(model: ContactModel, xi: torch.Tensor, frame_poses: torch.Ten
     with fwAD.dual_level():
         # Every tensor enters as a dual number (zero tangents for the constants): in eager
         # PyTorch an op that mixes a dual and a plain tensor takes a slow path, about 0.2 ms
-        # each, which made a Jacobian 25x dearer than its primal.
+        # each (a peg-in-hole Jacobian call: 30 ms with plain buffers, 17 ms all dual).
         state = {name: _dual(t) for name, t in
                  list(model.named_parameters()) + list(model.named_buffers())}
         out = torch.func.functional_call(
@@ -313,7 +314,10 @@ def _expand(mask, t):
 
 
 def cost_gradient(model: ContactModel, xi, frame_poses, gamma, **kwargs):
-    """Exact ``grad_xi`` of the high-level cost, ``J^T r`` (..., n_xi), and the output."""
+    """Exact ``grad_xi`` of the high-level cost, ``J^T r`` (..., n_xi), the output and ``J``.
+
+    Values only, like :func:`model_jacobian`.
+    """
     out, J = model_jacobian(model, xi, frame_poses, gamma, **kwargs)
     return (J.transpose(-1, -2) @ out.residual.unsqueeze(-1)).squeeze(-1), out, J
 
