@@ -214,3 +214,17 @@ def test_bad_input_is_named(problem):
                         model.parameterization, model.sensor, k1=-1.0)
     with pytest.raises(ValueError, match="initial_xi"):
         est(fp, gamma, initial_xi=torch.zeros(2, 3, 2, dtype=F64))
+
+
+def test_float32_model_estimates_in_float32(problem):
+    """A float32 model gives float32 estimates of the float64 truth, on the same
+    closed-form problem (measured: 8e-7 m, 8e-6 rad)."""
+    spec, model64, fp, gamma = problem
+    _, model = make_model(dtype=torch.float32)
+    prior, bounds = pih.offset_prior(torch.float32)
+    est = tg.GaussNewtonEstimator(model, prior, bounds=bounds)
+    res = est(fp.float(), gamma.float(), generator=torch.Generator().manual_seed(3))
+    assert res.xi.dtype == torch.float32 and res.forces.dtype == torch.float32
+    err = (res.xi.double() - XI_TRUE).abs()
+    assert bool(res.converged.all())
+    assert float(err[:, :2].max()) < 5e-6 and float(err[:, 2].max()) < 5e-5

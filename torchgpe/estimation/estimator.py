@@ -201,25 +201,33 @@ class GaussNewtonEstimator(nn.Module):
         dropped = torch.zeros_like(done)
         iters = torch.zeros(xi.shape[:-1], dtype=torch.int64, device=xi.device)
         n = xi.shape[-1]
-        eye = torch.eye(n, dtype=xi.dtype, device=xi.device)
+        f64 = torch.float64
+        eye = torch.eye(n, dtype=f64, device=xi.device)
         normals = out.normals
         for _ in range(self.max_iterations):
-            JtJ = J.transpose(-1, -2) @ J
-            Jtr = (J.transpose(-1, -2) @ out.residual.unsqueeze(-1)).squeeze(-1)
-            D = JtJ.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12)
-            A = JtJ + lam[..., None, None] * torch.diag_embed(D) + 1e-14 * eye
+            # the normal equations in float64 whatever the model's dtype: J^T J squares the
+            # condition number of J, whose columns mix units (N/m and N/rad)
+            J64, r64 = J.to(f64), out.residual.to(f64)
+            JtJ = J64.transpose(-1, -2) @ J64
+            Jtr = (J64.transpose(-1, -2) @ r64.unsqueeze(-1)).squeeze(-1)
+            D = JtJ.diagonal(dim1=-2, dim2=-1).clamp_min(1e-30)
+            A = JtJ + lam.to(f64)[..., None, None] * torch.diag_embed(D) + 1e-14 * D.amax(
+                -1)[..., None, None] * eye
             step = -torch.linalg.solve(A, Jtr.unsqueeze(-1)).squeeze(-1)
             # the most the Gauss-Newton model can still gain: 1/2 g^T (J^T J)^-1 g
             gn = torch.linalg.lstsq(JtJ + 1e-14 * torch.diag_embed(D), Jtr.unsqueeze(-1)).solution
-            model_gain = 0.5 * (Jtr * gn.squeeze(-1)).sum(-1)
-            done = done | (model_gain <= self.tol * out.cost)
+            model_gain = (0.5 * (Jtr * gn.squeeze(-1)).sum(-1)).to(xi.dtype)
+            step, Jtr, JtJ = step.to(xi.dtype), Jtr.to(xi.dtype), JtJ.to(xi.dtype)
+            # (a start whose contact features did not all converge has an untrusted cost:
+            # it may not stop, win or be dropped on it)
+            done = done | ((model_gain <= self.tol * out.cost) & out.converged)
             if self.drop_starts and xi.ndim >= 2 and xi.shape[-2] > 1:
                 # a start whose cost, less all that its Gauss-Newton model can still gain,
                 # is above a converged start's cost cannot win: stop it
-                conv_cost = torch.where(done & ~dropped, out.cost,
+                conv_cost = torch.where(done & ~dropped & out.converged, out.cost,
                                         torch.full_like(out.cost, float("inf")))
                 best = conv_cost.amin(-1, keepdim=True)
-                hopeless = ~done & (out.cost - model_gain > best * (1 + 1e-9))
+                hopeless = ~done & out.converged & (out.cost - model_gain > best * (1 + 1e-9))
                 dropped = dropped | hopeless
                 done = done | hopeless
             step = torch.where(done.unsqueeze(-1), torch.zeros_like(step), step)
@@ -232,8 +240,10 @@ class GaussNewtonEstimator(nn.Module):
                                        initial_forces=out.forces)
             predicted = -(step * Jtr).sum(-1) - 0.5 * (
                 step * (JtJ @ step.unsqueeze(-1)).squeeze(-1)).sum(-1)
-            actual = out.cost - trial.cost
-            accept = (actual > 0) & ~done & torch.isfinite(trial.cost)
+            trusted = torch.where(out.converged, out.cost, torch.full_like(out.cost, float("inf")))
+            actual = trusted - trial.cost
+            # a trial whose contact features did not all converge is not trusted
+            accept = (actual > 0) & ~done & torch.isfinite(trial.cost) & trial.converged
             rho = actual / predicted.clamp_min(1e-300)
             # Nielsen's damping update: shrink by up to 3 after a good step, grow by a
             # doubling factor after each rejection
@@ -290,7 +300,9 @@ class GaussNewtonEstimator(nn.Module):
             xi0 = initial_xi.detach().to(model.dtype).expand(
                 batch + initial_xi.shape[-2:])
         xi, out, iters, done = self.solve(frame_poses, gamma, xi0)
-        best = out.cost.argmin(-1)  # (...)
+        trusted = torch.where(out.converged, out.cost, torch.full_like(out.cost, float("inf")))
+        best = torch.where(torch.isfinite(trusted.amin(-1)), trusted.argmin(-1),
+                           out.cost.argmin(-1))  # (...)
 
         def pick(t):
             idx = best.reshape(best.shape + (1,) * (t.ndim - best.ndim))
