@@ -228,3 +228,21 @@ def test_float32_model_estimates_in_float32(problem):
     err = (res.xi.double() - XI_TRUE).abs()
     assert bool(res.converged.all())
     assert float(err[:, :2].max()) < 5e-6 and float(err[:, 2].max()) < 5e-5
+
+
+def test_particle_filter_survives_unconverged_particles(problem, monkeypatch):
+    """Particles whose contact features fail get no weight; all failing: uniform resampling,
+    an infinite cost and converged = False, never NaN."""
+    _, model, fp, gamma = problem
+    prior, bounds = pih.offset_prior()
+    pf = tg.ParticleFilterEstimator(model, prior, num_particles=8, num_rounds=3, bounds=bounds)
+    forward = type(model).forward
+
+    def failing(self, *args, **kwargs):
+        out = forward(self, *args, **kwargs)
+        return out._replace(converged=torch.zeros_like(out.converged))
+
+    monkeypatch.setattr(type(model), "forward", failing)
+    res = pf(fp, gamma, generator=torch.Generator().manual_seed(0))
+    assert not bool(res.converged.any()) and bool(torch.isinf(res.cost).all())
+    assert bool(torch.isfinite(res.xi).all())

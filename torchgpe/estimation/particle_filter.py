@@ -93,7 +93,9 @@ class ParticleFilterEstimator(nn.Module):
             out = model(xi, fp, g, initial_normal=normals, initial_forces=forces)
             cost = torch.where(out.converged, out.cost, torch.full_like(out.cost, float("inf")))
             if temp is None:
-                temp = self.temperature * cost.median(-1, keepdim=True).values.clamp_min(1e-12)
+                med = cost.median(-1, keepdim=True).values
+                med = torch.where(torch.isfinite(med), med, torch.ones_like(med))
+                temp = self.temperature * med.clamp_min(1e-12)
             i_best = cost.argmin(-1, keepdim=True)
             c_best = cost.gather(-1, i_best).squeeze(-1)
             x_best = xi.gather(-2, i_best.unsqueeze(-1).expand(batch + (1, xi.shape[-1])))
@@ -110,8 +112,13 @@ class ParticleFilterEstimator(nn.Module):
             if k == self.num_rounds - 1:
                 break
             # weights, systematic resampling, annealed roughening
-            logw = -(cost - c_best.unsqueeze(-1)) / temp
-            w = torch.softmax(logw, -1)
+            # particles whose contact features did not converge get no weight; a problem
+            # with none converged resamples uniformly
+            ok = torch.isfinite(cost)
+            logw = torch.where(ok, -(cost - c_best.unsqueeze(-1)) / temp,
+                               torch.full_like(cost, float("-inf")))
+            w = torch.where(ok.any(-1, keepdim=True), torch.softmax(logw, -1),
+                            torch.full_like(cost, 1.0 / N))
             # random draws on the CPU (where the generator lives), then to the data's device
             u0 = torch.rand(batch + (1,), generator=generator, dtype=dtype).to(xi.device)
             pos = (u0 + torch.arange(N, dtype=dtype, device=xi.device)) / N
