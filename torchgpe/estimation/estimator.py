@@ -236,8 +236,7 @@ class GaussNewtonEstimator(nn.Module):
                 step = step / ratio.clamp_min(1.0)
             if self.lower is not None:
                 step = torch.minimum(torch.maximum(xi + step, self.lower), self.upper) - xi
-            trial, Jt = model_jacobian(model, xi + step, fp, g, initial_normal=normals,
-                                       initial_forces=out.forces)
+            trial, Jt = self._trial(model, xi + step, fp, g, normals, out, J, ~done)
             predicted = -(step * Jtr).sum(-1) - 0.5 * (
                 step * (JtJ @ step.unsqueeze(-1)).squeeze(-1)).sum(-1)
             trusted = torch.where(out.converged, out.cost, torch.full_like(out.cost, float("inf")))
@@ -262,6 +261,38 @@ class GaussNewtonEstimator(nn.Module):
             if bool(done.all()):
                 break
         return xi, out, iters, done & ~dropped
+
+    @staticmethod
+    def _trial(model, xi, fp, g, normals, out, J, active):
+        """Model and Jacobian at ``xi`` for the active starts only (the rest keep ``out``).
+
+        Stopped starts are left out of the solves: late iterations then cost what the
+        slowest problems need, not what the whole batch does.
+        """
+        lead = xi.shape[:-1]
+        if not bool(active.any()):
+            return out, J
+        if bool(active.all()):
+            return model_jacobian(model, xi, fp, g, initial_normal=normals,
+                                  initial_forces=out.forces)
+        idx = active.reshape(-1).nonzero().squeeze(-1)
+
+        def rows(t):  # (lead..., rest) -> (active, rest)
+            t = t.expand(lead + t.shape[-(t.ndim - len(lead)):]) if t.ndim > len(lead) else t
+            return t.reshape((-1,) + t.shape[len(lead):])[idx]
+
+        fp_full = fp.expand(lead + fp.shape[-2:])
+        g_full = g.expand(lead + g.shape[-2:])
+        t_act, J_act = model_jacobian(model, rows(xi), rows(fp_full), rows(g_full),
+                                      initial_normal=rows(normals),
+                                      initial_forces=rows(out.forces))
+
+        def scatter(full, part):
+            flat = full.reshape((-1,) + full.shape[len(lead):]).clone()
+            flat[idx] = part
+            return flat.reshape(full.shape)
+
+        return (ModelOutput(*(scatter(a, b) for a, b in zip(out, t_act))), scatter(J, J_act))
 
     @torch.no_grad()
     def _polish(self, xi, cost, forces, frame_poses, gamma):
