@@ -58,6 +58,18 @@ def uniform_prior(low, high):
     return sample
 
 
+def register_bounds(module: nn.Module, bounds, num_parameters: int, dtype) -> None:
+    """Register optional ``(low, high)`` box bounds as ``module.lower`` / ``module.upper``."""
+    if bounds is None:
+        module.lower = module.upper = None
+        return
+    lo, hi = (torch.as_tensor(b, dtype=dtype) for b in bounds)
+    if lo.shape != (num_parameters,) or hi.shape != lo.shape or not bool((hi > lo).all()):
+        raise ValueError(f"bounds must be two ({num_parameters},) tensors with high > low")
+    module.register_buffer("lower", lo)
+    module.register_buffer("upper", hi)
+
+
 def model_jacobian(model: ContactModel, xi: torch.Tensor, frame_poses: torch.Tensor,
                    gamma: torch.Tensor, **kwargs) -> tuple[ModelOutput, torch.Tensor]:
     """Residuals and their exact Jacobian ``J = dr/dxi`` (..., R, n_xi) by forward mode.
@@ -168,16 +180,7 @@ class GaussNewtonEstimator(nn.Module):
             self.register_buffer("max_step", max_step)
         else:
             self.max_step = None
-        if bounds is not None:
-            lo, hi = (torch.as_tensor(b, dtype=model.dtype) for b in bounds)
-            if lo.shape != (model.num_parameters,) or hi.shape != lo.shape or not bool(
-                    (hi > lo).all()):
-                raise ValueError(f"bounds must be two ({model.num_parameters},) tensors with "
-                                 "high > low")
-            self.register_buffer("lower", lo)
-            self.register_buffer("upper", hi)
-        else:
-            self.lower = self.upper = None
+        register_bounds(self, bounds, model.num_parameters, model.dtype)
 
     def initial_starts(self, batch, generator=None) -> torch.Tensor:
         device = self.model.environment_pose.device
@@ -203,7 +206,6 @@ class GaussNewtonEstimator(nn.Module):
         n = xi.shape[-1]
         f64 = torch.float64
         eye = torch.eye(n, dtype=f64, device=xi.device)
-        normals = out.normals
         for _ in range(self.max_iterations):
             # the normal equations in float64 whatever the model's dtype: J^T J squares the
             # condition number of J, whose columns mix units (N/m and N/rad)
@@ -224,7 +226,7 @@ class GaussNewtonEstimator(nn.Module):
             if self.drop_starts and xi.ndim >= 2 and xi.shape[-2] > 1:
                 # a start whose cost, less all that its Gauss-Newton model can still gain,
                 # is above a converged start's cost cannot win: stop it
-                conv_cost = torch.where(done & ~dropped & out.converged, out.cost,
+                conv_cost = torch.where(done & ~dropped, out.trusted_cost,
                                         torch.full_like(out.cost, float("inf")))
                 best = conv_cost.amin(-1, keepdim=True)
                 hopeless = ~done & out.converged & (out.cost - model_gain > best * (1 + 1e-9))
@@ -235,12 +237,11 @@ class GaussNewtonEstimator(nn.Module):
                 ratio = (step.abs() / self.max_step).amax(-1, keepdim=True)
                 step = step / ratio.clamp_min(1.0)
             if self.lower is not None:
-                step = torch.minimum(torch.maximum(xi + step, self.lower), self.upper) - xi
-            trial, Jt = self._trial(model, xi + step, fp, g, normals, out, J, ~done)
+                step = (xi + step).clamp(self.lower, self.upper) - xi
+            trial, Jt = self._trial(model, xi + step, fp, g, out, J, ~done)
             predicted = -(step * Jtr).sum(-1) - 0.5 * (
                 step * (JtJ @ step.unsqueeze(-1)).squeeze(-1)).sum(-1)
-            trusted = torch.where(out.converged, out.cost, torch.full_like(out.cost, float("inf")))
-            actual = trusted - trial.cost
+            actual = out.trusted_cost - trial.cost
             # a trial whose contact features did not all converge is not trusted
             accept = (actual > 0) & ~done & torch.isfinite(trial.cost) & trial.converged
             rho = actual / predicted.clamp_min(1e-300)
@@ -255,7 +256,6 @@ class GaussNewtonEstimator(nn.Module):
             xi = torch.where(accept.unsqueeze(-1), xi + step, xi)
             out = ModelOutput(*(torch.where(_expand(accept, a), b, a) for a, b in zip(out, trial)))
             J = torch.where(accept[..., None, None], Jt, J)
-            normals = out.normals
             iters = iters + (~done).to(torch.int64)
             done = done | small_decrease | tiny_step | (lam >= _LAMBDA_MAX)
             if bool(done.all()):
@@ -263,7 +263,7 @@ class GaussNewtonEstimator(nn.Module):
         return xi, out, iters, done & ~dropped
 
     @staticmethod
-    def _trial(model, xi, fp, g, normals, out, J, active):
+    def _trial(model, xi, fp, g, out, J, active):
         """Model and Jacobian at ``xi`` for the active starts only (the rest keep ``out``).
 
         Stopped starts are left out of the solves: late iterations then cost what the
@@ -273,19 +273,17 @@ class GaussNewtonEstimator(nn.Module):
         if not bool(active.any()):
             return out, J
         if bool(active.all()):
-            return model_jacobian(model, xi, fp, g, initial_normal=normals,
+            return model_jacobian(model, xi, fp, g, initial_normal=out.normals,
                                   initial_forces=out.forces)
         idx = active.reshape(-1).nonzero().squeeze(-1)
 
-        def rows(t):  # (lead..., rest) -> (active, rest)
-            t = t.expand(lead + t.shape[-(t.ndim - len(lead)):]) if t.ndim > len(lead) else t
+        def rows(t, tail: int):  # (lead..., *tail dims) -> (active, *tail dims)
+            t = t.expand(lead + t.shape[t.ndim - tail:])
             return t.reshape((-1,) + t.shape[len(lead):])[idx]
 
-        fp_full = fp.expand(lead + fp.shape[-2:])
-        g_full = g.expand(lead + g.shape[-2:])
-        t_act, J_act = model_jacobian(model, rows(xi), rows(fp_full), rows(g_full),
-                                      initial_normal=rows(normals),
-                                      initial_forces=rows(out.forces))
+        t_act, J_act = model_jacobian(model, rows(xi, 1), rows(fp, 2), rows(g, 2),
+                                      initial_normal=rows(out.normals, 4),
+                                      initial_forces=rows(out.forces, 2))
 
         def scatter(full, part):
             flat = full.reshape((-1,) + full.shape[len(lead):]).clone()
@@ -331,7 +329,7 @@ class GaussNewtonEstimator(nn.Module):
             xi0 = initial_xi.detach().to(model.dtype).expand(
                 batch + initial_xi.shape[-2:])
         xi, out, iters, done = self.solve(frame_poses, gamma, xi0)
-        trusted = torch.where(out.converged, out.cost, torch.full_like(out.cost, float("inf")))
+        trusted = out.trusted_cost
         best = torch.where(torch.isfinite(trusted.amin(-1)), trusted.argmin(-1),
                            out.cost.argmin(-1))  # (...)
 

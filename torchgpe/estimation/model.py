@@ -51,6 +51,11 @@ class ModelOutput(NamedTuple):
     normals: torch.Tensor
     converged: torch.Tensor
 
+    @property
+    def trusted_cost(self) -> torch.Tensor:
+        """``cost`` where every contact feature converged, else ``inf`` (not to be used)."""
+        return torch.where(self.converged, self.cost, torch.full_like(self.cost, float("inf")))
+
 
 def _as_compound(name: str, geom) -> SupportCompound:
     if isinstance(geom, SupportCompound):

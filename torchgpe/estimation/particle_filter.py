@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from .._validation import check_float_tensor
-from .estimator import EstimationResult
+from .estimator import EstimationResult, register_bounds
 from .model import ContactModel
 
 __all__ = ["ParticleFilterEstimator"]
@@ -53,16 +53,7 @@ class ParticleFilterEstimator(nn.Module):
         self.model, self.prior = model, prior
         self.num_particles, self.num_rounds = int(num_particles), int(num_rounds)
         self.temperature, self.final_fraction = float(temperature), float(final_fraction)
-        if bounds is not None:
-            lo, hi = (torch.as_tensor(b, dtype=model.dtype) for b in bounds)
-            if lo.shape != (model.num_parameters,) or hi.shape != lo.shape or not bool(
-                    (hi > lo).all()):
-                raise ValueError(f"bounds must be two ({model.num_parameters},) tensors with "
-                                 "high > low")
-            self.register_buffer("lower", lo)
-            self.register_buffer("upper", hi)
-        else:
-            self.lower = self.upper = None
+        register_bounds(self, bounds, model.num_parameters, model.dtype)
 
     @torch.no_grad()
     def forward(self, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
@@ -91,7 +82,7 @@ class ParticleFilterEstimator(nn.Module):
         normals = forces = None
         for k in range(self.num_rounds):
             out = model(xi, fp, g, initial_normal=normals, initial_forces=forces)
-            cost = torch.where(out.converged, out.cost, torch.full_like(out.cost, float("inf")))
+            cost = out.trusted_cost
             if temp is None:
                 med = cost.median(-1, keepdim=True).values
                 med = torch.where(torch.isfinite(med), med, torch.ones_like(med))
@@ -131,7 +122,7 @@ class ParticleFilterEstimator(nn.Module):
             noise = torch.randn(xi.shape, generator=generator, dtype=dtype).to(xi.device)
             xi = xi + noise * bw
             if self.lower is not None:
-                xi = torch.minimum(torch.maximum(xi, self.lower), self.upper)
+                xi = xi.clamp(self.lower, self.upper)
             temp = temp * decay  # sharpen the likelihood as the particles concentrate
         iters = torch.full(batch, self.num_rounds, dtype=torch.int64, device=xi.device)
         return EstimationResult(xi=best_xi, forces=best_forces, cost=best_cost,
