@@ -22,7 +22,7 @@ from torch import nn
 
 from .._validation import check_float_tensor, check_same_dtype_device, scale
 from ..contact.growth_distance import growth_distance
-from ..forces.layer import ContactForceLayer
+from ..forces.layer import ContactForceLayer, covariance_whitener
 from ..geometry.pose import pose_compose
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
 
@@ -127,17 +127,8 @@ class ContactModel(nn.Module):
             environment_pose = torch.tensor([0, 0, 0, 1, 0, 0, 0], dtype=dtype)
         check_float_tensor("environment_pose", environment_pose, last_dims=(7,))
         self.register_buffer("environment_pose", environment_pose.detach().to(dtype).clone())
-        if covariance is not None:
-            cov = torch.as_tensor(covariance, dtype=dtype)
-            n = self.num_measurements
-            if cov.shape != (n, n):
-                raise ValueError(f"covariance must have shape ({n}, {n}), got {tuple(cov.shape)}")
-            L, info = torch.linalg.cholesky_ex(0.5 * (cov + cov.T))
-            if int(info) != 0:
-                raise ValueError("covariance must be symmetric positive definite")
-            self.register_buffer("whitener", torch.linalg.inv(L))
-        else:
-            self.whitener = None
+        self.register_buffer("whitener",
+                             covariance_whitener(covariance, self.num_measurements, dtype))
 
     @property
     def dtype(self) -> torch.dtype:

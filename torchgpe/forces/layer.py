@@ -25,6 +25,20 @@ class ForceSolveInfo(NamedTuple):
     iterations: torch.Tensor | None  # (...) Newton steps (native backend only)
 
 
+def covariance_whitener(covariance, n: int, dtype: torch.dtype) -> torch.Tensor | None:
+    """``W = L^-1`` for ``Sigma = L L^T`` (n x n SPD), so ``||W r||^2 = r^T Sigma^-1 r``;
+    None for no covariance."""
+    if covariance is None:
+        return None
+    cov = torch.as_tensor(covariance, dtype=dtype)
+    if cov.shape != (n, n):
+        raise ValueError(f"covariance must have shape ({n}, {n}), got {tuple(cov.shape)}")
+    L, info = torch.linalg.cholesky_ex(0.5 * (cov + cov.T))
+    if int(info) != 0 or not bool(torch.isfinite(cov).all()):
+        raise ValueError("covariance must be symmetric positive definite")
+    return torch.linalg.inv(L)
+
+
 class ContactForceLayer(nn.Module):
     r"""Contact forces in friction cones that best explain a measurement (eq. 10).
 
@@ -103,17 +117,7 @@ class ContactForceLayer(nn.Module):
         scale = torch.ones(self.m, 3, dtype=torch.float64)
         scale[:, 0] = mu
         self.register_buffer("_cone_scale", scale.reshape(-1))  # g = D f
-        if covariance is not None:
-            cov = torch.as_tensor(covariance, dtype=torch.float64)
-            if cov.shape != (self.n, self.n):
-                raise ValueError(f"covariance must have shape ({self.n}, {self.n}), got "
-                                 f"{tuple(cov.shape)}")
-            Lc, info = torch.linalg.cholesky_ex(0.5 * (cov + cov.T))
-            if int(info) != 0 or not bool(torch.isfinite(cov).all()):
-                raise ValueError("covariance must be symmetric positive definite")
-            self.register_buffer("whitener", torch.linalg.inv(Lc))  # ||W r||^2 = r^T S^-1 r
-        else:
-            self.whitener = None
+        self.register_buffer("whitener", covariance_whitener(covariance, self.n, torch.float64))
         self._layer = self._build_cvxpy_layer() if solver != "native" else None
 
     # ------------------------------------------------------------------ cvxpylayers
@@ -191,11 +195,9 @@ class ContactForceLayer(nn.Module):
         Q = D_inv[:, None] * Q * D_inv[None, :]
         c = D_inv * (P.transpose(-1, -2) @ gamma.unsqueeze(-1)).squeeze(-1)
         g0 = None if f0 is None else f0 * self._cone_scale.detach()
+        # (a warm start that does not centre quickly restarts cold inside barrier_solve)
         g, conv, iters, _, _ = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
                                                  self.max_iterations, g0)
-        if g0 is not None and not bool(conv.all()):  # a poor warm start: solve cold
-            g, conv, iters, _, _ = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
-                                                     self.max_iterations, None)
         return g * D_inv, conv, iters
 
     def _solve_cvxpy(self, P, gamma, w_rep):
