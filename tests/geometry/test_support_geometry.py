@@ -285,3 +285,12 @@ def test_surface_points_lie_on_support_planes():
     assert float(pts[:, 2].max()) <= 0.5 * 5 ** (1 / 12)
     ez = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
     assert math.isclose(float(body.support(ez)), 0.5 * 5 ** (1 / 12), rel_tol=1e-12)
+
+
+@pytest.mark.parametrize("unit", [1.0, 1000.0])  # metres and millimetres
+def test_fit_polytope_scale_is_k_max_to_minus_one_over_2p(unit):
+    """A box's facets have 4 vertices: vertices shrink by 4^(-1/2p) about the centre,
+    whatever the units (the facet count once failed for offsets above 1)."""
+    half = torch.tensor([0.02, 0.015, 0.05], dtype=torch.float64) * unit
+    body = tg.SupportGeometry.fit_polytope(tg.SupportGeometry.box(half).vertices, 40.0)
+    torch.testing.assert_close(body.vertices.abs().amax(0), half * 4 ** (-1 / 80))

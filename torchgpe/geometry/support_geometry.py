@@ -182,13 +182,11 @@ class SupportGeometry(nn.Module):
         kwargs.setdefault("center", "centroid")
         body = cls.from_points(points, p, **kwargs)
         v = body.vertices.detach().cpu().double().numpy()
-        hull = ConvexHull(v)
-        eq = np.round(hull.equations / np.abs(hull.equations).max(), 9)
-        k_max = 0
-        for plane in np.unique(eq, axis=0):
-            on = np.abs(v @ plane[:3] + plane[3] * np.abs(hull.equations).max()) <= 1e-9 * (
-                1 + np.abs(v).max())
-            k_max = max(k_max, int(on.sum()))
+        # vertices on the plane of each hull simplex (unit normal n, offset d): the largest
+        # count is the facet with the most vertices
+        tol = 1e-9 * (1 + np.abs(v).max())
+        k_max = max(int((np.abs(v @ eq[:3] + eq[3]) <= tol).sum())
+                    for eq in ConvexHull(v).equations)
         scale = k_max ** (-1.0 / (2.0 * float(body.p.detach())))
         c = body.center
         fitted = (body.vertices.detach() - c) * scale + c
