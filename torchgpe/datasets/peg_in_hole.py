@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from ..estimation.parameterization import PlanarGraspOffset
-from ..geometry.pose import axis_angle_to_quaternion, pose_compose
+from ..geometry.pose import axis_angle_to_quaternion, pose_compose, quaternion_to_matrix
 
 __all__ = ["PegInHoleSpec", "rect_peg", "hex_peg", "Touch", "PegDataset", "generate_datasets",
            "simulate_touches", "scene_xml", "sample_offsets", "nominal_model", "offset_prior",
@@ -179,22 +179,18 @@ def scene_xml(spec: PegInHoleSpec, grasp_offset: np.ndarray, timestep: float = 0
 def _invert(pose: np.ndarray) -> np.ndarray:
     w, x, y, z = pose[3:]
     qc = np.array([w, -x, -y, -z])
-    return np.concatenate((-_np_quat_mat(qc) @ pose[:3], qc))
+    return np.concatenate((-_rotation(qc) @ pose[:3], qc))
 
 
-def _np_quat_mat(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+def _rotation(q) -> np.ndarray:
+    return quaternion_to_matrix(torch.as_tensor(np.asarray(q, dtype=float))).numpy()
 
 
 def _approach_pose(spec: PegInHoleSpec, touch: Touch) -> np.ndarray:
     """Gripper pose that puts the *nominal* peg's lowest point at ``touch.tip``."""
     q = axis_angle_to_quaternion(torch.tensor(touch.tilt, dtype=torch.float64)).numpy()
-    R = _np_quat_mat(q)
-    Rn = _np_quat_mat(spec.nominal[3:])
+    R = _rotation(q)
+    Rn = _rotation(spec.nominal[3:])
     pts = (R @ (Rn @ spec.peg_vertices.T + spec.nominal[:3, None])).T  # gripper origin at 0
     centre_low = pts[np.abs(pts[:, 2] - pts[:, 2].min()) < 1e-6].mean(0)  # lowest edge/face
     return np.concatenate((np.asarray(touch.tip) - centre_low, q))
@@ -263,10 +259,17 @@ class PegDataset:
         return self.gamma + std * noise
 
 
-def sample_offsets(n: int, generator: torch.Generator, *, max_shift: float = 3e-3,
-                   max_angle_deg: float = 3.0) -> torch.Tensor:
+MAX_SHIFT, MAX_ANGLE_DEG = 3e-3, 3.0  # support of the true grasp offsets
+
+
+def _offset_limits(max_shift: float, max_angle_deg: float, dtype=torch.float64):
+    return torch.tensor([max_shift, max_shift, math.radians(max_angle_deg)], dtype=dtype)
+
+
+def sample_offsets(n: int, generator: torch.Generator, *, max_shift: float = MAX_SHIFT,
+                   max_angle_deg: float = MAX_ANGLE_DEG) -> torch.Tensor:
     """(n, 3) grasp offsets uniform in ``±max_shift`` (m) and ``±max_angle_deg``."""
-    lim = torch.tensor([max_shift, max_shift, math.radians(max_angle_deg)], dtype=torch.float64)
+    lim = _offset_limits(max_shift, max_angle_deg)
     return (2 * torch.rand(n, 3, generator=generator, dtype=torch.float64) - 1) * lim
 
 
@@ -299,9 +302,6 @@ def peg_world_pose(spec: PegInHoleSpec, xi: torch.Tensor, gripper_pose: torch.Te
 
 
 # ---------------------------------------------------------------------------- estimation set-up
-MAX_SHIFT, MAX_ANGLE_DEG = 3e-3, 3.0  # support of the true grasp offsets (sample_offsets)
-
-
 def nominal_model(spec: PegInHoleSpec, *, p: float = 150.0, k1: float = 1e3, k2: float = 3e2,
                   smoothing: float = 1e-3, dtype=torch.float64, learnable: bool = False):
     """The estimator's :class:`~torchgpe.estimation.ContactModel` from the *nominal* geometry.
@@ -327,7 +327,7 @@ def offset_prior(dtype=torch.float64):
     """``(prior, bounds)``: uniform over the offsets' support, bounds three times wider."""
     from ..estimation import uniform_prior
 
-    lim = torch.tensor([MAX_SHIFT, MAX_SHIFT, math.radians(MAX_ANGLE_DEG)], dtype=dtype)
+    lim = _offset_limits(MAX_SHIFT, MAX_ANGLE_DEG, dtype)
     return uniform_prior(-lim, lim), (-3 * lim, 3 * lim)
 
 
@@ -357,14 +357,14 @@ def hole_mesh(spec: PegInHoleSpec):
     k = len(inner)
     v = np.concatenate([np.c_[outer, np.full(k, z_top)], np.c_[inner, np.full(k, z_top)],
                         np.c_[outer, np.full(k, z_bot)], np.c_[inner, np.full(k, z_bot)]])
-    O, I, Ob, Ib = 0, k, 2 * k, 3 * k
+    to, ti, bo, bi = 0, k, 2 * k, 3 * k  # top/bottom, outer/inner rings
     faces = []
     for a in range(k):
         b = (a + 1) % k
-        faces += [[O + a, O + b, I + b], [O + a, I + b, I + a]]          # top annulus
-        faces += [[Ob + a, Ib + b, Ob + b], [Ob + a, Ib + a, Ib + b]]    # bottom annulus
-        faces += [[O + a, Ob + a, Ob + b], [O + a, Ob + b, O + b]]       # outer wall
-        faces += [[I + a, I + b, Ib + b], [I + a, Ib + b, Ib + a]]       # inner wall
+        faces += [[to + a, to + b, ti + b], [to + a, ti + b, ti + a]]  # top annulus
+        faces += [[bo + a, bi + b, bo + b], [bo + a, bi + a, bi + b]]  # bottom annulus
+        faces += [[to + a, bo + a, bo + b], [to + a, bo + b, to + b]]  # outer wall
+        faces += [[ti + a, ti + b, bi + b], [ti + a, bi + b, bi + a]]  # inner wall
     mesh = trimesh.Trimesh(v, np.array(faces), process=True)
     trimesh.repair.fix_normals(mesh)
     return mesh
