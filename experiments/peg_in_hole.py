@@ -14,7 +14,7 @@ Metrics per (peg, noise, method):
   pos_err_mm, rot_err_deg   medians
 
     python experiments/peg_in_hole.py            # full: 10 datasets per peg
-    python experiments/peg_in_hole.py --quick    # CI: 2 datasets, one timing pass
+    python experiments/peg_in_hole.py --quick    # CI: 2 datasets per peg
 
 Writes experiments/results/peg_in_hole.{csv,md} and peg_in_hole.png.
 """
@@ -65,7 +65,7 @@ def errors(xi, truth):
     return pos, rot
 
 
-def run(quick: bool, num_datasets: int, seed: int):
+def run(num_datasets: int, seed: int):
     torch.set_num_threads(1)
     rows, figure_data = [], {}
     specs = (pih.rect_peg(), pih.hex_peg())
@@ -215,7 +215,7 @@ def main(argv=None):
     ap.add_argument("--out", default=OUT)
     args = ap.parse_args(argv)
     n = args.datasets or (2 if args.quick else 10)
-    rows, figure_data = run(args.quick, n, args.seed)
+    rows, figure_data = run(n, args.seed)
     name = "peg_in_hole_quick" if args.quick else "peg_in_hole"
     columns = [("shape", "shape", "s"), ("noise", "noise", "s"), ("method", "method", "s"),
                ("at_ms", "at_ms", ".1f"), ("at_batched_ms", "at_batched_ms", ".1f"),
