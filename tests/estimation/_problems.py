@@ -60,14 +60,13 @@ def touching_poses(spec, model, xi):
 def synthetic_problem(model, spec, xi_true, force=(6.0, 0.4, -0.3)):
     """``(frame_poses (T, 7), gamma (T, 6))`` explained exactly at ``xi_true``."""
     fp = touching_poses(spec, model, xi_true)
-    out = model(xi_true, fp, torch.zeros(fp.shape[0], 6, dtype=F64))
     # P at the truth, and the known force on the touching contact
     X = pose_compose(fp, model.parameterization(xi_true).expand(fp.shape))
     feats = tg.growth_distance(model.object_geometry, X, model.environment_geometry,
                                model.environment_pose)
     m = model.num_contacts
     P = model.sensor(feats.point.reshape(-1, m, 3), -feats.normal.reshape(-1, m, 3), fp)
-    k = out.gaps.argmin(-1)
+    k = feats.gap.reshape(-1, m).argmin(-1)  # the touching contact
     f = torch.zeros(fp.shape[0], m, 3, dtype=F64)
     f[torch.arange(fp.shape[0]), k] = torch.tensor(force, dtype=F64)
     gamma = (P @ f.reshape(fp.shape[0], 3 * m, 1)).squeeze(-1)

@@ -152,42 +152,25 @@ def test_implicit_derivative_matches_finite_differences_of_the_estimate():
     loss = (res.xi * w).sum()
     d_gamma, d_vert, d_p = torch.autograd.grad(loss, [g, peg.vertices, peg.p])
 
-    def fd(perturb, h):
-        vals = []
-        for s in (1.0, -1.0):
-            with torch.no_grad():
-                gam = perturb(s * h)
-                vals.append(float((_estimate(model, fp, gam, xi_star).xi * w).sum()))
+    data = gamma.clone()  # the readings the finite differences perturb in place
+
+    def fd(t, index, h):
+        """Central difference of the weighted estimate in ``t[index]`` (restored after)."""
+        with torch.no_grad():
+            base = t[index].clone()
+            vals = []
+            for s in (1.0, -1.0):
+                t[index] = base + s * h
+                vals.append(float((_estimate(model, fp, data, xi_star).xi * w).sum()))
+            t[index] = base
         return (vals[0] - vals[1]) / (2 * h)
 
     for t, c in ((0, 2), (1, 4), (2, 0)):
-        def shift(d, t=t, c=c):
-            out = gamma.clone()
-            out[t, c] += d
-            return out
-        assert fd(shift, 1e-4) == pytest.approx(float(d_gamma[t, c]), rel=1e-4, abs=1e-9)
-
-    with torch.no_grad():
-        base = peg.vertices.clone()
-    vals = []
-    for s in (1.0, -1.0):
-        with torch.no_grad():
-            peg.vertices.copy_(base)
-            peg.vertices[5, 0] += s * 1e-5
-            vals.append(float((_estimate(model, fp, gamma, xi_star).xi * w).sum()))
-    with torch.no_grad():
-        peg.vertices.copy_(base)
-    assert (vals[0] - vals[1]) / 2e-5 == pytest.approx(float(d_vert[5, 0]), rel=1e-3, abs=1e-8)
-    with torch.no_grad():
-        p0 = peg.p.clone()
-    vals = []
-    for s in (1.0, -1.0):
-        with torch.no_grad():
-            peg.p.copy_(p0 + s * 1e-3)
-            vals.append(float((_estimate(model, fp, gamma, xi_star).xi * w).sum()))
-    with torch.no_grad():
-        peg.p.copy_(p0)
-    assert (vals[0] - vals[1]) / 2e-3 == pytest.approx(float(d_p), rel=1e-3, abs=1e-9)
+        assert fd(data, (t, c), 1e-4) == pytest.approx(float(d_gamma[t, c]), rel=1e-4,
+                                                        abs=1e-9)
+    assert fd(peg.vertices, (5, 0), 1e-5) == pytest.approx(float(d_vert[5, 0]), rel=1e-3,
+                                                            abs=1e-8)
+    assert fd(peg.p, (), 1e-3) == pytest.approx(float(d_p), rel=1e-3, abs=1e-9)
 
 
 def test_bad_input_is_named(problem):
