@@ -223,8 +223,10 @@ def test_native_agrees_with_tight_diffcp():
     """f to 1e-6 and gradients to 1e-5 against cvxpylayers' DIFFCP with Clarabel at 1e-12
     tolerances, on 20 problems with sticking, sliding and apex (w = 1e4) contacts.
 
-    Where the two differ by more, DIFFCP's answer is the worse one: native has the lower
-    objective and is strictly feasible (Clarabel stops about 1e-5 short on a few problems).
+    Where the two differ by more, native's answer is at least as good: strictly feasible,
+    with an objective lower than DIFFCP's (Clarabel stops about 1e-5 short on a few
+    problems) or within native's own duality gap of it (2 m tau, about 1e-10 relative: the problem is
+    that flat along the difference).
     """
     weights = torch.linspace(-1.0, 2.0, 9, dtype=F64)
     agree, total = 0, 0
@@ -246,7 +248,7 @@ def test_native_agrees_with_tight_diffcp():
         torch.testing.assert_close(dP_n[close], dP_d[close], rtol=0, atol=1e-5)
         # the rest: native is the better solution of the same problem
         obj_n, obj_d = _objective(P, gamma, w, f_n), _objective(P, gamma, w, f_d)
-        assert bool((obj_n[~close] < obj_d[~close]).all())
+        assert bool((obj_n[~close] <= obj_d[~close] * (1 + 1e-9)).all())
         G = f_n.reshape(4, 3, 3)
         assert bool((G[..., 1:].norm(dim=-1) <= MU * G[..., 0]).all())  # strictly feasible
         assert float(df.max()) < 3e-5

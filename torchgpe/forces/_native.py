@@ -26,9 +26,14 @@ from typing import NamedTuple
 
 import torch
 
-_WARM_BUDGET = 8  # Newton steps a warm start gets at the final barrier weight
+from . import _ckernel
 
-__all__ = ["BarrierResult", "barrier_solve", "BarrierSOCP", "sensitivity_solve"]
+_WARM_BUDGET = 8  # Newton steps a warm start gets at the final barrier weight
+# barrier weight, relative to the problem's scale, of the central point that stands for the
+# exact SOCP in the compiled kernel (solution and derivatives within O(1e-12) of the SOCP's)
+_EXACT_TAU = 1e-12
+
+__all__ = ["BarrierResult", "barrier_solve", "BarrierSOCP", "central_dual", "sensitivity_solve"]
 
 
 class BarrierResult(NamedTuple):
@@ -215,29 +220,39 @@ def barrier_solve(Q, c, *, tau_final: float, smoothing: float = 0.0, max_newton:
     return BarrierResult(g, g_diff, tau_kept, it, done)
 
 
-def sensitivity_solve(Q, g, tau, rhs):
-    """Solve ``H u = rhs`` with ``H = Q + tau hess phi(g)`` at a barrier solution.
+def central_dual(g, tau):
+    """``z = 2 tau g^-1``, the dual of a barrier solution ``g`` (B, 3m) at weight ``tau`` (B,)."""
+    g0, g1 = _cone_parts(g)
+    delta = g0 * g0 - (g1 * g1).sum(-1)
+    Jg = torch.cat((g0.unsqueeze(-1), -g1), -1)
+    return ((2.0 * tau.unsqueeze(-1) / delta).unsqueeze(-1) * Jg).reshape(g.shape)
 
-    Near a cone's boundary ``hess phi`` has a rank-one part ``beta v v^T`` with ``beta`` of
-    order ``lambda^2 / tau`` (``lambda`` the cone's multiplier), so ``H`` is far too badly
-    conditioned to factorise at small ``tau``. Splitting it off gives the equivalent,
-    well-conditioned augmented (KKT-like) system::
 
-        [[M, V], [V^T, -diag(1/beta)]] [u; nu] = [rhs; 0],   M = Q + tau * blockdiag(2 diag(-1, 1, 1) / delta)
+def sensitivity_solve(Q, g, z, tau, rhs):
+    """Solve ``H u = rhs`` with ``H = Q + tau hess phi(g)`` at a central point ``(g, z)``.
+
+    On the central path ``z_k = 2 tau J g_k / delta_k`` (``delta_k = g_k0^2 - |g_k1|^2``), so
+    ``hess phi`` is ``a_k diag(-1, 1, 1) + beta_k v_k v_k^T`` with ``a_k = 2 tau / delta_k
+    = z_k0 / g_k0``, ``v_k = J g_k / |g_k|`` and ``beta_k = a_k^2 |g_k|^2 / tau``, of order
+    ``lambda^2 / tau`` next to a cone's boundary. ``a_k`` is taken from the dual ``z``:
+    ``delta_k`` itself is lost to cancellation there at small ``tau``. ``H`` is far too badly
+    conditioned to factorise at small ``tau``; splitting the rank-one part off gives the
+    equivalent, well-conditioned augmented (KKT-like) system::
+
+        [[M, V], [V^T, -diag(1/beta)]] [u; nu] = [rhs; 0],   M = Q + blockdiag(a_k diag(-1, 1, 1))
 
     whose limit as ``tau -> 0`` is the sensitivity system of the exact SOCP.
     """
     B, n = g.shape
     m = n // 3
     g0, g1 = _cone_parts(g)
-    delta = g0 * g0 - (g1 * g1).sum(-1)  # (B, m)
+    a = z.view(B, m, 3)[..., 0] / g0  # (B, m)
     Jg = torch.cat((g0.unsqueeze(-1), -g1), -1)  # (B, m, 3)
     nrm2 = (Jg * Jg).sum(-1)
-    beta = 4.0 * tau.unsqueeze(-1) * nrm2 / (delta * delta)
+    beta = a * a * nrm2 / tau.unsqueeze(-1)
     v = Jg / nrm2.sqrt().unsqueeze(-1)
     Jd = torch.tensor([-1.0, 1.0, 1.0], dtype=g.dtype, device=g.device)
-    blocks = (2.0 * tau.unsqueeze(-1) / delta)[..., None, None] * torch.diag(Jd)
-    M = Q + _block_diag(blocks)
+    M = Q + _block_diag(a[..., None, None] * torch.diag(Jd))
     V = g.new_zeros(B, m, 3, m)
     idx = torch.arange(m, device=g.device)
     V[:, idx, :, idx] = v.transpose(0, 1)
@@ -252,43 +267,55 @@ class BarrierSOCP(torch.autograd.Function):
     """``g*(Q, c)`` of the barrier problem, differentiated implicitly (module docstring).
 
     Inputs ``Q (B, 3m, 3m)``, ``c (B, 3m)``, then ``tau_final``, ``smoothing`` (floats),
-    ``max_newton`` and an optional warm start ``initial (B, 3m)`` (not differentiated). Outputs ``g (B, 3m)``, then non-differentiable ``converged (B,)``, the
-    Newton step counts, and the centred point and barrier weight used for the derivatives
-    (see ``diff_tau`` of :func:`barrier_solve`). The barrier weight at the end of an
-    exact solve (``smoothing == 0``) scales with the data; the derivatives hold it fixed,
-    which is the ``tau -> 0`` limit that approximates the exact SOCP's derivative.
+    ``max_newton`` and an optional warm start ``initial (B, 3m)`` (not differentiated).
+    Outputs ``g (B, 3m)``, then non-differentiable ``converged (B,)``, the iteration counts,
+    and the central point ``(g, z)`` and barrier weight used for the derivatives.
+
+    On CPU the compiled primal-dual kernel (``_socp_kernel.c``) solves for one central
+    point, at ``smoothing`` or, for the exact SOCP, at ``_EXACT_TAU`` relative to the
+    problem's scale, which serves for both the solution and its derivatives. Elsewhere (or
+    without a C compiler) the pure-PyTorch barrier method above runs. The barrier weight of
+    an exact solve scales with the data; the derivatives hold it fixed, which is the
+    ``tau -> 0`` limit that approximates the exact SOCP's derivative.
     """
 
     @staticmethod
     def forward(Q, c, tau_final, smoothing, max_newton, initial=None):
+        initial = None if initial is None else initial.detach()
+        if Q.device.type == "cpu" and _ckernel.kernel_available():
+            tau = torch.full_like(c[:, 0], smoothing)
+            g, z, tau, it, status = _ckernel.socp_solve(
+                Q.detach(), c.detach(), tau, 0.0 if smoothing > 0 else _EXACT_TAU, initial,
+                max_iter=max_newton, warm_budget=_WARM_BUDGET)
+            return g, status == 1, it, g.clone(), z, tau
         res = barrier_solve(Q, c, tau_final=tau_final, smoothing=smoothing,
-                            max_newton=max_newton,
-                            initial=None if initial is None else initial.detach())
-        return res.g, res.converged, res.iterations, res.g_diff, res.tau
+                            max_newton=max_newton, initial=initial)
+        return (res.g, res.converged, res.iterations, res.g_diff,
+                central_dual(res.g_diff, res.tau), res.tau)
 
     @staticmethod
     def setup_context(ctx, inputs, output):
         Q = inputs[0]
-        _, conv, it, g_diff, tau = output
-        ctx.mark_non_differentiable(conv, it, g_diff, tau)
-        ctx.save_for_backward(Q, g_diff, conv, tau)
-        ctx.save_for_forward(Q, g_diff, conv, tau)
+        _, conv, it, g_diff, z_diff, tau = output
+        ctx.mark_non_differentiable(conv, it, g_diff, z_diff, tau)
+        ctx.save_for_backward(Q, g_diff, z_diff, conv, tau)
+        ctx.save_for_forward(Q, g_diff, z_diff, conv, tau)
 
     @staticmethod
     def backward(ctx, g_bar, *unused):
-        Q, g, conv, tau = ctx.saved_tensors
-        u = sensitivity_solve(Q, g, tau, g_bar)
+        Q, g, z, conv, tau = ctx.saved_tensors
+        u = sensitivity_solve(Q, g, z, tau, g_bar)
         u = torch.where(conv.unsqueeze(-1), u, torch.zeros_like(u))
         return -u.unsqueeze(-1) * g.unsqueeze(-2), u, None, None, None, None
 
     @staticmethod
     def jvp(ctx, dQ, dc, *unused):
-        Q, g, conv, tau = ctx.saved_tensors
+        Q, g, z, conv, tau = ctx.saved_tensors
         rhs = torch.zeros_like(g)
         if dc is not None:
             rhs = rhs + dc
         if dQ is not None:
             rhs = rhs - (dQ @ g.unsqueeze(-1)).squeeze(-1)
-        dg = sensitivity_solve(Q, g, tau, rhs)
+        dg = sensitivity_solve(Q, g, z, tau, rhs)
         dg = torch.where(conv.unsqueeze(-1), dg, torch.zeros_like(dg))
-        return dg, None, None, None, None
+        return dg, None, None, None, None, None

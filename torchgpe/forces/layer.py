@@ -196,7 +196,7 @@ class ContactForceLayer(nn.Module):
         c = D_inv * (P.transpose(-1, -2) @ gamma.unsqueeze(-1)).squeeze(-1)
         g0 = None if f0 is None else f0 * self._cone_scale.detach()
         # (a warm start that does not centre quickly restarts cold inside barrier_solve)
-        g, conv, iters, _, _ = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
+        g, conv, iters, _, _, _ = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
                                                  self.max_iterations, g0)
         return g * D_inv, conv, iters
 
