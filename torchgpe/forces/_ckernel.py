@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["kernel_available", "socp_solve"]
+__all__ = ["kernel_available", "socp_sensitivity", "socp_solve"]
 
 _SOURCE = Path(__file__).with_name("_socp_kernel.c")
 _FLAGS = ["-O3", "-shared", "-fPIC", "-std=c99"]
@@ -52,6 +52,9 @@ def _build() -> ctypes.CDLL | None:
     f.restype = ctypes.c_int64
     f.argtypes = ([ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 3 + [ctypes.c_double]
                   + [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 5)
+    h = lib.tg_socp_sensitivity
+    h.restype = ctypes.c_int64
+    h.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 6
     return lib
 
 
@@ -97,3 +100,18 @@ def socp_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
     if rc != 0:
         raise MemoryError("the native force solver's C kernel could not allocate its workspace")
     return g, z, tau_out, iters, status
+
+
+def socp_sensitivity(Q, g, z, tau, rhs):
+    """``u`` of :func:`torchgpe.forces._native.sensitivity_solve`, computed by the kernel.
+
+    Q (B, 3m, 3m), g, z, rhs (B, 3m), tau (B,): float64 CPU tensors. Returns u (B, 3m).
+    """
+    B, n = g.shape
+    Q, g, z, tau, rhs = (t.detach().contiguous() for t in (Q, g, z, tau, rhs))
+    u = torch.empty_like(rhs)
+    bad = _lib.tg_socp_sensitivity(B, n // 3, Q.data_ptr(), g.data_ptr(), z.data_ptr(),
+                                   tau.data_ptr(), rhs.data_ptr(), u.data_ptr())
+    if bad < 0:
+        raise MemoryError("the native force solver's C kernel could not allocate its workspace")
+    return u

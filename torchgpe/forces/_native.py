@@ -33,7 +33,7 @@ _WARM_BUDGET = 8  # Newton steps a warm start gets at the final barrier weight
 # exact SOCP in the compiled kernel (solution and derivatives within O(1e-12) of the SOCP's)
 _EXACT_TAU = 1e-12
 
-__all__ = ["BarrierResult", "barrier_solve", "BarrierSOCP", "central_dual", "sensitivity_solve"]
+__all__ = ["BarrierResult", "barrier_solve", "NativeForces", "central_dual", "sensitivity_solve"]
 
 
 class BarrierResult(NamedTuple):
@@ -263,13 +263,42 @@ def sensitivity_solve(Q, g, z, tau, rhs):
     return sol[:, :n]
 
 
-class BarrierSOCP(torch.autograd.Function):
-    """``g*(Q, c)`` of the barrier problem, differentiated implicitly (module docstring).
+def _sensitivity(Q, g, z, tau, rhs):
+    """:func:`sensitivity_solve`, by the compiled kernel on CPU."""
+    if g.device.type == "cpu" and _ckernel.kernel_available():
+        return _ckernel.socp_sensitivity(Q, g, z, tau, rhs)
+    return sensitivity_solve(Q, g, z, tau, rhs)
 
-    Inputs ``Q (B, 3m, 3m)``, ``c (B, 3m)``, then ``tau_final``, ``smoothing`` (floats),
-    ``max_newton`` and an optional warm start ``initial (B, 3m)`` (not differentiated).
-    Outputs ``g (B, 3m)``, then non-differentiable ``converged (B,)``, the iteration counts,
-    and the central point ``(g, z)`` and barrier weight used for the derivatives.
+
+def _solve(Q, c, smoothing, max_newton, initial):
+    """(g, converged, iterations, g_diff, z_diff, tau) of the barrier problem, no grad."""
+    if Q.device.type == "cpu" and _ckernel.kernel_available():
+        # the compiled primal-dual solver: one central point, for f and derivatives
+        tau = torch.full_like(c[:, 0], smoothing)
+        g, z, tau, it, status = _ckernel.socp_solve(
+            Q, c, tau, 0.0 if smoothing > 0 else _EXACT_TAU, initial,
+            max_iter=max_newton, warm_budget=_WARM_BUDGET)
+        return g, status == 1, it, g, z, tau
+    res = barrier_solve(Q, c, tau_final=1e-13, smoothing=smoothing, max_newton=max_newton,
+                        initial=initial)
+    return (res.g, res.converged, res.iterations, res.g_diff,
+            central_dual(res.g_diff, res.tau), res.tau)
+
+
+class NativeForces(torch.autograd.Function):
+    """Forces ``f*(P, gamma, w)`` of eq. 10 in the cone variables ``g = D f``, differentiated
+    implicitly (module docstring).
+
+    With ``Ps = P D^-1`` the problem is ``Q = Ps^T Ps + diag(w D^-2)``, ``c = Ps^T gamma``,
+    and ``f = D^-1 g``. The backward and forward-mode rules go straight from ``f_bar`` to
+    ``P_bar, gamma_bar, w_bar`` (``u = D^-1 H^-1 D^-1 f_bar``)::
+
+        gamma_bar = P u,   P_bar = gamma u^T - P (u f^T + f u^T),   w_bar = -u * f
+
+    Inputs ``P (B, n, 3m)``, ``gamma (B, n)``, ``w (B, 3m)`` (per force component), then
+    ``D_inv (3m,)``, ``smoothing``, ``max_newton`` and an optional warm start ``initial
+    (B, 3m)`` in the cone variables (none of them differentiated). Outputs ``f (B, 3m)``,
+    then non-differentiable ``converged (B,)`` and the iteration counts (B,).
 
     On CPU the compiled primal-dual kernel (``_socp_kernel.c``) solves for one central
     point, at ``smoothing`` or, for the exact SOCP, at ``_EXACT_TAU`` relative to the
@@ -280,42 +309,51 @@ class BarrierSOCP(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(Q, c, tau_final, smoothing, max_newton, initial=None):
-        initial = None if initial is None else initial.detach()
-        if Q.device.type == "cpu" and _ckernel.kernel_available():
-            tau = torch.full_like(c[:, 0], smoothing)
-            g, z, tau, it, status = _ckernel.socp_solve(
-                Q.detach(), c.detach(), tau, 0.0 if smoothing > 0 else _EXACT_TAU, initial,
-                max_iter=max_newton, warm_budget=_WARM_BUDGET)
-            return g, status == 1, it, g.clone(), z, tau
-        res = barrier_solve(Q, c, tau_final=tau_final, smoothing=smoothing,
-                            max_newton=max_newton, initial=initial)
-        return (res.g, res.converged, res.iterations, res.g_diff,
-                central_dual(res.g_diff, res.tau), res.tau)
+    def forward(P, gamma, w, D_inv, smoothing, max_newton, initial=None):
+        Ps = P * D_inv
+        Q = Ps.transpose(-1, -2) @ Ps + torch.diag_embed(w * (D_inv * D_inv))
+        c = (gamma.unsqueeze(-2) @ Ps).squeeze(-2)
+        g, conv, it, g_diff, z_diff, tau = _solve(Q, c, smoothing, max_newton, initial)
+        return g * D_inv, conv, it, Q, g_diff * D_inv, z_diff, tau
 
     @staticmethod
     def setup_context(ctx, inputs, output):
-        Q = inputs[0]
-        _, conv, it, g_diff, z_diff, tau = output
-        ctx.mark_non_differentiable(conv, it, g_diff, z_diff, tau)
-        ctx.save_for_backward(Q, g_diff, z_diff, conv, tau)
-        ctx.save_for_forward(Q, g_diff, z_diff, conv, tau)
+        P, gamma, _, D_inv = inputs[:4]
+        _, conv, it, Q, f_diff, z_diff, tau = output
+        ctx.mark_non_differentiable(conv, it, Q, f_diff, z_diff, tau)
+        saved = (P, gamma, D_inv, Q, f_diff, z_diff, conv, tau)
+        ctx.save_for_backward(*saved)
+        ctx.save_for_forward(*saved)
 
     @staticmethod
-    def backward(ctx, g_bar, *unused):
-        Q, g, z, conv, tau = ctx.saved_tensors
-        u = sensitivity_solve(Q, g, z, tau, g_bar)
-        u = torch.where(conv.unsqueeze(-1), u, torch.zeros_like(u))
-        return -u.unsqueeze(-1) * g.unsqueeze(-2), u, None, None, None, None
+    def _u(ctx, rhs):
+        """``D^-1 H^-1 rhs`` at the derivative point, zero where the solve failed."""
+        P, gamma, D_inv, Q, f, z, conv, tau = ctx.saved_tensors
+        u = _sensitivity(Q, f / D_inv, z, tau, rhs)
+        return torch.where(conv.unsqueeze(-1), u * D_inv, torch.zeros_like(u))
 
     @staticmethod
-    def jvp(ctx, dQ, dc, *unused):
-        Q, g, z, conv, tau = ctx.saved_tensors
-        rhs = torch.zeros_like(g)
-        if dc is not None:
-            rhs = rhs + dc
-        if dQ is not None:
-            rhs = rhs - (dQ @ g.unsqueeze(-1)).squeeze(-1)
-        dg = sensitivity_solve(Q, g, z, tau, rhs)
-        dg = torch.where(conv.unsqueeze(-1), dg, torch.zeros_like(dg))
-        return dg, None, None, None, None, None
+    def backward(ctx, f_bar, *unused):
+        P, gamma, D_inv, _, f, _, _, _ = ctx.saved_tensors
+        u = NativeForces._u(ctx, f_bar * D_inv)
+        gamma_bar = (P @ u.unsqueeze(-1)).squeeze(-1)
+        Pu, Pf = P @ u.unsqueeze(-1), P @ f.unsqueeze(-1)  # (B, n, 1)
+        P_bar = (gamma.unsqueeze(-1) - Pf) * u.unsqueeze(-2) - Pu * f.unsqueeze(-2)
+        return P_bar, gamma_bar, -u * f, None, None, None, None
+
+    @staticmethod
+    def jvp(ctx, dP, dgamma, dw, *unused):
+        P, gamma, D_inv, _, f, _, _, _ = ctx.saved_tensors
+        # rhs = D^-1 [dP^T (gamma - P f) + P^T (dgamma - dP f) - dw * f]
+        r = torch.zeros_like(gamma)
+        rhs = torch.zeros_like(f)
+        if dP is not None:
+            res = gamma - (P @ f.unsqueeze(-1)).squeeze(-1)
+            rhs = rhs + (res.unsqueeze(-2) @ dP).squeeze(-2)
+            r = r - (dP @ f.unsqueeze(-1)).squeeze(-1)
+        if dgamma is not None:
+            r = r + dgamma
+        rhs = rhs + (r.unsqueeze(-2) @ P).squeeze(-2)
+        if dw is not None:
+            rhs = rhs - dw * f
+        return NativeForces._u(ctx, rhs * D_inv), None, None, None, None, None, None

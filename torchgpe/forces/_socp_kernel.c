@@ -335,3 +335,79 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
     free(work);
     return 0;
 }
+
+/* Derivatives at a central point (g, z) of barrier weight tau: per problem, solve
+ *
+ *     [[M, V], [V', -diag(1/beta)]] [u; nu] = [rhs; 0],  M = Q + blockdiag(a_k diag(-1, 1, 1))
+ *
+ * with a_k = z_k0 / g_k0, v_k = J g_k / |g_k|, beta_k = a_k^2 |g_k|^2 / tau (the
+ * well-conditioned form of (Q + tau hess phi(g)) u = rhs; see sensitivity_solve in
+ * _native.py) by Gaussian elimination with partial pivoting. Returns the number of
+ * problems whose system was singular (their u is NaN). */
+int64_t tg_socp_sensitivity(int64_t B, int64_t m, const double *Q_all, const double *g_all,
+                            const double *z_all, const double *tau_all, const double *rhs_all,
+                            double *u_out) {
+    const int n = (int)(3 * m), N = (int)(4 * m);
+    double *K = (double *)malloc(sizeof(double) * ((size_t)N * N + N));
+    if (!K) return -1;
+    double *x = K + (size_t)N * N;
+    int64_t singular = 0;
+    for (int64_t b = 0; b < B; ++b) {
+        const double *Q = Q_all + (size_t)b * n * n, *g = g_all + (size_t)b * n;
+        const double *z = z_all + (size_t)b * n, *rhs = rhs_all + (size_t)b * n;
+        memset(K, 0, sizeof(double) * (size_t)N * N);
+        for (int i = 0; i < n; ++i)
+            for (int j = 0; j < n; ++j) K[(size_t)i * N + j] = Q[(size_t)i * n + j];
+        for (int k = 0; k < m; ++k) {
+            const double *gk = g + 3 * k;
+            double a = z[3 * k] / gk[0];
+            double nrm2 = gk[0] * gk[0] + gk[1] * gk[1] + gk[2] * gk[2], nrm = sqrt(nrm2);
+            double beta = a * a * nrm2 / tau_all[b];
+            double v[3] = {gk[0] / nrm, -gk[1] / nrm, -gk[2] / nrm};
+            K[(size_t)(3 * k) * N + 3 * k] -= a;
+            K[(size_t)(3 * k + 1) * N + 3 * k + 1] += a;
+            K[(size_t)(3 * k + 2) * N + 3 * k + 2] += a;
+            for (int i = 0; i < 3; ++i) {
+                K[(size_t)(3 * k + i) * N + n + k] = v[i];
+                K[(size_t)(n + k) * N + 3 * k + i] = v[i];
+            }
+            K[(size_t)(n + k) * N + n + k] = -1.0 / beta;
+        }
+        for (int i = 0; i < N; ++i) x[i] = i < n ? rhs[i] : 0.0;
+        int ok = 1;
+        for (int col = 0; col < N && ok; ++col) {
+            int piv = col;
+            double best = fabs(K[(size_t)col * N + col]);
+            for (int i = col + 1; i < N; ++i)
+                if (fabs(K[(size_t)i * N + col]) > best) { best = fabs(K[(size_t)i * N + col]); piv = i; }
+            if (!(best > 0.0) || !isfinite(best)) { ok = 0; break; }
+            if (piv != col) {
+                for (int j = col; j < N; ++j) {
+                    double t = K[(size_t)col * N + j];
+                    K[(size_t)col * N + j] = K[(size_t)piv * N + j];
+                    K[(size_t)piv * N + j] = t;
+                }
+                double t = x[col]; x[col] = x[piv]; x[piv] = t;
+            }
+            const double *Kc = K + (size_t)col * N;
+            for (int i = col + 1; i < N; ++i) {
+                double *Ki = K + (size_t)i * N;
+                double f = Ki[col] / Kc[col];
+                if (f == 0.0) continue;
+                for (int j = col; j < N; ++j) Ki[j] -= f * Kc[j];
+                x[i] -= f * x[col];
+            }
+        }
+        if (ok)
+            for (int i = N - 1; i >= 0; --i) {
+                const double *Ki = K + (size_t)i * N;
+                double t = x[i];
+                for (int j = i + 1; j < N; ++j) t -= Ki[j] * x[j];
+                x[i] = t / Ki[i];
+            }
+        for (int i = 0; i < n; ++i) u_out[(size_t)b * n + i] = ok ? x[i] : NAN;
+        singular += !ok;
+    }
+    free(K);
+    return singular;
+}

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from .._validation import check_float_tensor, check_same_dtype_device
-from ._native import BarrierSOCP
+from ._native import NativeForces
 
 __all__ = ["ContactForceLayer", "ForceSolveError", "ForceSolveInfo"]
 
@@ -117,6 +117,7 @@ class ContactForceLayer(nn.Module):
         scale = torch.ones(self.m, 3, dtype=torch.float64)
         scale[:, 0] = mu
         self.register_buffer("_cone_scale", scale.reshape(-1))  # g = D f
+        self.register_buffer("_cone_inv", 1.0 / scale.reshape(-1))
         self.register_buffer("whitener", covariance_whitener(covariance, self.n, torch.float64))
         self._layer = self._build_cvxpy_layer() if solver != "native" else None
 
@@ -170,7 +171,8 @@ class ContactForceLayer(nn.Module):
         if self.whitener is not None:
             P64 = self.whitener @ P64
             g64 = (self.whitener @ g64.unsqueeze(-1)).squeeze(-1)
-        w_rep = torch.neg(-self.regularization - w64.repeat_interleave(3, dim=-1))  # w + eps
+        w_rep = torch.neg(-self.regularization - w64.unsqueeze(-1).expand(-1, self.m, 3)
+                          .reshape(-1, m3))  # w + eps, per force component
         if self.solver == "native":
             f0 = None
             if initial_forces is not None:
@@ -190,15 +192,11 @@ class ContactForceLayer(nn.Module):
         return f
 
     def _solve_native(self, P, gamma, w_rep, f0=None):
-        D_inv = torch.reciprocal(self._cone_scale)
-        Q = P.transpose(-1, -2) @ P + torch.diag_embed(w_rep)
-        Q = D_inv[:, None] * Q * D_inv[None, :]
-        c = D_inv * (P.transpose(-1, -2) @ gamma.unsqueeze(-1)).squeeze(-1)
-        g0 = None if f0 is None else f0 * self._cone_scale.detach()
-        # (a warm start that does not centre quickly restarts cold inside barrier_solve)
-        g, conv, iters, _, _, _ = BarrierSOCP.apply(Q, c, 1e-13, self.smoothing,
-                                                 self.max_iterations, g0)
-        return g * D_inv, conv, iters
+        g0 = None if f0 is None else f0 * self._cone_scale
+        # (a warm start that does not centre quickly restarts cold inside the solver)
+        f, conv, iters, *_ = NativeForces.apply(P, gamma, w_rep, self._cone_inv, self.smoothing,
+                                                self.max_iterations, g0)
+        return f, conv, iters
 
     def _solve_cvxpy(self, P, gamma, w_rep):
         args = ({"solve_method": self.cone_solver, **self.cone_solver_args}
