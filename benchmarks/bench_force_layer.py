@@ -3,6 +3,9 @@
 Batch sizes 1, 9, 100, 300 and m = 4, 6 contacts (n = 6 force/torque rows per contact
 step, 3 steps: n = 18), all backends in the same run on the same data; prints the ratio of
 each backend's time to MOREAU's and the largest force difference to the native solution.
+"native" is the default native backend (its compiled C kernel on CPU); "native-pytorch" is
+the same backend on its pure-PyTorch path (what runs on other devices, or without a C
+compiler). The kernel is built before timing starts.
 
     python benchmarks/bench_force_layer.py            # full
     python benchmarks/bench_force_layer.py --quick    # seconds
@@ -16,11 +19,14 @@ import argparse
 import os
 import time
 
+import contextlib
+from unittest import mock
+
 import numpy as np
 import torch
 
 from _results import write_results
-from torchgpe.forces import ContactForceLayer
+from torchgpe.forces import ContactForceLayer, _ckernel
 
 
 def problem(batch, m, n, seed=0):
@@ -64,21 +70,26 @@ def main():
     if args.quick:
         args.batch_sizes, args.contacts, args.min_time = [1, 9], [4], 0.0
     torch.set_num_threads(1)
+    if not _ckernel.kernel_available():
+        print("warning: no C kernel; 'native' runs its PyTorch path too")
     rows = []
     for m in args.contacts:
         for batch in args.batch_sizes:
             P, gamma, w = problem(batch, m, 18)
             res = {}
-            for solver in ("native", "MOREAU", "DIFFCP"):
-                layer = ContactForceLayer(m, 18, 0.5, solver=solver)
-                res[solver] = time_fb(layer, P, gamma, w, args.min_time)
+            for solver in ("native", "native-pytorch", "MOREAU", "DIFFCP"):
+                layer = ContactForceLayer(m, 18, 0.5, solver=solver.split("-")[0])
+                path = (mock.patch.object(_ckernel, "kernel_available", lambda: False)
+                        if solver == "native-pytorch" else contextlib.nullcontext())
+                with path:
+                    res[solver] = time_fb(layer, P, gamma, w, args.min_time)
             base = res["MOREAU"][0]
             for solver, (t, f) in res.items():
                 row = dict(m=m, batch=batch, solver=solver, fwd_bwd_ms=t * 1e3,
                            ratio_to_moreau=t / base,
                            max_abs_diff_to_native=float((f - res["native"][1]).abs().max()))
                 rows.append(row)
-                print(f"m={m} batch={batch:4d} {solver:7s} fwd+bwd {t * 1e3:9.2f} ms  "
+                print(f"m={m} batch={batch:4d} {solver:14s} fwd+bwd {t * 1e3:9.2f} ms  "
                       f"x{t / base:6.2f} of MOREAU  |f - f_native| {row['max_abs_diff_to_native']:.1e}",
                       flush=True)
     write_results(args.out, "bench_force_layer" + ("_quick" if args.quick else ""), rows, [

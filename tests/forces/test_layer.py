@@ -1,5 +1,6 @@
 """ContactForceLayer: agreement with a direct cvxpy solve, derivatives, errors."""
 
+import contextlib
 import copy
 
 import cvxpy as cp
@@ -8,7 +9,7 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from torchgpe.forces import ContactForceLayer, ForceSolveError
+from torchgpe.forces import ContactForceLayer, ForceSolveError, _ckernel
 from _helpers import make_generator
 
 F64 = torch.float64
@@ -148,8 +149,80 @@ def test_smoothing_native_matches_diffcp_and_vanishes():
     assert (small - exact).abs().max() < 0.1 * (smooth - exact).abs().max()
 
 
-def test_default_backend_is_moreau():
-    assert ContactForceLayer(2, 6, MU).solver == "MOREAU"
+def test_default_backend_is_native():
+    assert ContactForceLayer(2, 6, MU).solver == "native"
+
+
+@contextlib.contextmanager
+def native_path(kernel: bool):
+    """The native backend on its compiled kernel, or on its pure-PyTorch path (as on GPU,
+    or without a C compiler)."""
+    with pytest.MonkeyPatch.context() as mp:
+        if not kernel:
+            mp.setattr(_ckernel, "kernel_available", lambda: False)
+        yield
+
+
+def test_compiled_kernel_is_used_on_cpu():
+    assert _ckernel.kernel_available()  # CI has a C compiler: the speed target rests on it
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 1e-2])
+def test_pytorch_path_agrees_with_the_kernel(smoothing):
+    """The pure-PyTorch barrier solver and the compiled primal-dual kernel: same f and
+    gradients (both ways) on sticking, sliding and apex contacts."""
+    weights = torch.linspace(-1.0, 2.0, 9, dtype=F64)
+    P, gamma, w = instance(56, B=8, m=3, n=12)
+    tangent = torch.randn(12, generator=make_generator(57), dtype=F64)
+    out = {}
+    for kernel in (False, True):
+        with native_path(kernel):
+            layer = ContactForceLayer(3, 12, MU, solver="native", smoothing=smoothing)
+            Pg, gg = P.clone().requires_grad_(), gamma.clone().requires_grad_()
+            f = layer(Pg, gg, w)
+            (f * weights).sum().backward()
+            with torch.autograd.forward_ad.dual_level():
+                fd = layer(P, torch.autograd.forward_ad.make_dual(gamma, tangent.expand(8, 12)), w)
+                jvp = torch.autograd.forward_ad.unpack_dual(fd).tangent
+            out[kernel] = (f.detach(), Pg.grad, gg.grad, jvp)
+    (f_p, *grads_p), (f_k, *grads_k) = out[False], out[True]
+    torch.testing.assert_close(f_p, f_k, rtol=0, atol=1e-8)
+    for a, b in zip(grads_p, grads_k):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-8 if smoothing else 2e-4)
+    if smoothing == 0:
+        # the exact SOCP's derivatives: the kernel's are the closer to finite differences
+        # (the PyTorch path takes them at a larger relative barrier weight, 1e-10 of a scale
+        # that the heavily penalised contact dominates)
+        fd = torch.zeros_like(gamma)
+        with native_path(True):
+            layer = ContactForceLayer(3, 12, MU, solver="native")
+            for i in range(12):
+                e = torch.zeros_like(gamma)
+                e[:, i] = 1e-4
+                fd[:, i] = ((layer(P, gamma + e, w) - layer(P, gamma - e, w)) * weights).sum(-1) / 2e-4
+        err_p, err_k = (grads_p[1] - fd).abs().max(), (grads_k[1] - fd).abs().max()
+        assert err_k < 1e-5 and err_k < err_p
+
+
+def test_pytorch_path_gradcheck():
+    P, gamma, w = _smooth_instance()
+    args = tuple(t.clone().requires_grad_() for t in (P, gamma, w))
+    with native_path(kernel=False):
+        layer = ContactForceLayer(2, 6, MU, solver="native")
+        assert gradcheck(layer, args, atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(layer(P, gamma, w), direct(P, gamma, w), rtol=0, atol=1e-5)
+
+
+def test_kernel_build_failure_falls_back_to_pytorch(monkeypatch, tmp_path):
+    monkeypatch.setattr(_ckernel, "_lib", None)
+    monkeypatch.setattr(_ckernel, "_failed", False)
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    monkeypatch.setenv("TORCHGPE_CACHE", str(tmp_path))
+    with pytest.warns(RuntimeWarning, match="could not be built"):
+        assert not _ckernel.kernel_available()
+    P, gamma, w = instance(58, B=2)
+    f = ContactForceLayer(3, 9, MU)(P, gamma, w)  # still solves, on the PyTorch path
+    torch.testing.assert_close(f, direct(P, gamma, w), rtol=0, atol=1e-5)
 
 
 def test_errors_and_failures():

@@ -57,10 +57,12 @@ class ContactForceLayer(nn.Module):
         num_contacts: ``m``.
         num_measurements: ``n``.
         friction: ``mu > 0``, a float or ``m`` floats.
-        solver: ``"MOREAU"`` (default: the fastest backend measured by
-            ``benchmarks/bench_force_layer.py``), ``"DIFFCP"`` (cvxpylayers backends), or
-            ``"native"`` (batched log-barrier Newton in PyTorch with implicit derivatives:
-            the most accurate, about 1e-9 from a tight Clarabel solve, but slower so far).
+        solver: ``"native"`` (default: the fastest backend measured by
+            ``benchmarks/bench_force_layer.py``, and the most accurate, about 1e-8 from a
+            tight Clarabel solve): a batched primal-dual interior-point solver with implicit
+            derivatives, compiled from C on first use for CPU tensors (a pure-PyTorch
+            barrier solver elsewhere, or where no C compiler works); ``"MOREAU"`` or
+            ``"DIFFCP"``: the cvxpylayers backends.
         smoothing: barrier weight of the smoothed friction cone; 0 solves the exact SOCP.
             Native and DIFFCP only (it adds ``-smoothing * sum_k log det`` of the cones).
         covariance: optional (n x n) SPD ``Sigma``; the problem is whitened by its Cholesky
@@ -81,7 +83,7 @@ class ContactForceLayer(nn.Module):
     """
 
     def __init__(self, num_contacts: int, num_measurements: int, friction, *,
-                 solver: str = "MOREAU", smoothing: float = 0.0, covariance=None,
+                 solver: str = "native", smoothing: float = 0.0, covariance=None,
                  regularization: float = 1e-9, cone_solver: str = "CLARABEL",
                  cone_solver_args: dict | None = None, max_iterations: int = 300):
         super().__init__()
