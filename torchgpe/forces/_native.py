@@ -1,4 +1,9 @@
-"""Batched log-barrier Newton solver for the contact-force SOCP, with implicit derivatives.
+"""The native backend of the contact-force SOCP: solvers and implicit derivatives.
+
+On CPU the solve is the compiled primal-dual interior-point kernel (``_socp_kernel.c``,
+via ``_ckernel``); this module holds its PyTorch counterpart (a batched log-barrier Newton
+solver, for other devices and for machines without a C compiler), the implicit derivatives
+shared by both, and the autograd Function :class:`NativeForces`.
 
 After the change of variables ``g_k = (mu f_n, f_t1, f_t2)`` every friction cone is the
 standard second-order cone ``g0 >= ||(g1, g2)||``, and eq. 10 (with the quadratic penalty
@@ -328,7 +333,7 @@ class NativeForces(torch.autograd.Function):
     @staticmethod
     def _u(ctx, rhs):
         """``D^-1 H^-1 rhs`` at the derivative point, zero where the solve failed."""
-        P, gamma, D_inv, Q, f, z, conv, tau = ctx.saved_tensors
+        _, _, D_inv, Q, f, z, conv, tau = ctx.saved_tensors
         u = _sensitivity(Q, f / D_inv, z, tau, rhs)
         return torch.where(conv.unsqueeze(-1), u * D_inv, torch.zeros_like(u))
 

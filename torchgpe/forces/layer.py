@@ -22,7 +22,7 @@ class ForceSolveError(RuntimeError):
 
 class ForceSolveInfo(NamedTuple):
     converged: torch.Tensor  # (...) bool
-    iterations: torch.Tensor | None  # (...) Newton steps (native backend only)
+    iterations: torch.Tensor | None  # (...) solver iterations (native backend only)
 
 
 def covariance_whitener(covariance, n: int, dtype: torch.dtype) -> torch.Tensor | None:
@@ -72,7 +72,7 @@ class ContactForceLayer(nn.Module):
         cone_solver_args: settings passed to that cone solver on every DIFFCP call, e.g.
             ``{"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}`` for
             Clarabel, which makes DIFFCP agree with the native backend to about 1e-6.
-        max_iterations: Newton-step cap of the native backend.
+        max_iterations: iteration cap of the native backend (interior-point or Newton steps).
 
     Call ``layer(P, gamma, w)`` with ``P (..., n, 3m)``, ``gamma (..., n)``, ``w (..., m)``;
     leading dims broadcast. Returns ``f (..., 3m)`` in the input dtype (the solve runs in
