@@ -169,12 +169,12 @@ def test_compiled_kernel_is_used_on_cpu():
 
 @pytest.mark.parametrize("smoothing", [0.0, 1e-2])
 def test_pytorch_path_agrees_with_the_kernel(smoothing):
-    """The pure-PyTorch barrier solver and the compiled primal-dual kernel: same f and
-    gradients (both ways) on sticking, sliding and apex contacts."""
+    """The compiled primal-dual kernel and its PyTorch twin: same f and gradients (both
+    modes) on sticking, sliding and apex contacts."""
     weights = torch.linspace(-1.0, 2.0, 9, dtype=F64)
     P, gamma, w = instance(56, B=8, m=3, n=12)
     tangent = torch.randn(12, generator=make_generator(57), dtype=F64)
-    out = {}
+    out, iterations = {}, {}
     for kernel in (False, True):
         with native_path(kernel):
             layer = ContactForceLayer(3, 12, MU, solver="native", smoothing=smoothing)
@@ -184,24 +184,23 @@ def test_pytorch_path_agrees_with_the_kernel(smoothing):
             with torch.autograd.forward_ad.dual_level():
                 fd = layer(P, torch.autograd.forward_ad.make_dual(gamma, tangent.expand(8, 12)), w)
                 jvp = torch.autograd.forward_ad.unpack_dual(fd).tangent
+            # a warm start from the solution of a nearby problem: same answer, same path
+            _, info = layer(P, 1.001 * gamma, w, initial_forces=f.detach(), return_info=True)
+            iterations[kernel] = info.iterations
             out[kernel] = (f.detach(), Pg.grad, gg.grad, jvp)
     (f_p, *grads_p), (f_k, *grads_k) = out[False], out[True]
-    torch.testing.assert_close(f_p, f_k, rtol=0, atol=1e-8)
+    assert (iterations[False] - iterations[True]).abs().max() <= 1
+    torch.testing.assert_close(f_p, f_k, rtol=0, atol=1e-9)
     for a, b in zip(grads_p, grads_k):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-8 if smoothing else 2e-4)
-    if smoothing == 0:
-        # the exact SOCP's derivatives: the kernel's are the closer to finite differences
-        # (the PyTorch path takes them at a larger relative barrier weight, 1e-10 of a scale
-        # that the heavily penalised contact dominates)
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-8)
+    if smoothing == 0:  # and both are the exact SOCP's derivatives, to finite differences
         fd = torch.zeros_like(gamma)
-        with native_path(True):
-            layer = ContactForceLayer(3, 12, MU, solver="native")
-            for i in range(12):
-                e = torch.zeros_like(gamma)
-                e[:, i] = 1e-4
-                fd[:, i] = ((layer(P, gamma + e, w) - layer(P, gamma - e, w)) * weights).sum(-1) / 2e-4
-        err_p, err_k = (grads_p[1] - fd).abs().max(), (grads_k[1] - fd).abs().max()
-        assert err_k < 1e-5 and err_k < err_p
+        layer = ContactForceLayer(3, 12, MU, solver="native")
+        for i in range(12):
+            e = torch.zeros_like(gamma)
+            e[:, i] = 1e-4
+            fd[:, i] = ((layer(P, gamma + e, w) - layer(P, gamma - e, w)) * weights).sum(-1) / 2e-4
+        torch.testing.assert_close(grads_k[1], fd, rtol=0, atol=1e-6)
 
 
 def test_pytorch_path_gradcheck():
@@ -210,6 +209,9 @@ def test_pytorch_path_gradcheck():
     with native_path(kernel=False):
         layer = ContactForceLayer(2, 6, MU, solver="native")
         assert gradcheck(layer, args, atol=1e-6, rtol=1e-5)
+        assert gradcheck(layer, args, atol=1e-6, rtol=1e-5, check_forward_ad=True,
+                         check_backward_ad=False, check_undefined_grad=False,
+                         check_batched_grad=False)
         torch.testing.assert_close(layer(P, gamma, w), direct(P, gamma, w), rtol=0, atol=1e-5)
 
 
