@@ -118,7 +118,8 @@ class NativeForces(torch.autograd.Function):
     Inputs ``P (B, n, 3m)``, ``gamma (B, n)``, ``w (B, 3m)`` (per force component), then
     ``D_inv (3m,)``, ``smoothing``, ``max_newton`` and an optional warm start ``initial
     (B, 3m)`` in the cone variables (none of them differentiated). Outputs ``f (B, 3m)``,
-    then non-differentiable ``converged (B,)`` and the iteration counts (B,).
+    then non-differentiable ``converged (B,)``, the iteration counts (B,), and the ``Q``,
+    dual ``z`` and barrier weight ``tau`` that the derivatives use.
 
     One central point (module docstring) serves for both the solution and its derivatives.
     The barrier weight of an exact solve scales with the data; the derivatives hold it

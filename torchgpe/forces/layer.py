@@ -58,11 +58,11 @@ class ContactForceLayer(nn.Module):
         num_measurements: ``n``.
         friction: ``mu > 0``, a float or ``m`` floats.
         solver: ``"native"`` (default: the fastest backend measured by
-            ``benchmarks/bench_force_layer.py``, and the most accurate, about 1e-8 from a
-            tight Clarabel solve): a batched primal-dual interior-point solver with implicit
-            derivatives, compiled from C on first use for CPU tensors (a pure-PyTorch
-            barrier solver elsewhere, or where no C compiler works); ``"MOREAU"`` or
-            ``"DIFFCP"``: the cvxpylayers backends.
+            ``benchmarks/bench_force_layer.py``, and the most accurate): a batched
+            primal-dual interior-point solver with implicit derivatives, compiled from C on
+            first use for CPU tensors (the same algorithm in PyTorch on other devices, or
+            where no C compiler works); ``"MOREAU"`` or ``"DIFFCP"``: the cvxpylayers
+            backends.
         smoothing: barrier weight of the smoothed friction cone; 0 solves the exact SOCP.
             Native and DIFFCP only (it adds ``-smoothing * sum_k log det`` of the cones).
         covariance: optional (n x n) SPD ``Sigma``; the problem is whitened by its Cholesky
@@ -72,7 +72,7 @@ class ContactForceLayer(nn.Module):
         cone_solver_args: settings passed to that cone solver on every DIFFCP call, e.g.
             ``{"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}`` for
             Clarabel, which makes DIFFCP agree with the native backend to about 1e-6.
-        max_iterations: iteration cap of the native backend (interior-point or Newton steps).
+        max_iterations: interior-point iteration cap of the native backend.
 
     Call ``layer(P, gamma, w)`` with ``P (..., n, 3m)``, ``gamma (..., n)``, ``w (..., m)``;
     leading dims broadcast. Returns ``f (..., 3m)`` in the input dtype (the solve runs in
@@ -119,7 +119,7 @@ class ContactForceLayer(nn.Module):
         scale = torch.ones(self.m, 3, dtype=torch.float64)
         scale[:, 0] = mu
         self.register_buffer("_cone_scale", scale.reshape(-1))  # g = D f
-        self.register_buffer("_cone_inv", 1.0 / scale.reshape(-1))
+        self.register_buffer("_cone_inv", 1.0 / scale.reshape(-1), persistent=False)
         self.register_buffer("whitener", covariance_whitener(covariance, self.n, torch.float64))
         self._layer = self._build_cvxpy_layer() if solver != "native" else None
 
