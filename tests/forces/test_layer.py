@@ -335,3 +335,46 @@ def test_native_agrees_with_tight_diffcp():
     assert agree >= 0.75 * total
     with pytest.raises(ValueError, match="cone_solver_args"):
         ContactForceLayer(3, 12, MU, solver="native", cone_solver_args=TIGHT_CLARABEL)
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_native_solver_converges_on_badly_scaled_problems(kernel):
+    """Robustness: 480 random problems with 1-8 contacts, fewer measurement rows than force
+    components (rank-deficient P), data scaled over 1e-3..1e3, friction 0.05-2, penalties
+    up to 1e6 and smoothing 1e-6..1: every solve converges, to a point that satisfies the
+    optimality conditions of the central path (an independent certificate)."""
+    from torchgpe.forces._pdip import pdip_solve
+
+    if kernel and not _ckernel.kernel_available():
+        pytest.skip("no C kernel")
+    solve = _ckernel.socp_solve if kernel else pdip_solve
+    gen = make_generator(70)
+    for trial in range(30):
+        m = int(torch.randint(1, 9, (1,), generator=gen))
+        n = int(torch.randint(1, 3 * m + 4, (1,), generator=gen))
+        B = 16
+        P = torch.randn(B, n, 3 * m, generator=gen, dtype=F64) * 10 ** (6 * torch.rand(
+            1, generator=gen, dtype=F64) - 3)
+        gamma = torch.randn(B, n, generator=gen, dtype=F64) * 10 ** (6 * torch.rand(
+            1, generator=gen, dtype=F64) - 3)
+        w = torch.where(torch.rand(B, m, generator=gen) < 0.3,
+                        10 ** (8 * torch.rand(B, m, generator=gen, dtype=F64) - 2), 0.0)
+        mu = 0.05 + 1.95 * float(torch.rand(1, generator=gen))
+        d_inv = torch.tensor([1.0 / mu, 1.0, 1.0], dtype=F64).repeat(m)
+        Ps = P * d_inv
+        Q = Ps.mT @ Ps + torch.diag_embed((w.repeat_interleave(3, -1) + 1e-9) * d_inv ** 2)
+        c = (gamma.unsqueeze(-2) @ Ps).squeeze(-2)
+        smoothing = 0.0 if trial % 2 == 0 else 10 ** (6 * float(torch.rand(1, generator=gen)) - 6)
+        g, z, tau, it, status = solve(Q, c, torch.full((B,), smoothing, dtype=F64),
+                                      0.0 if smoothing else 1e-12, max_iter=300, warm_budget=8)
+        assert bool((status == 1).all()), (trial, status.tolist())
+        G, Z = g.view(B, m, 3), z.view(B, m, 3)
+        for X in (G, Z):  # strictly inside every cone
+            assert bool((X[..., 0] > X[..., 1:].norm(dim=-1)).all())
+        # stationarity, relative to the size of its terms
+        size = ((Q.abs() @ g.abs().unsqueeze(-1)).squeeze(-1) + c.abs() + z.abs()).amax(-1)
+        rd = ((Q @ g.unsqueeze(-1)).squeeze(-1) - c - z).abs().amax(-1)
+        assert bool((rd <= 1e-7 * size).all())
+        # central: g_k o z_k = 2 tau e, to 25% (most to 1e-9; nearly singular Q less)
+        gz = (G * Z).sum(-1)
+        assert bool(((gz - 2 * tau.unsqueeze(-1)).abs() <= 0.25 * 2 * tau.unsqueeze(-1)).all())

@@ -16,6 +16,7 @@ import torch
 __all__ = ["pdip_solve"]
 
 _TOL_D, _TOL_C, _TOL_C_FLOOR = 1e-12, 1e-9, 1e-3  # as in the kernel
+_TOL_D_STALL, _TOL_C_STALL, _STALL = 1e-8, 0.25, 5
 
 
 def _jdet(x):
@@ -113,6 +114,8 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
     conv = torch.zeros(B, dtype=torch.bool, device=dev)
     it = torch.zeros(B, dtype=torch.int64, device=dev)
     prev_cent = torch.full((B,), float("inf"), dtype=dt, device=dev)
+    best = prev_cent.clone()
+    since = torch.zeros(B, dtype=torch.int64, device=dev)
     # flat positions of the diagonal 3x3 blocks in an n x n matrix, in W2's (m, 3, 3) order
     i3 = torch.arange(3, device=dev)
     rows = 3 * torch.arange(m, device=dev)[:, None, None] + i3[None, :, None]
@@ -124,6 +127,8 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
             g = torch.where(reset[:, None, None], g_cold, g)
             z = torch.where(reset[:, None, None], z_cold, z)
             prev_cent = torch.where(reset, torch.full_like(prev_cent, float("inf")), prev_cent)
+            best = torch.where(reset, torch.full_like(best, float("inf")), best)
+            since = torch.where(reset, torch.zeros_like(since), since)
             failed = failed | (reset & ~ok_cold)
             done = done | failed
         r = (Qs @ g.reshape(B, n, 1)).reshape(B, m, 3) - cs.view(B, m, 3)
@@ -147,12 +152,22 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
         cent = torch.maximum((ll - mu_t.unsqueeze(-1)).abs(),
                              2.0 * lam[..., 0] * lam[..., 1:].abs().amax(-1)).amax(-1)
         rd_max = rd.abs().flatten(1).amax(-1)
-        z_max = torch.clamp(z.abs().flatten(1).amax(-1), min=1.0)
+        # relative to the size of the residual's terms (the rounding floor of Q g)
+        z_max = torch.clamp(torch.maximum(z.abs().flatten(1).amax(-1), (Qs.abs() @ g.reshape(
+            B, n, 1).abs()).flatten(1).amax(-1)), min=1.0)
         # centred: to _TOL_C, or to rounding (the error has stopped shrinking)
         centred = torch.where(mu_t > 0, (cent <= _TOL_C * mu_t) | (
             (cent <= _TOL_C_FLOOR * mu_t) & (cent > 0.5 * prev_cent)), mu <= 1e-13)
         prev_cent = cent
-        newly = ~done & (rd_max <= _TOL_D * z_max) & centred
+        # a stalled iteration (no 2x progress in _STALL iterations) still counts within
+        # looser bounds: a nearly singular Q whose rounding floor is above _TOL_D
+        merit = torch.maximum(rd_max / z_max, torch.where(mu_t > 0, cent / mu_t, mu))
+        better = merit < 0.5 * best
+        best = torch.where(better, merit, best)
+        since = torch.where(better, torch.zeros_like(since), since + 1)
+        stalled = (since >= _STALL) & (rd_max <= _TOL_D_STALL * z_max) & torch.where(
+            mu_t > 0, cent <= _TOL_C_STALL * mu_t, mu <= _TOL_D_STALL)
+        newly = ~done & (((rd_max <= _TOL_D * z_max) & centred) | stalled)
         bad = ~done & ~(torch.isfinite(mu) & torch.isfinite(rd_max))
         conv = conv | newly
         failed = failed | bad

@@ -143,6 +143,10 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
     double *Winv = g0 + n, *W2 = Winv + 9 * m, *sc = W2 + 9 * m;
     const double tol_d = 1e-12, tol_c = 1e-9, tol_gap = 1e-13;
     const double tol_c_floor = 1e-3;
+    /* a stalled iteration (no 2x progress in `stall` iterations) still counts as converged
+     * within these looser bounds: a nearly singular Q whose rounding floor is above tol_d */
+    const double tol_d_stall = 1e-8, tol_c_stall = 0.25;
+    const int stall = 5;
 
     for (int64_t b = 0; b < B; ++b) {
         const double *Q = Q_all + (size_t)b * nn, *cb = c_all + (size_t)b * n;
@@ -187,23 +191,27 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
         }
 
         int64_t status = 0, it = 0;
-        double prev_cent = INFINITY;
+        double prev_cent = INFINITY, best = INFINITY;
+        int since = 0;
         for (int64_t iter = 0; iter < max_iter; ++iter) {
             if (warm && iter == warm_budget) { /* a poor warm start: start again cold */
                 if (cold_start(Qs, c, g, z, H, n) != 0) { status = -1; break; }
                 warm = 0;
-                prev_cent = INFINITY;
+                prev_cent = best = INFINITY;
+                since = 0;
             }
-            /* residuals r = Q g - c, rd = r - z; duality measure and centrality */
+            /* residuals r = Q g - c, rd = r - z, relative to the size of their terms (the
+             * rounding floor of an ill-conditioned Q g) */
             double rd_max = 0.0, z_max = 1.0;
             for (int i = 0; i < n; ++i) {
                 const double *Qi = Qs + (size_t)i * n;
-                double t = -c[i];
-                for (int j = 0; j < n; ++j) t += Qi[j] * g[j];
+                double t = -c[i], size = 0.0;
+                for (int j = 0; j < n; ++j) { t += Qi[j] * g[j]; size += fabs(Qi[j] * g[j]); }
                 r[i] = t;
                 double e = fabs(t - z[i]);
                 if (e > rd_max) rd_max = e;
                 if (fabs(z[i]) > z_max) z_max = fabs(z[i]);
+                if (size > z_max) z_max = size;
             }
             /* Nesterov-Todd scaling per cone: W^-1 (3x3), W^-2 and lam = W z = W^-1 g */
             double mu = 0.0, cent = 0.0;
@@ -245,7 +253,11 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
                                         (cent <= tol_c_floor * mu_t && cent > 0.5 * prev_cent))
                                      : mu <= tol_gap;
             prev_cent = cent;
+            double merit = fmax(rd_max / z_max, mu_t > 0.0 ? cent / mu_t : mu);
+            if (merit < 0.5 * best) { best = merit; since = 0; } else ++since;
             if (rd_max <= tol_d * z_max && centred) { status = 1; break; }
+            if (since >= stall && rd_max <= tol_d_stall * z_max &&
+                (mu_t > 0.0 ? cent <= tol_c_stall * mu_t : mu <= tol_d_stall)) { status = 1; break; }
             if (!isfinite(mu) || !isfinite(rd_max)) { status = -1; break; }
             it = iter + 1;
 
