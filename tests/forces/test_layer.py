@@ -339,8 +339,8 @@ def test_native_agrees_with_tight_diffcp():
 
 @pytest.mark.parametrize("kernel", [True, False])
 def test_native_solver_converges_on_badly_scaled_problems(kernel):
-    """Robustness: 480 random problems with 1-8 contacts, fewer measurement rows than force
-    components (rank-deficient P), data scaled over 1e-3..1e3, friction 0.05-2, penalties
+    """Robustness: 480 random problems with 1-8 contacts, often fewer measurement rows than
+    force components (rank-deficient P), data scaled over 1e-3..1e3, friction 0.05-2, penalties
     up to 1e6 and smoothing 1e-6..1: every solve converges, to a point that satisfies the
     optimality conditions of the central path (an independent certificate)."""
     from torchgpe.forces._pdip import pdip_solve
