@@ -39,14 +39,21 @@ def _build() -> ctypes.CDLL | None:
     if cc is None:
         raise RuntimeError("no C compiler found (set CC)")
     key = hashlib.sha256(src + " ".join([cc] + _FLAGS).encode()).hexdigest()[:16]
-    out = _cache_dir() / f"socp_kernel_{key}.so"
-    if not out.exists():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=out.parent) as tmp:  # atomic: build, then rename
-            tmp_so = Path(tmp) / out.name
-            subprocess.run([cc, *_FLAGS, str(_SOURCE), "-o", str(tmp_so), "-lm"], check=True,
-                           capture_output=True)
-            os.replace(tmp_so, out)
+    name = f"socp_kernel_{key}.so"
+    for folder in (_cache_dir(), Path(tempfile.gettempdir()) / "torchgpe-kernels"):
+        out = folder / name
+        if out.exists():
+            break
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=folder) as tmp:  # atomic: build, then rename
+                tmp_so = Path(tmp) / name
+                subprocess.run([cc, *_FLAGS, str(_SOURCE), "-o", str(tmp_so), "-lm"],
+                               check=True, capture_output=True)
+                os.replace(tmp_so, out)
+            break
+        except PermissionError:  # a read-only cache folder: try the temporary one
+            continue
     lib = ctypes.CDLL(str(out))
     f = lib.tg_socp_solve
     f.restype = ctypes.c_int64
