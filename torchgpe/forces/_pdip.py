@@ -54,6 +54,13 @@ def _mv(M, x):  # (..., m, 3, 3) @ (..., m, 3)
     return (M @ x.unsqueeze(-1)).squeeze(-1)
 
 
+def _scaled_solve(L, d, rhs):
+    """``H^-1 rhs`` for ``D H D = L L^T``, ``D = diag(d)``: rhs and result (B, m, 3)."""
+    B = rhs.shape[0]
+    x = torch.cholesky_solve((d * rhs.reshape(B, -1)).unsqueeze(-1), L).squeeze(-1)
+    return (d * x).view(rhs.shape)
+
+
 def _interior(x):
     return ((x[..., 0] > 0) & (_jdet(x) > 1e-300) & torch.isfinite(x).all(-1)).all(-1)
 
@@ -153,7 +160,7 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
                              2.0 * lam[..., 0] * lam[..., 1:].abs().amax(-1)).amax(-1)
         rd_max = rd.abs().flatten(1).amax(-1)
         # relative to the size of the residual's terms (the rounding floor of Q g)
-        z_max = torch.clamp(torch.maximum(z.abs().flatten(1).amax(-1), (Qs.abs() @ g.reshape(
+        rd_scale = torch.clamp(torch.maximum(z.abs().flatten(1).amax(-1), (Qs.abs() @ g.reshape(
             B, n, 1).abs()).flatten(1).amax(-1)), min=1.0)
         # centred: to _TOL_C, or to rounding (the error has stopped shrinking)
         centred = torch.where(mu_t > 0, (cent <= _TOL_C * mu_t) | (
@@ -161,13 +168,13 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
         prev_cent = cent
         # a stalled iteration (no 2x progress in _STALL iterations) still counts within
         # looser bounds: a nearly singular Q whose rounding floor is above _TOL_D
-        merit = torch.maximum(rd_max / z_max, torch.where(mu_t > 0, cent / mu_t, mu))
+        merit = torch.maximum(rd_max / rd_scale, torch.where(mu_t > 0, cent / mu_t, mu))
         better = merit < 0.5 * best
         best = torch.where(better, merit, best)
         since = torch.where(better, torch.zeros_like(since), since + 1)
-        stalled = (since >= _STALL) & (rd_max <= _TOL_D_STALL * z_max) & torch.where(
+        stalled = (since >= _STALL) & (rd_max <= _TOL_D_STALL * rd_scale) & torch.where(
             mu_t > 0, cent <= _TOL_C_STALL * mu_t, mu <= _TOL_D_STALL)
-        newly = ~done & (((rd_max <= _TOL_D * z_max) & centred) | stalled)
+        newly = ~done & (((rd_max <= _TOL_D * rd_scale) & centred) | stalled)
         bad = ~done & ~(torch.isfinite(mu) & torch.isfinite(rd_max))
         conv = conv | newly
         failed = failed | bad
@@ -182,12 +189,8 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
         failed = failed | (~done & (info != 0))
         done = done | failed
 
-        def solve(rhs):
-            x = torch.cholesky_solve((dH * rhs.reshape(B, n)).unsqueeze(-1), L).squeeze(-1)
-            return (dH * x).view(B, m, 3)
-
         # predictor (affine scaling), then the Mehrotra corrector while far from the target
-        dga = solve(-r)
+        dga = _scaled_solve(L, dH, -r)
         dsa = _mv(Winv, dga)
         dza = -lam - dsa
         rate = torch.clamp(_exit_rate(lam, det_lam, torch.stack((dsa, dza), 1), J), min=1.0)
@@ -196,7 +199,7 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
         target = torch.where(corr, sig * mu, mu_t)
         rc = target[:, None, None] * e - corr[:, None, None] * _jprod(dsa, dza)
         u = _jdiv(lam, det_lam, rc) - lam
-        dg = solve(_mv(Winv, u) - rd)
+        dg = _scaled_solve(L, dH, _mv(Winv, u) - rd)
         ds = _mv(Winv, dg)
         dzs = u - ds
         dz = _mv(Winv, dzs)

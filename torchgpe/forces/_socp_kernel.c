@@ -202,7 +202,7 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
             }
             /* residuals r = Q g - c, rd = r - z, relative to the size of their terms (the
              * rounding floor of an ill-conditioned Q g) */
-            double rd_max = 0.0, z_max = 1.0;
+            double rd_max = 0.0, rd_scale = 1.0;
             for (int i = 0; i < n; ++i) {
                 const double *Qi = Qs + (size_t)i * n;
                 double t = -c[i], size = 0.0;
@@ -210,8 +210,8 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
                 r[i] = t;
                 double e = fabs(t - z[i]);
                 if (e > rd_max) rd_max = e;
-                if (fabs(z[i]) > z_max) z_max = fabs(z[i]);
-                if (size > z_max) z_max = size;
+                if (fabs(z[i]) > rd_scale) rd_scale = fabs(z[i]);
+                if (size > rd_scale) rd_scale = size;
             }
             /* Nesterov-Todd scaling per cone: W^-1 (3x3), W^-2 and lam = W z = W^-1 g */
             double mu = 0.0, cent = 0.0;
@@ -253,10 +253,10 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
                                         (cent <= tol_c_floor * mu_t && cent > 0.5 * prev_cent))
                                      : mu <= tol_gap;
             prev_cent = cent;
-            double merit = fmax(rd_max / z_max, mu_t > 0.0 ? cent / mu_t : mu);
+            double merit = fmax(rd_max / rd_scale, mu_t > 0.0 ? cent / mu_t : mu);
             if (merit < 0.5 * best) { best = merit; since = 0; } else ++since;
-            if (rd_max <= tol_d * z_max && centred) { status = 1; break; }
-            if (since >= stall && rd_max <= tol_d_stall * z_max &&
+            if (rd_max <= tol_d * rd_scale && centred) { status = 1; break; }
+            if (since >= stall && rd_max <= tol_d_stall * rd_scale &&
                 (mu_t > 0.0 ? cent <= tol_c_stall * mu_t : mu <= tol_d_stall)) { status = 1; break; }
             if (!isfinite(mu) || !isfinite(rd_max)) { status = -1; break; }
             it = iter + 1;
