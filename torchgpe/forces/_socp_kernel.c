@@ -18,9 +18,11 @@
  *
  * Warm start: where init is given and strictly inside every cone, the iteration starts
  * there with z = 2 tau g^-1 (the central dual of the target); if it has not converged
- * within warm_budget iterations it restarts from the cold start g = z = e.
+ * within warm_budget iterations it restarts from the cold start (CVXOPT's, cold_start).
  *
- * Status per problem: 1 converged, 0 iteration cap, -1 factorisation failure.
+ * Converged: stationarity to 1e-12 of its terms' size and centrality to 1e-9 (or to its
+ * rounding floor, below 1e-3); a stalled iteration on a nearly singular Q counts within
+ * 1e-8 and 25%. Status per problem: 1 converged, 0 iteration cap, -1 numerical failure.
  */
 #include <math.h>
 #include <stdint.h>
@@ -185,7 +187,7 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
             memcpy(g, g0, sizeof(double) * n);
             central_dual(g, z, (int)m, mu_t);
         } else if (cold_start(Qs, c, g, z, H, n) != 0) {
-            iters_out[b] = 0; status_out[b] = -1;
+            iters_out[b] = 0; status_out[b] = -1; tau_out[b] = tau_s * F * F;
             for (int i = 0; i < n; ++i) g_out[(size_t)b * n + i] = z_out[(size_t)b * n + i] = NAN;
             continue;
         }
