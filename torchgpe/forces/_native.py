@@ -105,6 +105,13 @@ def _solve(Q, c, smoothing, max_newton, initial):
     return g, status == 1, it, z, tau
 
 
+def _implicit_u(D_inv, Q, f, z, conv, tau, rhs):
+    """``D^-1 H^-1 rhs`` at the derivative point ``(g = D f, z)``, zero where the solve
+    failed."""
+    u = _sensitivity(Q, f / D_inv, z, tau, rhs)
+    return torch.where(conv.unsqueeze(-1), u * D_inv, torch.zeros_like(u))
+
+
 class NativeForces(torch.autograd.Function):
     """Forces ``f*(P, gamma, w)`` of eq. 10 in the cone variables ``g = D f``, differentiated
     implicitly (module docstring).
@@ -144,24 +151,16 @@ class NativeForces(torch.autograd.Function):
         ctx.save_for_forward(*saved)
 
     @staticmethod
-    def _u(ctx, rhs):
-        """``D^-1 H^-1 rhs`` at the derivative point, zero where the solve failed."""
-        _, _, D_inv, Q, f, z, conv, tau = ctx.saved_tensors
-        u = _sensitivity(Q, f / D_inv, z, tau, rhs)
-        return torch.where(conv.unsqueeze(-1), u * D_inv, torch.zeros_like(u))
-
-    @staticmethod
     def backward(ctx, f_bar, *unused):
-        P, gamma, D_inv, _, f, _, _, _ = ctx.saved_tensors
-        u = NativeForces._u(ctx, f_bar * D_inv)
-        gamma_bar = (P @ u.unsqueeze(-1)).squeeze(-1)
+        P, gamma, D_inv, Q, f, z, conv, tau = ctx.saved_tensors
+        u = _implicit_u(D_inv, Q, f, z, conv, tau, f_bar * D_inv)
         Pu, Pf = P @ u.unsqueeze(-1), P @ f.unsqueeze(-1)  # (B, n, 1)
         P_bar = (gamma.unsqueeze(-1) - Pf) * u.unsqueeze(-2) - Pu * f.unsqueeze(-2)
-        return P_bar, gamma_bar, -u * f, None, None, None, None
+        return P_bar, Pu.squeeze(-1), -u * f, None, None, None, None
 
     @staticmethod
     def jvp(ctx, dP, dgamma, dw, *unused):
-        P, gamma, D_inv, _, f, _, _, _ = ctx.saved_tensors
+        P, gamma, D_inv, Q, f, z, conv, tau = ctx.saved_tensors
         # rhs = D^-1 [dP^T (gamma - P f) + P^T (dgamma - dP f) - dw * f]
         r = torch.zeros_like(gamma)
         rhs = torch.zeros_like(f)
@@ -174,4 +173,5 @@ class NativeForces(torch.autograd.Function):
         rhs = rhs + (r.unsqueeze(-2) @ P).squeeze(-2)
         if dw is not None:
             rhs = rhs - dw * f
-        return NativeForces._u(ctx, rhs * D_inv), None, None, None, None, None
+        return (_implicit_u(D_inv, Q, f, z, conv, tau, rhs * D_inv),
+                None, None, None, None, None)
