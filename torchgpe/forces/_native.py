@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 
 from . import _ckernel
-from ._pdip import pdip_solve
+from ._pdip import add_block_diagonal, pdip_solve
 
 _WARM_BUDGET = 8  # iterations a warm start gets before it restarts cold
 # barrier weight, relative to the problem's scale, of the central point that stands for the
@@ -42,15 +42,6 @@ def _cone_parts(g):
     B, n = g.shape
     G = g.reshape(B, n // 3, 3)
     return G[..., 0], G[..., 1:]
-
-
-def _block_diag(blocks):
-    """(B, m, 3, 3) blocks -> (B, 3m, 3m)."""
-    B, m = blocks.shape[:2]
-    out = blocks.new_zeros(B, m, 3, m, 3)
-    idx = torch.arange(m, device=blocks.device)
-    out[:, idx, :, idx, :] = blocks.transpose(0, 1)
-    return out.reshape(B, 3 * m, 3 * m)
 
 
 def sensitivity_solve(Q, g, z, tau, rhs):
@@ -77,7 +68,7 @@ def sensitivity_solve(Q, g, z, tau, rhs):
     beta = a * a * nrm2 / tau.unsqueeze(-1)
     v = Jg / nrm2.sqrt().unsqueeze(-1)
     Jd = torch.tensor([-1.0, 1.0, 1.0], dtype=g.dtype, device=g.device)
-    M = Q + _block_diag(a[..., None, None] * torch.diag(Jd))
+    M = add_block_diagonal(Q, a[..., None, None] * torch.diag(Jd))
     V = g.new_zeros(B, m, 3, m)
     idx = torch.arange(m, device=g.device)
     V[:, idx, :, idx] = v.transpose(0, 1)

@@ -61,6 +61,22 @@ def _scaled_solve(L, d, rhs):
     return (d * x).view(rhs.shape)
 
 
+_BLOCK_INDEX: dict = {}
+
+
+def add_block_diagonal(M, blocks):
+    """``M + blockdiag(blocks)``: M (B, 3m, 3m), blocks (B, m, 3, 3)."""
+    B, m = blocks.shape[:2]
+    n = 3 * m
+    key = (m, M.device)
+    if key not in _BLOCK_INDEX:  # flat positions of the blocks' entries, (m, 3, 3) order
+        rows = 3 * torch.arange(m, device=M.device)[:, None, None] + torch.arange(
+            3, device=M.device)[None, :, None]
+        _BLOCK_INDEX[key] = (rows * n + rows.transpose(1, 2)).reshape(-1)
+    return M.reshape(B, n * n).index_add(1, _BLOCK_INDEX[key],
+                                         blocks.reshape(B, 9 * m)).view(B, n, n)
+
+
 def _interior(x):
     return ((x[..., 0] > 0) & (_jdet(x) > 1e-300) & torch.isfinite(x).all(-1)).all(-1)
 
@@ -123,10 +139,6 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
     prev_cent = torch.full((B,), float("inf"), dtype=dt, device=dev)
     best = prev_cent.clone()
     since = torch.zeros(B, dtype=torch.int64, device=dev)
-    # flat positions of the diagonal 3x3 blocks in an n x n matrix, in W2's (m, 3, 3) order
-    i3 = torch.arange(3, device=dev)
-    rows = 3 * torch.arange(m, device=dev)[:, None, None] + i3[None, :, None]
-    blk = (rows * n + rows.transpose(1, 2)).reshape(-1)
 
     for k in range(max_iter):
         if k == warm_budget and initial is not None:  # poor warm starts start again cold
@@ -183,7 +195,7 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
             break
         it = it + (~done).to(torch.int64)
         # H = Q + blockdiag(W^-2), Jacobi-scaled Cholesky
-        H = Qs.reshape(B, n * n).index_add(1, blk, W2.reshape(B, 9 * m)).view(B, n, n)
+        H = add_block_diagonal(Qs, W2)
         dH = H.diagonal(dim1=-2, dim2=-1).rsqrt()
         L, info = torch.linalg.cholesky_ex(dH.unsqueeze(-1) * H * dH.unsqueeze(-2))
         failed = failed | (~done & (info != 0))
