@@ -164,10 +164,7 @@ def native_path(kernel: bool):
 
 
 def test_compiled_kernel_is_used_on_cpu():
-    import os
-    import shutil
-
-    if not (os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")):
+    if _ckernel.compiler() is None:
         pytest.skip("no C compiler: the native backend runs its PyTorch path")
     assert _ckernel.kernel_available()  # where a compiler is, the kernel must build
 

@@ -33,9 +33,14 @@ def _cache_dir() -> Path:
     return Path(root) / "kernels"
 
 
+def compiler() -> str | None:
+    """The C compiler the kernel is built with: ``$CC``, else ``cc`` or ``gcc`` on PATH."""
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
 def _build() -> ctypes.CDLL | None:
     src = _SOURCE.read_bytes()
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    cc = compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (set CC)")
     key = hashlib.sha256(src + " ".join([cc] + _FLAGS).encode()).hexdigest()[:16]
