@@ -48,6 +48,16 @@ def direct(P, gamma, w, mu=MU, eps=1e-9):
     return torch.tensor(np.array(out), dtype=F64)
 
 
+def _fd_gamma(solve, gamma, weights, h):
+    """Central differences of ``(solve(gamma) * weights).sum(-1)`` in each entry of gamma."""
+    fd = torch.zeros_like(gamma)
+    for i in range(gamma.shape[-1]):
+        e = torch.zeros_like(gamma)
+        e[:, i] = h
+        fd[:, i] = ((solve(gamma + e) - solve(gamma - e)) * weights).sum(-1) / (2 * h)
+    return fd
+
+
 # tolerances are the measured accuracies: the tight Clarabel reference itself is good to
 # about 1e-6; MOREAU and DIFFCP at their default settings to about 1e-4
 @pytest.mark.parametrize("solver, tol", [("native", 1e-5), ("MOREAU", 2e-4), ("DIFFCP", 2e-4)])
@@ -94,12 +104,8 @@ def test_gradients_match_finite_differences_of_a_tight_direct_solve(solver):
     weights = torch.linspace(-1.0, 2.0, 6, dtype=F64)
     g = gamma.clone().requires_grad_()
     (layer(P, g, w) * weights).sum().backward()
-    fd = torch.zeros_like(gamma)
-    h = 1e-3  # the problem is smooth here; central differences are O(h^2)
-    for i in range(6):
-        e = torch.zeros_like(gamma)
-        e[:, i] = h
-        fd[:, i] = ((direct(P, gamma + e, w) - direct(P, gamma - e, w)) * weights).sum(-1) / (2 * h)
+    # the problem is smooth here; central differences are O(h^2)
+    fd = _fd_gamma(lambda g_: direct(P, g_, w), gamma, weights, 1e-3)
     tol = dict(rtol=1e-5, atol=1e-6) if solver == "native" else dict(rtol=2e-3, atol=1e-4)
     torch.testing.assert_close(g.grad, fd, **tol)
 
@@ -196,12 +202,8 @@ def test_pytorch_path_agrees_with_the_kernel(smoothing):
     for a, b in zip(grads_p, grads_k):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-8)
     if smoothing == 0:  # and both are the exact SOCP's derivatives, to finite differences
-        fd = torch.zeros_like(gamma)
         layer = ContactForceLayer(3, 12, MU, solver="native")
-        for i in range(12):
-            e = torch.zeros_like(gamma)
-            e[:, i] = 1e-4
-            fd[:, i] = ((layer(P, gamma + e, w) - layer(P, gamma - e, w)) * weights).sum(-1) / 2e-4
+        fd = _fd_gamma(lambda g_: layer(P, g_, w), gamma, weights, 1e-4)
         torch.testing.assert_close(grads_k[1], fd, rtol=0, atol=1e-6)
 
 
@@ -272,12 +274,7 @@ def test_native_gradients_with_inactive_and_sliding_contacts():
     assert abs(sol[1, 1:].norm() - MU * sol[1, 0]) < 1e-6  # sliding
     assert sol[2].abs().max() < 2e-3  # at the apex
     weights = torch.linspace(-1.0, 2.0, 9, dtype=F64)
-    h = 1e-4
-    fd = torch.zeros_like(gamma)
-    for i in range(12):
-        e = torch.zeros_like(gamma)
-        e[:, i] = h
-        fd[:, i] = ((direct(P, gamma + e, w) - direct(P, gamma - e, w)) * weights).sum(-1) / (2 * h)
+    fd = _fd_gamma(lambda g_: direct(P, g_, w), gamma, weights, 1e-4)
     grads = {}
     for solver in ("native", "MOREAU"):
         g = gamma.clone().requires_grad_()
