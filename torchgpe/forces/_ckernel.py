@@ -20,12 +20,15 @@ from pathlib import Path
 
 import torch
 
+from ._pdip import TOLERANCES
+
 __all__ = ["kernel_available", "socp_sensitivity", "socp_solve"]
 
 _SOURCE = Path(__file__).with_name("_socp_kernel.c")
 _FLAGS = ["-O3", "-shared", "-fPIC", "-std=c99"]
 _lib = None
 _failed = False
+_TOLS = (ctypes.c_double * len(TOLERANCES))(*TOLERANCES)  # the stopping rules, one source
 
 
 def _cache_dir() -> Path:
@@ -63,7 +66,7 @@ def _build() -> ctypes.CDLL | None:
     f = lib.tg_socp_solve
     f.restype = ctypes.c_int64
     f.argtypes = ([ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 3 + [ctypes.c_double]
-                  + [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 5)
+                  + [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 6)
     h = lib.tg_socp_sensitivity
     h.restype = ctypes.c_int64
     h.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 6
@@ -107,7 +110,7 @@ def socp_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
     status = torch.empty(B, dtype=torch.int64)
     rc = _lib.tg_socp_solve(B, n // 3, Q.data_ptr(), c.data_ptr(), tau.data_ptr(),
                             float(tau_rel), None if initial is None else initial.data_ptr(),
-                            int(max_iter), int(warm_budget), g.data_ptr(), z.data_ptr(),
+                            int(max_iter), int(warm_budget), _TOLS, g.data_ptr(), z.data_ptr(),
                             tau_out.data_ptr(), iters.data_ptr(), status.data_ptr())
     if rc != 0:
         raise MemoryError("the native force solver's C kernel could not allocate its workspace")

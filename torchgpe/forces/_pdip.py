@@ -15,8 +15,13 @@ import torch
 
 __all__ = ["pdip_solve"]
 
-_TOL_D, _TOL_C, _TOL_C_FLOOR = 1e-12, 1e-9, 1e-3  # as in the kernel
-_TOL_D_STALL, _TOL_C_STALL, _STALL = 1e-8, 0.25, 5
+# The stopping rules, shared with the compiled kernel (which receives them as an array):
+# stationarity relative to its terms' size, centrality relative to the target, the bound
+# under which a centrality that has stopped shrinking counts (its rounding floor), the gap
+# when tau = 0, and the looser bounds within which a stalled iteration (no 2x progress in
+# STALL iterations: a nearly singular Q) still counts as converged.
+TOLERANCES = (1e-12, 1e-9, 1e-3, 1e-13, 1e-8, 0.25, 5)
+_TOL_D, _TOL_C, _TOL_C_FLOOR, _TOL_GAP, _TOL_D_STALL, _TOL_C_STALL, _STALL = TOLERANCES
 
 
 def _jdet(x):
@@ -176,7 +181,7 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
             B, n, 1).abs()).flatten(1).amax(-1)), min=1.0)
         # centred: to _TOL_C, or to rounding (the error has stopped shrinking)
         centred = torch.where(mu_t > 0, (cent <= _TOL_C * mu_t) | (
-            (cent <= _TOL_C_FLOOR * mu_t) & (cent > 0.5 * prev_cent)), mu <= 1e-13)
+            (cent <= _TOL_C_FLOOR * mu_t) & (cent > 0.5 * prev_cent)), mu <= _TOL_GAP)
         prev_cent = cent
         # a stalled iteration (no 2x progress in _STALL iterations) still counts within
         # looser bounds: a nearly singular Q whose rounding floor is above _TOL_D

@@ -20,7 +20,8 @@
  * there with z = 2 tau g^-1 (the central dual of the target); if it has not converged
  * within warm_budget iterations it restarts from the cold start (CVXOPT's, cold_start).
  *
- * Converged: stationarity to 1e-12 of its terms' size and centrality to 1e-9 (or to its
+ * Converged (tolerances passed in from _pdip.TOLERANCES): stationarity to 1e-12 of its
+ * terms' size and centrality to 1e-9 (or to its
  * rounding floor, below 1e-3); a stalled iteration on a nearly singular Q counts within
  * 1e-8 and 25%. Status per problem: 1 converged, 0 iteration cap, -1 numerical failure.
  */
@@ -132,7 +133,8 @@ static void central_dual(const double *g, double *z, int m, double mu) {
 
 int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c_all,
                       const double *tau_all, double tau_rel, const double *init_all,
-                      int64_t max_iter, int64_t warm_budget, double *g_out, double *z_out,
+                      int64_t max_iter, int64_t warm_budget, const double *tols,
+                      double *g_out, double *z_out,
                       double *tau_out, int64_t *iters_out, int64_t *status_out) {
     const int n = (int)(3 * m);
     const size_t nn = (size_t)n * n;
@@ -143,12 +145,13 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
     double *dga = dH + n, *dsa = dga + n, *dza = dsa + n, *u = dza + n, *rhs = u + n;
     double *dg = rhs + n, *dz = dg + n, *ds = dz + n, *dzs = ds + n, *g0 = dzs + n;
     double *Winv = g0 + n, *W2 = Winv + 9 * m, *sc = W2 + 9 * m;
-    const double tol_d = 1e-12, tol_c = 1e-9, tol_gap = 1e-13;
-    const double tol_c_floor = 1e-3;
-    /* a stalled iteration (no 2x progress in `stall` iterations) still counts as converged
-     * within these looser bounds: a nearly singular Q whose rounding floor is above tol_d */
-    const double tol_d_stall = 1e-8, tol_c_stall = 0.25;
-    const int stall = 5;
+    /* the stopping rules' tolerances, set in _pdip.py (TOLERANCES) for both solvers:
+     * stationarity, centrality, its rounding-floor bound, the gap when tau = 0, and the
+     * looser bounds within which a stalled iteration (no 2x progress in `stall` iterations:
+     * a nearly singular Q whose rounding floor is above tol_d) still counts as converged */
+    const double tol_d = tols[0], tol_c = tols[1], tol_c_floor = tols[2], tol_gap = tols[3];
+    const double tol_d_stall = tols[4], tol_c_stall = tols[5];
+    const int stall = (int)tols[6];
 
     for (int64_t b = 0; b < B; ++b) {
         const double *Q = Q_all + (size_t)b * nn, *cb = c_all + (size_t)b * n;
