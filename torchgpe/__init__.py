@@ -7,6 +7,7 @@ estimator and its particle-filter baseline).
 
 from importlib.metadata import PackageNotFoundError, version
 
+from ._status import SolverStatus
 from .contact import GrowthDistance, GrowthDistanceResult, growth_distance
 from .estimation import (ContactModel, EstimationResult, GaussNewtonEstimator,
                          JointTorqueSensor, ParticleFilterEstimator, PlanarGraspOffset,
@@ -46,5 +47,6 @@ __all__ = [
     "pose_compose",
     "random_quaternion",
     "identity_pose",
+    "SolverStatus",
     "__version__",
 ]

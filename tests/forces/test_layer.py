@@ -2,6 +2,7 @@
 
 import contextlib
 import copy
+import os
 
 import cvxpy as cp
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
+from torchgpe import _kernels
 from torchgpe.forces import ContactForceLayer, ForceSolveError, _ckernel
 from _helpers import make_generator
 
@@ -170,9 +172,17 @@ def native_path(kernel: bool):
 
 
 def test_compiled_kernel_is_used_on_cpu():
-    if _ckernel.compiler() is None:
-        pytest.skip("no C compiler: the native backend runs its PyTorch path")
-    assert _ckernel.kernel_available()  # where a compiler is, the kernel must build
+    """The install-time build must be in use (CI installs with a compiler), and a layer call
+    must really launch it: a dispatch that silently routed to the PyTorch path fails here."""
+    if os.environ.get("TORCHGPE_NO_CKERNEL", "") not in ("", "0"):
+        pytest.skip("kernels disabled by TORCHGPE_NO_CKERNEL")
+    assert _kernels.available(), _kernels.unavailable_reason()
+    P, gamma, w = instance(60, B=3)
+    before = dict(_kernels.calls)
+    f = ContactForceLayer(3, 9, MU)(P.requires_grad_(), gamma, w)
+    f.sum().backward()
+    assert _kernels.calls["socp_solve"] == before.get("socp_solve", 0) + 1
+    assert _kernels.calls["socp_sensitivity"] == before.get("socp_sensitivity", 0) + 1
 
 
 @pytest.mark.parametrize("smoothing", [0.0, 1e-2])
@@ -219,16 +229,28 @@ def test_pytorch_path_gradcheck():
         torch.testing.assert_close(layer(P, gamma, w), direct(P, gamma, w), rtol=0, atol=1e-5)
 
 
-def test_kernel_build_failure_falls_back_to_pytorch(monkeypatch, tmp_path):
-    monkeypatch.setattr(_ckernel, "_lib", None)
-    monkeypatch.setattr(_ckernel, "_failed", False)
-    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
-    monkeypatch.setenv("TORCHGPE_CACHE", str(tmp_path))
-    with pytest.warns(RuntimeWarning, match="could not be built"):
+def test_missing_kernels_fall_back_to_pytorch(monkeypatch):
+    monkeypatch.setattr(_kernels, "_tried", False)
+    monkeypatch.setattr(_kernels, "_lib", None)
+    monkeypatch.setattr(_kernels, "_library_path", lambda: None)
+    with pytest.warns(RuntimeWarning, match="installed without its compiled kernels"):
         assert not _ckernel.kernel_available()
     P, gamma, w = instance(58, B=2)
     f = ContactForceLayer(3, 9, MU)(P, gamma, w)  # still solves, on the PyTorch path
     torch.testing.assert_close(f, direct(P, gamma, w), rtol=0, atol=1e-5)
+
+
+def test_sensitivity_singular_system_raises_on_both_paths():
+    """Neither path hands back NaN derivatives for a singular sensitivity system."""
+    from torchgpe.forces._native import _sensitivity
+
+    Q = torch.zeros(1, 3, 3, dtype=F64)
+    g = torch.tensor([[1.0, 0.0, 0.0]], dtype=F64)
+    z = torch.tensor([[0.0, 0.0, 0.0]], dtype=F64)  # a_k = 0: M = Q = 0, singular
+    tau, rhs = torch.ones(1, dtype=F64), torch.ones(1, 3, dtype=F64)
+    for kernel in (False, True):
+        with native_path(kernel), pytest.raises(ForceSolveError, match="singular"):
+            _sensitivity(Q, g, z, tau, rhs)
 
 
 def test_errors_and_failures():

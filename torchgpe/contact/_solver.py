@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import torch
 
+from .._status import SolverStatus
 from .._validation import tolerance
 from ..geometry._support import SupportTerms, support_terms
 
@@ -56,7 +57,20 @@ class SolveResult(NamedTuple):
     sig: torch.Tensor  # (B,) sigma / |c_i - c_j|
     iterations: torch.Tensor  # (B,) int64
     residual: torch.Tensor  # (B,) ||F||
-    converged: torch.Tensor  # (B,) bool
+    status: torch.Tensor  # (B,) int64 SolverStatus
+
+    @property
+    def converged(self) -> torch.Tensor:
+        return self.status == SolverStatus.CONVERGED
+
+
+def kernel_params(dtype: torch.dtype, max_iterations: int, tol: float) -> tuple[float, ...]:
+    """Every algorithm constant of the solver, in the order of ``_gd_kernel.c``'s
+    ``params[]``: the compiled kernel reads them from here, as the PyTorch path does."""
+    return (tol, tolerance(dtype, "step"), _ETA, _DELTA0, _DELTA_MAX, _STEP_RESIDUAL_FACTOR,
+            _DIRECT_BUDGET, _STAGE_BUDGET, _STAGE_TOL, _P0, _P_FACTOR, max_iterations,
+            SolverStatus.CONVERGED, SolverStatus.MAX_ITERATIONS,
+            SolverStatus.NUMERICAL_FAILURE)
 
 
 # ---------------------------------------------------------------- small-dimension algebra
@@ -276,10 +290,10 @@ def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterati
         x32 = x32.double()
         good = torch.isfinite(x32).all(0) & (it32 > 0)  # keep exact warm starts exact
         x_l = torch.where(good, x32 / x32.norm(dim=0), x_l)
-    x, sig, it, res, conv = _dogleg(d_l, Rij, bi, bj, x_l, first, tol)
+    x, sig, it, res, status = _dogleg(d_l, Rij, bi, bj, x_l, first, tol)
     it = it + it32
     p_max = max(float(p_i.max()), float(p_j.max()))
-    retry = ~conv
+    retry = status != SolverStatus.CONVERGED
     if p_max > _P0 and bool(retry.any()):
         idx = retry.nonzero().squeeze(-1)
         sub = (d_l[:, idx], Rij[:, idx], _take_body(bi, idx), _take_body(bj, idx))
@@ -298,15 +312,16 @@ def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterati
             if last:
                 break
             stage_p *= _P_FACTOR
-        x[:, idx], sig[idx], it[idx], res[idx], conv[idx] = out[0], out[1], total, out[3], out[4]
+        x[:, idx], sig[idx], it[idx], res[idx], status[idx] = (out[0], out[1], total, out[3],
+                                                                out[4])
     x_world = (R_i @ x.T.unsqueeze(-1)).squeeze(-1)
-    return SolveResult(x_world, sig, it, res, conv)
+    return SolveResult(x_world, sig, it, res, status)
 
 
 def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
     """Trust-region dogleg on eq. 7 in body i's frame.
 
-    ``d`` (3, B), ``Rij`` (9, B), ``x0`` (3, B). Returns (x (3, B), sig, it, res, conv).
+    ``d`` (3, B), ``Rij`` (9, B), ``x0`` (3, B). Returns (x (3, B), sig, it, res, status).
     """
     B = d.shape[1]
     dtype, device = d.dtype, d.device
@@ -318,7 +333,8 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
     out_sig = torch.zeros(B, dtype=dtype, device=device)
     out_it = torch.full((B,), max_iterations, dtype=torch.int64, device=device)
     out_res = torch.full((B,), float("inf"), dtype=dtype, device=device)
-    out_conv = torch.zeros(B, dtype=torch.bool, device=device)
+    out_status = torch.full((B,), int(SolverStatus.NUMERICAL_FAILURE), dtype=torch.int64,
+                            device=device)
 
     def raw_y(x, R, bi, bj):
         si, Hi = _support(bi, x)
@@ -364,7 +380,11 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
             out_x[:, f_idx] = x[:, stop]
             out_sig[f_idx] = (t / ell)[stop]
             out_res[f_idx] = res[stop]
-            out_conv[f_idx] = done[stop]
+            finite = torch.isfinite(fn2)
+            out_status[f_idx] = torch.where(
+                done, SolverStatus.CONVERGED,
+                torch.where((it == max_iterations) & finite, SolverStatus.MAX_ITERATIONS,
+                            SolverStatus.NUMERICAL_FAILURE))[stop]
             out_it[f_idx] = it
             alive = alive & ~stop
             n_alive = int(alive.sum())
@@ -445,7 +465,7 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
         A = torch.lerp(A, torch.nan_to_num(At), acc)
         fn2 = torch.where(accept, fn2t, fn2)
 
-    return out_x, out_sig, out_it, out_res, out_conv
+    return out_x, out_sig, out_it, out_res, out_status
 
 
 # ---------------------------------------------------------------- at the solution

@@ -10,10 +10,12 @@ from dataclasses import dataclass
 
 import torch
 
+from .._status import SolverStatus
 from .._validation import all_true, check_float_tensor, check_same_dtype_device, tolerance
 from ..geometry._support import support_jvp_params, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
+from ._kernel import kernel_solve, use_kernel
 from ._solver import (_sym_mv, ellipsoid_guess, newton_direction, posed_support_terms, solution_terms,
                       solve_growth_distance)
 
@@ -49,35 +51,47 @@ class GrowthDistance(torch.autograd.Function):
         R_i, R_j (B x 3 x 3) rotations
         V_i, V_j           centred vertices, (n x 3) shared or (B x n x 3)
         p_i, p_j           exponents, (1,) shared or (B,)
-        x0 (B x 3)         unit initial normals (not differentiated)
+        x0 (B x 3)         unit initial normals (not differentiated), or None: the
+                           ellipsoid guess
         max_iterations, tol
 
     Outputs ``x (B x 3)`` (unit normal from i to j), ``sig (B,)`` (= sigma/|c_i - c_j|),
     the arms ``R_i s_i(R_i^T x)`` and ``R_j s_j(-R_j^T x)`` (B x 3: witness points minus
-    centres), then non-differentiable ``iterations, residual, converged`` and saved
-    intermediates.
+    centres), then non-differentiable ``iterations, residual, status`` (int64
+    :class:`~torchgpe.SolverStatus`) and saved intermediates. On CPU the solve and the
+    terms at the solution come from the compiled kernel (``_gd_kernel.c``), elsewhere from
+    the PyTorch path (``_solver.py``); the derivative rules below are shared.
     Gradients of non-converged elements are zero (they are flagged, never silently used).
     """
 
     @staticmethod
     def forward(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, max_iterations, tol):
-        sol = solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0,
-                                    max_iterations=max_iterations, tol=tol)
-        with torch.no_grad():
-            T_i, xl_i, arm_i, T_j, xl_j, arm_j, Ainv = solution_terms(
-                R_i, V_i, p_i, R_j, V_j, p_j, sol.x, sol.sig)
-            y = arm_i - arm_j
-        # per-vertex terms are (n x B); outputs must be batch-first (for the vmap rule)
-        saved = (y, Ainv, xl_i, T_i.h, T_i.s, T_i.H, T_i.w.T, T_i.e.T, T_i.lu.T,
-                 xl_j, T_j.h, T_j.s, T_j.H, T_j.w.T, T_j.e.T, T_j.lu.T)
+        if use_kernel(dhat):
+            sol, arm_i, arm_j, (y, Ainv, xl_i, T_i, xl_j, T_j) = kernel_solve(
+                dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, max_iterations=max_iterations,
+                tol=tol, terms=True)
+            saved = (y, Ainv, xl_i, T_i.h, T_i.s, T_i.H, T_i.w, T_i.e, T_i.lu,
+                     xl_j, T_j.h, T_j.s, T_j.H, T_j.w, T_j.e, T_j.lu)
+        else:
+            if x0 is None:
+                x0 = ellipsoid_guess(dhat, R_i, V_i, R_j, V_j)
+            sol = solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0,
+                                        max_iterations=max_iterations, tol=tol)
+            with torch.no_grad():
+                T_i, xl_i, arm_i, T_j, xl_j, arm_j, Ainv = solution_terms(
+                    R_i, V_i, p_i, R_j, V_j, p_j, sol.x, sol.sig)
+                y = arm_i - arm_j
+            # per-vertex terms are (n x B); outputs must be batch-first (for the vmap rule)
+            saved = (y, Ainv, xl_i, T_i.h, T_i.s, T_i.H, T_i.w.T, T_i.e.T, T_i.lu.T,
+                     xl_j, T_j.h, T_j.s, T_j.H, T_j.w.T, T_j.e.T, T_j.lu.T)
         return (sol.x, sol.sig, arm_i, arm_j,
-                sol.iterations, sol.residual, sol.converged) + saved
+                sol.iterations, sol.residual, sol.status) + saved
 
     @staticmethod
     def setup_context(ctx, inputs, output):
         dhat, R_i, V_i, p_i, R_j, V_j, p_j, _, _, _ = inputs
         x, sig = output[:2]
-        conv = output[_N_DIFF + 2]
+        conv = output[_N_DIFF + 2] == SolverStatus.CONVERGED
         saved = output[_N_DIFF + _N_STATS:]
         ctx.mark_non_differentiable(*output[_N_DIFF:])
         ctx.save_for_backward(R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, *saved)
@@ -179,6 +193,9 @@ class GrowthDistance(torch.autograd.Function):
         per_elem_rank = {0: 2, 1: 3, 2: 3, 3: 1, 4: 3, 5: 3, 6: 1, 7: 2}
         folded = []
         for k, (a, d) in enumerate(zip(args[:8], in_dims[:8])):
+            if a is None:  # no initial normals
+                folded.append(None)
+                continue
             a = a.movedim(d, 0) if d is not None else a.unsqueeze(0).expand((S,) + a.shape)
             rank = per_elem_rank[k]
             if a.ndim - 1 < rank:  # shared vertices (n,3) -> (S, B, n, 3)
@@ -201,10 +218,14 @@ class GrowthDistanceResult:
             ``+normal`` (and body j's in ``-normal``) is the contact.
         point: (... x 3) where the bodies, scaled by ``sigma`` about their centres, meet.
         witness_i, witness_j: (... x 3) support points of the unscaled bodies.
-        converged: (...) bool. False also marks coincident centres, where ``sigma = 0`` is
-            exact but the normal is undefined (and gradients are zero).
+        status: (...) int64 :class:`~torchgpe.SolverStatus` per element. ``DEGENERATE``
+            marks coincident centres, where ``sigma = 0`` is exact but the normal is
+            undefined.
         iterations: (...) int64 Newton iterations.
         residual: (...) final ``||F||`` of eq. 7 scaled by the centre distance.
+
+    Every field of an element that did not converge carries zero gradient (reverse and
+    forward mode); its values stay finite.
     """
 
     sigma: torch.Tensor
@@ -212,9 +233,14 @@ class GrowthDistanceResult:
     point: torch.Tensor
     witness_i: torch.Tensor
     witness_j: torch.Tensor
-    converged: torch.Tensor
+    status: torch.Tensor
     iterations: torch.Tensor
     residual: torch.Tensor
+
+    @property
+    def converged(self) -> torch.Tensor:
+        """(...) bool, ``status == SolverStatus.CONVERGED``."""
+        return self.status == SolverStatus.CONVERGED
 
     @property
     def gap(self) -> torch.Tensor:
@@ -344,22 +370,34 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
         n0 = x0.norm(dim=-1, keepdim=True)
         x0 = torch.where(n0 > 0, x0 / torch.where(n0 > 0, n0, torch.ones_like(n0)), -dhat.detach())
     else:
-        x0 = ellipsoid_guess(dhat.detach(), Ri.detach(), Vi.detach(), Rj.detach(), Vj.detach())
+        x0 = None  # the ellipsoid guess (in the kernel, or in GrowthDistance.forward)
 
     inputs = (dhat, Ri, Vi, pi, Rj, Vj, pj)
     if _differentiable(inputs):
-        x, sig, arm_i, arm_j, iters, res, conv = GrowthDistance.apply(
+        x, sig, arm_i, arm_j, iters, res, status = GrowthDistance.apply(
             *inputs, x0, int(max_iterations), tol)[:_N_DIFF + _N_STATS]
-    else:  # inference: no implicit-derivative set-up
-        x, sig, iters, res, conv = solve_growth_distance(
+    elif use_kernel(dhat):  # inference: no implicit-derivative set-up
+        (x, sig, iters, res, status), arm_i, arm_j, _ = kernel_solve(
+            *inputs, x0, max_iterations=int(max_iterations), tol=tol, terms=False)
+    else:
+        if x0 is None:
+            x0 = ellipsoid_guess(dhat, Ri, Vi, Rj, Vj)
+        x, sig, iters, res, status = solve_growth_distance(
             *inputs, x0, max_iterations=int(max_iterations), tol=tol)
         _, _, arm_i, _, _, arm_j = posed_support_terms(Ri, Vi, pi, Rj, Vj, pj, x, hessian=False)
-    conv = conv & ~degenerate
+    status = torch.where(degenerate, int(SolverStatus.DEGENERATE), status)
     sigma = dist * sig
-
     witness_i = cw_i + arm_i
     witness_j = cw_j + arm_j
     point = cw_i + sigma.unsqueeze(-1) * arm_i
+    if _differentiable(inputs):
+        # an element that did not converge carries no derivative at all: not through the
+        # centre distance, the centres or a degenerate pair's normal either
+        conv = (status == SolverStatus.CONVERGED).unsqueeze(-1)
+        sigma, x, point, witness_i, witness_j = (
+            torch.where(conv, t, t.detach()) for t in
+            (sigma.unsqueeze(-1), x, point, witness_i, witness_j))
+        sigma = sigma.squeeze(-1)
 
     def shaped(t):
         return t.reshape(out_shape + t.shape[1:])
@@ -367,4 +405,4 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
     return GrowthDistanceResult(
         sigma=shaped(sigma), normal=shaped(x), point=shaped(point),
         witness_i=shaped(witness_i), witness_j=shaped(witness_j),
-        converged=shaped(conv), iterations=shaped(iters), residual=shaped(res))
+        status=shaped(status), iterations=shaped(iters), residual=shaped(res))

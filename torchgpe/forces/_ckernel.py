@@ -1,95 +1,24 @@
-"""The compiled CPU kernel of the native force solver (``_socp_kernel.c``), built on first use.
+"""ctypes wrappers of the native force solver's compiled kernel (``_socp_kernel.c``).
 
-The kernel is plain C (no Python or PyTorch headers), compiled once per source version
-with the system C compiler (``$CC``, else ``cc``) into a cache folder
-(``$TORCHGPE_CACHE``, else ``~/.cache/torchgpe``), and called through :mod:`ctypes` on
-the tensors' memory. Where no compiler works, or with ``TORCHGPE_NO_CKERNEL=1``, the
-native backend uses its pure-PyTorch solver instead (also the path for non-CPU tensors).
+The library is built at install time and loaded by :mod:`torchgpe._kernels`; where it is
+not available the native backend runs its pure-PyTorch solver (``_pdip.py``).
 """
 
 from __future__ import annotations
 
-import ctypes
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
-import warnings
-from pathlib import Path
-
 import torch
 
+from .. import _kernels
 from ._pdip import TOLERANCES
 
 __all__ = ["kernel_available", "socp_sensitivity", "socp_solve"]
 
-_SOURCE = Path(__file__).with_name("_socp_kernel.c")
-_FLAGS = ["-O3", "-shared", "-fPIC", "-std=c99"]
-_lib = None
-_failed = False
-_TOLS = (ctypes.c_double * len(TOLERANCES))(*TOLERANCES)  # the stopping rules, one source
-
-
-def _cache_dir() -> Path:
-    root = os.environ.get("TORCHGPE_CACHE") or os.path.join(Path.home(), ".cache", "torchgpe")
-    return Path(root) / "kernels"
-
-
-def compiler() -> str | None:
-    """The C compiler the kernel is built with: ``$CC``, else ``cc`` or ``gcc`` on PATH."""
-    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-
-
-def _build() -> ctypes.CDLL | None:
-    src = _SOURCE.read_bytes()
-    cc = compiler()
-    if cc is None:
-        raise RuntimeError("no C compiler found (set CC)")
-    key = hashlib.sha256(src + " ".join([cc] + _FLAGS).encode()).hexdigest()[:16]
-    name = f"socp_kernel_{key}.so"
-    for folder in (_cache_dir(), Path(tempfile.gettempdir()) / "torchgpe-kernels"):
-        out = folder / name
-        if out.exists():
-            break
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=folder) as tmp:  # atomic: build, then rename
-                tmp_so = Path(tmp) / name
-                subprocess.run([cc, *_FLAGS, str(_SOURCE), "-o", str(tmp_so), "-lm"],
-                               check=True, capture_output=True)
-                os.replace(tmp_so, out)
-            break
-        except PermissionError:  # a read-only cache folder: try the temporary one
-            continue
-    lib = ctypes.CDLL(str(out))
-    f = lib.tg_socp_solve
-    f.restype = ctypes.c_int64
-    f.argtypes = ([ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 3 + [ctypes.c_double]
-                  + [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 6)
-    h = lib.tg_socp_sensitivity
-    h.restype = ctypes.c_int64
-    h.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 6
-    return lib
+_TOLS = None  # the stopping rules as a C array, one source (_pdip.TOLERANCES)
 
 
 def kernel_available() -> bool:
-    """Whether the compiled CPU kernel is in use (building it on the first call)."""
-    global _lib, _failed
-    if _lib is not None:
-        return True
-    if _failed or os.environ.get("TORCHGPE_NO_CKERNEL", "") not in ("", "0"):
-        return False
-    try:
-        _lib = _build()
-    except (OSError, RuntimeError, subprocess.CalledProcessError) as err:
-        _failed = True
-        detail = getattr(err, "stderr", b"") or b""
-        warnings.warn(f"torchgpe: the native force solver's C kernel could not be built "
-                      f"({err} {detail.decode(errors='replace')[:500]}); using the "
-                      "pure-PyTorch solver", RuntimeWarning, stacklevel=2)
-        return False
-    return True
+    """Whether the compiled CPU kernel is in use."""
+    return _kernels.available()
 
 
 def socp_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
@@ -101,6 +30,11 @@ def socp_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
     added to ``tau``. Returns g, z (B, 3m), the absolute barrier weights (B,), iterations
     (B,) int64 and status (B,) int64 (1 converged, 0 iteration cap, -1 numerical failure).
     """
+    global _TOLS
+    import ctypes
+
+    if _TOLS is None:
+        _TOLS = (ctypes.c_double * len(TOLERANCES))(*TOLERANCES)
     B, n = c.shape
     Q, c, tau = Q.contiguous(), c.contiguous(), tau.contiguous()
     if initial is not None:
@@ -108,10 +42,11 @@ def socp_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
     g, z, tau_out = torch.empty_like(c), torch.empty_like(c), torch.empty_like(tau)
     iters = torch.empty(B, dtype=torch.int64)
     status = torch.empty(B, dtype=torch.int64)
-    rc = _lib.tg_socp_solve(B, n // 3, Q.data_ptr(), c.data_ptr(), tau.data_ptr(),
-                            float(tau_rel), None if initial is None else initial.data_ptr(),
-                            int(max_iter), int(warm_budget), _TOLS, g.data_ptr(), z.data_ptr(),
-                            tau_out.data_ptr(), iters.data_ptr(), status.data_ptr())
+    _kernels.calls["socp_solve"] += 1
+    rc = _kernels.library().tg_socp_solve(
+        B, n // 3, Q.data_ptr(), c.data_ptr(), tau.data_ptr(), float(tau_rel),
+        None if initial is None else initial.data_ptr(), int(max_iter), int(warm_budget), _TOLS,
+        g.data_ptr(), z.data_ptr(), tau_out.data_ptr(), iters.data_ptr(), status.data_ptr())
     if rc != 0:
         raise MemoryError("the native force solver's C kernel could not allocate its workspace")
     return g, z, tau_out, iters, status
@@ -120,13 +55,16 @@ def socp_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
 def socp_sensitivity(Q, g, z, tau, rhs):
     """``u`` of :func:`torchgpe.forces._native.sensitivity_solve`, computed by the kernel.
 
-    Q (B, 3m, 3m), g, z, rhs (B, 3m), tau (B,): float64 CPU tensors. Returns u (B, 3m).
+    Q (B, 3m, 3m), g, z, rhs (B, 3m), tau (B,): float64 CPU tensors. Returns u (B, 3m) and
+    a (B,) bool mask of the problems whose system was singular (their u is NaN).
     """
     B, n = g.shape
     Q, g, z, tau, rhs = (t.detach().contiguous() for t in (Q, g, z, tau, rhs))
     u = torch.empty_like(rhs)
-    bad = _lib.tg_socp_sensitivity(B, n // 3, Q.data_ptr(), g.data_ptr(), z.data_ptr(),
-                                   tau.data_ptr(), rhs.data_ptr(), u.data_ptr())
+    _kernels.calls["socp_sensitivity"] += 1
+    bad = _kernels.library().tg_socp_sensitivity(B, n // 3, Q.data_ptr(), g.data_ptr(),
+                                                 z.data_ptr(), tau.data_ptr(), rhs.data_ptr(),
+                                                 u.data_ptr())
     if bad < 0:
         raise MemoryError("the native force solver's C kernel could not allocate its workspace")
-    return u
+    return u, ~torch.isfinite(u).all(-1)

@@ -35,7 +35,11 @@ _WARM_BUDGET = 8  # iterations a warm start gets before it restarts cold
 # exact SOCP (solution and derivatives within O(1e-12) of the SOCP's)
 _EXACT_TAU = 1e-12
 
-__all__ = ["NativeForces", "sensitivity_solve"]
+__all__ = ["ForceSolveError", "NativeForces", "sensitivity_solve"]
+
+
+class ForceSolveError(RuntimeError):
+    """A force solve did not converge (raised instead of returning NaN or a wrong answer)."""
 
 
 def _cone_parts(g):
@@ -75,15 +79,22 @@ def sensitivity_solve(Q, g, z, tau, rhs):
     V = V.reshape(B, n, m)
     K = torch.cat((torch.cat((M, V), -1),
                    torch.cat((V.transpose(-1, -2), torch.diag_embed(-1.0 / beta)), -1)), -2)
-    sol = torch.linalg.solve(K, torch.cat((rhs, rhs.new_zeros(B, m)), -1))
-    return sol[:, :n]
+    sol, info = torch.linalg.solve_ex(K, torch.cat((rhs, rhs.new_zeros(B, m)), -1))
+    return sol[:, :n], (info != 0) | ~torch.isfinite(sol).all(-1)
 
 
 def _sensitivity(Q, g, z, tau, rhs):
-    """:func:`sensitivity_solve`, by the compiled kernel on CPU."""
+    """:func:`sensitivity_solve` (by the compiled kernel on CPU); both paths raise on a
+    singular system rather than hand back NaN derivatives."""
     if g.device.type == "cpu" and _ckernel.kernel_available():
-        return _ckernel.socp_sensitivity(Q, g, z, tau, rhs)
-    return sensitivity_solve(Q, g, z, tau, rhs)
+        u, singular = _ckernel.socp_sensitivity(Q, g, z, tau, rhs)
+    else:
+        u, singular = sensitivity_solve(Q, g, z, tau, rhs)
+    if bool(singular.any()):
+        raise ForceSolveError(
+            f"the force solve's sensitivity system is singular for {int(singular.sum())} of "
+            f"{singular.numel()} problems: their derivatives do not exist")
+    return u
 
 
 def _solve(Q, c, smoothing, max_newton, initial):

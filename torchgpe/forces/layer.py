@@ -9,15 +9,11 @@ import torch
 from torch import nn
 
 from .._validation import check_float_tensor, check_same_dtype_device
-from ._native import NativeForces
+from ._native import ForceSolveError, NativeForces
 
 __all__ = ["ContactForceLayer", "ForceSolveError", "ForceSolveInfo"]
 
 SOLVERS = ("native", "MOREAU", "DIFFCP")
-
-
-class ForceSolveError(RuntimeError):
-    """A force solve did not converge (raised instead of returning NaN or a wrong answer)."""
 
 
 class ForceSolveInfo(NamedTuple):

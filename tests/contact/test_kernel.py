@@ -1,0 +1,203 @@
+"""The compiled growth-distance kernel against its pure-PyTorch reference path, and the
+one loader (torchgpe._kernels) that both compiled solvers go through."""
+
+import contextlib
+import os
+import shutil
+
+import pytest
+import torch
+
+import torchgpe as tg
+from torchgpe import SolverStatus, _kernels
+from _helpers import make_generator, random_body, random_pose
+
+F64, F32 = torch.float64, torch.float32
+FIELDS = ("sigma", "normal", "point", "witness_i", "witness_j")
+needs_kernel = pytest.mark.skipif(
+    os.environ.get("TORCHGPE_NO_CKERNEL", "") not in ("", "0"), reason="kernels disabled")
+
+
+@contextlib.contextmanager
+def reference_path():
+    """Route every solver to its pure-PyTorch path (as on a GPU, or without the build)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_kernels, "_lib", None)
+        mp.setattr(_kernels, "_tried", True)
+        yield
+
+
+def _bodies(gen, dtype=F64):
+    box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0, learnable=True).to(dtype)
+    body = random_body(gen, n=9, p=7.5, elongation=(2.0, 1.0, 0.6), learnable=True).to(dtype)
+    return box, body
+
+
+def _run(geom_i, pose_i, geom_j, pose_j, weights, tangent, **kw):
+    """Values, gradients (poses, vertices, p) of a weighted sum of every field, and the
+    jvp of every field along a pose tangent."""
+    pi = pose_i.detach().clone().requires_grad_()
+    pj = pose_j.detach().clone().requires_grad_()
+    params = [geom_i.vertices, geom_i.p, geom_j.vertices, geom_j.p]
+    r = tg.growth_distance(geom_i, pi, geom_j, pj, **kw)
+    loss = sum((getattr(r, f) * w).sum() for f, w in zip(FIELDS, weights))
+    grads = torch.autograd.grad(loss, [pi, pj] + params)
+    with torch.autograd.forward_ad.dual_level():
+        dual = torch.autograd.forward_ad.make_dual(pose_j.detach(), tangent)
+        rd = tg.growth_distance(geom_i, pose_i.detach(), geom_j, dual, **kw)
+        jvps = [torch.autograd.forward_ad.unpack_dual(getattr(rd, f)).tangent for f in FIELDS]
+    values = [getattr(r, f).detach() for f in FIELDS]
+    return r, values, grads, jvps
+
+
+@needs_kernel
+def test_kernel_matches_the_pytorch_path_to_1e_10():
+    """Values, every gradient and the jvps agree in float64, over separated, touching and
+    penetrating pairs, a non-integral p, warm and cold starts, and a compound."""
+    gen = make_generator(70)
+    box, body = _bodies(gen)
+    B = 64
+    pose_i = random_pose((B,), gen, scale=0.02)
+    pose_j = random_pose((B,), gen, scale=1.5)
+    weights = [torch.randn(B, *((3,) if f != "sigma" else ()), generator=gen, dtype=F64)
+               for f in FIELDS]
+    tangent = torch.randn(B, 7, generator=gen, dtype=F64)
+    warm = torch.randn(B, 3, generator=gen, dtype=F64)
+    for kw in ({}, {"initial_normal": warm}):
+        r_k, *out_k = _run(box, pose_i, body, pose_j, weights, tangent, **kw)
+        with reference_path():
+            r_p, *out_p = _run(box, pose_i, body, pose_j, weights, tangent, **kw)
+        assert r_k.converged.all() and r_p.converged.all()
+        assert (r_k.sigma < 1).any() and (r_k.sigma > 1).any()
+        for a_list, b_list in zip(out_k, out_p):
+            for a, b in zip(a_list, b_list):
+                torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
+        assert (r_k.iterations - r_p.iterations).abs().max() <= 1
+
+
+@needs_kernel
+def test_kernel_matches_the_pytorch_path_on_compounds_and_high_p():
+    """The continuation in p (hole pieces at p = 150) and per-piece vertex sets."""
+    from torchgpe.datasets import peg_in_hole as pih
+
+    spec = pih.rect_peg()
+    model = pih.nominal_model(spec)
+    gen = make_generator(71)
+    pose = random_pose((16,), gen, scale=0.002, offset=(0.0, 0.0, 0.03))
+    env = model.environment_pose
+    kw = dict(geom_i=model.object_geometry, geom_j=model.environment_geometry)
+    r_k = tg.growth_distance(kw["geom_i"], pose, kw["geom_j"], env)
+    with reference_path():
+        r_p = tg.growth_distance(kw["geom_i"], pose, kw["geom_j"], env)
+    assert torch.equal(r_k.converged, r_p.converged) and r_k.converged.all()
+    for f in FIELDS:
+        torch.testing.assert_close(getattr(r_k, f), getattr(r_p, f), rtol=0, atol=1e-10)
+
+
+@needs_kernel
+def test_float32_kernel_agrees_with_float64():
+    gen = make_generator(72)
+    box, body = _bodies(gen)
+    pose_i, pose_j = random_pose((200,), gen, scale=0.02), random_pose((200,), gen, scale=1.5)
+    with torch.no_grad():
+        r64 = tg.growth_distance(box, pose_i, body, pose_j)
+        r32 = tg.growth_distance(box.to(F32), pose_i.float(), body.to(F32), pose_j.float())
+    assert r32.sigma.dtype == F32 and r32.converged.all() and r64.converged.all()
+    torch.testing.assert_close(r32.sigma.double(), r64.sigma, rtol=2e-4, atol=0)
+    torch.testing.assert_close(r32.normal.double(), r64.normal, rtol=0, atol=2e-3)
+
+
+@needs_kernel
+def test_threads_give_bitwise_identical_results():
+    gen = make_generator(73)
+    box, body = _bodies(gen)
+    pose_i, pose_j = random_pose((3000,), gen, scale=0.02), random_pose((3000,), gen, scale=1.5)
+    threads = torch.get_num_threads()
+    out = []
+    try:
+        for n in (1, 2, 4):
+            torch.set_num_threads(n)
+            with torch.no_grad():
+                out.append(tg.growth_distance(box, pose_i, body, pose_j))
+    finally:
+        torch.set_num_threads(threads)
+    for r in out[1:]:
+        for f in FIELDS + ("iterations", "status"):
+            assert torch.equal(getattr(r, f), getattr(out[0], f))
+
+
+@needs_kernel
+def test_growth_distance_really_runs_on_the_kernel():
+    """Fails if dispatch silently routes CPU calls to the PyTorch path."""
+    assert _kernels.available(), _kernels.unavailable_reason()
+    gen = make_generator(74)
+    box, body = _bodies(gen)
+    before = _kernels.calls["growth_distance"]
+    with torch.no_grad():
+        tg.growth_distance(box, random_pose((3,), gen), body, random_pose((3,), gen))
+    r = tg.growth_distance(box, random_pose((3,), gen), body, random_pose((3,), gen))
+    r.sigma.sum().backward()
+    assert _kernels.calls["growth_distance"] == before + 2
+
+
+def test_status_is_reported_and_converged_derives_from_it():
+    gen = make_generator(75)
+    box, body = _bodies(gen)
+    pose_j = random_pose((20,), gen, scale=1.5)
+    r = tg.growth_distance(box, tg.identity_pose(), body, pose_j, max_iterations=1)
+    assert r.status.dtype == torch.int64
+    assert set(r.status.tolist()) <= {int(s) for s in SolverStatus}
+    assert (r.status == SolverStatus.MAX_ITERATIONS).any()
+    assert torch.equal(r.converged, r.status == SolverStatus.CONVERGED)
+    same = tg.growth_distance(box, tg.identity_pose(), box, tg.identity_pose())
+    assert int(same.status) == SolverStatus.DEGENERATE
+
+
+def test_non_converged_elements_carry_no_gradient():
+    gen = make_generator(76)
+    box, body = _bodies(gen)
+    pose_j = random_pose((20,), gen, scale=1.5).requires_grad_()
+    r = tg.growth_distance(box, tg.identity_pose(), body, pose_j, max_iterations=2)
+    bad = ~r.converged
+    assert bad.any() and r.converged.any()
+    for f in FIELDS:
+        (g,) = torch.autograd.grad(getattr(r, f).sum(), pose_j, retain_graph=True)
+        assert (g[bad] == 0).all() and (g[~bad] != 0).any()
+    same = tg.growth_distance(box, tg.identity_pose(), box,
+                              tg.identity_pose().requires_grad_())
+    (gv,) = torch.autograd.grad(same.normal.sum(), box.vertices)
+    assert (gv == 0).all()
+
+
+def _copy_library(tmp_path):
+    src = _kernels._library_path()
+    dst = tmp_path / src.name
+    shutil.copy(src, dst)
+    return dst
+
+
+@needs_kernel
+def test_loader_refuses_world_writable_and_stale_libraries(tmp_path, monkeypatch):
+    lib = _copy_library(tmp_path)
+    monkeypatch.setattr(_kernels, "_library_path", lambda: lib)
+    os.chmod(tmp_path, 0o755)
+    os.chmod(lib, 0o757)
+    assert "writable by other users" in _kernels._load()[1]
+    os.chmod(lib, 0o755)
+    os.chmod(tmp_path, 0o777)
+    assert "writable by other users" in _kernels._load()[1]
+    os.chmod(tmp_path, 0o755)
+    assert _kernels._load()[0] is not None  # the same file, safely placed, loads
+    monkeypatch.setattr(_kernels, "source_digest", lambda: "0" * 16)
+    assert "built from other sources" in _kernels._load()[1]
+    truncated = tmp_path / "truncated" / lib.name  # (never overwrite a mapped library)
+    truncated.parent.mkdir(mode=0o755)
+    truncated.write_bytes(lib.read_bytes()[:100])
+    os.chmod(truncated, 0o755)
+    monkeypatch.setattr(_kernels, "_library_path", lambda: truncated)
+    assert "could not be loaded" in _kernels._load()[1]  # an error, not a crash
+
+
+def test_disabled_kernels_keep_every_solver_working(monkeypatch):
+    monkeypatch.setenv("TORCHGPE_NO_CKERNEL", "1")
+    assert _kernels._load() == (None, "disabled by TORCHGPE_NO_CKERNEL")

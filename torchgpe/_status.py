@@ -1,0 +1,23 @@
+"""The one per-element status type that every solver in torchgpe reports."""
+
+from __future__ import annotations
+
+import enum
+
+__all__ = ["SolverStatus"]
+
+
+class SolverStatus(enum.IntEnum):
+    """Outcome of one element of a batched solve (stored as int64 tensors).
+
+    ``converged`` in every result is ``status == SolverStatus.CONVERGED``.
+    """
+
+    CONVERGED = 0
+    #: stopped at the iteration cap before meeting the tolerance
+    MAX_ITERATIONS = 1
+    #: non-finite values, or a step that could no longer make progress (trust region
+    #: collapsed) before the tolerance was met
+    NUMERICAL_FAILURE = 2
+    #: the problem has no well-defined answer (e.g. coincident growth centres)
+    DEGENERATE = 3

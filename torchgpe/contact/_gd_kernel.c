@@ -1,0 +1,54 @@
+/* Batched growth-distance solver (paper eq. 7-8) for CPU: one trust-region-dogleg Newton
+ * loop per pair, with the continuation in p, warm starts, the convergence report and the
+ * terms that the implicit derivatives (eq. 9) need. Plain C99 with POSIX threads; no
+ * Python or PyTorch headers. Built at install time (setup.py) and called through ctypes
+ * by torchgpe/_kernels.py. The body (_gd_kernel_impl.h) is compiled once for double
+ * (tg_gd_solve_f64) and once for float (tg_gd_solve_f32).
+ */
+#include <math.h>
+#include <pthread.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+/* params[] layout (torchgpe/contact/_solver.py: kernel_params) */
+enum { P_TOL, P_STEP_TOL, P_ETA, P_DELTA0, P_DELTA_MAX, P_STEP_RESIDUAL_FACTOR,
+       P_DIRECT_BUDGET, P_STAGE_BUDGET, P_STAGE_TOL, P_P0, P_P_FACTOR, P_MAX_ITERATIONS,
+       P_ST_CONVERGED, P_ST_MAX_ITERATIONS, P_ST_NUMERICAL, P_COUNT };
+
+#define MAX_THREADS 64
+#define MIN_PAIRS_PER_THREAD 256 /* below this a thread costs more than it saves */
+#define MAX_INT_POWER 1024       /* integral p up to this: r^p by squaring, no exp/log */
+
+#define REAL double
+#define SUFFIX _f64
+#define EXP exp
+#define LOG log
+#define SQRT sqrt
+#define EPS 2.220446049250313e-16
+#define TINY 2.2250738585072014e-308
+#define ZMIN (-600.0) /* exponent floor: exp(-600) ~ 1e-261 is negligible, never subnormal */
+#include "_gd_kernel_impl.h"
+#undef REAL
+#undef SUFFIX
+#undef EXP
+#undef LOG
+#undef SQRT
+#undef EPS
+#undef TINY
+#undef ZMIN
+
+#define REAL float
+#define SUFFIX _f32
+#define EXP expf
+#define LOG logf
+#define SQRT sqrtf
+#define EPS 1.1920929e-07f
+#define TINY 1.17549435e-38f
+#define ZMIN (-80.0f)
+#include "_gd_kernel_impl.h"
+
+#ifndef TG_SOURCE_DIGEST
+#define TG_SOURCE_DIGEST "unknown"
+#endif
+/* digest of the kernel sources this library was built from (setup.py) */
+const char *tg_source_digest(void) { return TG_SOURCE_DIGEST; }
