@@ -37,8 +37,15 @@ def test_figures(tmp_path):
 def test_benchmark_quick(tmp_path):
     pytest.importorskip("coal")
     out = run("benchmarks/bench_growth_distance.py", "--quick", "--out", str(tmp_path))
-    assert "ratio vs coal" in out
+    assert "ratio vs coal" in out and "PyTorch path" in out
     assert (tmp_path / "bench_growth_distance_quick.csv").exists()
+
+
+def test_estimation_benchmark_quick(tmp_path):
+    out = run("benchmarks/bench_estimation.py", "--quick", "--out", str(tmp_path))
+    assert "PF50/Ours" in out
+    for ext in ("csv", "md", "png"):
+        assert (tmp_path / f"bench_estimation_quick.{ext}").exists()
 
 
 def test_force_layer_benchmark_quick(tmp_path):

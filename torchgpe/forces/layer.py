@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import cvxpy as cp
 import torch
 from torch import nn
 
@@ -121,6 +120,9 @@ class ContactForceLayer(nn.Module):
 
     # ------------------------------------------------------------------ cvxpylayers
     def _build_cvxpy_layer(self):
+        # imported here, not at module level: cvxpy costs about 3 s to import, and the
+        # default (native) backend does not need it
+        import cvxpy as cp
         from cvxpylayers.torch import CvxpyLayer
 
         # A fresh Problem for every layer: two MOREAU layers built from one cp.Problem
