@@ -1,11 +1,11 @@
 """Benchmark: batched CPU estimation throughput, Gauss-Newton (Ours) against PF50.
 
-Estimates per second against the number of problems per call (1 to 1024), on the
+Estimates per second against the number of problems per call (1 to 256 by default), on the
 peg-in-hole data (MuJoCo, 10 datasets per peg, their readings re-noised with independent
 seeds to make up larger batches), one thread, both estimators on the same fast paths in
 the same run. The ratio PF50 time / Ours time is printed per batch.
 
-    python benchmarks/bench_estimation.py            # rect and hexa, batches 1..1024
+    python benchmarks/bench_estimation.py            # rect and hexa, batches 1..256
     python benchmarks/bench_estimation.py --quick    # a few seconds
 
 Writes ``experiments/results/bench_estimation.{csv,md,png}``.
@@ -36,7 +36,7 @@ def problems(spec, n: int, std: float):
 
 
 def time_call(est, poses, gamma, repeats: int) -> float:
-    est(poses, gamma, generator=torch.Generator().manual_seed(0))  # warm-up
+    est(poses[:1], gamma[:1], generator=torch.Generator().manual_seed(0))  # warm-up
     times = []
     for k in range(repeats):
         t0 = time.perf_counter()
@@ -47,7 +47,7 @@ def time_call(est, poses, gamma, repeats: int) -> float:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024])
+    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 4, 16, 64, 256])
     ap.add_argument("--pegs", nargs="+", default=["rect", "hexa"])
     ap.add_argument("--std", type=float, default=1e-3, help="reading noise (low: 1e-3)")
     ap.add_argument("--quick", action="store_true", help="small sweep for CI")

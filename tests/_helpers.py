@@ -2,12 +2,26 @@
 
 from __future__ import annotations
 
+import contextlib
+
+import pytest
 import torch
 
 import torchgpe as tg
 
 DTYPES = (torch.float32, torch.float64)
 BATCH_SHAPES = ((), (1,), (20,), (3, 4))
+
+
+@contextlib.contextmanager
+def reference_path():
+    """Route every solver to its pure-PyTorch path (as on a GPU, or without the build)."""
+    from torchgpe import _kernels
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_kernels, "_lib", None)
+        mp.setattr(_kernels, "_tried", True)
+        yield
 
 
 def make_generator(seed: int = 0) -> torch.Generator:

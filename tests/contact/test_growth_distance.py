@@ -9,7 +9,7 @@ from torch.autograd import gradcheck
 from torch.func import jacfwd, jacrev
 
 import torchgpe as tg
-from _helpers import make_generator, random_body, random_pose
+from _helpers import make_generator, random_body, random_pose, reference_path
 
 F64 = torch.float64
 
@@ -388,9 +388,10 @@ def test_float32_presolve_of_large_float64_batches_is_exact(monkeypatch):
     a, b = random_body(gen, n=9, p=12.0), random_body(gen, n=11, p=30.0, elongation=(2, 1, 1))
     n = solver._FLOAT32_PRESOLVE_MIN_BATCH
     pi, pj = random_pose((n,), gen), random_pose((n,), gen)
-    with_presolve = tg.growth_distance(a, pi, b, pj)
-    monkeypatch.setattr(solver, "_FLOAT32_PRESOLVE_MIN_BATCH", 10 ** 9)
-    direct = tg.growth_distance(a, pi, b, pj)
+    with reference_path():  # the presolve is the PyTorch path's (the kernel has none)
+        with_presolve = tg.growth_distance(a, pi, b, pj)
+        monkeypatch.setattr(solver, "_FLOAT32_PRESOLVE_MIN_BATCH", 10 ** 9)
+        direct = tg.growth_distance(a, pi, b, pj)
     assert with_presolve.converged.all() and direct.converged.all()
     torch.testing.assert_close(with_presolve.sigma, direct.sigma, rtol=1e-11, atol=0)
     torch.testing.assert_close(with_presolve.normal, direct.normal, rtol=0, atol=1e-9)

@@ -1,7 +1,6 @@
 """The compiled growth-distance kernel against its pure-PyTorch reference path, and the
 one loader (torchgpe._kernels) that both compiled solvers go through."""
 
-import contextlib
 import os
 import shutil
 
@@ -10,21 +9,12 @@ import torch
 
 import torchgpe as tg
 from torchgpe import SolverStatus, _kernels
-from _helpers import make_generator, random_body, random_pose
+from _helpers import make_generator, random_body, random_pose, reference_path
 
 F64, F32 = torch.float64, torch.float32
 FIELDS = ("sigma", "normal", "point", "witness_i", "witness_j")
 needs_kernel = pytest.mark.skipif(
     os.environ.get("TORCHGPE_NO_CKERNEL", "") not in ("", "0"), reason="kernels disabled")
-
-
-@contextlib.contextmanager
-def reference_path():
-    """Route every solver to its pure-PyTorch path (as on a GPU, or without the build)."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(_kernels, "_lib", None)
-        mp.setattr(_kernels, "_tried", True)
-        yield
 
 
 def _bodies(gen, dtype=F64):

@@ -12,7 +12,7 @@ from torch.autograd import gradcheck
 
 from torchgpe import _kernels
 from torchgpe.forces import ContactForceLayer, ForceSolveError, _ckernel
-from _helpers import make_generator
+from _helpers import make_generator, reference_path
 
 F64 = torch.float64
 MU = 0.5
@@ -161,14 +161,10 @@ def test_default_backend_is_native():
     assert ContactForceLayer(2, 6, MU).solver == "native"
 
 
-@contextlib.contextmanager
 def native_path(kernel: bool):
     """The native backend on its compiled kernel, or on its pure-PyTorch path (as on GPU,
-    or without a C compiler)."""
-    with pytest.MonkeyPatch.context() as mp:
-        if not kernel:
-            mp.setattr(_ckernel, "kernel_available", lambda: False)
-        yield
+    or without the build)."""
+    return contextlib.nullcontext() if kernel else reference_path()
 
 
 def test_compiled_kernel_is_used_on_cpu():

@@ -373,7 +373,8 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
         x0 = None  # the ellipsoid guess (in the kernel, or in GrowthDistance.forward)
 
     inputs = (dhat, Ri, Vi, pi, Rj, Vj, pj)
-    if _differentiable(inputs):
+    differentiable = _differentiable(inputs)
+    if differentiable:
         x, sig, arm_i, arm_j, iters, res, status = GrowthDistance.apply(
             *inputs, x0, int(max_iterations), tol)[:_N_DIFF + _N_STATS]
     elif use_kernel(dhat):  # inference: no implicit-derivative set-up
@@ -390,7 +391,7 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
     witness_i = cw_i + arm_i
     witness_j = cw_j + arm_j
     point = cw_i + sigma.unsqueeze(-1) * arm_i
-    if _differentiable(inputs):
+    if differentiable:
         # an element that did not converge carries no derivative at all: not through the
         # centre distance, the centres or a degenerate pair's normal either
         conv = (status == SolverStatus.CONVERGED).unsqueeze(-1)
