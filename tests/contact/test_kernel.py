@@ -191,3 +191,21 @@ def test_loader_refuses_world_writable_and_stale_libraries(tmp_path, monkeypatch
 def test_disabled_kernels_keep_every_solver_working(monkeypatch):
     monkeypatch.setenv("TORCHGPE_NO_CKERNEL", "1")
     assert _kernels._load() == (None, "disabled by TORCHGPE_NO_CKERNEL")
+
+
+@needs_kernel
+def test_results_do_not_depend_on_batch_composition():
+    """The same pairs alone, in a batch of 64 and inside a batch of 4096 (where the PyTorch
+    path would switch to its float32 presolve): bitwise the same on the kernel."""
+    gen = make_generator(77)
+    needle = tg.SupportGeometry.box([0.05, 5e-4, 5e-4], p=10.0)
+    box, _ = _bodies(gen)
+    pose_i = random_pose((4096,), gen, scale=0.02)
+    pose_j = random_pose((4096,), gen, scale=0.06)
+    with torch.no_grad():
+        big = tg.growth_distance(needle, pose_i, box, pose_j)
+        small = tg.growth_distance(needle, pose_i[:64], box, pose_j[:64])
+        one = tg.growth_distance(needle, pose_i[5:6], box, pose_j[5:6])
+    for f in FIELDS + ("status", "iterations", "residual"):
+        assert torch.equal(getattr(small, f), getattr(big, f)[:64])
+        assert torch.equal(getattr(one, f), getattr(big, f)[5:6])
