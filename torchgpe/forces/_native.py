@@ -11,7 +11,7 @@ finds one point ``(g, z)`` of the central path (``Q g - c = z``, ``g_k o z_k = 2
 at ``tau = smoothing``, the smoothed friction cone of the paper (Sec. IV-B.2), whose
 solution is a smooth function of the data; or, for the exact SOCP, at ``tau = _EXACT_TAU``
 times the problem's scale, a duality gap of ``2 m tau``. On CPU it runs as the compiled
-kernel ``_socp_kernel.c`` (via ``_ckernel``), elsewhere (or without a C compiler) as its
+kernel ``_socp_kernel.c`` (via ``_ckernel``), elsewhere (or without the built kernel) as its
 PyTorch twin ``_pdip.pdip_solve``; both are tested against each other.
 
 The derivatives come from the optimality condition ``Q g - c + tau grad phi(g) = 0``::

@@ -54,10 +54,10 @@ class ContactForceLayer(nn.Module):
         friction: ``mu > 0``, a float or ``m`` floats.
         solver: ``"native"`` (default: the fastest backend measured by
             ``benchmarks/bench_force_layer.py``, and the most accurate): a batched
-            primal-dual interior-point solver with implicit derivatives, compiled from C on
-            first use for CPU tensors (the same algorithm in PyTorch on other devices, or
-            where no C compiler works); ``"MOREAU"`` or ``"DIFFCP"``: the cvxpylayers
-            backends.
+            primal-dual interior-point solver with implicit derivatives, a C kernel built at
+            install time for CPU tensors (the same algorithm in PyTorch on other devices,
+            or where the kernels were not built); ``"MOREAU"`` or ``"DIFFCP"``: the
+            cvxpylayers backends.
         smoothing: barrier weight of the smoothed friction cone; 0 solves the exact SOCP.
             Native and DIFFCP only (it adds ``-smoothing * sum_k log det`` of the cones).
         covariance: optional (n x n) SPD ``Sigma``; the problem is whitened by its Cholesky
