@@ -6,6 +6,8 @@ not available the native backend runs its pure-PyTorch solver (``_pdip.py``).
 
 from __future__ import annotations
 
+import ctypes
+
 import torch
 
 from .. import _kernels
@@ -31,8 +33,6 @@ def socp_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
     (B,) int64 and status (B,) int64 (1 converged, 0 iteration cap, -1 numerical failure).
     """
     global _TOLS
-    import ctypes
-
     if _TOLS is None:
         _TOLS = (ctypes.c_double * len(TOLERANCES))(*TOLERANCES)
     B, n = c.shape
