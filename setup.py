@@ -9,25 +9,20 @@ says so with a warning). The library embeds a digest of its sources, so that a s
 (sources changed, not rebuilt) is detected at load and not used.
 """
 
-import hashlib
-from pathlib import Path
+import importlib.util
 
 from setuptools import Extension, setup
 
-SOURCES = ["torchgpe/contact/_gd_kernel.c", "torchgpe/forces/_socp_kernel.c"]
-HEADERS = ["torchgpe/contact/_gd_kernel_impl.h"]
-
-
-def source_digest() -> str:
-    # the same digest as torchgpe._kernels.source_digest()
-    h = hashlib.sha256()
-    for name in SOURCES + HEADERS:
-        h.update(Path(name).read_bytes())
-    return h.hexdigest()[:16]
-
+# the loader itself (standard library only) names the sources and computes their digest,
+# so the build and the load-time check cannot disagree
+_spec = importlib.util.spec_from_file_location("_tg_kernels", "torchgpe/_kernels.py")
+kernels = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(kernels)
+SOURCES = [f"torchgpe/{name}" for name in kernels.SOURCES if name.endswith(".c")]
+HEADERS = [f"torchgpe/{name}" for name in kernels.SOURCES if name.endswith(".h")]
 
 setup(ext_modules=[Extension(
     "torchgpe._ckernels", sources=SOURCES, depends=HEADERS, optional=True,
-    define_macros=[("TG_SOURCE_DIGEST", f'"{source_digest()}"')],
+    define_macros=[("TG_SOURCE_DIGEST", f'"{kernels.source_digest()}"')],
     extra_compile_args=["-O3", "-std=c99", "-fno-math-errno"],
     libraries=["m", "pthread"])])

@@ -30,7 +30,8 @@ from pathlib import Path
 __all__ = ["available", "library", "calls", "source_digest", "unavailable_reason"]
 
 _HERE = Path(__file__).parent
-_SOURCES = ("contact/_gd_kernel.c", "forces/_socp_kernel.c", "contact/_gd_kernel_impl.h")
+#: the kernel sources (relative to the package), in digest order; setup.py builds these
+SOURCES = ("contact/_gd_kernel.c", "forces/_socp_kernel.c", "contact/_gd_kernel_impl.h")
 _lib: ctypes.CDLL | None = None
 _reason: str | None = None  # why the library is not used (None: not tried yet / loaded)
 _tried = False
@@ -58,7 +59,7 @@ for _s in ("f64", "f32"):
 def source_digest() -> str:
     """Digest of the kernel sources in this package (the one ``setup.py`` embeds)."""
     h = hashlib.sha256()
-    for name in _SOURCES:
+    for name in SOURCES:
         h.update((_HERE / name).read_bytes())
     return h.hexdigest()[:16]
 
