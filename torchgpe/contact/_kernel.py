@@ -36,7 +36,7 @@ def _params(dtype, max_iterations: int, tol: float):
     return _PARAMS[key]
 
 
-def _body(V, p, B):
+def _body(V, p):
     """Contiguous vertices and exponents with their per-element strides (0: shared)."""
     V = V.detach().contiguous()
     p = p.detach().contiguous()
@@ -60,8 +60,8 @@ def kernel_solve(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterations: int,
     dtype = dhat.dtype
     B = dhat.shape[0]
     dhat, R_i, R_j = (t.detach().contiguous() for t in (dhat, R_i, R_j))
-    Vi, n_i, Vi_s, pi, pi_s = _body(V_i, p_i, B)
-    Vj, n_j, Vj_s, pj, pj_s = _body(V_j, p_j, B)
+    Vi, n_i, Vi_s, pi, pi_s = _body(V_i, p_i)
+    Vj, n_j, Vj_s, pj, pj_s = _body(V_j, p_j)
     if x0 is not None:
         x0 = x0.detach().to(dtype).contiguous()
     new = dhat.new_empty
