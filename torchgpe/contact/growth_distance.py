@@ -7,16 +7,17 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
 from .._status import SolverStatus
 from .._validation import all_true, check_float_tensor, check_same_dtype_device, tolerance
 from ..geometry._support import support_jvp_params, support_vjp_params
-from ..geometry.pose import quaternion_to_matrix
+from ..geometry.pose import quaternion_to_matrix, quaternion_to_matrix_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
 from ._kernel import kernel_solve, use_kernel
-from ._solver import (_sym_mv, ellipsoid_guess, newton_direction, posed_support_terms, solution_terms,
+from ._solver import (_sym33, _sym_mv, ellipsoid_guess, newton_direction, posed_support_terms, solution_terms,
                       solve_growth_distance)
 
 __all__ = ["GrowthDistance", "GrowthDistanceResult", "growth_distance"]
@@ -282,27 +283,25 @@ def _check_pose(name: str, pose, ref: torch.Tensor) -> torch.Tensor:
     return pose
 
 
-def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, *,
-                    max_iterations: int = 50, tol: float | None = None,
-                    initial_normal: torch.Tensor | None = None) -> GrowthDistanceResult:
-    """Growth distance and contact features between two posed bodies (eq. 7).
+class _Pairs(NamedTuple):
+    """Flat per-pair inputs of the solve, set up once by :func:`_prepare`."""
 
-    Solves eq. 7 by batched trust-region-dogleg Newton under ``no_grad`` and differentiates
-    the solution implicitly (eq. 9): gradients (reverse and forward mode) flow from every
-    field of the result to both poses, both bodies' vertices and both ``p``.
+    inputs: tuple  # (dhat, R_i, V_i, p_i, R_j, V_j, p_j) flat over B pairs
+    x0: torch.Tensor | None
+    cw_i: torch.Tensor  # (B, 3) world centres
+    cw_j: torch.Tensor
+    dist: torch.Tensor  # (B,) centre distance (0 where degenerate)
+    degenerate: torch.Tensor
+    out_shape: tuple
+    max_iterations: int
+    tol: float
+    tangents: tuple | None  # (dcw_i (B, k, 3), dR_i (B, k, 3, 3)) with dpose_i
 
-    Args:
-        geom_i, geom_j: ``SupportGeometry`` or ``SupportCompound``.
-        pose_i, pose_j: (... x 7) poses ``(x, y, z, qw, qx, qy, qz)``; leading dims broadcast.
-        max_iterations: Newton iteration cap.
-        tol: residual threshold; default from ``torchgpe._validation.TOLERANCES``.
-        initial_normal: optional (... x 3) warm start for the normal (broadcast to the
-            result shape); default: the direction from centre i to centre j.
 
-    Returns:
-        :class:`GrowthDistanceResult` with shape ``batch (+ (m_i,)) (+ (m_j,))``, a piece
-        dimension for each compound.
-    """
+def _prepare(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal,
+             dpose_i=None) -> _Pairs:
+    """Validate, broadcast and flatten the inputs of :func:`growth_distance` (and tangents
+    ``dpose_i (..., k, 7)`` of ``pose_i``, for :func:`growth_distance_tangent`)."""
     V_i, p_i, c_i, comp_i = _pieces("geom_i", geom_i)
     V_j, p_j, c_j, comp_j = _pieces("geom_j", geom_j)
     check_same_dtype_device("geom_i", V_i, geom_j=V_j)
@@ -327,13 +326,24 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
     for d in full:
         B *= d
 
-    R_i = quaternion_to_matrix(pose_i[..., 3:])
+    if dpose_i is None:
+        R_i = quaternion_to_matrix(pose_i[..., 3:])
+    else:
+        R_i, dR_i = quaternion_to_matrix_tangent(pose_i[..., 3:], dpose_i[..., 3:])
     R_j = quaternion_to_matrix(pose_j[..., 3:])
     cw_i = pose_i[..., None, :3] + _mv(R_i.unsqueeze(-3), c_i)  # (..., m_i, 3)
     cw_j = pose_j[..., None, :3] + _mv(R_j.unsqueeze(-3), c_j)
     cw_i = cw_i.unsqueeze(-2).expand(full + (3,)).reshape(B, 3)
     cw_j = cw_j.unsqueeze(-3).expand(full + (3,)).reshape(B, 3)
     Ri = R_i[..., None, None, :, :].expand(full + (3, 3)).reshape(B, 3, 3)
+    tangents = None
+    if dpose_i is not None:  # (..., k, 7) -> per pair (B, k, 3) centre and (B, k, 3, 3) R_i
+        k = dpose_i.shape[-2]
+        dc = dpose_i[..., :, None, :3] + (dR_i.unsqueeze(-3) @ c_i.unsqueeze(-1)).squeeze(-1)
+        dc = dc.movedim(-3, -2).unsqueeze(-3)  # (..., m_i, 1, k, 3)
+        dcw = dc.expand(full + (k, 3)).reshape(B, k, 3)
+        dR = dR_i[..., None, None, :, :, :].expand(full + (k, 3, 3)).reshape(B, k, 3, 3)
+        tangents = (dcw, dR)
     Rj = R_j[..., None, None, :, :].expand(full + (3, 3)).reshape(B, 3, 3)
 
     def per_pair(V, p, m, axis):
@@ -372,7 +382,35 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
     else:
         x0 = None  # the ellipsoid guess (in the kernel, or in GrowthDistance.forward)
 
-    inputs = (dhat, Ri, Vi, pi, Rj, Vj, pj)
+    return _Pairs((dhat, Ri, Vi, pi, Rj, Vj, pj), x0, cw_i, cw_j, dist, degenerate, out_shape,
+                  int(max_iterations), tol, tangents)
+
+
+def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, *,
+                    max_iterations: int = 50, tol: float | None = None,
+                    initial_normal: torch.Tensor | None = None) -> GrowthDistanceResult:
+    """Growth distance and contact features between two posed bodies (eq. 7).
+
+    Solves eq. 7 by batched trust-region-dogleg Newton under ``no_grad`` and differentiates
+    the solution implicitly (eq. 9): gradients (reverse and forward mode) flow from every
+    field of the result to both poses, both bodies' vertices and both ``p``.
+
+    Args:
+        geom_i, geom_j: ``SupportGeometry`` or ``SupportCompound``.
+        pose_i, pose_j: (... x 7) poses ``(x, y, z, qw, qx, qy, qz)``; leading dims broadcast.
+        max_iterations: Newton iteration cap.
+        tol: residual threshold; default from ``torchgpe._validation.TOLERANCES``.
+        initial_normal: optional (... x 3) warm start for the normal (broadcast to the
+            result shape); default: the direction from centre i to centre j.
+
+    Returns:
+        :class:`GrowthDistanceResult` with shape ``batch (+ (m_i,)) (+ (m_j,))``, a piece
+        dimension for each compound.
+    """
+    pairs = _prepare(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal)
+    inputs, x0, cw_i, cw_j, dist, degenerate, out_shape = pairs[:7]
+    max_iterations, tol = pairs.max_iterations, pairs.tol
+    dhat, Ri, Vi, pi, Rj, Vj, pj = inputs
     differentiable = _differentiable(inputs)
     if differentiable:
         x, sig, arm_i, arm_j, iters, res, status = GrowthDistance.apply(
@@ -407,3 +445,74 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
         sigma=shaped(sigma), normal=shaped(x), point=shaped(point),
         witness_i=shaped(witness_i), witness_j=shaped(witness_j),
         status=shaped(status), iterations=shaped(iters), residual=shaped(res))
+
+
+def growth_distance_tangent(geom_i, pose_i: torch.Tensor, dpose_i: torch.Tensor, geom_j,
+                            pose_j: torch.Tensor, *, max_iterations: int = 50,
+                            tol: float | None = None,
+                            initial_normal: torch.Tensor | None = None):
+    """:func:`growth_distance` and its directional derivatives along ``k`` tangents of
+    ``pose_i``, all in one pass (values only: nothing is recorded for autograd).
+
+    This is forward mode with ``k`` directions at once and no dual numbers: the solve runs
+    once, and the implicit derivative (the rule of :meth:`GrowthDistance.jvp`, body j and
+    both bodies' shapes held fixed) takes a fixed number of tensor ops whatever ``k`` is.
+    The Gauss-Newton estimator's Jacobian uses it.
+
+    Args:
+        dpose_i: (..., k, 7) tangents of ``pose_i (..., 7)``.
+        others: as :func:`growth_distance`.
+
+    Returns:
+        ``(result, d_sigma (out, k), d_normal (out, k, 3), d_point (out, k, 3))`` with
+        ``out`` the result's shape; tangents are zero where an element did not converge.
+    """
+    check_float_tensor("dpose_i", dpose_i, last_dims=(7,), min_ndim=2)
+    if dpose_i.shape[:-2] != pose_i.shape[:-1]:
+        raise ValueError(f"dpose_i must have shape pose_i.shape[:-1] + (k, 7), got "
+                         f"{tuple(dpose_i.shape)} for pose_i {tuple(pose_i.shape)}")
+    with torch.no_grad():
+        pairs = _prepare(geom_i, pose_i.detach(), geom_j, pose_j.detach(), max_iterations, tol,
+                         initial_normal, dpose_i=dpose_i.detach())
+        dhat, R_i, V_i, p_i, R_j, V_j, p_j = pairs.inputs
+        out = GrowthDistance.forward(*pairs.inputs, pairs.x0, pairs.max_iterations, pairs.tol)
+        x, sig, arm_i, arm_j, iters, res, status = out[:_N_DIFF + _N_STATS]
+        y, Ainv = out[_N_DIFF + _N_STATS:_N_DIFF + _N_STATS + 2]
+        s_i, H_i = out[_N_DIFF + _N_STATS + 4], out[_N_DIFF + _N_STATS + 5]
+        status = torch.where(pairs.degenerate, int(SolverStatus.DEGENERATE), status)
+        dist = pairs.dist
+        dcw, dR = pairs.tangents  # (B, k, 3), (B, k, 3, 3)
+        # the arm a_i = R_i s_i(R_i^T x) at fixed x: d a_i = dR s + R H (dR^T x)
+        dxl = (x[:, None, None, :] @ dR).squeeze(-2)  # (B, k, 3): rows (dR^T x)^T
+        da = (dR @ s_i[:, None, :, None]).squeeze(-1) + dxl @ (R_i @ H_i).transpose(-1, -2)
+        # the unit centre direction dhat = dvec / |dvec|, dvec = c_i - c_j
+        d_dist = (dcw * dhat.unsqueeze(1)).sum(-1)  # (B, k)
+        safe = torch.where(pairs.degenerate, torch.ones_like(dist), dist)
+        d_dhat = (dcw - d_dist.unsqueeze(-1) * dhat.unsqueeze(1)) / safe[:, None, None]
+        r = sig[:, None, None] * da + d_dhat  # dG/dtheta . dtheta
+        # newton_direction: d sig = -(x.r)/(x.y), dx = -A_hat^{-1} (r + y d sig)
+        dsig = -(r * x.unsqueeze(1)).sum(-1) / (x * y).sum(-1, keepdim=True)
+        A = _sym33(Ainv.T).permute(2, 0, 1)  # (B, 3, 3) symmetric
+        dx = -(r + y.unsqueeze(1) * dsig.unsqueeze(-1)) @ A
+        # the arm's total derivative gains R_i H_i R_i^T dx
+        RHRt = R_i @ H_i @ R_i.transpose(-1, -2)
+        d_arm = da + dx @ RHRt  # (symmetric)
+        sigma = dist * sig
+        d_sigma = d_dist * sig.unsqueeze(-1) + dist.unsqueeze(-1) * dsig
+        d_point = dcw + d_sigma.unsqueeze(-1) * arm_i.unsqueeze(1) + sigma[:, None, None] * d_arm
+        conv = status == SolverStatus.CONVERGED
+        keep = conv[:, None, None]
+        dx = torch.where(keep, dx, torch.zeros_like(dx))
+        d_point = torch.where(keep, d_point, torch.zeros_like(d_point))
+        d_sigma = torch.where(conv.unsqueeze(-1), d_sigma, torch.zeros_like(d_sigma))
+        cw_i, cw_j = pairs.cw_i, pairs.cw_j
+        result = GrowthDistanceResult(
+            sigma=sigma, normal=x, point=cw_i + sigma.unsqueeze(-1) * arm_i,
+            witness_i=cw_i + arm_i, witness_j=cw_j + arm_j, status=status, iterations=iters,
+            residual=res)
+    shape = pairs.out_shape
+    result = GrowthDistanceResult(*(t.reshape(shape + t.shape[1:]) for t in (
+        result.sigma, result.normal, result.point, result.witness_i, result.witness_j,
+        result.status, result.iterations, result.residual)))
+    return (result, d_sigma.reshape(shape + d_sigma.shape[1:]),
+            dx.reshape(shape + dx.shape[1:]), d_point.reshape(shape + d_point.shape[1:]))

@@ -70,16 +70,32 @@ def register_bounds(module: nn.Module, bounds, num_parameters: int, dtype) -> No
     module.register_buffer("upper", hi)
 
 
+_JACOBIAN_METHODS = ("auto", "lean", "forward-ad")
+
+
 def model_jacobian(model: ContactModel, xi: torch.Tensor, frame_poses: torch.Tensor,
-                   gamma: torch.Tensor, **kwargs) -> tuple[ModelOutput, torch.Tensor]:
+                   gamma: torch.Tensor, *, method: str = "auto",
+                   **kwargs) -> tuple[ModelOutput, torch.Tensor]:
     """Residuals and their exact Jacobian ``J = dr/dxi`` (..., R, n_xi) by forward mode.
 
-    The ``n_xi`` tangents ride on a replicated batch, so one forward pass (one batched
-    growth-distance and one force solve) gives every column: the contact solvers are
-    overhead-bound, and a wider batch costs little more than a narrow one. Returns the
-    output of the first replica and ``J``. Values only: the model's parameters enter
-    detached (differentiate through the model itself, or :func:`implicit_estimate`).
+    Values only: the model's parameters enter detached (differentiate through the model
+    itself, or :func:`implicit_estimate`). Two ways, which agree to rounding (tested):
+
+    * ``"lean"``: :meth:`ContactModel.linearize`, all ``n_xi`` directions in one pass of
+      closed-form tangents, no dual numbers; the native force backend only.
+    * ``"forward-ad"``: forward-mode AD through the model's ``forward``, the ``n_xi``
+      tangents riding on a replicated batch (any model; the reference).
+
+    ``"auto"`` (default) takes ``"lean"`` wherever it applies. Returns the output and ``J``.
     """
+    if method not in _JACOBIAN_METHODS:
+        raise ValueError(f"method must be one of {_JACOBIAN_METHODS}, got {method!r}")
+    lean_ok = model.force_layer.solver == "native"
+    if method == "lean" and not lean_ok:
+        raise ValueError("method='lean' needs the native force backend, the model has "
+                         f"{model.force_layer.solver!r}")
+    if method != "forward-ad" and lean_ok:
+        return model.linearize(xi, frame_poses, gamma, **kwargs)
     n = model.num_parameters
     eye = torch.eye(n, dtype=xi.dtype, device=xi.device)
     xi_rep = xi.detach().unsqueeze(-2).expand(xi.shape[:-1] + (n, n)).contiguous()

@@ -21,9 +21,9 @@ import torch
 from torch import nn
 
 from .._validation import check_float_tensor, check_same_dtype_device, scale
-from ..contact.growth_distance import growth_distance
+from ..contact.growth_distance import growth_distance, growth_distance_tangent
 from ..forces.layer import ContactForceLayer, covariance_whitener
-from ..geometry.pose import pose_compose
+from ..geometry.pose import pose_compose, pose_compose_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
 
 __all__ = ["ContactModel", "ModelOutput"]
@@ -55,6 +55,30 @@ class ModelOutput(NamedTuple):
     def trusted_cost(self) -> torch.Tensor:
         """``cost`` where every contact feature converged, else ``inf`` (not to be used)."""
         return torch.where(self.converged, self.cost, torch.full_like(self.cost, float("inf")))
+
+
+def _forward_ad_tangents(fn, args, tangents, k: int):
+    """``fn(*args)`` and its tangents (..., k, *C) by forward-mode AD on a k-fold batch:
+    the fallback for parameterizations and sensors without a ``linearize`` method.
+
+    ``args`` are (..., *C_a) tensors, ``tangents`` their (..., k, *C_a) tangents or None
+    (held fixed); ``C_a`` holds ``ndim`` trailing dims given with each arg as ``(t, ndim)``.
+    """
+    import torch.autograd.forward_ad as fwAD
+
+    with fwAD.dual_level():
+        duals = []
+        for (a, nd), da in zip(args, tangents):
+            rep = a.unsqueeze(-nd - 1).expand(a.shape[:a.ndim - nd] + (k,) + a.shape[a.ndim - nd:])
+            duals.append(rep if da is None else fwAD.make_dual(
+                rep.contiguous(), da.expand(rep.shape).contiguous()))
+        out = fn(*duals)
+        primal, tangent = fwAD.unpack_dual(out)
+    nd_out = out.ndim - duals[0].ndim + args[0][1]  # component dims of the output
+    value = primal.select(primal.ndim - nd_out - 1, 0)
+    if tangent is None:
+        tangent = torch.zeros_like(primal)
+    return value, tangent
 
 
 def _as_compound(name: str, geom) -> SupportCompound:
@@ -200,3 +224,80 @@ class ContactModel(nn.Module):
         conv = feats.converged.reshape(lead + (m,)).all(-1).all(-1)
         return ModelOutput(residual, scale((residual * residual).sum(-1), 0.5), f, pred, gap,
                            feats.normal.reshape(lead + feats.normal.shape[-3:]), conv)
+
+    def linearize(self, xi: torch.Tensor, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
+                  initial_normal: torch.Tensor | None = None,
+                  initial_forces: torch.Tensor | None = None):
+        """The residuals and their exact Jacobian ``J = dr/dxi`` (..., R, n_xi) in one pass.
+
+        Values only (nothing is recorded for autograd). Forward mode along all ``n_xi``
+        directions at once, with no dual numbers: the parameterization's and the sensor's
+        closed-form ``linearize`` (forward-mode AD of the module where it has none), the
+        growth distance's implicit tangents (:func:`growth_distance_tangent`) and the force
+        layer's (:meth:`ContactForceLayer.linearize`, native backend). The Gauss-Newton
+        estimator calls this once per iteration; :func:`model_jacobian` with
+        ``method="forward-ad"`` is the reference it is tested against.
+
+        Arguments as :meth:`forward`. Returns ``(ModelOutput, J)``.
+        """
+        check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
+        k = self.num_parameters
+        with torch.no_grad():
+            xi = xi.detach()
+            if hasattr(self.parameterization, "linearize"):
+                pose, dpose = self.parameterization.linearize(xi)
+            else:
+                pose, dpose = _forward_ad_tangents(
+                    self.parameterization, [(xi, 1)],
+                    [torch.eye(k, dtype=xi.dtype, device=xi.device).expand(xi.shape[:-1] + (k, k))],
+                    k)
+            T = frame_poses.shape[-2]
+            poses = self.sensor.frame_pose(frame_poses) if hasattr(self.sensor, "frame_pose") \
+                else frame_poses
+            lead = torch.broadcast_shapes(xi.shape[:-1], frame_poses.shape[:-2])
+            X, dX = pose_compose_tangent(poses.expand(lead + (T, 7)),
+                                         pose.unsqueeze(-2).expand(lead + (T, 7)),
+                                         dpose.unsqueeze(-3).expand(lead + (T, k, 7)))
+            feats, d_sigma, d_normal, d_point = growth_distance_tangent(
+                self.object_geometry, X, dX, self.environment_geometry, self.environment_pose,
+                initial_normal=initial_normal)
+            m = self.num_contacts
+            lt = lead + (T,)
+            gap = feats.gap.reshape(lt + (m,))
+            normal = feats.normal.reshape(lt + (m, 3))
+            point = feats.point.reshape(lt + (m, 3))
+            d_gap = d_sigma.reshape(lt + (m, k)).transpose(-1, -2)  # (..., T, k, m)
+            d_normal = d_normal.reshape(lt + (m, k, 3)).transpose(-3, -2)  # (..., T, k, m, 3)
+            d_point = d_point.reshape(lt + (m, k, 3)).transpose(-3, -2)
+            frames = frame_poses.expand(lt + frame_poses.shape[-1:])
+            if hasattr(self.sensor, "linearize"):
+                P, dP = self.sensor.linearize(point, -normal, frames, d_point, -d_normal)
+            else:
+                P, dP = _forward_ad_tangents(self.sensor, [(point, 2), (-normal, 2), (frames, 1)],
+                                             [d_point, -d_normal, None], k)
+            g = gamma.expand(lt + (self.num_measurements,))
+            if self.whitener is not None:
+                P, dP = self.whitener @ P, self.whitener @ dP
+                g = (self.whitener @ g.unsqueeze(-1)).squeeze(-1)
+            pos = torch.relu(gap)
+            w = self.k2 * pos * pos
+            dw = (2 * self.k2) * pos.unsqueeze(-2) * d_gap
+            f, df = self.force_layer.linearize(
+                P, g, w, dP, dw,
+                initial_forces=None if initial_forces is None else initial_forces.expand(
+                    lt + (3 * m,)))
+            pred = (P @ f.unsqueeze(-1)).squeeze(-1)
+            d_pred = (dP @ f[..., None, :, None]).squeeze(-1) + (df.unsqueeze(-2) @ P.unsqueeze(
+                -3).transpose(-1, -2)).squeeze(-2)  # (..., T, k, n)
+            sk1 = self.k1 ** 0.5
+            residual = torch.cat(((g - pred).flatten(-2), (sk1 * torch.relu(-gap)).flatten(-2)), -1)
+            d_pen = torch.where(gap.unsqueeze(-2) < 0, -sk1 * d_gap, torch.zeros_like(d_gap))
+            J = torch.cat((-d_pred.transpose(-1, -2).flatten(-3, -2),
+                           d_pen.transpose(-1, -2).flatten(-3, -2)), -2)
+            if self.whitener is not None:
+                pred = torch.linalg.solve_triangular(self.whitener, pred.unsqueeze(-1),
+                                                     upper=False).squeeze(-1)
+            conv = feats.converged.reshape(lt + (m,)).all(-1).all(-1)
+            out = ModelOutput(residual, 0.5 * (residual * residual).sum(-1), f, pred, gap,
+                              feats.normal.reshape(lt + feats.normal.shape[-3:]), conv)
+        return out, J

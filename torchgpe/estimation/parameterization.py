@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from .._validation import check_float_tensor, scale
-from ..geometry.pose import pose_compose
+from ..geometry.pose import pose_compose, pose_compose_tangent
 
 __all__ = ["PlanarGraspOffset"]
 
@@ -55,6 +55,29 @@ class PlanarGraspOffset(nn.Module):
         q[1 + self.closing_axis] = torch.sin(half)
         offset = torch.stack(t + q, dim=-1)
         return pose_compose(self.nominal.to(xi.dtype).expand(offset.shape), offset)
+
+    def linearize(self, xi: torch.Tensor):
+        """The poses (..., 7) and their derivatives (..., 3, 7), row ``a`` along ``xi[a]``.
+
+        Closed form (values only), for the estimator's lean Jacobian.
+        """
+        check_float_tensor("xi", xi, last_dims=(3,))
+        xi = xi.detach()
+        zero = torch.zeros_like(xi[..., 0])
+        t = [zero, zero, zero]
+        t[self.plane_axes[0]], t[self.plane_axes[1]] = xi[..., 0], xi[..., 1]
+        half = 0.5 * xi[..., 2]
+        c, s = torch.cos(half), torch.sin(half)
+        q = [c, zero, zero, zero]
+        q[1 + self.closing_axis] = s
+        offset = torch.stack(t + q, dim=-1)
+        d_offset = xi.new_zeros(xi.shape[:-1] + (3, 7))
+        d_offset[..., 0, self.plane_axes[0]] = 1.0
+        d_offset[..., 1, self.plane_axes[1]] = 1.0
+        d_offset[..., 2, 3] = -0.5 * s
+        d_offset[..., 2, 4 + self.closing_axis] = 0.5 * c
+        return pose_compose_tangent(self.nominal.to(xi.dtype).expand(offset.shape), offset,
+                                    d_offset)
 
     def extra_repr(self) -> str:
         return f"closing_axis={self.closing_axis}"

@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from .._validation import check_float_tensor
-from ..forces.maps import joint_torque_map, wrench_map
+from ..forces.maps import joint_torque_map, wrench_map, wrench_map_tangent
 from ..geometry.pose import pose_compose, quaternion_to_matrix
 
 __all__ = ["WristForceTorqueSensor", "JointTorqueSensor"]
@@ -51,6 +51,18 @@ class WristForceTorqueSensor(nn.Module):
         Pk = wrench_map(point, force_normal, s.expand(point.shape[:-1] + (7,)))  # (..., m, 6, 3)
         return Pk.transpose(-3, -2).reshape(Pk.shape[:-3] + (6, 3 * Pk.shape[-3]))
 
+
+    def linearize(self, point: torch.Tensor, force_normal: torch.Tensor,
+                  frame_pose: torch.Tensor, d_point: torch.Tensor, d_normal: torch.Tensor):
+        """``P`` and its tangents (..., k, 6, 3m) along ``d_point, d_normal (..., k, m, 3)``
+        (the frame held fixed), in closed form: the estimator's lean Jacobian."""
+        m = point.shape[-2]
+        s = self.sensor_pose(frame_pose).unsqueeze(-2).expand(point.shape[:-1] + (7,))
+        Pk, dPk = wrench_map_tangent(point, force_normal, s, d_point.movedim(-3, -2),
+                                     d_normal.movedim(-3, -2))  # (..., m, 6, 3), (..., m, k, 6, 3)
+        P = Pk.transpose(-3, -2).reshape(Pk.shape[:-3] + (6, 3 * m))
+        dP = dPk.permute(*range(dPk.ndim - 4), -3, -2, -4, -1)  # (..., k, 6, m, 3)
+        return P, dP.reshape(dP.shape[:-2] + (3 * m,))
 
 class JointTorqueSensor(nn.Module):
     """Joint torques of a serial chain, from contacts on one of its links (``tau = J_c^T f``).

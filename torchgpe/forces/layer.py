@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from .._validation import check_float_tensor, check_same_dtype_device
-from ._native import ForceSolveError, NativeForces
+from ._native import ForceSolveError, NativeForces, _implicit_u
 
 __all__ = ["ContactForceLayer", "ForceSolveError", "ForceSolveInfo"]
 
@@ -190,6 +190,71 @@ class ContactForceLayer(nn.Module):
             return f, ForceSolveInfo(conv.reshape(batch),
                                      None if iters is None else iters.reshape(batch))
         return f
+
+    def linearize(self, P: torch.Tensor, gamma: torch.Tensor, w: torch.Tensor,
+                  dP: torch.Tensor, dw: torch.Tensor, *,
+                  initial_forces: torch.Tensor | None = None):
+        """The forces and their directional derivatives along ``k`` tangents of ``(P, w)``
+        in one pass (values only; native backend). ``gamma`` is held fixed.
+
+        Forward mode with ``k`` directions at once and no dual numbers: one solve, then the
+        implicit rule of :class:`~torchgpe.forces._native.NativeForces` (``jvp``) for every
+        direction. The Gauss-Newton estimator's Jacobian uses it.
+
+        Args:
+            P, gamma, w, initial_forces: as the call (here ``P (B..., n, 3m)``, ``gamma
+                (B..., n)`` and ``w (B..., m)`` share the batch ``B...``).
+            dP: (B..., k, n, 3m) tangents of ``P``.
+            dw: (B..., k, m) tangents of ``w``.
+
+        Returns:
+            ``(f (B..., 3m), df (B..., k, 3m))`` in the input dtype.
+        """
+        if self.solver != "native":
+            raise ValueError(f"linearize needs solver='native', this layer has {self.solver!r}")
+        m3, n = 3 * self.m, self.n
+        batch = P.shape[:-2]
+        k = dP.shape[-3]
+        if (dP.shape != batch + (k, n, m3) or gamma.shape != batch + (n,)
+                or w.shape != batch + (self.m,) or dw.shape != batch + (k, self.m)):
+            raise ValueError(f"linearize takes P {tuple(batch)} + ({n}, {m3}), gamma (n,), w (m,) "
+                             f"and tangents dP (k, n, 3m), dw (k, m) on one batch; got P "
+                             f"{tuple(P.shape)}, gamma {tuple(gamma.shape)}, w {tuple(w.shape)}, "
+                             f"dP {tuple(dP.shape)}, dw {tuple(dw.shape)}")
+        dtype, f64 = P.dtype, torch.float64
+        with torch.no_grad():
+            P64 = P.to(f64).reshape(-1, n, m3)
+            g64 = gamma.to(f64).reshape(-1, n)
+            dP64 = dP.to(f64).reshape(-1, k, n, m3)
+            if self.whitener is not None:
+                P64, dP64 = self.whitener @ P64, self.whitener @ dP64
+                g64 = (self.whitener @ g64.unsqueeze(-1)).squeeze(-1)
+            B = P64.shape[0]
+            w_rep = (w.to(f64).reshape(B, self.m, 1) + self.regularization).expand(
+                B, self.m, 3).reshape(B, m3)
+            dw_rep = dw.to(f64).reshape(B, k, self.m, 1).expand(B, k, self.m, 3).reshape(
+                B, k, m3)
+            g0 = None
+            if initial_forces is not None:
+                g0 = initial_forces.to(f64).reshape(B, m3) * self._cone_scale
+            f, conv, _, Q, z, tau = NativeForces.forward(P64, g64, w_rep, self._cone_inv,
+                                                         self.smoothing, self.max_iterations, g0)
+            if not bool(conv.all()):
+                raise ForceSolveError(
+                    f"the native force solve did not converge for {int((~conv).sum())} of "
+                    f"{conv.numel()} problems")
+            # NativeForces.jvp for every direction: rhs = dP^T (gamma - P f) - P^T dP f - dw f
+            res = g64 - (P64 @ f.unsqueeze(-1)).squeeze(-1)
+            rhs = ((res[:, None, None, :] @ dP64).squeeze(-2)
+                   - (dP64 @ f[:, None, :, None]).squeeze(-1) @ P64 - dw_rep * f.unsqueeze(1))
+            D = self._cone_inv
+
+            def rep(t):  # (B, ...) -> (B k, ...)
+                return t.unsqueeze(1).expand((B, k) + t.shape[1:]).reshape((B * k,) + t.shape[1:])
+
+            df = _implicit_u(D, rep(Q), rep(f), rep(z), rep(conv), rep(tau),
+                             (rhs * D).reshape(B * k, m3))
+        return f.reshape(batch + (m3,)).to(dtype), df.reshape(batch + (k, m3)).to(dtype)
 
     def _solve_native(self, P, gamma, w_rep, f0=None):
         g0 = None if f0 is None else f0 * self._cone_scale

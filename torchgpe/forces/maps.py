@@ -141,3 +141,56 @@ def joint_torque_map(chain, q: torch.Tensor, link: str, point_local: torch.Tenso
     if k < len(names):
         out = torch.cat((out, out.new_zeros(B, len(names) - k, 3)), dim=1)
     return out
+
+
+# ------------------------------------------------------------------ tangents (forward mode)
+# k directions at once (tangents of a (..., *C) value are (..., k, *C)), for the
+# estimator's lean Jacobian; checked against forward-mode AD of the functions above.
+
+def _chart_tangent(nx, ny, dnx, dny, c, dc, south: bool):
+    """Tangents of the two frame columns of one chart, ``c = 1 / (1 -+ nz)``."""
+    sxy = dnx * ny * c + nx * dny * c + nx * ny * dc  # d(nx ny c)
+    dxx = 2 * nx * dnx * c + nx * nx * dc
+    dyy = 2 * ny * dny * c + ny * ny * dc
+    if not south:
+        return (torch.stack((-dxx, -sxy, -dnx), -1), torch.stack((-sxy, -dyy, -dny), -1))
+    return (torch.stack((-dxx, -sxy, dnx), -1), torch.stack((sxy, dyy, -dny), -1))
+
+
+def contact_frame_tangent(normal: torch.Tensor, d_normal: torch.Tensor):
+    """:func:`contact_frame` (default reference) of ``normal (..., 3)`` and its tangents
+    (..., k, 3, 3) along ``d_normal (..., k, 3)``."""
+    nrm = normal.norm(dim=-1, keepdim=True)
+    n = normal / nrm
+    nk = n.unsqueeze(-2)
+    dn = (d_normal - nk * (nk * d_normal).sum(-1, keepdim=True)) / nrm.unsqueeze(-2)
+    F = _frame_about_z(n)
+    nx, ny, nz = (c.unsqueeze(-1) for c in n.unbind(-1))  # (..., 1)
+    dnx, dny, dnz = dn.unbind(-1)  # (..., k)
+    near_south = nz < -1.0 + 5e-7
+    a = torch.reciprocal(torch.where(near_south, torch.ones_like(nz), 1.0 + nz))
+    b = torch.reciprocal(torch.where(near_south, 1.0 - nz, torch.ones_like(nz)))
+    t1, t2 = _chart_tangent(nx, ny, dnx, dny, a, -a * a * dnz, False)
+    s1, s2 = _chart_tangent(nx, ny, dnx, dny, b, b * b * dnz, True)
+    m = near_south.unsqueeze(-1)
+    dF = torch.stack((dn, torch.where(m, s1, t1), torch.where(m, s2, t2)), dim=-1)
+    return F, dF
+
+
+def wrench_map_tangent(point: torch.Tensor, force_normal: torch.Tensor,
+                       sensor_pose: torch.Tensor, d_point: torch.Tensor,
+                       d_normal: torch.Tensor):
+    """:func:`wrench_map` (default reference) and its tangents (..., k, 6, 3) along
+    ``d_point, d_normal (..., k, 3)``, the sensor pose held fixed."""
+    C, dC = contact_frame_tangent(force_normal, d_normal)
+    RsT = quaternion_to_matrix(sensor_pose[..., 3:]).transpose(-1, -2)
+    r = point - sensor_pose[..., :3]
+
+    def cross_cols(v, M):  # v x (each column of M); v (..., 3), M (..., 3, 3)
+        return torch.linalg.cross(v.unsqueeze(-2), M.transpose(-1, -2)).transpose(-1, -2)
+
+    P = -torch.cat((RsT @ C, RsT @ cross_cols(r, C)), dim=-2)
+    RsTk = RsT.unsqueeze(-3)
+    d_torque = cross_cols(d_point, C.unsqueeze(-3)) + cross_cols(r.unsqueeze(-2), dC)
+    dP = -torch.cat((RsTk @ dC, RsTk @ d_torque), dim=-2)
+    return P, dP

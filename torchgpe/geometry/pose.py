@@ -97,3 +97,47 @@ def identity_pose(shape: tuple[int, ...] = (), *, dtype: torch.dtype = torch.flo
     out = torch.zeros(tuple(shape) + (7,), dtype=dtype, device=device)
     out[..., 3] = 1.0
     return out
+
+
+# ------------------------------------------------------------------ tangents (forward mode)
+# Explicit directional derivatives for the estimator's lean Jacobian: the tangents of a
+# value shaped (..., *C) are (..., k, *C), k directions at once, so that one pass costs a
+# fixed number of tensor ops whatever k is (no dual numbers, no replicated batch).
+
+def _unit_tangent(q: torch.Tensor, dq: torch.Tensor):
+    """``q / |q|`` (..., 4) and its tangents (..., k, 4) for tangents ``dq`` of ``q``."""
+    nrm = q.norm(dim=-1, keepdim=True)
+    u = q / nrm
+    uk = u.unsqueeze(-2)
+    du = (dq - uk * (uk * dq).sum(-1, keepdim=True)) / nrm.unsqueeze(-2)
+    return u, du
+
+
+def quaternion_to_matrix_tangent(q: torch.Tensor, dq: torch.Tensor):
+    """:func:`quaternion_to_matrix` of ``q (..., 4)`` and its tangents (..., k, 3, 3) along
+    ``dq (..., k, 4)``."""
+    u, du = _unit_tangent(q, dq)
+    R = quaternion_to_matrix(u)
+    w, x, y, z = (c.unsqueeze(-1) for c in u.unbind(-1))  # (..., 1)
+    dw, dx, dy, dz = du.unbind(-1)  # (..., k)
+    # R = 2 * [[1/2 - (yy + zz), xy - wz, xz + wy], ...] for a unit quaternion
+    rows = (
+        -2 * (y * dy + z * dz), x * dy + dx * y - w * dz - dw * z, x * dz + dx * z + w * dy + dw * y,
+        x * dy + dx * y + w * dz + dw * z, -2 * (x * dx + z * dz), y * dz + dy * z - w * dx - dw * x,
+        x * dz + dx * z - w * dy - dw * y, y * dz + dy * z + w * dx + dw * x, -2 * (x * dx + y * dy),
+    )
+    dR = 2.0 * torch.stack(rows, dim=-1)
+    return R, dR.reshape(dR.shape[:-1] + (3, 3))
+
+
+def pose_compose_tangent(a: torch.Tensor, b: torch.Tensor, db: torch.Tensor):
+    """:func:`pose_compose` ``a * b`` and its tangents (..., k, 7) along ``db (..., k, 7)``
+    (``a`` held fixed)."""
+    Ra = quaternion_to_matrix(a[..., 3:])
+    qa = a[..., 3:] / a[..., 3:].norm(dim=-1, keepdim=True)
+    qb, dqb = _unit_tangent(b[..., 3:], db[..., 3:])
+    pos = a[..., :3] + (Ra @ b[..., :3].unsqueeze(-1)).squeeze(-1)
+    dpos = db[..., :3] @ Ra.transpose(-1, -2)  # (..., k, 3): rows R_a db_t
+    out = torch.cat((pos, quaternion_multiply(qa, qb)), -1)
+    d_out = torch.cat((dpos, quaternion_multiply(qa.unsqueeze(-2), dqb)), -1)
+    return out, d_out
