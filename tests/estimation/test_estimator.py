@@ -80,11 +80,12 @@ def test_forward_mode_jacobian_matches_finite_differences(problem):
     torch.testing.assert_close(J, J_fd, rtol=1e-4, atol=1e-4 * float(J_fd.abs().max()))
 
 
-def test_gauss_newton_recovers_a_known_offset(problem):
+@pytest.mark.parametrize("factors", ["auto", (1.0,), (0.1, 1.0, 10.0)])
+def test_gauss_newton_recovers_a_known_offset(problem, factors):
     _, model, fp, gamma = problem
     prior, bounds = pih.offset_prior()
     est = tg.GaussNewtonEstimator(model, prior, bounds=bounds, max_iterations=50, tol=1e-12,
-                                  step_tol=1e-11)
+                                  step_tol=1e-11, damping_factors=factors)
     res = est(fp, gamma, generator=torch.Generator().manual_seed(3))
     assert res.xi.shape == (2, 3) and res.forces.shape == (2, 3, 3 * model.num_contacts)
     assert res.start_costs.shape == (2, 3)
@@ -189,6 +190,9 @@ def test_bad_input_is_named(problem):
         tg.GaussNewtonEstimator(model, prior, bounds=(torch.zeros(3), torch.zeros(3)))
     with pytest.raises(ValueError, match="num_particles"):
         tg.ParticleFilterEstimator(model, prior, num_particles=1)
+    for bad in ("fast", (1.0, -2.0), ()):
+        with pytest.raises(ValueError, match="damping_factors"):
+            tg.GaussNewtonEstimator(model, prior, damping_factors=bad)
     with pytest.raises(TypeError, match="object_geometry"):
         tg.ContactModel("peg", model.environment_geometry, model.parameterization,
                         model.sensor)

@@ -158,6 +158,13 @@ class GaussNewtonEstimator(nn.Module):
             longer step is shortened along its direction. Keeps trial points, and with them
             the contact solves, in plausible configurations; default: half the prior's
             width when the prior has bounds.
+        damping_factors: the damping candidates per iteration, relative to the current
+            damping ``lam``: each iteration tries the step of every ``lam * factor`` in one
+            batched model call and keeps the best accepted one (``(1.0,)``: classic LM).
+            ``"auto"``: ``(1/8, 1, 8)`` for at most 16 starts in all (where a call costs
+            its overhead, so that three candidates cost little more than one and save
+            iterations: 20-25% less time per peg-in-hole estimate), else ``(1.0,)`` (a
+            large batch costs by its size; measured by ``benchmarks/bench_estimation.py``).
         drop_starts: stop a start once a converged start of the same problem has a cost
             below the start's own cost minus the most its Gauss-Newton model can still
             gain: locally it cannot win. Such a start keeps its cost in ``start_costs``
@@ -171,7 +178,8 @@ class GaussNewtonEstimator(nn.Module):
     def __init__(self, model: ContactModel, prior, *, num_starts: int = 3,
                  max_iterations: int = 30, tol: float = 1e-4, step_tol: float = 1e-8,
                  damping: float = 1e-1, include_center: bool = True, bounds=None,
-                 newton_polish: int = 0, max_step=None, drop_starts: bool = True):
+                 newton_polish: int = 0, max_step=None, drop_starts: bool = True,
+                 damping_factors="auto"):
         super().__init__()
         if int(num_starts) != num_starts or num_starts < 1:
             raise ValueError(f"num_starts must be a positive integer, got {num_starts}")
@@ -187,6 +195,16 @@ class GaussNewtonEstimator(nn.Module):
             raise ValueError(f"newton_polish must be an integer >= 0, got {newton_polish}")
         self.newton_polish = int(newton_polish)
         self.drop_starts = bool(drop_starts)
+        if isinstance(damping_factors, str) and damping_factors != "auto":
+            raise ValueError(f"damping_factors must be 'auto' or positive numbers, got "
+                             f"{damping_factors!r}")
+        self.damping_factors = damping_factors
+        for f in ((_SMALL_BATCH_FACTORS, (1.0,)) if isinstance(damping_factors, str)
+                  else (damping_factors,)):
+            f = torch.as_tensor(f, dtype=torch.float64).reshape(-1)
+            if f.numel() < 1 or not bool((f > 0).all() & torch.isfinite(f).all()):
+                raise ValueError(f"damping_factors must be 'auto' or positive numbers, got "
+                                 f"{damping_factors}")
         if max_step is None and hasattr(prior, "low"):
             max_step = 0.5 * (prior.high - prior.low)
         if max_step is not None:
@@ -222,6 +240,11 @@ class GaussNewtonEstimator(nn.Module):
         n = xi.shape[-1]
         f64 = torch.float64
         eye = torch.eye(n, dtype=f64, device=xi.device)
+        factors = self.damping_factors
+        if isinstance(factors, str):  # "auto": candidates pay where the solves are overhead-bound
+            factors = _SMALL_BATCH_FACTORS if xi.numel() // n <= _SMALL_BATCH else (1.0,)
+        factors = torch.as_tensor(factors, dtype=f64, device=xi.device).reshape(-1)
+        max_factor = float(factors.max())
         for _ in range(self.max_iterations):
             # the normal equations in float64 whatever the model's dtype: J^T J squares the
             # condition number of J, whose columns mix units (N/m and N/rad)
@@ -229,9 +252,14 @@ class GaussNewtonEstimator(nn.Module):
             JtJ = J64.transpose(-1, -2) @ J64
             Jtr = (J64.transpose(-1, -2) @ r64.unsqueeze(-1)).squeeze(-1)
             D = JtJ.diagonal(dim1=-2, dim2=-1).clamp_min(1e-30)
-            A = JtJ + lam.to(f64)[..., None, None] * torch.diag_embed(D) + 1e-14 * D.amax(
-                -1)[..., None, None] * eye
-            step = -torch.linalg.solve(A, Jtr.unsqueeze(-1)).squeeze(-1)
+            # one damped step per candidate damping lam * factor (..., S, C, n): all the
+            # candidates' trials run in one batched model call, so a rejected long step
+            # does not cost an iteration when a shorter one succeeds
+            lam_c = lam.to(f64).unsqueeze(-1) * factors  # (..., S, C)
+            A = (JtJ.unsqueeze(-3) + lam_c[..., None, None] * torch.diag_embed(D).unsqueeze(-3)
+                 + (1e-14 * D.amax(-1))[..., None, None, None] * eye)
+            step = -torch.linalg.solve(A, Jtr[..., None, :, None].expand(
+                A.shape[:-1] + (1,))).squeeze(-1)
             # the most the Gauss-Newton model can still gain: 1/2 g^T (J^T J)^-1 g
             gn = torch.linalg.lstsq(JtJ + 1e-14 * torch.diag_embed(D), Jtr.unsqueeze(-1)).solution
             model_gain = (0.5 * (Jtr * gn.squeeze(-1)).sum(-1)).to(xi.dtype)
@@ -248,23 +276,46 @@ class GaussNewtonEstimator(nn.Module):
                 hopeless = ~done & out.converged & (out.cost - model_gain > best * (1 + 1e-9))
                 dropped = dropped | hopeless
                 done = done | hopeless
-            step = torch.where(done.unsqueeze(-1), torch.zeros_like(step), step)
+            step = torch.where(done[..., None, None], torch.zeros_like(step), step)
             if self.max_step is not None:  # a trust region on top of the damping
                 ratio = (step.abs() / self.max_step).amax(-1, keepdim=True)
                 step = step / ratio.clamp_min(1.0)
+            xc = xi.unsqueeze(-2)
             if self.lower is not None:
-                step = (xi + step).clamp(self.lower, self.upper) - xi
-            trial, Jt = self._trial(model, xi + step, fp, g, out, J, ~done)
-            predicted = -(step * Jtr).sum(-1) - 0.5 * (
-                step * (JtJ @ step.unsqueeze(-1)).squeeze(-1)).sum(-1)
-            actual = out.trusted_cost - trial.cost
+                step = (xc + step).clamp(self.lower, self.upper) - xc
+            cdim = xi.ndim - 1  # the candidates' dimension in every (..., S, C, ...) tensor
+            C = step.shape[-2]
+            out_c = ModelOutput(*(t.unsqueeze(cdim).expand(t.shape[:cdim] + (C,) + t.shape[cdim:])
+                                  for t in out))
+            J_c = J.unsqueeze(cdim).expand(J.shape[:cdim] + (C,) + J.shape[cdim:])
+            active = (~done).unsqueeze(-1).expand(step.shape[:-1])
+            trial, Jt = self._trial(model, xc + step, fp.unsqueeze(-3), g.unsqueeze(-3), out_c,
+                                    J_c, active)
+            predicted = -(step * Jtr.unsqueeze(-2)).sum(-1) - 0.5 * (
+                step * (step @ JtJ)).sum(-1)  # (..., S, C)
+            actual = out.trusted_cost.unsqueeze(-1) - trial.cost
             # a trial whose contact features did not all converge is not trusted
-            accept = (actual > 0) & ~done & torch.isfinite(trial.cost) & trial.converged
+            ok = (actual > 0) & active & torch.isfinite(trial.cost) & trial.converged
+            pick = torch.where(ok, trial.cost, torch.full_like(trial.cost, float("inf"))
+                               ).argmin(-1, keepdim=True)  # (..., S, 1)
+
+            def chosen(t):  # (..., S, C, *tail) -> (..., S, *tail): the best candidate
+                idx = pick.reshape(pick.shape + (1,) * (t.ndim - pick.ndim))
+                return t.gather(cdim, idx.expand(t.shape[:cdim] + (1,) + t.shape[cdim + 1:])
+                                ).squeeze(cdim)
+
+            accept = ok.any(-1)
+            step, predicted, actual = chosen(step), chosen(predicted), chosen(actual)
+            trial = ModelOutput(*(chosen(t) for t in trial))
+            Jt = chosen(Jt)
+            lam_pick = chosen(lam_c).to(lam.dtype)
             rho = actual / predicted.clamp_min(1e-300)
-            # Nielsen's damping update: shrink by up to 3 after a good step, grow by a
-            # doubling factor after each rejection
+            # Nielsen's damping update from the accepted candidate: shrink by up to 3 after
+            # a good step; after a rejection of all, grow past the largest by a doubling
+            # factor
             shrink = torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3)
-            lam = torch.where(accept, lam * shrink, torch.where(done, lam, lam * nu))
+            lam = torch.where(accept, lam_pick * shrink,
+                              torch.where(done, lam, lam * max_factor * nu))
             nu = torch.where(accept, torch.full_like(nu, 2.0), torch.where(done, nu, 2 * nu))
             lam = lam.clamp(1e-12, _LAMBDA_MAX)
             small_decrease = accept & (actual <= self.tol * out.cost)
@@ -364,6 +415,8 @@ class GaussNewtonEstimator(nn.Module):
 
 
 _LAMBDA_MAX = 1e10
+_SMALL_BATCH = 16  # starts in all, up to which damping_factors="auto" tries candidates
+_SMALL_BATCH_FACTORS = (0.125, 1.0, 8.0)
 
 
 def _expand(mask, t):
