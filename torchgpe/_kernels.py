@@ -52,8 +52,14 @@ _SIGNATURES = {
 #   H_j, w_j, e_j, lu_j)
 _GD_ARGS = ([_i64, _i64, _ptr, _ptr, _ptr, _ptr, _i64, _i64, _ptr, _i64,
              _ptr, _ptr, _i64, _i64, _ptr, _i64] + [_ptr] * 24)
+# tg_gd_posed_{f64,f32}(Bo, nthreads, params, X, k, dX, m_i, n_i, V_i, p_i, c_i, X_j, m_j,
+#   n_j, V_j, p_j, c_j, deg2, x0, sigma, x, point, witness_i, witness_j, iters, res,
+#   status, d_sigma, d_x, d_point)
+_GD_POSED_ARGS = ([_i64, _i64, _ptr, _ptr, _i64, _ptr, _i64, _i64, _ptr, _ptr, _ptr, _ptr,
+                   _i64, _i64, _ptr, _ptr, _ptr, _f64] + [_ptr] * 12)
 for _s in ("f64", "f32"):
     _SIGNATURES[f"tg_gd_solve_{_s}"] = (_i64, _GD_ARGS)
+    _SIGNATURES[f"tg_gd_posed_{_s}"] = (_i64, _GD_POSED_ARGS)
 
 
 def source_digest() -> str:

@@ -209,3 +209,97 @@ def test_results_do_not_depend_on_batch_composition():
     for f in FIELDS + ("status", "iterations", "residual"):
         assert torch.equal(getattr(small, f), getattr(big, f)[:64])
         assert torch.equal(getattr(one, f), getattr(big, f)[5:6])
+
+
+def _piece(gen, n, p, size, offset):
+    pts = torch.randn(n, 3, generator=gen, dtype=F64)
+    pts = pts / pts.norm(dim=-1, keepdim=True) * torch.tensor(size, dtype=F64)
+    return tg.SupportGeometry.from_points(pts - pts.mean(0) + torch.tensor(offset, dtype=F64),
+                                          p, center="centroid")
+
+
+def _posed_case(gen, dtype=F64):
+    """A compound object (2 pieces) against a compound environment (3 pieces) at one
+    environment pose; the last object pose puts a piece centre on an environment piece's
+    (a DEGENERATE pair)."""
+    obj = tg.SupportCompound([_piece(gen, 8, 12.0, (0.03, 0.02, 0.015), (0.0, 0.0, 0.02)),
+                              _piece(gen, 8, 20.0, (0.02, 0.03, 0.02), (0.0, 0.0, -0.03))])
+    env = tg.SupportCompound([_piece(gen, 10, 9.5, (0.05, 0.03, 0.03), (0.1 * c - 0.1, 0, 0))
+                              for c in range(3)])
+    obj, env = obj.to(dtype), env.to(dtype)
+    pose_j = random_pose((), gen, scale=0.05, dtype=dtype)
+    pose_i = random_pose((4, 5), gen, scale=0.1, dtype=dtype)
+    with torch.no_grad():  # object piece 0's centre onto environment piece 1's
+        _, _, c_i = obj.stacked()
+        _, _, c_j = env.stacked()
+        target = tg.pose_apply(pose_j, c_j[1])
+        R = tg.quaternion_to_matrix(pose_i[-1, -1, 3:])
+        pose_i[-1, -1, :3] = target - R @ c_i[0]
+    return obj, env, pose_i, pose_j
+
+
+@needs_kernel
+@pytest.mark.parametrize("kw", [{}, {"max_iterations": 2}, {"initial_normal": "warm"}])
+def test_posed_kernel_matches_the_general_paths(kw):
+    """Object poses against one environment pose run in one fused kernel call (poses to
+    features, for inference and for the lean Jacobian's tangents); it agrees with the
+    general kernel path (environment pose per pair) and with the PyTorch path."""
+    gen = make_generator(78)
+    obj, env, pose_i, pose_j = _posed_case(gen)
+    if "initial_normal" in kw:
+        kw = {"initial_normal": torch.randn(4, 5, 2, 3, 3, generator=gen, dtype=F64)}
+    before = _kernels.calls["growth_distance_posed"]
+    with torch.no_grad():
+        fused = tg.growth_distance(obj, pose_i, env, pose_j, **kw)
+        general = tg.growth_distance(obj, pose_i, env, pose_j.expand(4, 5, 7), **kw)
+        with reference_path():
+            ref = tg.growth_distance(obj, pose_i, env, pose_j, **kw)
+    assert _kernels.calls["growth_distance_posed"] == before + 1
+    assert fused.sigma.shape == (4, 5, 2, 3)
+    assert int(fused.status[-1, -1, 0, 1]) == int(SolverStatus.DEGENERATE)
+    if "max_iterations" not in kw:
+        assert int(fused.converged.sum()) == fused.sigma.numel() - 1
+    else:
+        assert bool((fused.status == SolverStatus.MAX_ITERATIONS).any())
+    for other in (general, ref):
+        assert torch.equal(fused.status, other.status)
+        for f in FIELDS:
+            torch.testing.assert_close(getattr(fused, f), getattr(other, f), rtol=1e-10,
+                                       atol=1e-12)
+    # tangents: the fused kernel against the eager rule on the general path
+    from torchgpe.contact.growth_distance import growth_distance_tangent
+    dX = torch.randn(4, 5, 3, 7, generator=gen, dtype=F64)
+    before = _kernels.calls["growth_distance_posed"]
+    res, *tan = growth_distance_tangent(obj, pose_i, dX, env, pose_j, **kw)
+    assert _kernels.calls["growth_distance_posed"] == before + 1
+    with reference_path():
+        res_r, *tan_r = growth_distance_tangent(obj, pose_i, dX, env, pose_j, **kw)
+    assert torch.equal(res.status, res_r.status)
+    for a, b in zip(tan, tan_r):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10 * float(b.abs().max()))
+        assert bool((a[~res.converged] == 0).all())
+
+
+@needs_kernel
+def test_posed_kernel_threads_and_float32():
+    gen = make_generator(79)
+    obj, env, pose_i, pose_j = _posed_case(gen)
+    pose_i = random_pose((300,), gen, scale=0.08)  # 1800 pairs: several threads
+    threads = torch.get_num_threads()
+    out = []
+    try:
+        for n in (1, 2, 4):
+            torch.set_num_threads(n)
+            with torch.no_grad():
+                out.append(tg.growth_distance(obj, pose_i, env, pose_j))
+    finally:
+        torch.set_num_threads(threads)
+    for r in out[1:]:
+        for f in FIELDS + ("iterations", "status"):
+            assert torch.equal(getattr(r, f), getattr(out[0], f))
+    with torch.no_grad():
+        r32 = tg.growth_distance(obj.to(F32), pose_i.float(), env.to(F32), pose_j.float())
+    both = r32.converged & out[0].converged
+    assert r32.sigma.dtype == F32 and float(both.float().mean()) > 0.95
+    torch.testing.assert_close(r32.sigma[both].double(), out[0].sigma[both], rtol=1e-4,
+                               atol=1e-5)

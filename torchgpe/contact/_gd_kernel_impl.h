@@ -378,7 +378,7 @@ static FN(outcome_t) FN(solve_pair)(FN(pair_t) *P, REAL *x, const double *prm) {
 }
 
 typedef struct {
-    int64_t lo, hi, n_max;
+    int64_t n_max;
     const double *prm;
     const REAL *dhat, *R_i, *V_i, *p_i, *R_j, *V_j, *p_j, *x0;
     int64_t n_i, n_j, V_i_stride, V_j_stride, p_i_stride, p_j_stride;
@@ -387,7 +387,6 @@ typedef struct {
     /* derivative terms (NULL: not wanted) */
     REAL *y, *Ainv, *xl_i, *h_i, *s_i, *H_i, *w_i, *e_i, *lu_i;
     REAL *xl_j, *h_j, *s_j, *H_j, *w_j, *e_j, *lu_j;
-    int failed; /* workspace allocation failed */
 } FN(job_t);
 
 static void FN(sym6_to_full)(const REAL *S, REAL *M) {
@@ -396,94 +395,297 @@ static void FN(sym6_to_full)(const REAL *S, REAL *M) {
     M[6] = S[2]; M[7] = S[4]; M[8] = S[5];
 }
 
-static void FN(run)(FN(job_t) *J) {
+/* One pair's solution and the terms at it. */
+typedef struct {
+    REAL x[3];        /* unit normal, world */
+    REAL sig, res;
+    int64_t it, status;
+    REAL xl_i[3], xl_j[3]; /* the support directions in each body's frame */
+    REAL s_i[3], s_j[3];   /* support points, body frames */
+    REAL H_i[6], H_j[6];   /* ds/dx, body frames */
+    REAL h_i, h_j;
+    REAL a_i[3], a_j[3];   /* arms R s (world) */
+    REAL Ainv[6];          /* A_hat^{-1}, world (with terms) */
+} FN(sol_t);
+
+/* Solve one pair: rotations Ri, Rj, unit world dhat, centred vertices and exponents,
+ * optional world initial normal x0 (else the ellipsoid guess). With terms, also A_hat^-1
+ * and the per-vertex terms (w, e, lu: NULL for none). scratch holds 2 n_max. */
+static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const REAL *Vi,
+                          int64_t n_i, REAL p_i, const REAL *Vj, int64_t n_j, REAL p_j,
+                          const REAL *x0, REAL *scratch, int64_t n_max, const double *prm,
+                          int terms, REAL *w_i, REAL *e_i, REAL *lu_i, REAL *w_j, REAL *e_j,
+                          REAL *lu_j, FN(sol_t) *S) {
+    REAL Rij[9], d[3], x[3];
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c)
+            Rij[3 * r + c] = Ri[r] * Rj[c] + Ri[3 + r] * Rj[3 + c] + Ri[6 + r] * Rj[6 + c];
+    FN(mtv)(Ri, dh, d);
+    FN(pair_t) P;
+    P.d = d;
+    P.Rij = Rij;
+    P.bi.V = Vi;
+    P.bi.n = n_i;
+    P.bj.V = Vj;
+    P.bj.n = n_j;
+    FN(set_p)(&P.bi, p_i);
+    FN(set_p)(&P.bj, p_j);
+    P.a = scratch;
+    P.rp = scratch + n_max;
+    if (x0) {
+        FN(mtv)(Ri, x0, x);
+        REAL n = SQRT(FN(dot)(x, x));
+        if (n > 0 && isfinite(n)) {
+            for (int q = 0; q < 3; ++q) x[q] /= n;
+        } else {
+            for (int q = 0; q < 3; ++q) x[q] = -d[q];
+        }
+    } else {
+        FN(ellipsoid_guess)(&P, x);
+    }
+    FN(outcome_t) o = FN(solve_pair)(&P, x, prm);
+    /* restore the bodies' own p (continuation clamps them) */
+    FN(set_p)(&P.bi, p_i);
+    FN(set_p)(&P.bj, p_j);
+    FN(mv)(Ri, x, S->x);
+    S->sig = o.sig;
+    S->res = o.res;
+    S->it = o.it;
+    S->status = o.status;
+    /* terms at the solution, in each body's own frame */
+    for (int q = 0; q < 3; ++q) S->xl_i[q] = x[q];
+    FN(mtv)(Rij, x, S->xl_j);
+    for (int q = 0; q < 3; ++q) S->xl_j[q] = -S->xl_j[q];
+    S->h_i = FN(support)(&P.bi, S->xl_i, S->s_i, S->H_i, P.a, P.rp, w_i, e_i, lu_i);
+    S->h_j = FN(support)(&P.bj, S->xl_j, S->s_j, S->H_j, P.a, P.rp, w_j, e_j, lu_j);
+    FN(mv)(Ri, S->s_i, S->a_i);
+    FN(mv)(Rj, S->s_j, S->a_j);
+    if (!terms) return;
+    REAL Hc[6], A[6], Ainv_l[6];
+    FN(congruence)(Rij, S->H_j, Hc);
+    for (int q = 0; q < 6; ++q) A[q] = o.sig * (S->H_i[q] + Hc[q]);
+    FN(bordered_inverse)(A, x, Ainv_l);
+    FN(congruence)(Ri, Ainv_l, S->Ainv);
+}
+
+/* ---- threads: a range function over [lo, hi) run on up to nthreads threads */
+typedef void (*FN(range_fn))(const void *ctx, int64_t lo, int64_t hi, int *failed);
+typedef struct {
+    FN(range_fn) fn;
+    const void *ctx;
+    int64_t lo, hi;
+    int failed; /* a workspace allocation failed */
+} FN(task_t);
+
+static void *FN(task_main)(void *arg) {
+    FN(task_t) *t = (FN(task_t) *)arg;
+    t->fn(t->ctx, t->lo, t->hi, &t->failed);
+    return 0;
+}
+
+/* Returns 0, or -1 if a workspace could not be allocated (a thread that does not start
+ * has its share run on the calling thread). */
+static int64_t FN(parallel_for)(FN(range_fn) fn, const void *ctx, int64_t B, int64_t nthreads) {
+    if (nthreads > B / MIN_PAIRS_PER_THREAD) nthreads = B / MIN_PAIRS_PER_THREAD;
+    if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
+    if (nthreads < 1) nthreads = 1;
+    FN(task_t) tasks[MAX_THREADS];
+    pthread_t th[MAX_THREADS];
+    int started[MAX_THREADS];
+    for (int64_t k = 0; k < nthreads; ++k) {
+        FN(task_t) t = {fn, ctx, B * k / nthreads, B * (k + 1) / nthreads, 0};
+        tasks[k] = t;
+        started[k] = k > 0 && pthread_create(&th[k], 0, FN(task_main), &tasks[k]) == 0;
+    }
+    for (int64_t k = 0; k < nthreads; ++k)
+        if (!started[k]) FN(task_main)(&tasks[k]);
+    int failed = 0;
+    for (int64_t k = 0; k < nthreads; ++k) {
+        if (started[k]) pthread_join(th[k], 0);
+        failed |= tasks[k].failed;
+    }
+    return failed ? -1 : 0;
+}
+
+static void FN(run)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
+    const FN(job_t) *J = (const FN(job_t) *)ctx;
     REAL *scratch = (REAL *)malloc(sizeof(REAL) * 2 * (size_t)(J->n_max > 0 ? J->n_max : 1));
     if (!scratch) {
-        J->failed = 1;
+        *failed = 1;
         return;
     }
-    for (int64_t b = J->lo; b < J->hi; ++b) {
-        const REAL *Ri = J->R_i + 9 * b, *Rj = J->R_j + 9 * b, *dh = J->dhat + 3 * b;
-        REAL Rij[9], d[3], x[3];
-        for (int r = 0; r < 3; ++r)
-            for (int c = 0; c < 3; ++c)
-                Rij[3 * r + c] = Ri[r] * Rj[c] + Ri[3 + r] * Rj[3 + c] + Ri[6 + r] * Rj[6 + c];
-        FN(mtv)(Ri, dh, d);
-        FN(pair_t) P;
-        P.d = d;
-        P.Rij = Rij;
-        P.bi.V = J->V_i + J->V_i_stride * b;
-        P.bi.n = J->n_i;
-        P.bj.V = J->V_j + J->V_j_stride * b;
-        P.bj.n = J->n_j;
-        FN(set_p)(&P.bi, J->p_i[J->p_i_stride * b]);
-        FN(set_p)(&P.bj, J->p_j[J->p_j_stride * b]);
-        P.a = scratch;
-        P.rp = scratch + J->n_max;
-        if (J->x0) {
-            FN(mtv)(Ri, J->x0 + 3 * b, x);
-            REAL n = SQRT(FN(dot)(x, x));
-            if (n > 0 && isfinite(n)) {
-                for (int q = 0; q < 3; ++q) x[q] /= n;
-            } else {
-                for (int q = 0; q < 3; ++q) x[q] = -d[q];
-            }
-        } else {
-            FN(ellipsoid_guess)(&P, x);
-        }
-        FN(outcome_t) o = FN(solve_pair)(&P, x, J->prm);
-        /* restore the bodies' own p (continuation clamps them) */
-        FN(set_p)(&P.bi, J->p_i[J->p_i_stride * b]);
-        FN(set_p)(&P.bj, J->p_j[J->p_j_stride * b]);
-        REAL xw[3];
-        FN(mv)(Ri, x, xw);
-        for (int q = 0; q < 3; ++q) J->x[3 * b + q] = xw[q];
-        J->sig[b] = o.sig;
-        J->res[b] = o.res;
-        J->iters[b] = o.it;
-        J->status[b] = o.status;
-        /* terms at the solution, in each body's own frame */
-        REAL xli[3] = {x[0], x[1], x[2]}, xlj[3];
-        FN(mtv)(Rij, x, xlj);
-        xlj[0] = -xlj[0]; xlj[1] = -xlj[1]; xlj[2] = -xlj[2];
+    for (int64_t b = lo; b < hi; ++b) {
         const int terms = J->y != 0;
-        REAL si[3], sj[3], Hi[6], Hj[6];
-        REAL hi = FN(support)(&P.bi, xli, si, Hi, P.a, P.rp, terms ? J->w_i + J->n_i * b : 0,
-                              terms ? J->e_i + J->n_i * b : 0, terms ? J->lu_i + J->n_i * b : 0);
-        REAL hj = FN(support)(&P.bj, xlj, sj, Hj, P.a, P.rp, terms ? J->w_j + J->n_j * b : 0,
-                              terms ? J->e_j + J->n_j * b : 0, terms ? J->lu_j + J->n_j * b : 0);
-        REAL ai[3], aj[3];
-        FN(mv)(Ri, si, ai);
-        FN(mv)(Rj, sj, aj);
+        FN(sol_t) S;
+        FN(solve_one)(J->R_i + 9 * b, J->R_j + 9 * b, J->dhat + 3 * b,
+                      J->V_i + J->V_i_stride * b, J->n_i, J->p_i[J->p_i_stride * b],
+                      J->V_j + J->V_j_stride * b, J->n_j, J->p_j[J->p_j_stride * b],
+                      J->x0 ? J->x0 + 3 * b : 0, scratch, J->n_max, J->prm, terms,
+                      terms ? J->w_i + J->n_i * b : 0, terms ? J->e_i + J->n_i * b : 0,
+                      terms ? J->lu_i + J->n_i * b : 0, terms ? J->w_j + J->n_j * b : 0,
+                      terms ? J->e_j + J->n_j * b : 0, terms ? J->lu_j + J->n_j * b : 0, &S);
         for (int q = 0; q < 3; ++q) {
-            J->arm_i[3 * b + q] = ai[q];
-            J->arm_j[3 * b + q] = aj[q];
+            J->x[3 * b + q] = S.x[q];
+            J->arm_i[3 * b + q] = S.a_i[q];
+            J->arm_j[3 * b + q] = S.a_j[q];
         }
+        J->sig[b] = S.sig;
+        J->res[b] = S.res;
+        J->iters[b] = S.it;
+        J->status[b] = S.status;
         if (!terms) continue;
-        REAL Hc[6], A[6], Ainv_l[6], Ainv_w[6];
-        FN(congruence)(Rij, Hj, Hc);
-        for (int q = 0; q < 6; ++q) A[q] = o.sig * (Hi[q] + Hc[q]);
-        FN(bordered_inverse)(A, x, Ainv_l);
-        FN(congruence)(Ri, Ainv_l, Ainv_w);
-        for (int q = 0; q < 6; ++q) J->Ainv[6 * b + q] = Ainv_w[q];
+        for (int q = 0; q < 6; ++q) J->Ainv[6 * b + q] = S.Ainv[q];
         for (int q = 0; q < 3; ++q) {
-            J->y[3 * b + q] = ai[q] - aj[q];
-            J->xl_i[3 * b + q] = xli[q];
-            J->xl_j[3 * b + q] = xlj[q];
-            J->s_i[3 * b + q] = si[q];
-            J->s_j[3 * b + q] = sj[q];
+            J->y[3 * b + q] = S.a_i[q] - S.a_j[q];
+            J->xl_i[3 * b + q] = S.xl_i[q];
+            J->xl_j[3 * b + q] = S.xl_j[q];
+            J->s_i[3 * b + q] = S.s_i[q];
+            J->s_j[3 * b + q] = S.s_j[q];
         }
-        J->h_i[b] = hi;
-        J->h_j[b] = hj;
-        FN(sym6_to_full)(Hi, J->H_i + 9 * b);
-        FN(sym6_to_full)(Hj, J->H_j + 9 * b);
+        J->h_i[b] = S.h_i;
+        J->h_j[b] = S.h_j;
+        FN(sym6_to_full)(S.H_i, J->H_i + 9 * b);
+        FN(sym6_to_full)(S.H_j, J->H_j + 9 * b);
     }
     free(scratch);
 }
 
-static void *FN(worker)(void *arg) {
-    FN(run)((FN(job_t) *)arg);
-    return 0;
+/* ---- posed batches: object poses (and their tangents) against one environment pose */
+typedef struct {
+    int64_t n_max, k, m_i, n_i, m_j, n_j;
+    const double *prm;
+    const REAL *X, *dX, *V_i, *p_i, *c_i, *Xj, *V_j, *p_j, *c_j, *x0;
+    REAL deg2;
+    REAL *sigma, *x, *point, *wit_i, *wit_j, *res, *d_sigma, *d_x, *d_point;
+    int64_t *iters, *status;
+} FN(posed_t);
+
+/* R of the quaternion q (w, x, y, z; any nonzero norm) and, with dq, its tangent dR */
+static void FN(quat_matrix)(const REAL *q, const REAL *dq, REAL *R, REAL *dR) {
+    REAL nq = SQRT(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    REAL w = q[0] / nq, x = q[1] / nq, y = q[2] / nq, z = q[3] / nq;
+    R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
+    R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
+    R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);
+    if (!dq) return;
+    REAL ud = (w * dq[0] + x * dq[1] + y * dq[2] + z * dq[3]);
+    REAL dw = (dq[0] - w * ud) / nq, dx = (dq[1] - x * ud) / nq;
+    REAL dy = (dq[2] - y * ud) / nq, dz = (dq[3] - z * ud) / nq;
+    dR[0] = -4 * (y * dy + z * dz);
+    dR[1] = 2 * (x * dy + dx * y - w * dz - dw * z);
+    dR[2] = 2 * (x * dz + dx * z + w * dy + dw * y);
+    dR[3] = 2 * (x * dy + dx * y + w * dz + dw * z);
+    dR[4] = -4 * (x * dx + z * dz);
+    dR[5] = 2 * (y * dz + dy * z - w * dx - dw * x);
+    dR[6] = 2 * (x * dz + dx * z - w * dy - dw * y);
+    dR[7] = 2 * (y * dz + dy * z + w * dx + dw * x);
+    dR[8] = -4 * (x * dx + y * dy);
+}
+
+static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
+    const FN(posed_t) *J = (const FN(posed_t) *)ctx;
+    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 2 * (size_t)(J->n_max > 0 ? J->n_max : 1));
+    if (!scratch) {
+        *failed = 1;
+        return;
+    }
+    const int64_t k = J->k, per = J->m_i * J->m_j;
+    const int64_t conv = (int64_t)J->prm[P_ST_CONVERGED];
+    REAL Rj[9];
+    FN(quat_matrix)(J->Xj + 3, 0, Rj, 0);
+    for (int64_t b = lo; b < hi; ++b) {
+        const int64_t o = b / per, a = (b / J->m_j) % J->m_i, c = b % J->m_j;
+        const REAL *X = J->X + 7 * o;
+        REAL Ri[9], cw_i[3], cw_j[3], dvec[3], dh[3];
+        FN(quat_matrix)(X + 3, 0, Ri, 0);
+        FN(mv)(Ri, J->c_i + 3 * a, cw_i);
+        FN(mv)(Rj, J->c_j + 3 * c, cw_j);
+        for (int q = 0; q < 3; ++q) {
+            cw_i[q] += X[q];
+            cw_j[q] += J->Xj[q];
+            dvec[q] = cw_i[q] - cw_j[q];
+        }
+        const REAL dd = FN(dot)(dvec, dvec);
+        const int degenerate = dd <= J->deg2;
+        const REAL dist = degenerate ? 0 : SQRT(dd);
+        for (int q = 0; q < 3; ++q) dh[q] = degenerate ? (q == 0 ? -1 : 0) : dvec[q] / dist;
+        FN(sol_t) S;
+        FN(solve_one)(Ri, Rj, dh, J->V_i + 3 * J->n_i * a, J->n_i, J->p_i[a],
+                      J->V_j + 3 * J->n_j * c, J->n_j, J->p_j[c], J->x0 ? J->x0 + 3 * b : 0,
+                      scratch, J->n_max, J->prm, k > 0, 0, 0, 0, 0, 0, 0, &S);
+        const int64_t status = degenerate ? (int64_t)J->prm[P_ST_DEGENERATE] : S.status;
+        const REAL sigma = dist * S.sig;
+        J->sigma[b] = sigma;
+        J->res[b] = S.res;
+        J->iters[b] = S.it;
+        J->status[b] = status;
+        for (int q = 0; q < 3; ++q) {
+            J->x[3 * b + q] = S.x[q];
+            J->point[3 * b + q] = cw_i[q] + sigma * S.a_i[q];
+            J->wit_i[3 * b + q] = cw_i[q] + S.a_i[q];
+            J->wit_j[3 * b + q] = cw_j[q] + S.a_j[q];
+        }
+        if (k == 0) continue;
+        /* the implicit tangents (GrowthDistance.jvp with body j fixed), per direction */
+        REAL y[3], xy;
+        for (int q = 0; q < 3; ++q) y[q] = S.a_i[q] - S.a_j[q];
+        xy = FN(dot)(S.x, y);
+        for (int64_t t = 0; t < k; ++t) {
+            REAL *ds = J->d_sigma + k * b + t, *dx = J->d_x + 3 * (k * b + t);
+            REAL *dp = J->d_point + 3 * (k * b + t);
+            if (status != conv) {
+                *ds = 0;
+                for (int q = 0; q < 3; ++q) dx[q] = dp[q] = 0;
+                continue;
+            }
+            const REAL *dX = J->dX + 7 * (k * o + t);
+            REAL R_[9], dR[9], dcw[3], dxl[3], tmp[3], tmp2[3], da[3], r[3], dxw[3];
+            FN(quat_matrix)(X + 3, dX + 3, R_, dR);
+            FN(mv)(dR, J->c_i + 3 * a, dcw);
+            for (int q = 0; q < 3; ++q) dcw[q] += dX[q];
+            FN(mtv)(dR, S.x, dxl);        /* dR^T x */
+            FN(smv)(S.H_i, dxl, tmp);      /* H_i dR^T x */
+            FN(mv)(Ri, tmp, da);
+            FN(mv)(dR, S.s_i, tmp);
+            for (int q = 0; q < 3; ++q) da[q] += tmp[q];
+            const REAL d_dist = FN(dot)(dh, dcw);
+            for (int q = 0; q < 3; ++q)
+                r[q] = S.sig * da[q] + (degenerate ? 0 : (dcw[q] - d_dist * dh[q]) / dist);
+            const REAL dsig = -FN(dot)(S.x, r) / xy;
+            for (int q = 0; q < 3; ++q) tmp[q] = r[q] + y[q] * dsig;
+            FN(smv)(S.Ainv, tmp, dxw);
+            for (int q = 0; q < 3; ++q) dxw[q] = -dxw[q];
+            FN(mtv)(Ri, dxw, tmp);
+            FN(smv)(S.H_i, tmp, tmp2);
+            FN(mv)(Ri, tmp2, tmp); /* R_i H_i R_i^T dx */
+            const REAL dsg = d_dist * S.sig + dist * dsig;
+            *ds = dsg;
+            for (int q = 0; q < 3; ++q) {
+                dx[q] = dxw[q];
+                dp[q] = dcw[q] + dsg * S.a_i[q] + sigma * (da[q] + tmp[q]);
+            }
+        }
+    }
+    free(scratch);
+}
+
+/* Bo object poses X (Bo, 7) against the environment pose Xj (7): every object piece (m_i,
+ * centred vertices V_i (m_i, n_i, 3), exponents p_i, centres c_i (m_i, 3)) against every
+ * environment piece, B = Bo m_i m_j pairs (environment piece fastest). Pairs whose centre
+ * distance^2 is at most deg2 are DEGENERATE. x0 (B, 3) world initial normals or NULL. With
+ * k > 0, dX (Bo, k, 7) are tangents of X and d_sigma (B, k), d_x, d_point (B, k, 3) their
+ * directional derivatives (zero where not converged). Returns 0 or -1 (workspace). */
+int64_t FN(tg_gd_posed)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
+                        int64_t k, const REAL *dX, int64_t m_i, int64_t n_i, const REAL *V_i,
+                        const REAL *p_i, const REAL *c_i, const REAL *Xj, int64_t m_j,
+                        int64_t n_j, const REAL *V_j, const REAL *p_j, const REAL *c_j,
+                        double deg2, const REAL *x0, REAL *sigma, REAL *x, REAL *point,
+                        REAL *wit_i, REAL *wit_j, int64_t *iters, REAL *res, int64_t *status,
+                        REAL *d_sigma, REAL *d_x, REAL *d_point) {
+    FN(posed_t) job = {n_i > n_j ? n_i : n_j, k, m_i, n_i, m_j, n_j, prm, X, dX, V_i, p_i,
+                       c_i, Xj, V_j, p_j, c_j, x0, (REAL)deg2, sigma, x, point, wit_i, wit_j,
+                       res, d_sigma, d_x, d_point, iters, status};
+    return FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
 }
 
 /* Solve B pairs on up to nthreads threads. Returns 0, or -1 if a workspace could not be
@@ -497,34 +699,12 @@ int64_t FN(tg_gd_solve)(int64_t B, int64_t nthreads, const double *prm, const RE
                         REAL *xl_i, REAL *h_i, REAL *s_i, REAL *H_i, REAL *w_i, REAL *e_i,
                         REAL *lu_i, REAL *xl_j, REAL *h_j, REAL *s_j, REAL *H_j, REAL *w_j,
                         REAL *e_j, REAL *lu_j) {
-    FN(job_t) base = {0, B, n_i > n_j ? n_i : n_j, prm, dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0,
-                      n_i, n_j, V_i_stride, V_j_stride, p_i_stride, p_j_stride,
-                      x, sig, res, arm_i, arm_j, iters, status,
-                      y, Ainv, xl_i, h_i, s_i, H_i, w_i, e_i, lu_i,
-                      xl_j, h_j, s_j, H_j, w_j, e_j, lu_j, 0};
-    if (nthreads > B / MIN_PAIRS_PER_THREAD) nthreads = B / MIN_PAIRS_PER_THREAD;
-    if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
-    if (nthreads <= 1) {
-        FN(run)(&base);
-        return base.failed ? -1 : 0;
-    }
-    FN(job_t) jobs[MAX_THREADS];
-    pthread_t th[MAX_THREADS];
-    int started[MAX_THREADS];
-    for (int64_t k = 0; k < nthreads; ++k) {
-        jobs[k] = base;
-        jobs[k].lo = B * k / nthreads;
-        jobs[k].hi = B * (k + 1) / nthreads;
-        started[k] = k > 0 && pthread_create(&th[k], 0, FN(worker), &jobs[k]) == 0;
-    }
-    for (int64_t k = 0; k < nthreads; ++k)
-        if (!started[k]) FN(run)(&jobs[k]);
-    int failed = 0;
-    for (int64_t k = 0; k < nthreads; ++k) {
-        if (started[k]) pthread_join(th[k], 0);
-        failed |= jobs[k].failed;
-    }
-    return failed ? -1 : 0;
+    FN(job_t) job = {n_i > n_j ? n_i : n_j, prm, dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0,
+                     n_i, n_j, V_i_stride, V_j_stride, p_i_stride, p_j_stride,
+                     x, sig, res, arm_i, arm_j, iters, status,
+                     y, Ainv, xl_i, h_i, s_i, H_i, w_i, e_i, lu_i,
+                     xl_j, h_j, s_j, H_j, w_j, e_j, lu_j};
+    return FN(parallel_for)(FN(run), &job, B, nthreads);
 }
 
 #undef FN

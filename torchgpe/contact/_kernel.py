@@ -16,7 +16,7 @@ from .. import _kernels
 from ..geometry._support import SupportTerms
 from ._solver import SolveResult, kernel_params
 
-__all__ = ["kernel_solve", "use_kernel"]
+__all__ = ["kernel_posed", "kernel_solve", "use_kernel"]
 
 _PARAMS: dict = {}
 
@@ -97,3 +97,44 @@ def kernel_solve(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterations: int,
     T_i = SupportTerms(h_i, s_i, H_i, w_i, e_i, lu_i)
     T_j = SupportTerms(h_j, s_j, H_j, w_j, e_j, lu_j)
     return sol, arm_i, arm_j, (y, Ainv, xl_i, T_i, xl_j, T_j)
+
+
+def kernel_posed(X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, deg2: float, x0, *,
+                 max_iterations: int, tol: float):
+    """Object poses against one environment pose, every piece pair, on the kernel.
+
+    ``X (Bo, 7)``, optional tangents ``dX (Bo, k, 7)``; pieces as centred vertices
+    ``(m, n, 3)``, exponents ``(m,)`` and centres ``(m, 3)``; ``X_j (7,)``; ``x0 (B, 3)``
+    world initial normals or None, ``B = Bo m_i m_j`` (environment piece fastest). Returns
+    ``(sigma, x, point, witness_i, witness_j, iterations, residual, status)`` over ``B``
+    and, with ``dX``, ``(d_sigma (B, k), d_x (B, k, 3), d_point (B, k, 3))`` (else None).
+    """
+    dtype = X.dtype
+    Bo, m_i, n_i, m_j, n_j = X.shape[0], V_i.shape[0], V_i.shape[1], V_j.shape[0], V_j.shape[1]
+    B = Bo * m_i * m_j
+    k = 0 if dX is None else dX.shape[1]
+    args = [t.detach().to(dtype).contiguous() for t in (X, V_i, p_i, c_i, X_j, V_j, p_j, c_j)]
+    X, V_i, p_i, c_i, X_j, V_j, p_j, c_j = args
+    if dX is not None:
+        dX = dX.detach().contiguous()
+    if x0 is not None:
+        x0 = x0.detach().to(dtype).contiguous()
+    new = X.new_empty
+    sigma, res = new(B), new(B)
+    x, point, wit_i, wit_j = new(B, 3), new(B, 3), new(B, 3), new(B, 3)
+    iters = torch.empty(B, dtype=torch.int64)
+    status = torch.empty(B, dtype=torch.int64)
+    tangents = (new(B, k), new(B, k, 3), new(B, k, 3)) if k else None
+    fn = (_kernels.library().tg_gd_posed_f64 if dtype == torch.float64
+          else _kernels.library().tg_gd_posed_f32)
+    _kernels.calls["growth_distance_posed"] += 1
+    rc = fn(Bo, torch.get_num_threads(), _params(dtype, max_iterations, tol), X.data_ptr(), k,
+            None if dX is None else dX.data_ptr(), m_i, n_i, V_i.data_ptr(), p_i.data_ptr(),
+            c_i.data_ptr(), X_j.data_ptr(), m_j, n_j, V_j.data_ptr(), p_j.data_ptr(),
+            c_j.data_ptr(), float(deg2), None if x0 is None else x0.data_ptr(),
+            sigma.data_ptr(), x.data_ptr(), point.data_ptr(), wit_i.data_ptr(),
+            wit_j.data_ptr(), iters.data_ptr(), res.data_ptr(), status.data_ptr(),
+            *([t.data_ptr() for t in tangents] if k else [None] * 3))
+    if rc != 0:
+        raise MemoryError("the growth-distance kernel could not allocate its workspace")
+    return (sigma, x, point, wit_i, wit_j, iters, res, status), tangents

@@ -70,7 +70,7 @@ def kernel_params(dtype: torch.dtype, max_iterations: int, tol: float) -> tuple[
     return (tol, tolerance(dtype, "step"), _ETA, _DELTA0, _DELTA_MAX, _STEP_RESIDUAL_FACTOR,
             _DIRECT_BUDGET, _STAGE_BUDGET, _STAGE_TOL, _P0, _P_FACTOR, max_iterations,
             SolverStatus.CONVERGED, SolverStatus.MAX_ITERATIONS,
-            SolverStatus.NUMERICAL_FAILURE)
+            SolverStatus.NUMERICAL_FAILURE, SolverStatus.DEGENERATE)
 
 
 # ---------------------------------------------------------------- small-dimension algebra

@@ -16,7 +16,7 @@ from .._validation import all_true, check_float_tensor, check_same_dtype_device,
 from ..geometry._support import support_jvp_params, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix, quaternion_to_matrix_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
-from ._kernel import kernel_solve, use_kernel
+from ._kernel import kernel_posed, kernel_solve, use_kernel
 from ._solver import (_sym33, _sym_mv, ellipsoid_guess, newton_direction, posed_support_terms, solution_terms,
                       solve_growth_distance)
 
@@ -298,21 +298,75 @@ class _Pairs(NamedTuple):
     tangents: tuple | None  # (dcw_i (B, k, 3), dR_i (B, k, 3, 3)) with dpose_i
 
 
+def _check_args(geom_i, pose_i, geom_j, pose_j, max_iterations, tol):
+    """The bodies' pieces (:func:`_pieces`) and the tolerance, after checking every argument."""
+    body_i = _pieces("geom_i", geom_i)
+    body_j = _pieces("geom_j", geom_j)
+    check_same_dtype_device("geom_i", body_i[0], geom_j=body_j[0])
+    _check_pose("pose_i", pose_i, body_i[0])
+    _check_pose("pose_j", pose_j, body_i[0])
+    if int(max_iterations) != max_iterations or max_iterations < 1:
+        raise ValueError(f"max_iterations must be a positive integer, got {max_iterations}")
+    tol = tolerance(body_i[0].dtype, "residual") if tol is None else float(tol)
+    if not tol > 0:
+        raise ValueError(f"tol must be positive, got {tol}")
+    return body_i, body_j, tol
+
+
+def _initial_normals(initial_normal, out_shape, B: int, dtype):
+    check_float_tensor("initial_normal", initial_normal, last_dims=(3,))
+    try:
+        return initial_normal.detach().to(dtype).expand(out_shape + (3,)).reshape(B, 3)
+    except RuntimeError:
+        raise ValueError(f"initial_normal of shape {tuple(initial_normal.shape)} does not "
+                         f"broadcast to the result shape {tuple(out_shape)} + (3,)") from None
+
+
+def _posed_on_kernel(geom_i, pose_i, dpose_i, geom_j, pose_j, max_iterations, tol,
+                     initial_normal):
+    """:func:`growth_distance` values (and tangents along ``dpose_i``) in one kernel call,
+    every step from the poses to the contact features inside it; None where it does not
+    apply (not the CPU kernel, a batch of environment poses, or derivatives wanted)."""
+    if not (isinstance(pose_i, torch.Tensor) and isinstance(pose_j, torch.Tensor)) or \
+            pose_j.ndim != 1 or not use_kernel(pose_i):
+        return None  # (bad arguments get their errors from the general path)
+    (V_i, p_i, c_i, comp_i), (V_j, p_j, c_j, comp_j), tol = _check_args(
+        geom_i, pose_i, geom_j, pose_j, max_iterations, tol)
+    if dpose_i is None and _differentiable((pose_i, pose_j, V_i, p_i, c_i, V_j, p_j, c_j)):
+        return None
+    dtype = V_i.dtype
+    if pose_i.dtype != dtype or not use_kernel(V_i):
+        return None
+    batch = pose_i.shape[:-1]
+    m_i, m_j = V_i.shape[0], V_j.shape[0]
+    out_shape = batch + ((m_i,) if comp_i else ()) + ((m_j,) if comp_j else ())
+    Bo = 1
+    for d in batch:
+        Bo *= d
+    B = Bo * m_i * m_j
+    x0 = None if initial_normal is None else _initial_normals(initial_normal, out_shape, B, dtype)
+    scale = max(float(V_i.detach().abs().max()), float(V_j.detach().abs().max()))
+    deg2 = (tolerance(dtype, "degenerate") * scale) ** 2
+    k = 0 if dpose_i is None else dpose_i.shape[-2]
+    values, tangents = kernel_posed(
+        pose_i.reshape(Bo, 7), None if dpose_i is None else dpose_i.reshape(Bo, k, 7), V_i, p_i,
+        c_i, pose_j, V_j, p_j, c_j, deg2, x0, max_iterations=int(max_iterations), tol=tol)
+    sigma, x, point, wit_i, wit_j, iters, res, status = (
+        t.reshape(out_shape + t.shape[1:]) for t in values)
+    result = GrowthDistanceResult(sigma=sigma, normal=x, point=point, witness_i=wit_i,
+                                  witness_j=wit_j, status=status, iterations=iters, residual=res)
+    if tangents is None:
+        return result, None
+    return result, tuple(t.reshape(out_shape + t.shape[1:]) for t in tangents)
+
+
 def _prepare(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal,
              dpose_i=None) -> _Pairs:
     """Validate, broadcast and flatten the inputs of :func:`growth_distance` (and tangents
     ``dpose_i (..., k, 7)`` of ``pose_i``, for :func:`growth_distance_tangent`)."""
-    V_i, p_i, c_i, comp_i = _pieces("geom_i", geom_i)
-    V_j, p_j, c_j, comp_j = _pieces("geom_j", geom_j)
-    check_same_dtype_device("geom_i", V_i, geom_j=V_j)
-    _check_pose("pose_i", pose_i, V_i)
-    _check_pose("pose_j", pose_j, V_i)
-    if int(max_iterations) != max_iterations or max_iterations < 1:
-        raise ValueError(f"max_iterations must be a positive integer, got {max_iterations}")
+    (V_i, p_i, c_i, comp_i), (V_j, p_j, c_j, comp_j), tol = _check_args(
+        geom_i, pose_i, geom_j, pose_j, max_iterations, tol)
     dtype = V_i.dtype
-    tol = tolerance(dtype, "residual") if tol is None else float(tol)
-    if not tol > 0:
-        raise ValueError(f"tol must be positive, got {tol}")
 
     try:
         batch = torch.broadcast_shapes(pose_i.shape[:-1], pose_j.shape[:-1])
@@ -370,13 +424,7 @@ def _prepare(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal
                        dvec / torch.where(degenerate, torch.ones_like(dist), dist).unsqueeze(-1))
 
     if initial_normal is not None:
-        check_float_tensor("initial_normal", initial_normal, last_dims=(3,))
-        x0 = initial_normal.detach().to(dtype)
-        try:
-            x0 = x0.expand(out_shape + (3,)).reshape(B, 3)
-        except RuntimeError:
-            raise ValueError(f"initial_normal of shape {tuple(initial_normal.shape)} does not "
-                             f"broadcast to the result shape {tuple(out_shape)} + (3,)") from None
+        x0 = _initial_normals(initial_normal, out_shape, B, dtype)
         n0 = x0.norm(dim=-1, keepdim=True)
         x0 = torch.where(n0 > 0, x0 / torch.where(n0 > 0, n0, torch.ones_like(n0)), -dhat.detach())
     else:
@@ -407,6 +455,10 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
         :class:`GrowthDistanceResult` with shape ``batch (+ (m_i,)) (+ (m_j,))``, a piece
         dimension for each compound.
     """
+    fused = _posed_on_kernel(geom_i, pose_i, None, geom_j, pose_j, max_iterations, tol,
+                             initial_normal)
+    if fused is not None:  # inference on the CPU: one kernel call from the poses
+        return fused[0]
     pairs = _prepare(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal)
     inputs, x0, cw_i, cw_j, dist, degenerate, out_shape = pairs[:7]
     max_iterations, tol = pairs.max_iterations, pairs.tol
@@ -472,6 +524,11 @@ def growth_distance_tangent(geom_i, pose_i: torch.Tensor, dpose_i: torch.Tensor,
         raise ValueError(f"dpose_i must have shape pose_i.shape[:-1] + (k, 7), got "
                          f"{tuple(dpose_i.shape)} for pose_i {tuple(pose_i.shape)}")
     with torch.no_grad():
+        fused = _posed_on_kernel(geom_i, pose_i.detach(), dpose_i.detach(), geom_j,
+                                 pose_j.detach(), max_iterations, tol, initial_normal)
+        if fused is not None:  # the CPU kernel does it all, tangents included
+            result, (d_sigma, d_normal, d_point) = fused
+            return result, d_sigma, d_normal, d_point
         pairs = _prepare(geom_i, pose_i.detach(), geom_j, pose_j.detach(), max_iterations, tol,
                          initial_normal, dpose_i=dpose_i.detach())
         dhat, R_i, V_i, p_i, R_j, V_j, p_j = pairs.inputs
