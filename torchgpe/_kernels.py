@@ -31,7 +31,8 @@ __all__ = ["available", "library", "calls", "source_digest", "unavailable_reason
 
 _HERE = Path(__file__).parent
 #: the kernel sources (relative to the package), in digest order; setup.py builds these
-SOURCES = ("contact/_gd_kernel.c", "forces/_socp_kernel.c", "contact/_gd_kernel_impl.h")
+SOURCES = ("contact/_gd_kernel.c", "forces/_socp_kernel.c", "estimation/_model_kernel.c",
+           "contact/_gd_kernel_impl.h")
 _lib: ctypes.CDLL | None = None
 _reason: str | None = None  # why the library is not used (None: not tried yet / loaded)
 _tried = False
@@ -45,6 +46,14 @@ _SIGNATURES = {
                       + [_ptr] * 6),
     "tg_socp_sensitivity": (_i64, [_i64, _i64] + [_ptr] * 6),
     "tg_source_digest": (ctypes.c_char_p, []),
+    # tg_wrist_model_linearize(E, T, k, nthreads, gd_params, X, dX, m_i, n_i, V_i, p_i, c_i,
+    #   X_j, m_j, n_j, V_j, p_j, c_j, deg2, x0, S, gamma, W, D_inv, reg, smoothing, tau_rel,
+    #   max_newton, warm_budget, socp_tols, f0, k1, k2, residual, J, forces, pred, gaps,
+    #   normals, gd_status, force_status)
+    "tg_wrist_model_linearize": (_i64, [_i64] * 4 + [_ptr] * 3 + [_i64, _i64] + [_ptr] * 4
+                                 + [_i64, _i64] + [_ptr] * 3 + [_f64] + [_ptr] * 5
+                                 + [_f64] * 3 + [_i64, _i64, _ptr, _ptr, _f64, _f64]
+                                 + [_ptr] * 8),
 }
 # tg_gd_solve_{f64,f32}(B, nthreads, params, dhat, R_i, V_i, n_i, V_i_stride, p_i,
 #   p_i_stride, R_j, V_j, n_j, V_j_stride, p_j, p_j_stride, x0, x, sig, iters, res,

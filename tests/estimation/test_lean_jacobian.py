@@ -160,3 +160,41 @@ def test_auto_takes_the_lean_path_and_cvxpy_models_the_reference(monkeypatch):
     assert calls == [1]
     with pytest.raises(ValueError, match="method"):
         model_jacobian(model, xi, fp, gamma, method="fast")
+
+
+@pytest.mark.parametrize("peg", ["rect", "hexa"])
+@pytest.mark.parametrize("variant", ["plain", "covariance", "warm"])
+def test_compiled_model_kernel_matches_the_eager_lean_path(gen, peg, variant, monkeypatch):
+    """The wrist-sensor model's linearize runs as one compiled call; it agrees with the
+    eager lean path (which is checked against forward-mode AD above)."""
+    import torchgpe.estimation.model as model_module
+    from torchgpe import _kernels
+
+    if not _kernels.available():
+        pytest.skip("kernels disabled")
+    spec, fp, gamma = _peg_data(peg)
+    model = pih.nominal_model(spec)
+    if variant == "covariance":
+        cov = torch.diag(torch.tensor([1.0, 2.0, 0.5, 1e-3, 2e-3, 1e-3], dtype=F64))
+        model = tg.ContactModel(model.object_geometry, model.environment_geometry,
+                                model.parameterization, model.sensor, friction=spec.friction,
+                                k1=model.k1, k2=model.k2, smoothing=1e-3, covariance=cov,
+                                environment_pose=model.environment_pose)
+    xi = 0.004 * torch.randn(fp.shape[0], 3, 3, generator=gen, dtype=F64)
+    xi[..., 2] *= 10
+    fp3, g3 = fp.unsqueeze(-3), gamma.unsqueeze(-3)
+    kw = {}
+    if variant == "warm":
+        first, _ = model.linearize(xi + 1e-4, fp3, g3)
+        kw = {"initial_normal": first.normals, "initial_forces": first.forces}
+    before = _kernels.calls["wrist_model_linearize"]
+    o, J = model.linearize(xi, fp3, g3, **kw)
+    assert _kernels.calls["wrist_model_linearize"] == before + 1
+    monkeypatch.setattr(model_module, "_fused_linearize_applies", lambda *a: False)
+    o_e, J_e = model.linearize(xi, fp3, g3, **kw)
+    assert _kernels.calls["wrist_model_linearize"] == before + 1
+    torch.testing.assert_close(J, J_e, rtol=1e-9, atol=1e-10 * float(J_e.abs().max()))
+    for name in ("residual", "cost", "forces", "predicted", "gaps", "normals"):
+        a, b = getattr(o, name), getattr(o_e, name)
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10 * max(float(b.abs().max()), 1.0))
+    assert torch.equal(o.converged, o_e.converged)

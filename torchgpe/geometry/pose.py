@@ -104,6 +104,43 @@ def identity_pose(shape: tuple[int, ...] = (), *, dtype: torch.dtype = torch.flo
 # value shaped (..., *C) are (..., k, *C), k directions at once, so that one pass costs a
 # fixed number of tensor ops whatever k is (no dual numbers, no replicated batch).
 
+_CONST: dict = {}
+
+
+def _constants(dtype, device):
+    """(4, 16) ``L`` with ``a * b = (a @ L).reshape(4, 4) @ b`` (Hamilton product), and
+    (16, 9) ``K`` with ``R(u) = (u u^T).reshape(16) @ K`` for unit ``u`` (row-major R)."""
+    key = (dtype, device)
+    if key not in _CONST:
+        e = torch.eye(4, dtype=torch.float64)
+        L = torch.stack([quaternion_multiply(e[c].expand(4, 4), e) .T for c in range(4)])
+        K = torch.zeros(4, 4, 3, 3, dtype=torch.float64)
+        for c in range(4):
+            for d in range(4):
+                # the symmetric part of the quadratic form: R is quadratic in u
+                u = torch.zeros(4, dtype=torch.float64)
+                u[c] += 1.0
+                u[d] += 1.0
+                v = torch.zeros(4, dtype=torch.float64)
+                v[c] += 1.0
+                w = torch.zeros(4, dtype=torch.float64)
+                w[d] += 1.0
+                K[c, d] = 0.5 * (_quadratic(u) - _quadratic(v) - _quadratic(w))
+        _CONST[key] = (L.reshape(4, 16).to(dtype=dtype, device=device),
+                       K.reshape(16, 9).to(dtype=dtype, device=device))
+    return _CONST[key]
+
+
+def _quadratic(u):
+    """The rotation formula of a unit quaternion as a homogeneous quadratic (any u)."""
+    w, x, y, z = u
+    return torch.stack((
+        w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z,
+    )).reshape(3, 3)
+
+
 def _unit_tangent(q: torch.Tensor, dq: torch.Tensor):
     """``q / |q|`` (..., 4) and its tangents (..., k, 4) for tangents ``dq`` of ``q``."""
     nrm = q.norm(dim=-1, keepdim=True)
@@ -117,27 +154,23 @@ def quaternion_to_matrix_tangent(q: torch.Tensor, dq: torch.Tensor):
     """:func:`quaternion_to_matrix` of ``q (..., 4)`` and its tangents (..., k, 3, 3) along
     ``dq (..., k, 4)``."""
     u, du = _unit_tangent(q, dq)
-    R = quaternion_to_matrix(u)
-    w, x, y, z = (c.unsqueeze(-1) for c in u.unbind(-1))  # (..., 1)
-    dw, dx, dy, dz = du.unbind(-1)  # (..., k)
-    # R = 2 * [[1/2 - (yy + zz), xy - wz, xz + wy], ...] for a unit quaternion
-    rows = (
-        -2 * (y * dy + z * dz), x * dy + dx * y - w * dz - dw * z, x * dz + dx * z + w * dy + dw * y,
-        x * dy + dx * y + w * dz + dw * z, -2 * (x * dx + z * dz), y * dz + dy * z - w * dx - dw * x,
-        x * dz + dx * z - w * dy - dw * y, y * dz + dy * z + w * dx + dw * x, -2 * (x * dx + y * dy),
-    )
-    dR = 2.0 * torch.stack(rows, dim=-1)
-    return R, dR.reshape(dR.shape[:-1] + (3, 3))
+    _, K = _constants(q.dtype, q.device)
+    uu = u.unsqueeze(-1) * u.unsqueeze(-2)  # (..., 4, 4)
+    R = (uu.flatten(-2) @ K).unflatten(-1, (3, 3))
+    duu = du.unsqueeze(-1) * u[..., None, None, :]  # (..., k, 4, 4); K is symmetric in (c, d)
+    dR = (2.0 * duu.flatten(-2) @ K).unflatten(-1, (3, 3))
+    return R, dR
 
 
 def pose_compose_tangent(a: torch.Tensor, b: torch.Tensor, db: torch.Tensor):
     """:func:`pose_compose` ``a * b`` and its tangents (..., k, 7) along ``db (..., k, 7)``
     (``a`` held fixed)."""
-    Ra = quaternion_to_matrix(a[..., 3:])
+    L, K = _constants(a.dtype, a.device)
     qa = a[..., 3:] / a[..., 3:].norm(dim=-1, keepdim=True)
+    Ra = ((qa.unsqueeze(-1) * qa.unsqueeze(-2)).flatten(-2) @ K).unflatten(-1, (3, 3))
+    La = (qa @ L).unflatten(-1, (4, 4))  # qa * x = La x
     qb, dqb = _unit_tangent(b[..., 3:], db[..., 3:])
     pos = a[..., :3] + (Ra @ b[..., :3].unsqueeze(-1)).squeeze(-1)
-    dpos = db[..., :3] @ Ra.transpose(-1, -2)  # (..., k, 3): rows R_a db_t
-    out = torch.cat((pos, quaternion_multiply(qa, qb)), -1)
-    d_out = torch.cat((dpos, quaternion_multiply(qa.unsqueeze(-2), dqb)), -1)
+    out = torch.cat((pos, (La @ qb.unsqueeze(-1)).squeeze(-1)), -1)
+    d_out = torch.cat((db[..., :3] @ Ra.transpose(-1, -2), dqb @ La.transpose(-1, -2)), -1)
     return out, d_out

@@ -1,0 +1,300 @@
+/* The estimator's lean Jacobian for the common model in one call (CPU, float64): a held
+ * object posed by X (with k tangents dX), its growth distance to a posed environment
+ * (tg_gd_posed), a 6-axis wrist force/torque sensor, the native contact-force solve
+ * (tg_socp_solve) and its implicit tangents (tg_socp_sensitivity), the residuals of eq. 11
+ * and their Jacobian. It is the compiled twin of ContactModel.linearize for a
+ * WristForceTorqueSensor and the native force layer (torchgpe/estimation/model.py), which
+ * is the reference it is tested against; every formula below has its PyTorch original
+ * named next to it. Plain C99, no Python headers; built at install time (setup.py).
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+int64_t tg_gd_posed_f64(int64_t Bo, int64_t nthreads, const double *prm, const double *X,
+                        int64_t k, const double *dX, int64_t m_i, int64_t n_i,
+                        const double *V_i, const double *p_i, const double *c_i,
+                        const double *Xj, int64_t m_j, int64_t n_j, const double *V_j,
+                        const double *p_j, const double *c_j, double deg2, const double *x0,
+                        double *sigma, double *x, double *point, double *wit_i, double *wit_j,
+                        int64_t *iters, double *res, int64_t *status, double *d_sigma,
+                        double *d_x, double *d_point);
+int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c_all,
+                      const double *tau_all, double tau_rel, const double *init_all,
+                      int64_t max_iter, int64_t warm_budget, const double *tols,
+                      double *g_out, double *z_out, double *tau_out, int64_t *iters_out,
+                      int64_t *status_out);
+int64_t tg_socp_sensitivity(int64_t B, int64_t m, const double *Q_all, const double *g_all,
+                            const double *z_all, const double *tau_all, const double *rhs_all,
+                            double *u_out);
+
+#define NM 6 /* readings of a wrist force/torque sensor */
+
+static void rotation(const double *q, double *R) { /* geometry.pose.quaternion_to_matrix */
+    double nq = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    double w = q[0] / nq, x = q[1] / nq, y = q[2] / nq, z = q[3] / nq;
+    R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
+    R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
+    R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);
+}
+
+/* forces.maps.contact_frame_tangent: columns (n, t1, t2) of C (row-major 3x3) and, for
+ * each of k tangents dnf of the force normal, dC */
+static void frame(const double *nf, const double *dnf, int64_t k, double *C, double *dC) {
+    double nn = sqrt(nf[0] * nf[0] + nf[1] * nf[1] + nf[2] * nf[2]);
+    double n[3] = {nf[0] / nn, nf[1] / nn, nf[2] / nn};
+    int south = n[2] < -1.0 + 5e-7;
+    double c = south ? 1.0 / (1.0 - n[2]) : 1.0 / (1.0 + n[2]);
+    double sg = south ? 1.0 : -1.0; /* the sign of the third entries */
+    double t1[3] = {1 - n[0] * n[0] * c, -n[0] * n[1] * c, sg * n[0]};
+    double t2[3] = {south ? n[0] * n[1] * c : -n[0] * n[1] * c,
+                    south ? -(1 - n[1] * n[1] * c) : 1 - n[1] * n[1] * c, -n[1]};
+    for (int r = 0; r < 3; ++r) {
+        C[3 * r] = n[r];
+        C[3 * r + 1] = t1[r];
+        C[3 * r + 2] = t2[r];
+    }
+    for (int64_t t = 0; t < k; ++t) {
+        const double *d = dnf + 3 * t;
+        double nd = n[0] * d[0] + n[1] * d[1] + n[2] * d[2];
+        double dn[3] = {(d[0] - n[0] * nd) / nn, (d[1] - n[1] * nd) / nn, (d[2] - n[2] * nd) / nn};
+        double dc = south ? c * c * dn[2] : -c * c * dn[2];
+        double sxy = dn[0] * n[1] * c + n[0] * dn[1] * c + n[0] * n[1] * dc;
+        double dxx = 2 * n[0] * dn[0] * c + n[0] * n[0] * dc;
+        double dyy = 2 * n[1] * dn[1] * c + n[1] * n[1] * dc;
+        double dt1[3] = {-dxx, -sxy, sg * dn[0]};
+        double dt2[3] = {south ? sxy : -sxy, south ? dyy : -dyy, -dn[1]};
+        double *D = dC + 9 * t;
+        for (int r = 0; r < 3; ++r) {
+            D[3 * r] = dn[r];
+            D[3 * r + 1] = dt1[r];
+            D[3 * r + 2] = dt2[r];
+        }
+    }
+}
+
+/* forces.maps.wrench_map: the 6 x 3 block P_k = -[Rs^T C; Rs^T (r x C)] written into
+ * columns 3j.. of the (6, ld) matrix P */
+static void wrench(const double *Rs, const double *r, const double *C, double *P, int64_t ld) {
+    for (int col = 0; col < 3; ++col) {
+        double v[3] = {C[col], C[3 + col], C[6 + col]};
+        double w[3] = {r[1] * v[2] - r[2] * v[1], r[2] * v[0] - r[0] * v[2],
+                       r[0] * v[1] - r[1] * v[0]};
+        for (int a = 0; a < 3; ++a) {
+            P[a * ld + col] = -(Rs[a] * v[0] + Rs[3 + a] * v[1] + Rs[6 + a] * v[2]);
+            P[(3 + a) * ld + col] = -(Rs[a] * w[0] + Rs[3 + a] * w[1] + Rs[6 + a] * w[2]);
+        }
+    }
+}
+
+static void whiten(const double *W, double *P, int64_t cols, double *tmp) {
+    if (!W) return;
+    for (int64_t j = 0; j < cols; ++j) {
+        for (int a = 0; a < NM; ++a) {
+            double s = 0;
+            for (int b = 0; b < NM; ++b) s += W[a * NM + b] * P[b * cols + j];
+            tmp[a] = s;
+        }
+        for (int a = 0; a < NM; ++a) P[a * cols + j] = tmp[a];
+    }
+}
+
+/* E elements (starts of problems) of T steps each; m = m_i m_j contacts; R = T (6 + m)
+ * residuals. Inputs: object poses X (E T, 7) and their tangents dX (E T, k, 7); the bodies
+ * as tg_gd_posed takes them; x0 (E T m, 3) initial normals or NULL; sensor poses S (E T,
+ * 7); readings gamma (E T, 6); the whitener W (6, 6) or NULL; the force layer's D_inv (3m),
+ * ridge, smoothing, tau_rel, iteration cap, warm budget and tolerances; f0 (E T, 3m) warm
+ * start or NULL; k1, k2. Outputs: residual (E, R), J (E, R, k), forces (E T, 3m), the
+ * whitened predictions (E T, 6), gaps (E T, m), normals (E T m, 3), the growth distances'
+ * status (E T m) and the force solves' (E T: 1 converged). Returns 0; -1 where a workspace
+ * could not be allocated; or the number of force problems whose sensitivity system was
+ * singular (their tangents are NaN). */
+int64_t tg_wrist_model_linearize(
+    int64_t E, int64_t T, int64_t k, int64_t nthreads, const double *gd_prm, const double *X,
+    const double *dX, int64_t m_i, int64_t n_i, const double *V_i, const double *p_i,
+    const double *c_i, const double *Xj, int64_t m_j, int64_t n_j, const double *V_j,
+    const double *p_j, const double *c_j, double deg2, const double *x0, const double *S,
+    const double *gamma, const double *W, const double *D_inv, double reg, double smoothing,
+    double tau_rel, int64_t max_newton, int64_t warm_budget, const double *socp_tols,
+    const double *f0, double k1, double k2, double *residual, double *J, double *forces,
+    double *pred, double *gaps, double *normals, int64_t *gd_status, int64_t *force_status) {
+    const int64_t m = m_i * m_j, n3 = 3 * m, N = E * T, Bp = N * m, R = T * (NM + m);
+    const size_t nn = (size_t)n3 * n3;
+    /* workspace */
+    size_t sz = (size_t)Bp * (1 + 3 + 3 + 3 + k + 3 * k + 3 * k) + (size_t)N * (NM * n3)
+                + (size_t)N * k * NM * n3 + (size_t)N * (nn + 4 * n3 + 2) + (size_t)k * (nn + 3 * n3 + 1)
+                + 64 + 18 * (size_t)k + 2 * (size_t)NM * (k + 1);
+    double *work = (double *)malloc(sizeof(double) * sz);
+    int64_t *iwork = (int64_t *)malloc(sizeof(int64_t) * (size_t)(2 * Bp + N + 1));
+    if (!work || !iwork) {
+        free(work);
+        free(iwork);
+        return -1;
+    }
+    double *sigma = work, *point = sigma + Bp, *wi = point + 3 * Bp, *wj = wi + 3 * Bp;
+    double *dsig = wj + 3 * Bp, *dx = dsig + Bp * k, *dpt = dx + 3 * Bp * k;
+    double *P = dpt + 3 * Bp * k, *dP = P + (size_t)N * NM * n3;
+    double *Q = dP + (size_t)N * k * NM * n3, *c = Q + (size_t)N * nn, *g = c + (size_t)N * n3;
+    double *z = g + (size_t)N * n3, *g0 = z + (size_t)N * n3, *taus = g0 + (size_t)N * n3;
+    double *tau_out = taus + N;
+    double *Qk = tau_out + N, *gk = Qk + (size_t)k * nn, *zk = gk + (size_t)k * n3;
+    double *rhs = zk + (size_t)k * n3, *tk = rhs + (size_t)k * n3, *tmp = tk + k;
+    double *C = tmp + 2 * NM * (k + 1), *dC = C + 9;
+    int64_t *gd_iters = iwork, *f_iters = iwork + Bp;
+    if (k > 64) { /* the tangents of one normal live on the stack below */
+        free(work);
+        free(iwork);
+        return -1;
+    }
+    double *gd_res = (double *)malloc(sizeof(double) * (size_t)(Bp + 1));
+    double *u = (double *)malloc(sizeof(double) * (size_t)(k * n3 + 1));
+    if (!gd_res || !u) {
+        free(work); free(iwork); free(gd_res); free(u);
+        return -1;
+    }
+    int64_t rc = tg_gd_posed_f64(N, nthreads, gd_prm, X, k, dX, m_i, n_i, V_i, p_i, c_i, Xj,
+                                 m_j, n_j, V_j, p_j, c_j, deg2, x0, sigma, normals, point, wi,
+                                 wj, gd_iters, gd_res, gd_status, dsig, dx, dpt);
+    if (rc != 0) goto done;
+    /* the sensor map and its tangents (WristForceTorqueSensor.linearize), the penalty
+     * weights, then the force problem (NativeForces.forward) per step */
+    for (int64_t e = 0; e < N; ++e) {
+        double Rs[9], r[3], nf[3], dnf[3 * 64];
+        rotation(S + 7 * e + 3, Rs);
+        double *Pe = P + (size_t)e * NM * n3, *dPe = dP + (size_t)e * k * NM * n3;
+        for (int64_t q = 0; q < m; ++q) {
+            const int64_t b = e * m + q;
+            gaps[b] = sigma[b] - 1.0;
+            for (int a = 0; a < 3; ++a) {
+                nf[a] = -normals[3 * b + a];
+                r[a] = point[3 * b + a] - S[7 * e + a];
+            }
+            for (int64_t t = 0; t < k; ++t)
+                for (int a = 0; a < 3; ++a) dnf[3 * t + a] = -dx[3 * (b * k + t) + a];
+            frame(nf, dnf, k, C, dC);
+            wrench(Rs, r, C, Pe + 3 * q, n3);
+            for (int64_t t = 0; t < k; ++t) {
+                /* dP_k = -[Rs^T dC; Rs^T (dr x C + r x dC)] */
+                double *dPt = dPe + (size_t)t * NM * n3 + 3 * q;
+                const double *dr = dpt + 3 * (b * k + t), *D = dC + 9 * t;
+                for (int col = 0; col < 3; ++col) {
+                    double v[3] = {C[col], C[3 + col], C[6 + col]};
+                    double dv[3] = {D[col], D[3 + col], D[6 + col]};
+                    double w[3] = {dr[1] * v[2] - dr[2] * v[1] + r[1] * dv[2] - r[2] * dv[1],
+                                   dr[2] * v[0] - dr[0] * v[2] + r[2] * dv[0] - r[0] * dv[2],
+                                   dr[0] * v[1] - dr[1] * v[0] + r[0] * dv[1] - r[1] * dv[0]};
+                    for (int a = 0; a < 3; ++a) {
+                        dPt[a * n3 + col] = -(Rs[a] * dv[0] + Rs[3 + a] * dv[1] + Rs[6 + a] * dv[2]);
+                        dPt[(3 + a) * n3 + col] =
+                            -(Rs[a] * w[0] + Rs[3 + a] * w[1] + Rs[6 + a] * w[2]);
+                    }
+                }
+            }
+        }
+        whiten(W, Pe, n3, tmp);
+        for (int64_t t = 0; t < k; ++t) whiten(W, dPe + (size_t)t * NM * n3, n3, tmp);
+        double ge[NM];
+        for (int a = 0; a < NM; ++a) {
+            double s = 0;
+            if (W)
+                for (int b2 = 0; b2 < NM; ++b2) s += W[a * NM + b2] * gamma[NM * e + b2];
+            else
+                s = gamma[NM * e + a];
+            ge[a] = s;
+            pred[NM * e + a] = s; /* the whitened reading, for now */
+        }
+        /* Q = Ps^T Ps + diag(w_rep D_inv^2), c = Ps^T gamma, Ps = P D_inv */
+        double *Qe = Q + (size_t)e * nn, *ce = c + (size_t)e * n3;
+        for (int64_t i = 0; i < n3; ++i) {
+            for (int64_t j = 0; j <= i; ++j) {
+                double s = 0;
+                for (int a = 0; a < NM; ++a) s += Pe[a * n3 + i] * Pe[a * n3 + j];
+                s *= D_inv[i] * D_inv[j];
+                Qe[i * n3 + j] = Qe[j * n3 + i] = s;
+            }
+            double pos = gaps[e * m + i / 3] > 0 ? gaps[e * m + i / 3] : 0;
+            Qe[i * n3 + i] += (k2 * pos * pos + reg) * D_inv[i] * D_inv[i];
+            double s = 0;
+            for (int a = 0; a < NM; ++a) s += Pe[a * n3 + i] * ge[a];
+            ce[i] = s * D_inv[i];
+            if (f0) g0[e * n3 + i] = f0[e * n3 + i] / D_inv[i];
+        }
+        taus[e] = smoothing;
+    }
+    rc = tg_socp_solve(N, m, Q, c, taus, tau_rel, f0 ? g0 : 0, max_newton, warm_budget,
+                       socp_tols, g, z, tau_out, f_iters, force_status);
+    if (rc != 0) goto done;
+    /* the force tangents (NativeForces.jvp), the predictions and the residuals */
+    int64_t singular = 0;
+    const double sk1 = sqrt(k1);
+    for (int64_t e = 0; e < N; ++e) {
+        const int64_t el = e / T, st = e % T;
+        const double *Pe = P + (size_t)e * NM * n3, *dPe = dP + (size_t)e * k * NM * n3;
+        const double *ge_w = pred + NM * e; /* the whitened reading */
+        double *f = forces + e * n3, res[NM], Pf[NM];
+        for (int64_t i = 0; i < n3; ++i) f[i] = g[e * n3 + i] * D_inv[i];
+        for (int a = 0; a < NM; ++a) {
+            double s = 0;
+            for (int64_t i = 0; i < n3; ++i) s += Pe[a * n3 + i] * f[i];
+            Pf[a] = s;
+            res[a] = ge_w[a] - s;
+        }
+        const int conv = force_status[e] == 1;
+        /* rhs = D_inv [dP^T res - P^T (dP f) - dw f], dw = 2 k2 relu(gap) dgap per cone */
+        for (int64_t t = 0; t < k; ++t) {
+            const double *dPt = dPe + (size_t)t * NM * n3;
+            double dPf[NM];
+            for (int a = 0; a < NM; ++a) {
+                double s = 0;
+                for (int64_t i = 0; i < n3; ++i) s += dPt[a * n3 + i] * f[i];
+                dPf[a] = s;
+            }
+            for (int64_t i = 0; i < n3; ++i) {
+                double s = 0;
+                for (int a = 0; a < NM; ++a) s += dPt[a * n3 + i] * res[a] - Pe[a * n3 + i] * dPf[a];
+                const int64_t b = e * m + i / 3;
+                double pos = gaps[b] > 0 ? gaps[b] : 0;
+                s -= 2 * k2 * pos * dsig[b * k + t] * f[i];
+                rhs[t * n3 + i] = s * D_inv[i];
+            }
+            memcpy(Qk + (size_t)t * nn, Q + (size_t)e * nn, sizeof(double) * nn);
+            memcpy(gk + t * n3, g + e * n3, sizeof(double) * (size_t)n3);
+            memcpy(zk + t * n3, z + e * n3, sizeof(double) * (size_t)n3);
+            tk[t] = tau_out[e];
+        }
+        if (conv && k > 0) {
+            int64_t bad = tg_socp_sensitivity(k, m, Qk, gk, zk, tk, rhs, u);
+            if (bad < 0) { rc = -1; goto done; }
+            if (bad > 0) ++singular;
+        } else {
+            for (int64_t i = 0; i < k * n3; ++i) u[i] = 0;
+        }
+        double *r_el = residual + el * R, *J_el = J + el * R * k;
+        for (int a = 0; a < NM; ++a) {
+            const int64_t row = st * NM + a;
+            r_el[row] = res[a];
+            pred[NM * e + a] = Pf[a];
+            for (int64_t t = 0; t < k; ++t) {
+                const double *dPt = dPe + (size_t)t * NM * n3;
+                double s = 0;
+                for (int64_t i = 0; i < n3; ++i)
+                    s += dPt[a * n3 + i] * f[i] + Pe[a * n3 + i] * u[t * n3 + i] * D_inv[i];
+                J_el[row * k + t] = -s;
+            }
+        }
+        for (int64_t q = 0; q < m; ++q) {
+            const int64_t b = e * m + q, row = T * NM + st * m + q;
+            const double gap = gaps[b];
+            r_el[row] = gap < 0 ? -sk1 * gap : 0;
+            for (int64_t t = 0; t < k; ++t) J_el[row * k + t] = gap < 0 ? -sk1 * dsig[b * k + t] : 0;
+        }
+    }
+    rc = singular;
+done:
+    free(work);
+    free(iwork);
+    free(gd_res);
+    free(u);
+    return rc;
+}
