@@ -198,3 +198,74 @@ def test_compiled_model_kernel_matches_the_eager_lean_path(gen, peg, variant, mo
         a, b = getattr(o, name), getattr(o_e, name)
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10 * max(float(b.abs().max()), 1.0))
     assert torch.equal(o.converged, o_e.converged)
+
+
+def _python_paths(monkeypatch):
+    """Route the estimator and the model's inference to their PyTorch loops."""
+    import torchgpe.estimation.estimator as estimator_module
+    import torchgpe.estimation.model as model_module
+
+    monkeypatch.setattr(estimator_module, "_compiled_lm_applies", lambda *a: False)
+    monkeypatch.setattr(model_module, "_fused_linearize_applies", lambda *a: False)
+
+
+@pytest.mark.parametrize("peg", ["rect", "hexa"])
+@pytest.mark.parametrize("options", [{}, {"damping_factors": (1.0,), "drop_starts": False},
+                                     {"max_step": None, "num_starts": 5}])
+def test_compiled_estimator_matches_the_python_loop(peg, options, monkeypatch):
+    """GaussNewtonEstimator runs as one compiled call for a PlanarGraspOffset with a wrist
+    sensor: the same iterations, estimates and costs as its PyTorch loop, alone and batched."""
+    from torchgpe import _kernels
+
+    if not _kernels.available():
+        pytest.skip("kernels disabled")
+    spec, fp, gamma = _peg_data(peg, 4)
+    gamma = gamma + 0.05 * torch.randn(gamma.shape, generator=torch.Generator().manual_seed(5),
+                                       dtype=F64)
+    model = pih.nominal_model(spec)
+    prior, bounds = pih.offset_prior()
+    kw = dict(options)
+    if "max_step" in kw and kw["max_step"] is None:
+        kw.pop("max_step")
+    est = tg.GaussNewtonEstimator(model, prior, bounds=bounds, **kw)
+    runs = {}
+    for mode in ("compiled", "python"):
+        with pytest.MonkeyPatch.context() as mp:
+            if mode == "python":
+                _python_paths(mp)
+            before = _kernels.calls["planar_wrist_lm"]
+            batch = est(fp, gamma, generator=torch.Generator().manual_seed(3))
+            one = est(fp[2], gamma[2], generator=torch.Generator().manual_seed(4))
+            assert _kernels.calls["planar_wrist_lm"] - before == (2 if mode == "compiled" else 0)
+        runs[mode] = (batch, one)
+    for a, b in zip(runs["compiled"], runs["python"]):
+        torch.testing.assert_close(a.xi, b.xi, rtol=0, atol=1e-9)
+        torch.testing.assert_close(a.cost, b.cost, rtol=1e-9, atol=1e-14)
+        torch.testing.assert_close(a.start_costs, b.start_costs, rtol=1e-9, atol=1e-14)
+        torch.testing.assert_close(a.forces, b.forces, rtol=1e-7, atol=1e-9)
+        assert torch.equal(a.iterations, b.iterations) and torch.equal(a.converged, b.converged)
+
+
+def test_compiled_inference_matches_the_model_forward(gen, monkeypatch):
+    """ContactModel.forward without derivatives (the particle filter) runs the compiled
+    model; with derivatives wanted it stays on the differentiable path."""
+    from torchgpe import _kernels
+
+    if not _kernels.available():
+        pytest.skip("kernels disabled")
+    spec, fp, gamma = _peg_data("hexa", 3)
+    model = pih.nominal_model(spec)
+    xi = 0.004 * torch.randn(3, 5, 3, generator=gen, dtype=F64)
+    before = _kernels.calls["wrist_model_linearize"]
+    with torch.no_grad():
+        fast = model(xi, fp.unsqueeze(-3), gamma.unsqueeze(-3))
+    assert _kernels.calls["wrist_model_linearize"] == before + 1
+    slow = model(xi.requires_grad_(), fp.unsqueeze(-3), gamma.unsqueeze(-3))
+    assert _kernels.calls["wrist_model_linearize"] == before + 1 and slow.cost.requires_grad
+    for a, b in zip(fast, slow):
+        b = b.detach()
+        if a.is_floating_point():
+            torch.testing.assert_close(a, b, rtol=1e-9,
+                                       atol=1e-10 * max(float(b.abs().max()), 1.0))
+        else:
+            assert torch.equal(a, b)

@@ -298,3 +298,348 @@ done:
     free(u);
     return rc;
 }
+
+/* ---- the Gauss-Newton estimator for a PlanarGraspOffset, all in C ----
+ * The compiled twin of GaussNewtonEstimator.solve (torchgpe/estimation/estimator.py) for
+ * the model above with the 3-DoF planar grasp offset: the same Levenberg-Marquardt with
+ * Nielsen's damping, damping candidates, the box trust region, projected bounds,
+ * dropped starts and stopping rules, step for step. */
+
+/* Hamilton product a * b (w, x, y, z) */
+static void qmul(const double *a, const double *b, double *o) {
+    o[0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3];
+    o[1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2];
+    o[2] = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1];
+    o[3] = a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0];
+}
+
+/* a * b and its 3 tangents along db (3 x 7), a fixed (pose_compose_tangent; b's quaternion
+ * is unit and its tangents orthogonal to it) */
+static void compose_tangent(const double *a, const double *b, const double *db, double *o,
+                            double *dout) {
+    double Ra[9], qa[4], na = sqrt(a[3] * a[3] + a[4] * a[4] + a[5] * a[5] + a[6] * a[6]);
+    for (int i = 0; i < 4; ++i) qa[i] = a[3 + i] / na;
+    rotation(a + 3, Ra);
+    for (int r = 0; r < 3; ++r)
+        o[r] = a[r] + Ra[3 * r] * b[0] + Ra[3 * r + 1] * b[1] + Ra[3 * r + 2] * b[2];
+    qmul(qa, b + 3, o + 3);
+    for (int t = 0; t < 3; ++t) {
+        const double *d = db + 7 * t;
+        double *D = dout + 7 * t;
+        for (int r = 0; r < 3; ++r)
+            D[r] = Ra[3 * r] * d[0] + Ra[3 * r + 1] * d[1] + Ra[3 * r + 2] * d[2];
+        qmul(qa, d + 3, D + 3);
+    }
+}
+
+/* PlanarGraspOffset.linearize, then pose_compose_tangent with the frame pose */
+static void planar_pose(const double *nominal, int axis, const double *xi, const double *frame,
+                        double *X, double *dX) {
+    int a0 = axis == 0 ? 1 : 0, a1 = axis == 2 ? 1 : 2;
+    double off[7] = {0, 0, 0, cos(0.5 * xi[2]), 0, 0, 0}, doff[21], pose[7], dpose[21];
+    off[a0] = xi[0];
+    off[a1] = xi[1];
+    off[4 + axis] = sin(0.5 * xi[2]);
+    memset(doff, 0, sizeof(doff));
+    doff[a0] = 1.0;
+    doff[7 + a1] = 1.0;
+    doff[14 + 3] = -0.5 * sin(0.5 * xi[2]);
+    doff[14 + 4 + axis] = 0.5 * cos(0.5 * xi[2]);
+    compose_tangent(nominal, off, doff, pose, dpose);
+    compose_tangent(frame, pose, dpose, X, dX);
+}
+
+/* x = A^-1 b for a small n x n system (Gaussian elimination, partial pivoting) */
+static void small_solve(const double *A_in, const double *b, int n, double *x) {
+    double A[16 * 17];
+    for (int i = 0; i < n; ++i) {
+        for (int j = 0; j < n; ++j) A[i * (n + 1) + j] = A_in[i * n + j];
+        A[i * (n + 1) + n] = b[i];
+    }
+    for (int c = 0; c < n; ++c) {
+        int p = c;
+        for (int i = c + 1; i < n; ++i)
+            if (fabs(A[i * (n + 1) + c]) > fabs(A[p * (n + 1) + c])) p = i;
+        if (p != c)
+            for (int j = 0; j <= n; ++j) {
+                double t = A[c * (n + 1) + j];
+                A[c * (n + 1) + j] = A[p * (n + 1) + j];
+                A[p * (n + 1) + j] = t;
+            }
+        for (int i = c + 1; i < n; ++i) {
+            double f = A[i * (n + 1) + c] / A[c * (n + 1) + c];
+            for (int j = c; j <= n; ++j) A[i * (n + 1) + j] -= f * A[c * (n + 1) + j];
+        }
+    }
+    for (int i = n - 1; i >= 0; --i) {
+        double s = A[i * (n + 1) + n];
+        for (int j = i + 1; j < n; ++j) s -= A[i * (n + 1) + j] * x[j];
+        x[i] = s / A[i * (n + 1) + i];
+    }
+}
+
+/* model evaluation of a set of trials: compacted copies in, tg_wrist_model_linearize */
+typedef struct {
+    int64_t T, m_i, n_i, m_j, n_j, nthreads, max_newton, warm_budget;
+    const double *gd_prm, *V_i, *p_i, *c_i, *Xj, *V_j, *p_j, *c_j, *W, *D_inv, *socp_tols;
+    double deg2, reg, smoothing, tau_rel, k1, k2;
+} model_t;
+
+static int64_t evaluate(const model_t *M, int64_t Et, const double *X, const double *dX,
+                        const double *x0, const double *S, const double *gamma,
+                        const double *f0, double *res, double *J, double *forces, double *pred,
+                        double *gaps, double *normals, int64_t *gd_status, int64_t *f_status) {
+    return tg_wrist_model_linearize(Et, M->T, 3, M->nthreads, M->gd_prm, X, dX, M->m_i, M->n_i,
+                                    M->V_i, M->p_i, M->c_i, M->Xj, M->m_j, M->n_j, M->V_j,
+                                    M->p_j, M->c_j, M->deg2, x0, S, gamma, M->W, M->D_inv,
+                                    M->reg, M->smoothing, M->tau_rel, M->max_newton,
+                                    M->warm_budget, M->socp_tols, f0, M->k1, M->k2, res, J,
+                                    forces, pred, gaps, normals, gd_status, f_status);
+}
+
+/* Levenberg-Marquardt over E = P S elements (S starts per problem), xi (E, 3) in/out.
+ * Frames F, sensor poses S_ and readings G are per problem (P, T, .). The state at the end
+ * (residuals, cost, forces, predictions, gaps, normals, converged) is written to the out_*
+ * arrays, with the iterations and done & ~dropped per element. Returns 0; -1 (workspace);
+ * -2 a force solve did not converge; -3 a singular force sensitivity system. */
+int64_t tg_planar_wrist_lm(
+    int64_t P, int64_t S, int64_t T, int64_t nthreads, const double *gd_prm,
+    int64_t m_i, int64_t n_i, const double *V_i, const double *p_i, const double *c_i,
+    const double *Xj, int64_t m_j, int64_t n_j, const double *V_j, const double *p_j,
+    const double *c_j, double deg2, const double *nominal, int64_t axis, const double *F,
+    const double *S_, const double *G, const double *W, const double *D_inv, double reg,
+    double smoothing, double tau_rel, int64_t max_newton, int64_t warm_budget,
+    const double *socp_tols, double k1, double k2, int64_t max_iterations, double tol,
+    double step_tol, double damping, int64_t C, const double *factors, const double *max_step,
+    const double *lower, const double *upper, int64_t drop_starts, double lambda_max,
+    double *xi, double *o_res, double *o_cost, double *o_forces, double *o_pred,
+    double *o_gaps, double *o_normals, int64_t *o_conv, int64_t *o_iters, int64_t *o_done) {
+    enum { n = 3 };
+    const int64_t E = P * S, m = m_i * m_j, R = T * (NM + m), EC = E * C;
+    model_t M = {T, m_i, n_i, m_j, n_j, nthreads, max_newton, warm_budget, gd_prm, V_i, p_i,
+                 c_i, Xj, V_j, p_j, c_j, W, D_inv, socp_tols, deg2, reg, smoothing, tau_rel,
+                 k1, k2};
+    const int64_t per_x = T * 7, per_dx = T * 21, per_f = T * 3 * m, per_nrm = T * m * 3;
+    /* per-element state and per-trial scratch */
+    size_t sz = (size_t)E * (R * n + 4 + n + n * n) + (size_t)EC * (per_x + per_dx + per_nrm + per_f +
+                T * 7 + T * NM + R + R * n + per_f + T * NM + T * m + per_nrm + 3 * n + 4);
+    double *work = (double *)malloc(sizeof(double) * (sz + 1));
+    int64_t *iw = (int64_t *)malloc(sizeof(int64_t) * (size_t)(EC * (T * m + T + 2) + E * 4 + 1));
+    if (!work || !iw) {
+        free(work);
+        free(iw);
+        return -1;
+    }
+    double *J = work, *lam = J + E * R * n, *nu = lam + E, *gain = nu + E, *cost = gain + E;
+    double *Jtr_all = cost + E, *JtJs = Jtr_all + E * n;
+    double *tX = JtJs + E * n * n, *tdX = tX + EC * per_x, *tx0 = tdX + EC * per_dx;
+    double *tf0 = tx0 + EC * per_nrm, *tS = tf0 + EC * per_f, *tG = tS + EC * T * 7;
+    double *t_res = tG + EC * T * NM, *t_J = t_res + EC * R, *t_f = t_J + EC * R * n;
+    double *t_pred = t_f + EC * per_f, *t_gaps = t_pred + EC * T * NM;
+    double *t_nrm = t_gaps + EC * T * m, *steps = t_nrm + EC * per_nrm, *t_cost = steps + EC * n;
+    int64_t *t_gds = iw, *t_fs = t_gds + EC * T * m, *t_idx = t_fs + EC * T;
+    int64_t *t_conv = t_idx + EC, *done = t_conv + EC, *dropped = done + E;
+    int64_t rc = 0;
+    /* the starts' first evaluation (no warm start) */
+    for (int64_t e = 0; e < E; ++e) {
+        const int64_t p = e / S;
+        for (int64_t t = 0; t < T; ++t)
+            planar_pose(nominal, (int)axis, xi + n * e, F + (p * T + t) * 7,
+                        tX + (e * T + t) * 7, tdX + (e * T + t) * 21);
+        memcpy(tS + e * T * 7, S_ + p * T * 7, sizeof(double) * (size_t)(T * 7));
+        memcpy(tG + e * T * NM, G + p * T * NM, sizeof(double) * (size_t)(T * NM));
+    }
+    rc = evaluate(&M, E, tX, tdX, 0, tS, tG, 0, o_res, J, o_forces, o_pred, o_gaps, o_normals,
+                  t_gds, t_fs);
+    if (rc != 0) goto fail;
+    for (int64_t e = 0; e < E; ++e) {
+        double c = 0;
+        for (int64_t r = 0; r < R; ++r) c += o_res[e * R + r] * o_res[e * R + r];
+        o_cost[e] = 0.5 * c;
+        int ok = 1;
+        for (int64_t q = 0; q < T * m; ++q) ok &= t_gds[e * T * m + q] == 0;
+        for (int64_t t = 0; t < T; ++t) if (t_fs[e * T + t] != 1) rc = -2;
+        o_conv[e] = ok;
+        lam[e] = damping;
+        nu[e] = 2.0;
+        done[e] = dropped[e] = 0;
+        o_iters[e] = 0;
+    }
+    if (rc != 0) goto fail;
+    double max_factor = factors[0];
+    for (int64_t c = 1; c < C; ++c) if (factors[c] > max_factor) max_factor = factors[c];
+    for (int64_t it = 0; it < max_iterations; ++it) {
+        /* normal equations, steps per candidate, the model's remaining gain */
+        for (int64_t e = 0; e < E; ++e) {
+            double *JtJ = JtJs + e * n * n, Jtr[n], D[n], Dmax = 0;
+            const double *Je = J + e * R * n, *re = o_res + e * R;
+            for (int a = 0; a < n; ++a) {
+                double s = 0;
+                for (int64_t r = 0; r < R; ++r) s += Je[r * n + a] * re[r];
+                Jtr[a] = s;
+                for (int b = 0; b < n; ++b) {
+                    double q = 0;
+                    for (int64_t r = 0; r < R; ++r) q += Je[r * n + a] * Je[r * n + b];
+                    JtJ[a * n + b] = q;
+                }
+            }
+            for (int a = 0; a < n; ++a) {
+                D[a] = JtJ[a * n + a] > 1e-30 ? JtJ[a * n + a] : 1e-30;
+                if (D[a] > Dmax) Dmax = D[a];
+            }
+            for (int64_t c = 0; c < C; ++c) {
+                double A[n * n];
+                for (int a = 0; a < n * n; ++a) A[a] = JtJ[a];
+                for (int a = 0; a < n; ++a)
+                    A[a * n + a] += lam[e] * factors[c] * D[a] + 1e-14 * Dmax;
+                double s[n];
+                small_solve(A, Jtr, n, s);
+                for (int a = 0; a < n; ++a) steps[(e * C + c) * n + a] = -s[a];
+            }
+            double A2[n * n], gn[n];
+            for (int a = 0; a < n * n; ++a) A2[a] = JtJ[a];
+            for (int a = 0; a < n; ++a) A2[a * n + a] += 1e-14 * D[a];
+            small_solve(A2, Jtr, n, gn);
+            double gsum = 0;
+            for (int a = 0; a < n; ++a) gsum += Jtr[a] * gn[a];
+            gain[e] = 0.5 * gsum;
+            for (int a = 0; a < n; ++a) Jtr_all[e * n + a] = Jtr[a];
+            if (!done[e] && gain[e] <= tol * o_cost[e] && o_conv[e]) done[e] = 1;
+        }
+        if (drop_starts && S > 1) {
+            for (int64_t p = 0; p < P; ++p) {
+                double best = INFINITY;
+                for (int64_t s = 0; s < S; ++s) {
+                    int64_t e = p * S + s;
+                    if (done[e] && !dropped[e] && o_conv[e] && o_cost[e] < best) best = o_cost[e];
+                }
+                for (int64_t s = 0; s < S; ++s) {
+                    int64_t e = p * S + s;
+                    if (!done[e] && o_conv[e] && o_cost[e] - gain[e] > best * (1 + 1e-9)) {
+                        dropped[e] = 1;
+                        done[e] = 1;
+                    }
+                }
+            }
+        }
+        /* shape the steps; collect the active trials */
+        int64_t Et = 0;
+        for (int64_t e = 0; e < E; ++e) {
+            for (int64_t c = 0; c < C; ++c) {
+                double *st = steps + (e * C + c) * n;
+                if (done[e]) for (int a = 0; a < n; ++a) st[a] = 0;
+                if (max_step) {
+                    double ratio = 0;
+                    for (int a = 0; a < n; ++a)
+                        if (fabs(st[a]) / max_step[a] > ratio) ratio = fabs(st[a]) / max_step[a];
+                    if (ratio > 1)
+                        for (int a = 0; a < n; ++a) st[a] /= ratio;
+                }
+                if (lower)
+                    for (int a = 0; a < n; ++a) {
+                        double v = xi[e * n + a] + st[a];
+                        v = v < lower[a] ? lower[a] : (v > upper[a] ? upper[a] : v);
+                        st[a] = v - xi[e * n + a];
+                    }
+                if (done[e]) continue;
+                const int64_t p = e / S, k = Et++;
+                t_idx[k] = e * C + c;
+                double xt[n];
+                for (int a = 0; a < n; ++a) xt[a] = xi[e * n + a] + st[a];
+                for (int64_t t = 0; t < T; ++t)
+                    planar_pose(nominal, (int)axis, xt, F + (p * T + t) * 7,
+                                tX + (k * T + t) * 7, tdX + (k * T + t) * 21);
+                memcpy(tS + k * T * 7, S_ + p * T * 7, sizeof(double) * (size_t)(T * 7));
+                memcpy(tG + k * T * NM, G + p * T * NM, sizeof(double) * (size_t)(T * NM));
+                memcpy(tx0 + k * per_nrm, o_normals + e * per_nrm, sizeof(double) * (size_t)per_nrm);
+                memcpy(tf0 + k * per_f, o_forces + e * per_f, sizeof(double) * (size_t)per_f);
+            }
+        }
+        if (Et > 0) {
+            rc = evaluate(&M, Et, tX, tdX, tx0, tS, tG, tf0, t_res, t_J, t_f, t_pred, t_gaps,
+                          t_nrm, t_gds, t_fs);
+            if (rc != 0) goto fail;
+        }
+        for (int64_t k = 0; k < Et; ++k) {
+            double c = 0;
+            for (int64_t r = 0; r < R; ++r) c += t_res[k * R + r] * t_res[k * R + r];
+            t_cost[k] = 0.5 * c;
+            int ok = 1;
+            for (int64_t q = 0; q < T * m; ++q) ok &= t_gds[k * T * m + q] == 0;
+            for (int64_t t = 0; t < T; ++t) if (t_fs[k * T + t] != 1) rc = -2;
+            t_conv[k] = ok;
+        }
+        if (rc != 0) goto fail;
+        /* pick the best accepted candidate per element; update */
+        int64_t k = 0, all_done = 1;
+        for (int64_t e = 0; e < E; ++e) {
+            const double *JtJ = JtJs + e * n * n, *Jtr = Jtr_all + e * n;
+            const double trusted = o_conv[e] ? o_cost[e] : INFINITY;
+            int64_t pick = -1, first = k;
+            double best = INFINITY, pick_pred = 0, pick_act = 0;
+            for (int64_t c = 0; c < C; ++c) {
+                if (done[e]) continue;
+                const int64_t kk = k++;
+                const double *st = steps + (e * C + c) * n;
+                double pr = 0, q = 0;
+                for (int a = 0; a < n; ++a) {
+                    pr -= st[a] * Jtr[a];
+                    double Js = 0;
+                    for (int b = 0; b < n; ++b) Js += JtJ[a * n + b] * st[b];
+                    q += st[a] * Js;
+                }
+                pr -= 0.5 * q;
+                double act = trusted - t_cost[kk];
+                int ok = act > 0 && isfinite(t_cost[kk]) && t_conv[kk];
+                if (ok && t_cost[kk] < best) {
+                    best = t_cost[kk];
+                    pick = c;
+                    pick_pred = pr;
+                    pick_act = act;
+                }
+            }
+            const int accept = pick >= 0;
+            const int64_t pc = accept ? pick : 0;
+            const double *st = steps + (e * C + pc) * n;
+            if (accept) {
+                double rho = pick_act / (pick_pred > 1e-300 ? pick_pred : 1e-300);
+                double t3 = 2 * rho - 1, shrink = 1 - t3 * t3 * t3;
+                if (shrink < 1.0 / 3) shrink = 1.0 / 3;
+                lam[e] = lam[e] * factors[pick] * shrink;
+                nu[e] = 2.0;
+            } else if (!done[e]) {
+                lam[e] = lam[e] * max_factor * nu[e];
+                nu[e] = 2 * nu[e];
+            }
+            lam[e] = lam[e] < 1e-12 ? 1e-12 : (lam[e] > lambda_max ? lambda_max : lam[e]);
+            const int small = accept && pick_act <= tol * o_cost[e];
+            double smax = 0;
+            for (int a = 0; a < n; ++a) if (fabs(st[a]) > smax) smax = fabs(st[a]);
+            if (accept) {
+                const int64_t kk = first + pick;
+                for (int a = 0; a < n; ++a) xi[e * n + a] += st[a];
+                memcpy(o_res + e * R, t_res + kk * R, sizeof(double) * (size_t)R);
+                memcpy(J + e * R * n, t_J + kk * R * n, sizeof(double) * (size_t)(R * n));
+                memcpy(o_forces + e * per_f, t_f + kk * per_f, sizeof(double) * (size_t)per_f);
+                memcpy(o_pred + e * T * NM, t_pred + kk * T * NM, sizeof(double) * (size_t)(T * NM));
+                memcpy(o_gaps + e * T * m, t_gaps + kk * T * m, sizeof(double) * (size_t)(T * m));
+                memcpy(o_normals + e * per_nrm, t_nrm + kk * per_nrm,
+                       sizeof(double) * (size_t)per_nrm);
+                o_cost[e] = t_cost[kk];
+                o_conv[e] = t_conv[kk];
+            }
+            if (!done[e]) o_iters[e] += 1;
+            if (small || smax <= step_tol || lam[e] >= lambda_max) done[e] = 1;
+            all_done &= done[e] != 0;
+        }
+        if (all_done) break;
+    }
+    for (int64_t e = 0; e < E; ++e) o_done[e] = done[e] && !dropped[e];
+    free(work);
+    free(iw);
+    return 0;
+fail:
+    free(work);
+    free(iw);
+    return rc == -1 ? -1 : (rc == -2 ? -2 : (rc > 0 ? -3 : rc));
+}

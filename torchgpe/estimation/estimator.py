@@ -231,6 +231,8 @@ class GaussNewtonEstimator(nn.Module):
         model = self.model
         fp, g = frame_poses.unsqueeze(-3), gamma.unsqueeze(-3)
         xi = xi0.clone()
+        if _compiled_lm_applies(model, xi):
+            return self._solve_compiled(frame_poses, gamma, xi, self._factors(xi))
         out, J = model_jacobian(model, xi, fp, g)
         lam = torch.full(xi.shape[:-1], self.damping, dtype=xi.dtype, device=xi.device)
         nu = torch.full_like(lam, 2.0)
@@ -240,10 +242,7 @@ class GaussNewtonEstimator(nn.Module):
         n = xi.shape[-1]
         f64 = torch.float64
         eye = torch.eye(n, dtype=f64, device=xi.device)
-        factors = self.damping_factors
-        if isinstance(factors, str):  # "auto": candidates pay where the solves are overhead-bound
-            factors = _SMALL_BATCH_FACTORS if xi.numel() // n <= _SMALL_BATCH else (1.0,)
-        factors = torch.as_tensor(factors, dtype=f64, device=xi.device).reshape(-1)
+        factors = self._factors(xi)
         max_factor = float(factors.max())
         for _ in range(self.max_iterations):
             # the normal equations in float64 whatever the model's dtype: J^T J squares the
@@ -328,6 +327,74 @@ class GaussNewtonEstimator(nn.Module):
             if bool(done.all()):
                 break
         return xi, out, iters, done & ~dropped
+
+    def _factors(self, xi):
+        factors = self.damping_factors
+        if isinstance(factors, str):  # "auto": candidates pay where the solves are overhead-bound
+            factors = _SMALL_BATCH_FACTORS if xi.numel() // xi.shape[-1] <= _SMALL_BATCH else (1.0,)
+        return torch.as_tensor(factors, dtype=torch.float64, device=xi.device).reshape(-1)
+
+    def _solve_compiled(self, frame_poses, gamma, xi, factors):
+        """:meth:`solve` as one call of the compiled estimator (``_model_kernel.c``,
+        ``tg_planar_wrist_lm``): the same iteration, step for step, for a float64 CPU model
+        with a :class:`PlanarGraspOffset` and a wrist force/torque sensor (tested against
+        the loop in :meth:`solve`)."""
+        from .. import _kernels
+        from ..forces._native import ForceSolveError
+        from .model import _ptr, kernel_model_args, kernel_output
+
+        model, f64 = self.model, torch.float64
+        batch, S, n = xi.shape[:-2], xi.shape[-2], xi.shape[-1]
+        T = frame_poses.shape[-2]
+        P = 1
+        for d in batch:
+            P *= d
+        F = frame_poses.to(f64).expand(batch + (T, 7)).reshape(P, T, 7).contiguous()
+        sensor_poses = model.sensor.sensor_pose(F).contiguous()
+        G = gamma.to(f64).expand(batch + (T, model.num_measurements)).reshape(
+            P, T, model.num_measurements).contiguous()
+        a = kernel_model_args(model)
+        m_i, m_j = a["V_i"].shape[0], a["V_j"].shape[0]
+        m, E = m_i * m_j, P * S
+        R = T * (model.num_measurements + m)
+        param = model.parameterization
+        nominal = param.nominal.to(f64).contiguous()
+        xi = xi.to(f64).reshape(E, n).contiguous().clone()
+        new = xi.new_empty
+        res, cost, forces = new(E, R), new(E), new(E, T, 3 * m)
+        pred, gaps, normals = new(E, T, model.num_measurements), new(E, T, m), new(E, T, m, 3)
+        conv, iters, done = (torch.empty(E, dtype=torch.int64) for _ in range(3))
+        max_step = None if self.max_step is None else self.max_step.to(f64).contiguous()
+        lower = None if self.lower is None else self.lower.to(f64).contiguous()
+        upper = None if self.upper is None else self.upper.to(f64).contiguous()
+        factors = factors.to(f64).contiguous()
+        _kernels.calls["planar_wrist_lm"] += 1
+        rc = _kernels.library().tg_planar_wrist_lm(
+            P, S, T, torch.get_num_threads(), a["gd_params"], m_i, a["V_i"].shape[1],
+            a["V_i"].data_ptr(), a["p_i"].data_ptr(), a["c_i"].data_ptr(),
+            a["pose_j"].data_ptr(), m_j, a["V_j"].shape[1], a["V_j"].data_ptr(),
+            a["p_j"].data_ptr(), a["c_j"].data_ptr(), a["deg2"], nominal.data_ptr(),
+            param.closing_axis, F.data_ptr(), sensor_poses.data_ptr(), G.data_ptr(),
+            _ptr(a["W"]), a["D_inv"].data_ptr(), a["reg"], a["smoothing"], a["tau_rel"],
+            a["max_newton"], a["warm_budget"], a["socp_tols"], a["k1"], a["k2"],
+            self.max_iterations, self.tol, self.step_tol, self.damping, factors.numel(),
+            factors.data_ptr(), _ptr(max_step), _ptr(lower), _ptr(upper),
+            int(self.drop_starts), _LAMBDA_MAX, xi.data_ptr(), res.data_ptr(),
+            cost.data_ptr(), forces.data_ptr(), pred.data_ptr(), gaps.data_ptr(),
+            normals.data_ptr(), conv.data_ptr(), iters.data_ptr(), done.data_ptr())
+        if rc == -1:
+            raise MemoryError("the compiled estimator could not allocate its workspace")
+        if rc == -2:
+            raise ForceSolveError("the native force solve did not converge for a trial point")
+        if rc == -3:
+            raise ForceSolveError("the force solve's sensitivity system is singular at a trial "
+                                  "point: its derivatives do not exist")
+        lead = batch + (S,)
+        out = kernel_output(model, res.reshape(lead + (R,)), forces.reshape(lead + (T, 3 * m)),
+                            pred.reshape(lead + (T, model.num_measurements)),
+                            gaps.reshape(lead + (T, m)),
+                            normals.reshape(lead + (T, m_i, m_j, 3)), conv.bool().reshape(lead))
+        return xi.reshape(lead + (n,)), out, iters.reshape(lead), done.bool().reshape(lead)
 
     @staticmethod
     def _trial(model, xi, fp, g, out, J, active):
@@ -415,6 +482,16 @@ class GaussNewtonEstimator(nn.Module):
 
 
 _LAMBDA_MAX = 1e10
+
+
+def _compiled_lm_applies(model, xi) -> bool:
+    """Whether :meth:`GaussNewtonEstimator.solve` runs as one compiled call: the compiled
+    model kernel applies and the parameterization is a :class:`PlanarGraspOffset`."""
+    from .model import _fused_linearize_applies
+    from .parameterization import PlanarGraspOffset
+
+    return (type(model.parameterization) is PlanarGraspOffset and xi.ndim >= 2
+            and _fused_linearize_applies(model, xi))
 _SMALL_BATCH = 16  # starts in all, up to which damping_factors="auto" tries candidates
 _SMALL_BATCH_FACTORS = (0.125, 1.0, 8.0)
 

@@ -197,6 +197,11 @@ class ContactModel(nn.Module):
             else frame_poses
         X = pose_compose(poses, self.parameterization(xi).unsqueeze(-2).expand(
             torch.broadcast_shapes(xi.shape[:-1], frame_poses.shape[:-2]) + (T, 7)))
+        if _fused_linearize_applies(self, X) and not _wants_derivatives(
+                [X, gamma] + list(self.parameters())):
+            # values only (inference, the particle filter): one call of the compiled model
+            return _fused_linearize(self, X, X.new_empty(X.shape[:-1] + (0, 7)), frame_poses,
+                                    gamma, initial_normal, initial_forces)[0]
         feats = growth_distance(self.object_geometry, X, self.environment_geometry,
                                 self.environment_pose, initial_normal=initial_normal)
         lead = feats.sigma.shape[:-2]  # (..., T)
@@ -307,6 +312,12 @@ class ContactModel(nn.Module):
         return out, J
 
 
+def _wants_derivatives(tensors) -> bool:
+    from ..contact.growth_distance import _differentiable
+
+    return _differentiable(tensors)
+
+
 def _fused_linearize_applies(model: ContactModel, X: torch.Tensor) -> bool:
     """Whether :meth:`ContactModel.linearize` runs as one compiled call (``_model_kernel.c``):
     a float64 CPU model with a :class:`WristForceTorqueSensor`, the native force layer
@@ -321,18 +332,49 @@ def _fused_linearize_applies(model: ContactModel, X: torch.Tensor) -> bool:
             and model.num_parameters <= 64 and _kernels.available())
 
 
+def kernel_model_args(model: ContactModel) -> dict:
+    """The model's bodies, force layer and penalties as the compiled model kernel takes them
+    (contiguous float64 tensors and numbers; ``_model_kernel.c``)."""
+    import ctypes
+
+    from .._validation import tolerance
+    from ..contact._kernel import _params
+    from ..contact.growth_distance import _pieces
+    from ..forces._native import _EXACT_TAU, _WARM_BUDGET
+    from ..forces._pdip import TOLERANCES
+
+    global _SOCP_TOLS
+    if _SOCP_TOLS is None:
+        _SOCP_TOLS = (ctypes.c_double * len(TOLERANCES))(*TOLERANCES)
+    f64 = torch.float64
+    V_i, p_i, c_i, _ = _pieces("object_geometry", model.object_geometry)
+    V_j, p_j, c_j, _ = _pieces("environment_geometry", model.environment_geometry)
+    scale = max(float(V_i.abs().max()), float(V_j.abs().max()))
+    layer = model.force_layer
+    V_i, p_i, c_i, V_j, p_j, c_j = (t.detach().to(f64).contiguous()
+                                   for t in (V_i, p_i, c_i, V_j, p_j, c_j))
+    return dict(
+        gd_params=_params(f64, 50, tolerance(f64, "residual")), V_i=V_i, p_i=p_i, c_i=c_i,
+        pose_j=model.environment_pose.to(f64).contiguous(), V_j=V_j, p_j=p_j, c_j=c_j,
+        deg2=(tolerance(f64, "degenerate") * scale) ** 2,
+        W=None if model.whitener is None else model.whitener.to(f64).contiguous(),
+        D_inv=layer._cone_inv.to(f64).contiguous(), reg=layer.regularization,
+        smoothing=layer.smoothing, tau_rel=0.0 if layer.smoothing > 0 else _EXACT_TAU,
+        max_newton=layer.max_iterations, warm_budget=_WARM_BUDGET, socp_tols=_SOCP_TOLS,
+        k1=model.k1, k2=model.k2)
+
+
+def _ptr(t):
+    return None if t is None else t.data_ptr()
+
+
 def _fused_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_normal,
                      initial_forces):
     """:meth:`ContactModel.linearize` from the object poses ``X (..., T, 7)`` and their
     tangents ``dX (..., T, k, 7)`` in one call of the compiled model kernel."""
-    import ctypes
-
     from .. import _kernels
-    from .._validation import tolerance
-    from ..contact._kernel import _params
-    from ..contact.growth_distance import _initial_normals, _pieces
-    from ..forces._native import _EXACT_TAU, _WARM_BUDGET, ForceSolveError
-    from ..forces._pdip import TOLERANCES
+    from ..contact.growth_distance import _initial_normals
+    from ..forces._native import ForceSolveError
 
     f64 = torch.float64
     lt = X.shape[:-1]  # (..., T)
@@ -341,49 +383,35 @@ def _fused_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_nor
     for d in lead:
         E *= d
     N = E * T
-    obj, env, layer = model.object_geometry, model.environment_geometry, model.force_layer
-    V_i, p_i, c_i, _ = _pieces("object_geometry", obj)
-    V_j, p_j, c_j, _ = _pieces("environment_geometry", env)
-    m_i, m_j = V_i.shape[0], V_j.shape[0]
+    a = kernel_model_args(model)
+    m_i, m_j = a["V_i"].shape[0], a["V_j"].shape[0]
     m, n = m_i * m_j, model.num_measurements
-    scale = max(float(V_i.abs().max()), float(V_j.abs().max()))
-    deg2 = (tolerance(f64, "degenerate") * scale) ** 2
     x0 = None
     if initial_normal is not None:
         x0 = _initial_normals(initial_normal, lt + (m_i, m_j), N * m, f64).contiguous()
     S = model.sensor.sensor_pose(frame_poses.expand(lt + (7,))).reshape(N, 7).contiguous()
     g = gamma.expand(lt + (n,)).reshape(N, n).to(f64).contiguous()
-    W = None if model.whitener is None else model.whitener.to(f64).contiguous()
     f0 = None
     if initial_forces is not None:
         f0 = initial_forces.expand(lt + (3 * m,)).reshape(N, 3 * m).to(f64).contiguous()
     X = X.reshape(N, 7).contiguous()
     dX = dX.reshape(N, k, 7).contiguous()
-    V_i, p_i, c_i, V_j, p_j, c_j = (t.detach().to(f64).contiguous()
-                                   for t in (V_i, p_i, c_i, V_j, p_j, c_j))
-    pose_j = model.environment_pose.to(f64).contiguous()
-    D_inv = layer._cone_inv.to(f64).contiguous()
     R = T * (n + m)
     new = X.new_empty
     residual, J = new(E, R), new(E, R, k)
     forces, pred, gaps, normals = new(N, 3 * m), new(N, n), new(N, m), new(N * m, 3)
     gd_status = torch.empty(N * m, dtype=torch.int64)
     f_status = torch.empty(N, dtype=torch.int64)
-    global _SOCP_TOLS
-    if _SOCP_TOLS is None:
-        _SOCP_TOLS = (ctypes.c_double * len(TOLERANCES))(*TOLERANCES)
-    tau_rel = 0.0 if layer.smoothing > 0 else _EXACT_TAU
     _kernels.calls["wrist_model_linearize"] += 1
-    ptr = (lambda t: None if t is None else t.data_ptr())
     rc = _kernels.library().tg_wrist_model_linearize(
-        E, T, k, torch.get_num_threads(), _params(f64, 50, tolerance(f64, "residual")),
-        X.data_ptr(), dX.data_ptr(), m_i, V_i.shape[1], V_i.data_ptr(), p_i.data_ptr(),
-        c_i.data_ptr(), pose_j.data_ptr(), m_j, V_j.shape[1], V_j.data_ptr(), p_j.data_ptr(),
-        c_j.data_ptr(), deg2, ptr(x0), S.data_ptr(), g.data_ptr(), ptr(W), D_inv.data_ptr(),
-        layer.regularization, layer.smoothing, tau_rel, layer.max_iterations, _WARM_BUDGET,
-        _SOCP_TOLS, ptr(f0), model.k1, model.k2, residual.data_ptr(), J.data_ptr(),
-        forces.data_ptr(), pred.data_ptr(), gaps.data_ptr(), normals.data_ptr(),
-        gd_status.data_ptr(), f_status.data_ptr())
+        E, T, k, torch.get_num_threads(), a["gd_params"], X.data_ptr(), dX.data_ptr(), m_i,
+        a["V_i"].shape[1], a["V_i"].data_ptr(), a["p_i"].data_ptr(), a["c_i"].data_ptr(),
+        a["pose_j"].data_ptr(), m_j, a["V_j"].shape[1], a["V_j"].data_ptr(),
+        a["p_j"].data_ptr(), a["c_j"].data_ptr(), a["deg2"], _ptr(x0), S.data_ptr(),
+        g.data_ptr(), _ptr(a["W"]), a["D_inv"].data_ptr(), a["reg"], a["smoothing"],
+        a["tau_rel"], a["max_newton"], a["warm_budget"], a["socp_tols"], _ptr(f0), a["k1"],
+        a["k2"], residual.data_ptr(), J.data_ptr(), forces.data_ptr(), pred.data_ptr(),
+        gaps.data_ptr(), normals.data_ptr(), gd_status.data_ptr(), f_status.data_ptr())
     if rc < 0:
         raise MemoryError("the model kernel could not allocate its workspace")
     if not bool((f_status == 1).all()):
@@ -392,14 +420,20 @@ def _fused_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_nor
     if rc > 0:
         raise ForceSolveError(f"the force solve's sensitivity system is singular for {rc} of "
                               f"{N} problems: their derivatives do not exist")
-    if W is not None:
-        pred = torch.linalg.solve_triangular(W, pred.unsqueeze(-1), upper=False).squeeze(-1)
     conv = (gd_status == SolverStatus.CONVERGED).reshape(lead + (T * m,)).all(-1)
-    out = ModelOutput(residual.reshape(lead + (R,)),
-                      0.5 * (residual * residual).sum(-1).reshape(lead),
-                      forces.reshape(lt + (3 * m,)), pred.reshape(lt + (n,)),
-                      gaps.reshape(lt + (m,)), normals.reshape(lt + (m_i, m_j, 3)), conv)
+    out = kernel_output(model, residual.reshape(lead + (R,)), forces.reshape(lt + (3 * m,)),
+                        pred.reshape(lt + (n,)), gaps.reshape(lt + (m,)),
+                        normals.reshape(lt + (m_i, m_j, 3)), conv)
     return out, J.reshape(lead + (R, k))
+
+
+def kernel_output(model, residual, forces, pred, gaps, normals, conv) -> ModelOutput:
+    """A :class:`ModelOutput` from the compiled kernels' arrays (predictions whitened)."""
+    if model.whitener is not None:
+        pred = torch.linalg.solve_triangular(model.whitener.to(pred.dtype), pred.unsqueeze(-1),
+                                             upper=False).squeeze(-1)
+    return ModelOutput(residual, 0.5 * (residual * residual).sum(-1), forces, pred, gaps,
+                       normals, conv)
 
 
 _SOCP_TOLS = None
