@@ -210,7 +210,8 @@ def _python_paths(monkeypatch):
 
 
 @pytest.mark.parametrize("peg", ["rect", "hexa"])
-@pytest.mark.parametrize("options", [{}, {"damping_factors": (1.0,), "drop_starts": False},
+@pytest.mark.parametrize("options", [{"damping_factors": (0.125, 1.0, 8.0)},
+                                     {"damping_factors": (1.0,), "drop_starts": False},
                                      {"max_step": None, "num_starts": 5}])
 def test_compiled_estimator_matches_the_python_loop(peg, options, monkeypatch):
     """GaussNewtonEstimator runs as one compiled call for a PlanarGraspOffset with a wrist
@@ -227,6 +228,7 @@ def test_compiled_estimator_matches_the_python_loop(peg, options, monkeypatch):
     kw = dict(options)
     if "max_step" in kw and kw["max_step"] is None:
         kw.pop("max_step")
+    kw.setdefault("damping_factors", (1.0,))  # ("auto" differs between the two paths)
     est = tg.GaussNewtonEstimator(model, prior, bounds=bounds, **kw)
     runs = {}
     for mode in ("compiled", "python"):

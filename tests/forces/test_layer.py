@@ -390,3 +390,29 @@ def test_native_solver_converges_on_badly_scaled_problems(kernel):
         # central: g_k o z_k = 2 tau e, to 25% (most to 1e-9; nearly singular Q less)
         gz = (G * Z).sum(-1)
         assert bool(((gz - 2 * tau.unsqueeze(-1)).abs() <= 0.25 * 2 * tau.unsqueeze(-1)).all())
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_smoothed_solve_survives_zero_readings_and_outliers(kernel):
+    """With the smoothing the estimator uses, zero readings (a touch that missed) and 1e6-1e12
+    outliers solve: zero readings match DIFFCP's smoothed problem, and far above the barrier's
+    scale the forces are the exact SOCP's, scaled (the barrier is then below the solver's
+    tolerances)."""
+    if kernel and not _ckernel.kernel_available():
+        pytest.skip("no C kernel")
+    P, gamma, w = instance(48, B=4, m=4, n=6)
+    layer = ContactForceLayer(4, 6, MU, smoothing=1e-3)
+    ctx = contextlib.nullcontext() if kernel else reference_path()
+    with ctx:
+        zero = layer(P, torch.zeros_like(gamma), w)
+        exact = ContactForceLayer(4, 6, MU)(P, gamma, w)
+        for s in (1e6, 1e12):
+            big = layer(P, s * gamma, w)
+            # (to the exact solve's own barrier: O(sqrt(1e-12)) of the force scale)
+            torch.testing.assert_close(big / s, exact, rtol=1e-5, atol=1e-5)
+        mixed = layer(P, torch.stack((gamma[0], 0 * gamma[1], 1e9 * gamma[2], gamma[3])), w)
+    ref = ContactForceLayer(4, 6, MU, solver="DIFFCP", smoothing=1e-3,
+                            cone_solver_args={"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12,
+                                              "tol_feas": 1e-12})(P, torch.zeros_like(gamma), w)
+    torch.testing.assert_close(zero, ref, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(mixed[1], zero[1], rtol=1e-9, atol=1e-12)

@@ -161,10 +161,11 @@ class GaussNewtonEstimator(nn.Module):
         damping_factors: the damping candidates per iteration, relative to the current
             damping ``lam``: each iteration tries the step of every ``lam * factor`` in one
             batched model call and keeps the best accepted one (``(1.0,)``: classic LM).
-            ``"auto"``: ``(1/8, 1, 8)`` for at most 16 starts in all (where a call costs
-            its overhead, so that three candidates cost little more than one and save
-            iterations: 20-25% less time per peg-in-hole estimate), else ``(1.0,)`` (a
-            large batch costs by its size; measured by ``benchmarks/bench_estimation.py``).
+            ``"auto"``: ``(1/8, 1, 8)`` for at most 16 starts in all on the PyTorch loop
+            (where a model call costs its overhead, so that three candidates cost little
+            more than one and save iterations: 20-25% less time per peg-in-hole estimate),
+            else ``(1.0,)``: a large batch, and the compiled estimator, cost by their size
+            (there the candidates doubled the time per estimate; measured).
         drop_starts: stop a start once a converged start of the same problem has a cost
             below the start's own cost minus the most its Gauss-Newton model can still
             gain: locally it cannot win. Such a start keeps its cost in ``start_costs``
@@ -331,7 +332,9 @@ class GaussNewtonEstimator(nn.Module):
     def _factors(self, xi):
         factors = self.damping_factors
         if isinstance(factors, str):  # "auto": candidates pay where the solves are overhead-bound
-            factors = _SMALL_BATCH_FACTORS if xi.numel() // xi.shape[-1] <= _SMALL_BATCH else (1.0,)
+            small = xi.numel() // xi.shape[-1] <= _SMALL_BATCH
+            factors = _SMALL_BATCH_FACTORS if small and not _compiled_lm_applies(
+                self.model, xi) else (1.0,)
         return torch.as_tensor(factors, dtype=torch.float64, device=xi.device).reshape(-1)
 
     def _solve_compiled(self, frame_poses, gamma, xi, factors):

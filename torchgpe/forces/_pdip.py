@@ -19,9 +19,12 @@ __all__ = ["pdip_solve"]
 # stationarity relative to its terms' size, centrality relative to the target, the bound
 # under which a centrality that has stopped shrinking counts (its rounding floor), the gap
 # when tau = 0, and the looser bounds within which a stalled iteration (no 2x progress in
-# STALL iterations: a nearly singular Q) still counts as converged.
-TOLERANCES = (1e-12, 1e-9, 1e-3, 1e-13, 1e-8, 0.25, 5)
-_TOL_D, _TOL_C, _TOL_C_FLOOR, _TOL_GAP, _TOL_D_STALL, _TOL_C_STALL, _STALL = TOLERANCES
+# STALL iterations: a nearly singular Q) still counts as converged; and the floor of the
+# scaled barrier weight (a smoothing below it, relative to the problem's scale, is the
+# exact SOCP to within the tolerances, and is solved as that).
+TOLERANCES = (1e-12, 1e-9, 1e-3, 1e-13, 1e-8, 0.25, 5, 1e-12)
+(_TOL_D, _TOL_C, _TOL_C_FLOOR, _TOL_GAP, _TOL_D_STALL, _TOL_C_STALL, _STALL,
+ _TAU_FLOOR) = TOLERANCES
 
 
 def _jdet(x):
@@ -121,9 +124,12 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
     s3 = sc.unsqueeze(-1).expand(B, m, 3).reshape(B, n)
     Qs = s3.unsqueeze(-1) * Q * s3.unsqueeze(-2)
     c1 = s3 * c
-    F = torch.clamp(c1.norm(dim=-1), min=1e-150)
+    # the force scale: the data's, or the barrier's where the data are smaller (zero
+    # readings: the forces are then of order sqrt(tau))
+    F = torch.maximum(c1.norm(dim=-1), tau.clamp_min(0).sqrt()).clamp_min(1e-150)
     cs = c1 / F.unsqueeze(-1)
     tau_s = tau / (F * F) + tau_rel
+    tau_s = torch.where(tau_s > 0, tau_s.clamp_min(_TAU_FLOOR), tau_s)
     mu_t = 2.0 * tau_s
 
     g_cold, z_cold, ok_cold = _cold_start(Qs, cs, e)

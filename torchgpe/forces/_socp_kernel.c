@@ -152,6 +152,7 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
     const double tol_d = tols[0], tol_c = tols[1], tol_c_floor = tols[2], tol_gap = tols[3];
     const double tol_d_stall = tols[4], tol_c_stall = tols[5];
     const int stall = (int)tols[6];
+    const double tau_floor = tols[7];
 
     for (int64_t b = 0; b < B; ++b) {
         const double *Q = Q_all + (size_t)b * nn, *cb = c_all + (size_t)b * n;
@@ -164,14 +165,18 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
         }
         double cn = 0.0;
         for (int i = 0; i < n; ++i) cn += (sc[i / 3] * cb[i]) * (sc[i / 3] * cb[i]);
+        /* the force scale: the data's, or the barrier's where the data are smaller (zero
+         * readings: the forces are then of order sqrt(tau)) */
         double F = sqrt(cn);
+        if (tau_all[b] > 0 && sqrt(tau_all[b]) > F) F = sqrt(tau_all[b]);
         if (!(F > 1e-150)) F = 1e-150;
         for (int i = 0; i < n; ++i) {
             for (int j = 0; j < n; ++j)
                 Qs[(size_t)i * n + j] = Q[(size_t)i * n + j] * sc[i / 3] * sc[j / 3];
             c[i] = sc[i / 3] * cb[i] / F;
         }
-        const double tau_s = tau_all[b] / (F * F) + tau_rel; /* scaled barrier weight */
+        double tau_s = tau_all[b] / (F * F) + tau_rel; /* scaled barrier weight */
+        if (tau_s > 0 && tau_s < tau_floor) tau_s = tau_floor;  /* the exact SOCP, to tolerance */
         const double mu_t = 2.0 * tau_s;                      /* target g_k'z_k */
 
         int warm = 0;
