@@ -233,3 +233,47 @@ def test_particle_filter_survives_unconverged_particles(problem, monkeypatch):
     res = pf(fp, gamma, generator=torch.Generator().manual_seed(0))
     assert not bool(res.converged.any()) and bool(torch.isinf(res.cost).all())
     assert bool(torch.isfinite(res.xi).all())
+
+
+@pytest.mark.parametrize("method", ["gauss-newton", "particle-filter"])
+def test_one_bad_problem_does_not_take_down_the_batch(method):
+    """A dataset whose readings are all zero (a touch that missed) and one with a 1e6
+    outlier sit in a batch with good ones: every problem gets its estimate, and the good
+    ones are those they get alone."""
+    spec = pih.rect_peg()
+    data = pih.generate_datasets(spec, 3, seed=0)
+    gamma = data.noisy_gamma(1e-3, torch.Generator().manual_seed(1)).clone()
+    fp = data.gripper_poses
+    gamma = torch.cat((gamma, torch.zeros_like(gamma[:1]), gamma[:1]))
+    gamma[4, 1, 2] = 1e6
+    fp = torch.cat((fp, fp[:1], fp[:1]))
+    model = pih.nominal_model(spec)
+    prior, bounds = pih.offset_prior()
+    est = tg.make_estimator(model, prior, method, bounds=bounds)
+    if method == "gauss-newton":
+        xi0 = est.initial_starts((5,), torch.Generator().manual_seed(2))
+        res = est(fp, gamma, initial_xi=xi0)
+    else:
+        res = est(fp, gamma, generator=torch.Generator().manual_seed(2))
+    assert res.xi.shape == (5, 3) and bool(torch.isfinite(res.xi).all())
+    assert bool(torch.isfinite(res.cost).all())
+    if method == "gauss-newton":  # (the PF's random draws depend on the batch)
+        for i in range(3):
+            alone = est(fp[i], gamma[i], initial_xi=xi0[i])
+            torch.testing.assert_close(res.xi[i], alone.xi, rtol=0, atol=1e-9)
+
+
+def test_estimation_status(problem):
+    _, model, fp, gamma = problem
+    prior, bounds = pih.offset_prior()
+    full = tg.GaussNewtonEstimator(model, prior, bounds=bounds)(
+        fp, gamma, generator=torch.Generator().manual_seed(3))
+    capped = tg.GaussNewtonEstimator(model, prior, bounds=bounds, max_iterations=1)(
+        fp, gamma, generator=torch.Generator().manual_seed(3))
+    assert full.status.dtype == torch.int64
+    assert bool((full.status == tg.SolverStatus.CONVERGED).all()) and bool(full.converged.all())
+    assert bool((capped.status == tg.SolverStatus.MAX_ITERATIONS).all())
+    assert not bool(capped.converged.any())
+    pf = tg.ParticleFilterEstimator(model, prior, bounds=bounds, num_particles=8, num_rounds=2)(
+        fp, gamma, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(pf.converged, torch.isfinite(pf.cost))

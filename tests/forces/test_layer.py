@@ -416,3 +416,34 @@ def test_smoothed_solve_survives_zero_readings_and_outliers(kernel):
                                               "tol_feas": 1e-12})(P, torch.zeros_like(gamma), w)
     torch.testing.assert_close(zero, ref, rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(mixed[1], zero[1], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_flagged_failures_stay_in_their_own_problem(kernel):
+    """on_failure='flag': a problem whose solve fails is reported in its own status, with
+    zero forces and zero gradients; the others are exactly what they are alone."""
+    from torchgpe import SolverStatus
+
+    if kernel and not _ckernel.kernel_available():
+        pytest.skip("no C kernel")
+    P, gamma, w = instance(49, B=8)  # 13-21 iterations each (cold)
+    ctx = contextlib.nullcontext() if kernel else reference_path()
+    with ctx:
+        full = ContactForceLayer(3, 9, MU)(P, gamma, w)
+        tight = ContactForceLayer(3, 9, MU, max_iterations=18, on_failure="flag")
+        Pg = P.clone().requires_grad_()
+        f, info = tight(Pg, gamma, w, return_info=True)
+        bad = ~info.converged
+        assert bool(bad.any()) and bool((~bad).any())
+        assert set(info.status[bad].tolist()) <= {int(SolverStatus.MAX_ITERATIONS),
+                                                  int(SolverStatus.NUMERICAL_FAILURE)}
+        assert bool((f[bad] == 0).all())
+        torch.testing.assert_close(f[~bad], full[~bad], rtol=1e-9, atol=1e-10)
+        (grad,) = torch.autograd.grad((f * torch.randn_like(f)).sum(), Pg)
+        assert bool((grad[bad] == 0).all()) and bool((grad[~bad] != 0).any())
+        with pytest.raises(ForceSolveError, match="MAX_ITERATIONS|NUMERICAL_FAILURE"):
+            ContactForceLayer(3, 9, MU, max_iterations=18)(P, gamma, w)
+    with pytest.raises(ValueError, match="on_failure"):
+        ContactForceLayer(3, 9, MU, on_failure="ignore")
+    with pytest.raises(ValueError, match="smoothing"):
+        ContactForceLayer(3, 9, MU, smoothing=float("inf"))

@@ -107,9 +107,9 @@ static void whiten(const double *W, double *P, int64_t cols, double *tmp) {
  * ridge, smoothing, tau_rel, iteration cap, warm budget and tolerances; f0 (E T, 3m) warm
  * start or NULL; k1, k2. Outputs: residual (E, R), J (E, R, k), forces (E T, 3m), the
  * whitened predictions (E T, 6), gaps (E T, m), normals (E T m, 3), the growth distances'
- * status (E T m) and the force solves' (E T: 1 converged). Returns 0; -1 where a workspace
- * could not be allocated; or the number of force problems whose sensitivity system was
- * singular (their tangents are NaN). */
+ * status (E T m) and the force solves' (E T: 1 converged; a problem whose solve failed, or
+ * whose sensitivity system is singular, is not 1 and has zero forces and tangents).
+ * Returns 0, or -1 where a workspace could not be allocated. */
 int64_t tg_wrist_model_linearize(
     int64_t E, int64_t T, int64_t k, int64_t nthreads, const double *gd_prm, const double *X,
     const double *dX, int64_t m_i, int64_t n_i, const double *V_i, const double *p_i,
@@ -226,49 +226,51 @@ int64_t tg_wrist_model_linearize(
                        socp_tols, g, z, tau_out, f_iters, force_status);
     if (rc != 0) goto done;
     /* the force tangents (NativeForces.jvp), the predictions and the residuals */
-    int64_t singular = 0;
     const double sk1 = sqrt(k1);
     for (int64_t e = 0; e < N; ++e) {
         const int64_t el = e / T, st = e % T;
         const double *Pe = P + (size_t)e * NM * n3, *dPe = dP + (size_t)e * k * NM * n3;
         const double *ge_w = pred + NM * e; /* the whitened reading */
         double *f = forces + e * n3, res[NM], Pf[NM];
-        for (int64_t i = 0; i < n3; ++i) f[i] = g[e * n3 + i] * D_inv[i];
-        for (int a = 0; a < NM; ++a) {
-            double s = 0;
-            for (int64_t i = 0; i < n3; ++i) s += Pe[a * n3 + i] * f[i];
-            Pf[a] = s;
-            res[a] = ge_w[a] - s;
-        }
-        const int conv = force_status[e] == 1;
-        /* rhs = D_inv [dP^T res - P^T (dP f) - dw f], dw = 2 k2 relu(gap) dgap per cone */
-        for (int64_t t = 0; t < k; ++t) {
-            const double *dPt = dPe + (size_t)t * NM * n3;
-            double dPf[NM];
+        int conv = force_status[e] == 1; /* a failed problem: zero forces, flagged */
+        for (int pass = 0; pass < 2; ++pass) {
+            for (int64_t i = 0; i < n3; ++i) f[i] = conv ? g[e * n3 + i] * D_inv[i] : 0.0;
             for (int a = 0; a < NM; ++a) {
                 double s = 0;
-                for (int64_t i = 0; i < n3; ++i) s += dPt[a * n3 + i] * f[i];
-                dPf[a] = s;
+                for (int64_t i = 0; i < n3; ++i) s += Pe[a * n3 + i] * f[i];
+                Pf[a] = s;
+                res[a] = ge_w[a] - s;
             }
-            for (int64_t i = 0; i < n3; ++i) {
-                double s = 0;
-                for (int a = 0; a < NM; ++a) s += dPt[a * n3 + i] * res[a] - Pe[a * n3 + i] * dPf[a];
-                const int64_t b = e * m + i / 3;
-                double pos = gaps[b] > 0 ? gaps[b] : 0;
-                s -= 2 * k2 * pos * dsig[b * k + t] * f[i];
-                rhs[t * n3 + i] = s * D_inv[i];
+            for (int64_t i = 0; i < k * n3; ++i) u[i] = 0;
+            if (!conv || k == 0) break;
+            /* rhs = D_inv [dP^T res - P^T (dP f) - dw f], dw = 2 k2 relu(gap) dgap per cone */
+            for (int64_t t = 0; t < k; ++t) {
+                const double *dPt = dPe + (size_t)t * NM * n3;
+                double dPf[NM];
+                for (int a = 0; a < NM; ++a) {
+                    double s = 0;
+                    for (int64_t i = 0; i < n3; ++i) s += dPt[a * n3 + i] * f[i];
+                    dPf[a] = s;
+                }
+                for (int64_t i = 0; i < n3; ++i) {
+                    double s = 0;
+                    for (int a = 0; a < NM; ++a)
+                        s += dPt[a * n3 + i] * res[a] - Pe[a * n3 + i] * dPf[a];
+                    const int64_t b = e * m + i / 3;
+                    double pos = gaps[b] > 0 ? gaps[b] : 0;
+                    s -= 2 * k2 * pos * dsig[b * k + t] * f[i];
+                    rhs[t * n3 + i] = s * D_inv[i];
+                }
+                memcpy(Qk + (size_t)t * nn, Q + (size_t)e * nn, sizeof(double) * nn);
+                memcpy(gk + t * n3, g + e * n3, sizeof(double) * (size_t)n3);
+                memcpy(zk + t * n3, z + e * n3, sizeof(double) * (size_t)n3);
+                tk[t] = tau_out[e];
             }
-            memcpy(Qk + (size_t)t * nn, Q + (size_t)e * nn, sizeof(double) * nn);
-            memcpy(gk + t * n3, g + e * n3, sizeof(double) * (size_t)n3);
-            memcpy(zk + t * n3, z + e * n3, sizeof(double) * (size_t)n3);
-            tk[t] = tau_out[e];
-        }
-        if (conv && k > 0) {
             int64_t bad = tg_socp_sensitivity(k, m, Qk, gk, zk, tk, rhs, u);
             if (bad < 0) { rc = -1; goto done; }
-            if (bad > 0) ++singular;
-        } else {
-            for (int64_t i = 0; i < k * n3; ++i) u[i] = 0;
+            if (bad == 0) break;
+            conv = 0; /* no derivatives: flagged as a numerical failure */
+            force_status[e] = -1;
         }
         double *r_el = residual + el * R, *J_el = J + el * R * k;
         for (int a = 0; a < NM; ++a) {
@@ -290,7 +292,7 @@ int64_t tg_wrist_model_linearize(
             for (int64_t t = 0; t < k; ++t) J_el[row * k + t] = gap < 0 ? -sk1 * dsig[b * k + t] : 0;
         }
     }
-    rc = singular;
+    rc = 0;
 done:
     free(work);
     free(iwork);
@@ -400,8 +402,9 @@ static int64_t evaluate(const model_t *M, int64_t Et, const double *X, const dou
 /* Levenberg-Marquardt over E = P S elements (S starts per problem), xi (E, 3) in/out.
  * Frames F, sensor poses S_ and readings G are per problem (P, T, .). The state at the end
  * (residuals, cost, forces, predictions, gaps, normals, converged) is written to the out_*
- * arrays, with the iterations and done & ~dropped per element. Returns 0; -1 (workspace);
- * -2 a force solve did not converge; -3 a singular force sensitivity system. */
+ * arrays, with the iterations and done & ~dropped per element; a failed force solve makes
+ * its element's state unconverged (untrusted), as in the Python loop. Returns 0, or -1
+ * where a workspace could not be allocated. */
 int64_t tg_planar_wrist_lm(
     int64_t P, int64_t S, int64_t T, int64_t nthreads, const double *gd_prm,
     int64_t m_i, int64_t n_i, const double *V_i, const double *p_i, const double *c_i,
@@ -456,9 +459,9 @@ int64_t tg_planar_wrist_lm(
         double c = 0;
         for (int64_t r = 0; r < R; ++r) c += o_res[e * R + r] * o_res[e * R + r];
         o_cost[e] = 0.5 * c;
-        int ok = 1;
+        int ok = 1; /* every contact feature and every force solve (a failure: flagged) */
         for (int64_t q = 0; q < T * m; ++q) ok &= t_gds[e * T * m + q] == 0;
-        for (int64_t t = 0; t < T; ++t) if (t_fs[e * T + t] != 1) rc = -2;
+        for (int64_t t = 0; t < T; ++t) ok &= t_fs[e * T + t] == 1;
         o_conv[e] = ok;
         lam[e] = damping;
         nu[e] = 2.0;
@@ -566,7 +569,7 @@ int64_t tg_planar_wrist_lm(
             t_cost[k] = 0.5 * c;
             int ok = 1;
             for (int64_t q = 0; q < T * m; ++q) ok &= t_gds[k * T * m + q] == 0;
-            for (int64_t t = 0; t < T; ++t) if (t_fs[k * T + t] != 1) rc = -2;
+            for (int64_t t = 0; t < T; ++t) ok &= t_fs[k * T + t] == 1;
             t_conv[k] = ok;
         }
         if (rc != 0) goto fail;
@@ -641,5 +644,5 @@ int64_t tg_planar_wrist_lm(
 fail:
     free(work);
     free(iw);
-    return rc == -1 ? -1 : (rc == -2 ? -2 : (rc > 0 ? -3 : rc));
+    return rc;
 }

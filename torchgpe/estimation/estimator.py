@@ -13,6 +13,7 @@ import torch
 import torch.autograd.forward_ad as fwAD
 from torch import nn
 
+from .._status import SolverStatus
 from .._validation import check_float_tensor
 from .model import ContactModel, ModelOutput
 
@@ -28,8 +29,11 @@ class EstimationResult:
         xi: (..., n_xi) the estimate (differentiable, see :class:`GaussNewtonEstimator`).
         forces: (..., T, 3m) contact forces at the estimate.
         cost: (...) final high-level cost (eq. 11).
-        converged: (...) bool: the chosen start met the stopping test within the budget
-            and all its contact features converged.
+        status: (...) int64 :class:`~torchgpe.SolverStatus`. ``CONVERGED``: the chosen start
+            met the stopping test within the budget (a particle filter: its best particle
+            is trusted) and all its contact features and force solves converged;
+            ``NUMERICAL_FAILURE``: they did not, at the estimate (its cost is not to be
+            trusted); ``MAX_ITERATIONS``: the iteration cap came first.
         iterations: (...) int64 iterations of the chosen start (filter rounds for a
             particle filter).
         start_costs: (..., S) final cost of every start (or the particle costs).
@@ -38,9 +42,21 @@ class EstimationResult:
     xi: torch.Tensor
     forces: torch.Tensor
     cost: torch.Tensor
-    converged: torch.Tensor
+    status: torch.Tensor
     iterations: torch.Tensor
     start_costs: torch.Tensor
+
+    @property
+    def converged(self) -> torch.Tensor:
+        """(...) bool, ``status == SolverStatus.CONVERGED``."""
+        return self.status == SolverStatus.CONVERGED
+
+
+def estimation_status(done: torch.Tensor, features_converged: torch.Tensor) -> torch.Tensor:
+    """The per-problem :class:`~torchgpe.SolverStatus` of an estimate."""
+    return torch.where(~features_converged, int(SolverStatus.NUMERICAL_FAILURE),
+                       torch.where(done, int(SolverStatus.CONVERGED),
+                                   int(SolverStatus.MAX_ITERATIONS)))
 
 
 def uniform_prior(low, high):
@@ -343,7 +359,6 @@ class GaussNewtonEstimator(nn.Module):
         with a :class:`PlanarGraspOffset` and a wrist force/torque sensor (tested against
         the loop in :meth:`solve`)."""
         from .. import _kernels
-        from ..forces._native import ForceSolveError
         from .model import _ptr, kernel_model_args, kernel_output
 
         model, f64 = self.model, torch.float64
@@ -385,13 +400,8 @@ class GaussNewtonEstimator(nn.Module):
             int(self.drop_starts), _LAMBDA_MAX, xi.data_ptr(), res.data_ptr(),
             cost.data_ptr(), forces.data_ptr(), pred.data_ptr(), gaps.data_ptr(),
             normals.data_ptr(), conv.data_ptr(), iters.data_ptr(), done.data_ptr())
-        if rc == -1:
+        if rc != 0:
             raise MemoryError("the compiled estimator could not allocate its workspace")
-        if rc == -2:
-            raise ForceSolveError("the native force solve did not converge for a trial point")
-        if rc == -3:
-            raise ForceSolveError("the force solve's sensitivity system is singular at a trial "
-                                  "point: its derivatives do not exist")
         lead = batch + (S,)
         out = kernel_output(model, res.reshape(lead + (R,)), forces.reshape(lead + (T, 3 * m)),
                             pred.reshape(lead + (T, model.num_measurements)),
@@ -480,7 +490,7 @@ class GaussNewtonEstimator(nn.Module):
             xi_best, cost, forces = self._polish(xi_best, cost, forces, frame_poses, gamma)
         xi_best = implicit_estimate(model, xi_best, frame_poses, gamma)
         return EstimationResult(xi=xi_best, forces=forces, cost=cost,
-                                converged=pick(done & out.converged),
+                                status=estimation_status(pick(done), pick(out.converged)),
                                 iterations=pick(iters), start_costs=out.cost)
 
 
@@ -494,7 +504,7 @@ def _compiled_lm_applies(model, xi) -> bool:
     from .parameterization import PlanarGraspOffset
 
     return (type(model.parameterization) is PlanarGraspOffset and xi.ndim >= 2
-            and _fused_linearize_applies(model, xi))
+            and model.force_layer.on_failure == "flag" and _fused_linearize_applies(model, xi))
 _SMALL_BATCH = 16  # starts in all, up to which damping_factors="auto" tries candidates
 _SMALL_BATCH_FACTORS = (0.125, 1.0, 8.0)
 

@@ -139,9 +139,10 @@ class ContactModel(nn.Module):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
         self.k1, self.k2 = float(k1), float(k2)
         self.num_contacts = len(self.object_geometry) * len(self.environment_geometry)
-        if force_layer is None:
+        if force_layer is None:  # a failed force solve flags its own problem (converged)
             force_layer = ContactForceLayer(self.num_contacts, self.num_measurements, friction,
-                                            solver="native", smoothing=smoothing)
+                                            solver="native", smoothing=smoothing,
+                                            on_failure="flag")
         elif force_layer.m != self.num_contacts or force_layer.n != self.num_measurements:
             raise ValueError(f"force_layer must have {self.num_contacts} contacts and "
                              f"{self.num_measurements} measurements, got {force_layer.m}, "
@@ -217,9 +218,9 @@ class ContactModel(nn.Module):
             g = (self.whitener @ g.unsqueeze(-1)).squeeze(-1)
         w = scale(torch.relu(gap).square(), self.k2)
         if initial_forces is not None and self.force_layer.solver == "native":
-            f = self.force_layer(P, g, w, initial_forces=initial_forces)
+            f, info = self.force_layer(P, g, w, initial_forces=initial_forces, return_info=True)
         else:
-            f = self.force_layer(P, g, w)
+            f, info = self.force_layer(P, g, w, return_info=True)
         pred = (P @ f.unsqueeze(-1)).squeeze(-1)
         r_meas = (g - pred).flatten(-2)
         r_pen = scale(torch.relu(-gap).flatten(-2), self.k1 ** 0.5)
@@ -227,7 +228,8 @@ class ContactModel(nn.Module):
         if self.whitener is not None:
             pred = torch.linalg.solve_triangular(self.whitener, pred.unsqueeze(-1),
                                                  upper=False).squeeze(-1)
-        conv = feats.converged.reshape(lead + (m,)).all(-1).all(-1)
+        conv = feats.converged.reshape(lead + (m,)).all(-1) & info.converged
+        conv = conv.all(-1)
         return ModelOutput(residual, scale((residual * residual).sum(-1), 0.5), f, pred, gap,
                            feats.normal.reshape(lead + feats.normal.shape[-3:]), conv)
 
@@ -291,7 +293,7 @@ class ContactModel(nn.Module):
             pos = torch.relu(gap)
             w = self.k2 * pos * pos
             dw = (2 * self.k2) * pos.unsqueeze(-2) * d_gap
-            f, df = self.force_layer.linearize(
+            f, df, f_status = self.force_layer.linearize(
                 P, g, w, dP, dw,
                 initial_forces=None if initial_forces is None else initial_forces.expand(
                     lt + (3 * m,)))
@@ -306,7 +308,8 @@ class ContactModel(nn.Module):
             if self.whitener is not None:
                 pred = torch.linalg.solve_triangular(self.whitener, pred.unsqueeze(-1),
                                                      upper=False).squeeze(-1)
-            conv = feats.converged.reshape(lt + (m,)).all(-1).all(-1)
+            conv = (feats.converged.reshape(lt + (m,)).all(-1)
+                    & (f_status == SolverStatus.CONVERGED)).all(-1)
             out = ModelOutput(residual, 0.5 * (residual * residual).sum(-1), f, pred, gap,
                               feats.normal.reshape(lt + feats.normal.shape[-3:]), conv)
         return out, J
@@ -414,17 +417,21 @@ def _fused_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_nor
         gaps.data_ptr(), normals.data_ptr(), gd_status.data_ptr(), f_status.data_ptr())
     if rc < 0:
         raise MemoryError("the model kernel could not allocate its workspace")
-    if not bool((f_status == 1).all()):
-        raise ForceSolveError(f"the native force solve did not converge for "
-                              f"{int((f_status != 1).sum())} of {N} problems")
-    if rc > 0:
-        raise ForceSolveError(f"the force solve's sensitivity system is singular for {rc} of "
-                              f"{N} problems: their derivatives do not exist")
-    conv = (gd_status == SolverStatus.CONVERGED).reshape(lead + (T * m,)).all(-1)
+    f_ok = f_status == 1
+    if layer_raises(model) and not bool(f_ok.all()):
+        raise ForceSolveError(f"the native force solve did not converge (or its sensitivity "
+                              f"system is singular) for {int((~f_ok).sum())} of {N} problems")
+    conv = ((gd_status == SolverStatus.CONVERGED).reshape(lt + (m,)).all(-1)
+            & f_ok.reshape(lt)).reshape(lead + (T,)).all(-1)
     out = kernel_output(model, residual.reshape(lead + (R,)), forces.reshape(lt + (3 * m,)),
                         pred.reshape(lt + (n,)), gaps.reshape(lt + (m,)),
                         normals.reshape(lt + (m_i, m_j, 3)), conv)
     return out, J.reshape(lead + (R, k))
+
+
+def layer_raises(model) -> bool:
+    """Whether the model's force layer raises on a failed solve (else it flags it)."""
+    return model.force_layer.on_failure == "raise"
 
 
 def kernel_output(model, residual, forces, pred, gaps, normals, conv) -> ModelOutput:

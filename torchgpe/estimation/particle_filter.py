@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from .._validation import check_float_tensor
-from .estimator import EstimationResult, register_bounds
+from .estimator import EstimationResult, estimation_status, register_bounds
 from .model import ContactModel
 
 __all__ = ["ParticleFilterEstimator"]
@@ -126,5 +126,8 @@ class ParticleFilterEstimator(nn.Module):
             temp = temp * decay  # sharpen the likelihood as the particles concentrate
         iters = torch.full(batch, self.num_rounds, dtype=torch.int64, device=xi.device)
         return EstimationResult(xi=best_xi, forces=best_forces, cost=best_cost,
-                                converged=torch.isfinite(best_cost), iterations=iters,
+                                status=estimation_status(
+                                    torch.ones_like(best_cost, dtype=torch.bool),
+                                    torch.isfinite(best_cost)),
+                                iterations=iters,
                                 start_costs=cost)

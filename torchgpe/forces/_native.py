@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import torch
 
+from .._status import SolverStatus
 from . import _ckernel
 from ._pdip import add_block_diagonal, pdip_solve
 
@@ -98,20 +99,32 @@ def _sensitivity(Q, g, z, tau, rhs):
 
 
 def _solve(Q, c, smoothing, max_newton, initial):
-    """(g, converged, iterations, z, tau): one central point, for f and the derivatives."""
+    """(g, status, iterations, z, tau): one central point, for f and the derivatives;
+    ``status`` a (B,) int64 :class:`~torchgpe.SolverStatus`."""
     solve = (_ckernel.socp_solve if Q.device.type == "cpu" and _ckernel.kernel_available()
              else pdip_solve)
     tau = torch.full_like(c[:, 0], smoothing)
     g, z, tau, it, status = solve(Q, c, tau, 0.0 if smoothing > 0 else _EXACT_TAU, initial,
                                   max_iter=max_newton, warm_budget=_WARM_BUDGET)
-    return g, status == 1, it, z, tau
+    # the solvers' own codes (1 converged, 0 iteration cap, -1 numerical failure)
+    status = torch.where(status == 1, int(SolverStatus.CONVERGED),
+                         torch.where(status == 0, int(SolverStatus.MAX_ITERATIONS),
+                                     int(SolverStatus.NUMERICAL_FAILURE)))
+    return g, status, it, z, tau
 
 
 def _implicit_u(D_inv, Q, f, z, conv, tau, rhs):
     """``D^-1 H^-1 rhs`` at the derivative point ``(g = D f, z)``, zero where the solve
     failed."""
-    u = _sensitivity(Q, f / D_inv, z, tau, rhs)
-    return torch.where(conv.unsqueeze(-1), u * D_inv, torch.zeros_like(u))
+    g = f / D_inv
+    if bool(conv.all()):
+        u = _sensitivity(Q, g, z, tau, rhs)
+        return u * D_inv
+    u = torch.zeros_like(rhs)  # failed problems (flagged) have no central point: zero
+    idx = conv.nonzero().squeeze(-1)
+    if idx.numel():
+        u[idx] = _sensitivity(Q[idx], g[idx], z[idx], tau[idx], rhs[idx])
+    return u * D_inv
 
 
 class NativeForces(torch.autograd.Function):
@@ -126,9 +139,10 @@ class NativeForces(torch.autograd.Function):
 
     Inputs ``P (B, n, 3m)``, ``gamma (B, n)``, ``w (B, 3m)`` (per force component), then
     ``D_inv (3m,)``, ``smoothing``, ``max_newton`` and an optional warm start ``initial
-    (B, 3m)`` in the cone variables (none of them differentiated). Outputs ``f (B, 3m)``,
-    then non-differentiable ``converged (B,)``, the iteration counts (B,), and the ``Q``,
-    dual ``z`` and barrier weight ``tau`` that the derivatives use.
+    (B, 3m)`` in the cone variables (none of them differentiated). Outputs ``f (B, 3m)``
+    (zero, with zero derivatives, where the solve failed), then non-differentiable
+    ``status (B,)`` (:class:`~torchgpe.SolverStatus`), the iteration counts (B,), and the
+    ``Q``, dual ``z`` and barrier weight ``tau`` that the derivatives use.
 
     One central point (module docstring) serves for both the solution and its derivatives.
     The barrier weight of an exact solve scales with the data; the derivatives hold it
@@ -140,14 +154,16 @@ class NativeForces(torch.autograd.Function):
         Ps = P * D_inv
         Q = Ps.transpose(-1, -2) @ Ps + torch.diag_embed(w * (D_inv * D_inv))
         c = (gamma.unsqueeze(-2) @ Ps).squeeze(-2)
-        g, conv, it, z, tau = _solve(Q, c, smoothing, max_newton, initial)
-        return g * D_inv, conv, it, Q, z, tau
+        g, status, it, z, tau = _solve(Q, c, smoothing, max_newton, initial)
+        conv = (status == SolverStatus.CONVERGED).unsqueeze(-1)
+        return torch.where(conv, g * D_inv, torch.zeros_like(g)), status, it, Q, z, tau
 
     @staticmethod
     def setup_context(ctx, inputs, output):
         P, gamma, _, D_inv = inputs[:4]
-        f, conv, it, Q, z, tau = output
-        ctx.mark_non_differentiable(conv, it, Q, z, tau)
+        f, status, it, Q, z, tau = output
+        conv = status == SolverStatus.CONVERGED
+        ctx.mark_non_differentiable(status, it, Q, z, tau)
         saved = (P, gamma, D_inv, Q, f, z, conv, tau)
         ctx.save_for_backward(*saved)
         ctx.save_for_forward(*saved)

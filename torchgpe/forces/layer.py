@@ -7,6 +7,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from .._status import SolverStatus
 from .._validation import check_float_tensor, check_same_dtype_device
 from ._native import ForceSolveError, NativeForces, _implicit_u
 
@@ -16,8 +17,15 @@ SOLVERS = ("native", "MOREAU", "DIFFCP")
 
 
 class ForceSolveInfo(NamedTuple):
-    converged: torch.Tensor  # (...) bool
+    """Per-problem report of a force solve, shaped like the batch."""
+
+    status: torch.Tensor  # (...) int64 SolverStatus
     iterations: torch.Tensor | None  # (...) solver iterations (native backend only)
+
+    @property
+    def converged(self) -> torch.Tensor:
+        """(...) bool, ``status == SolverStatus.CONVERGED``."""
+        return self.status == SolverStatus.CONVERGED
 
 
 def covariance_whitener(covariance, n: int, dtype: torch.dtype) -> torch.Tensor | None:
@@ -68,11 +76,16 @@ class ContactForceLayer(nn.Module):
             ``{"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}`` for
             Clarabel, which makes DIFFCP agree with the native backend to about 1e-6.
         max_iterations: interior-point iteration cap of the native backend.
+        on_failure: ``"raise"`` (default): a problem whose solve fails raises
+            :class:`ForceSolveError`; ``"flag"``: it is reported in its own status
+            (``return_info=True``) and gets zero forces and zero derivatives, and the rest
+            of the batch is unaffected (the estimators' models use this).
 
     Call ``layer(P, gamma, w)`` with ``P (..., n, 3m)``, ``gamma (..., n)``, ``w (..., m)``;
     leading dims broadcast. Returns ``f (..., 3m)`` in the input dtype (the solve runs in
-    float64), or ``(f, ForceSolveInfo)`` with ``return_info=True``. A solve that does not
-    converge raises :class:`ForceSolveError`. The native backend also takes
+    float64), or ``(f, ForceSolveInfo)`` with ``return_info=True`` (a per-problem
+    :class:`~torchgpe.SolverStatus`). A solve that does not converge raises
+    :class:`ForceSolveError`, or is flagged (``on_failure``). The native backend also takes
     ``initial_forces (..., 3m)``, a warm start (e.g. the forces of a nearby problem in an
     outer iteration); it changes the path, not the answer.
     """
@@ -80,8 +93,12 @@ class ContactForceLayer(nn.Module):
     def __init__(self, num_contacts: int, num_measurements: int, friction, *,
                  solver: str = "native", smoothing: float = 0.0, covariance=None,
                  regularization: float = 1e-9, cone_solver: str = "CLARABEL",
-                 cone_solver_args: dict | None = None, max_iterations: int = 300):
+                 cone_solver_args: dict | None = None, max_iterations: int = 300,
+                 on_failure: str = "raise"):
         super().__init__()
+        if on_failure not in ("raise", "flag"):
+            raise ValueError(f"on_failure must be 'raise' or 'flag', got {on_failure!r}")
+        self.on_failure = on_failure
         if int(num_contacts) != num_contacts or num_contacts < 1:
             raise ValueError(f"num_contacts must be a positive integer, got {num_contacts}")
         if int(num_measurements) != num_measurements or num_measurements < 1:
@@ -95,8 +112,8 @@ class ContactForceLayer(nn.Module):
             raise ValueError(f"friction must be finite and > 0, got {mu.tolist()}")
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-        if not smoothing >= 0:
-            raise ValueError(f"smoothing must be >= 0, got {smoothing}")
+        if not (smoothing >= 0 and smoothing < float("inf")):
+            raise ValueError(f"smoothing must be finite and >= 0, got {smoothing}")
         if smoothing > 0 and solver == "MOREAU":
             raise ValueError("smoothing needs exponential cones: use solver='native' or 'DIFFCP'")
         if not regularization >= 0:
@@ -178,18 +195,25 @@ class ContactForceLayer(nn.Module):
             if initial_forces is not None:
                 check_float_tensor("initial_forces", initial_forces, last_dims=(m3,))
                 f0 = initial_forces.detach().to(torch.float64).expand(batch + (m3,)).reshape(-1, m3)
-            f, conv, iters = self._solve_native(P64, g64, w_rep, f0)
+            f, status, iters = self._solve_native(P64, g64, w_rep, f0)
         else:
-            f, conv, iters = self._solve_cvxpy(P64, g64, w_rep)
-        if not bool(conv.all()):
-            raise ForceSolveError(
-                f"the {self.solver} force solve did not converge for {int((~conv).sum())} of "
-                f"{conv.numel()} problems")
+            f, status, iters = self._solve_cvxpy(P64, g64, w_rep)
+        self._check_status(status)
         f = f.reshape(batch + (m3,)).to(dtype)
         if return_info:
-            return f, ForceSolveInfo(conv.reshape(batch),
+            return f, ForceSolveInfo(status.reshape(batch),
                                      None if iters is None else iters.reshape(batch))
         return f
+
+    def _check_status(self, status):
+        """Raise for failed problems unless failures are flagged (``on_failure="flag"``)."""
+        if self.on_failure == "raise" and status.numel() and bool(
+                (status != SolverStatus.CONVERGED).any()):
+            bad = status != SolverStatus.CONVERGED
+            raise ForceSolveError(
+                f"the {self.solver} force solve did not converge for {int(bad.sum())} of "
+                f"{status.numel()} problems (statuses "
+                f"{sorted({SolverStatus(int(v)).name for v in status[bad]})})")
 
     def linearize(self, P: torch.Tensor, gamma: torch.Tensor, w: torch.Tensor,
                   dP: torch.Tensor, dw: torch.Tensor, *,
@@ -208,7 +232,9 @@ class ContactForceLayer(nn.Module):
             dw: (B..., k, m) tangents of ``w``.
 
         Returns:
-            ``(f (B..., 3m), df (B..., k, 3m))`` in the input dtype.
+            ``(f (B..., 3m), df (B..., k, 3m), status (B...))``, the forces in the input
+            dtype; failed problems raise, or with ``on_failure="flag"`` have zero forces
+            and tangents.
         """
         if self.solver != "native":
             raise ValueError(f"linearize needs solver='native', this layer has {self.solver!r}")
@@ -237,12 +263,10 @@ class ContactForceLayer(nn.Module):
             g0 = None
             if initial_forces is not None:
                 g0 = initial_forces.to(f64).reshape(B, m3) * self._cone_scale
-            f, conv, _, Q, z, tau = NativeForces.forward(P64, g64, w_rep, self._cone_inv,
-                                                         self.smoothing, self.max_iterations, g0)
-            if not bool(conv.all()):
-                raise ForceSolveError(
-                    f"the native force solve did not converge for {int((~conv).sum())} of "
-                    f"{conv.numel()} problems")
+            f, status, _, Q, z, tau = NativeForces.forward(
+                P64, g64, w_rep, self._cone_inv, self.smoothing, self.max_iterations, g0)
+            self._check_status(status)
+            conv = status == SolverStatus.CONVERGED
             # NativeForces.jvp for every direction: rhs = dP^T (gamma - P f) - P^T dP f - dw f
             res = g64 - (P64 @ f.unsqueeze(-1)).squeeze(-1)
             rhs = ((res[:, None, None, :] @ dP64).squeeze(-2)
@@ -254,14 +278,15 @@ class ContactForceLayer(nn.Module):
 
             df = _implicit_u(D, rep(Q), rep(f), rep(z), rep(conv), rep(tau),
                              (rhs * D).reshape(B * k, m3))
-        return f.reshape(batch + (m3,)).to(dtype), df.reshape(batch + (k, m3)).to(dtype)
+        return (f.reshape(batch + (m3,)).to(dtype), df.reshape(batch + (k, m3)).to(dtype),
+                status.reshape(batch))
 
     def _solve_native(self, P, gamma, w_rep, f0=None):
         g0 = None if f0 is None else f0 * self._cone_scale
         # (a warm start that does not centre quickly restarts cold inside the solver)
-        f, conv, iters, *_ = NativeForces.apply(P, gamma, w_rep, self._cone_inv, self.smoothing,
-                                                self.max_iterations, g0)
-        return f, conv, iters
+        f, status, iters, *_ = NativeForces.apply(P, gamma, w_rep, self._cone_inv,
+                                                  self.smoothing, self.max_iterations, g0)
+        return f, status, iters
 
     def _solve_cvxpy(self, P, gamma, w_rep):
         args = ({"solve_method": self.cone_solver, **self.cone_solver_args}
@@ -275,7 +300,10 @@ class ContactForceLayer(nn.Module):
         except Exception as err:  # cvxpy.SolverError, diffcp failures, ...
             raise ForceSolveError(f"the {self.solver} force solve failed: {err}") from err
         conv = torch.isfinite(f).all(-1)
-        return f, conv, None
+        status = torch.where(conv, int(SolverStatus.CONVERGED),
+                             int(SolverStatus.NUMERICAL_FAILURE))
+        f = torch.where(conv.unsqueeze(-1), f, torch.zeros_like(f))
+        return f, status, None
 
     def extra_repr(self) -> str:
         return (f"num_contacts={self.m}, num_measurements={self.n}, solver={self.solver!r}, "
