@@ -410,3 +410,32 @@ def test_vmap_matches_the_batched_call():
     pj_r = pj.clone().requires_grad_()
     (ref,) = torch.autograd.grad(tg.growth_distance(a, pi[0], b, pj_r).sigma.sum(), pj_r)
     torch.testing.assert_close(grads, ref)
+
+
+@pytest.mark.parametrize("dtype, scales", [(torch.float64, (1e-300, 1e-170, 1e-160, 1e155, 1e300)),
+                                           (torch.float32, (1e-30, 1e20, 1e30))])
+def test_quaternions_of_any_scale(dtype, scales):
+    """Quaternions need not be unit: every finite nonzero scale gives the unit one's result
+    (normalised by the largest component first), on every path, with finite gradients."""
+    from _helpers import reference_path
+
+    box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0).to(dtype)
+    hexa = tg.SupportGeometry.box([0.04, 0.04, 0.04], p=20.0).to(dtype)
+    pi = torch.tensor([[0.1, 0.02, 0.0, 0.9, 0.1, 0.2, 0.3]] * 2, dtype=dtype)
+    pj = tg.identity_pose(dtype=dtype)
+    ref = tg.growth_distance(box, pi, hexa, pj)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    for s in scales:
+        q = pi.clone()
+        q[:, 3:] *= s
+        for ctx in (torch.no_grad, reference_path):
+            with ctx():
+                r = tg.growth_distance(box, q, hexa, pj)
+            assert bool(r.converged.all())
+            torch.testing.assert_close(r.sigma, ref.sigma, rtol=tol, atol=tol)
+            torch.testing.assert_close(r.normal, ref.normal, rtol=tol, atol=tol)
+        qg = q.clone().requires_grad_()
+        (g,) = torch.autograd.grad(tg.growth_distance(box, qg, hexa, pj).sigma.sum(), qg)
+        assert bool(torch.isfinite(g).all())
+        R = tg.quaternion_to_matrix(q[:, 3:])
+        torch.testing.assert_close(R, tg.quaternion_to_matrix(pi[:, 3:]), rtol=tol, atol=tol)

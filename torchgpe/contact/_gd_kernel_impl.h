@@ -562,8 +562,13 @@ typedef struct {
 
 /* R of the quaternion q (w, x, y, z; any nonzero norm) and, with dq, its tangent dR */
 static void FN(quat_matrix)(const REAL *q, const REAL *dq, REAL *R, REAL *dR) {
-    REAL nq = SQRT(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-    REAL w = q[0] / nq, x = q[1] / nq, y = q[2] / nq, z = q[3] / nq;
+    /* scaled by the largest component first: |q|^2 neither overflows nor underflows */
+    REAL amax = 0;
+    for (int i = 0; i < 4; ++i) amax = fabs(q[i]) > amax ? fabs(q[i]) : amax;
+    REAL qs[4] = {q[0] / amax, q[1] / amax, q[2] / amax, q[3] / amax};
+    REAL nq = SQRT(qs[0] * qs[0] + qs[1] * qs[1] + qs[2] * qs[2] + qs[3] * qs[3]);
+    REAL w = qs[0] / nq, x = qs[1] / nq, y = qs[2] / nq, z = qs[3] / nq;
+    nq *= amax; /* |q|, for the tangent's normalisation */
     R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
     R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
     R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);

@@ -278,7 +278,7 @@ def _pieces(name: str, geom):
 def _check_pose(name: str, pose, ref: torch.Tensor) -> torch.Tensor:
     check_float_tensor(name, pose, last_dims=(7,))
     check_same_dtype_device("the geometry", ref, **{name: pose})
-    if not all_true(pose[..., 3:].detach().norm(dim=-1) > 0):
+    if not all_true(pose[..., 3:].detach().abs().amax(-1) > 0):
         raise ValueError(f"{name} has a zero quaternion (entries 3:7 must be nonzero)")
     return pose
 

@@ -32,8 +32,11 @@ int64_t tg_socp_sensitivity(int64_t B, int64_t m, const double *Q_all, const dou
 #define NM 6 /* readings of a wrist force/torque sensor */
 
 static void rotation(const double *q, double *R) { /* geometry.pose.quaternion_to_matrix */
-    double nq = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-    double w = q[0] / nq, x = q[1] / nq, y = q[2] / nq, z = q[3] / nq;
+    double a = 0; /* scaled by the largest component first: no overflow or underflow */
+    for (int i = 0; i < 4; ++i) a = fabs(q[i]) > a ? fabs(q[i]) : a;
+    double qs[4] = {q[0] / a, q[1] / a, q[2] / a, q[3] / a};
+    double nq = sqrt(qs[0] * qs[0] + qs[1] * qs[1] + qs[2] * qs[2] + qs[3] * qs[3]);
+    double w = qs[0] / nq, x = qs[1] / nq, y = qs[2] / nq, z = qs[3] / nq;
     R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
     R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
     R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);
@@ -319,8 +322,11 @@ static void qmul(const double *a, const double *b, double *o) {
  * is unit and its tangents orthogonal to it) */
 static void compose_tangent(const double *a, const double *b, const double *db, double *o,
                             double *dout) {
-    double Ra[9], qa[4], na = sqrt(a[3] * a[3] + a[4] * a[4] + a[5] * a[5] + a[6] * a[6]);
-    for (int i = 0; i < 4; ++i) qa[i] = a[3 + i] / na;
+    double Ra[9], qa[4], amax = 0, na = 0;
+    for (int i = 0; i < 4; ++i) amax = fabs(a[3 + i]) > amax ? fabs(a[3 + i]) : amax;
+    for (int i = 0; i < 4; ++i) na += (a[3 + i] / amax) * (a[3 + i] / amax);
+    na = sqrt(na) * amax;
+    for (int i = 0; i < 4; ++i) qa[i] = (a[3 + i] / amax) / (na / amax);
     rotation(a + 3, Ra);
     for (int r = 0; r < 3; ++r)
         o[r] = a[r] + Ra[3 * r] * b[0] + Ra[3 * r + 1] * b[1] + Ra[3 * r + 2] * b[2];

@@ -31,6 +31,7 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """
     # sqrt(2)-scaled components make every entry a sum of products with no python-scalar
     # factor: under forward-mode AD a dual-times-scalar op takes a slow path (~0.2 ms each)
+    q = _prescaled(q)
     n2 = (q * q).sum(-1, keepdim=True)
     q = q * torch.rsqrt(torch.add(n2, n2, alpha=-0.5))  # sqrt(2) q / |q|
     w, x, y, z = q.unbind(-1)
@@ -43,6 +44,18 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
         xz - wy, yz + wx, 1 - (xx + yy),
     )
     return torch.stack(rows, dim=-1).reshape(q.shape[:-1] + (3, 3))
+
+
+def _prescaled(q: torch.Tensor) -> torch.Tensor:
+    """``q`` divided by its largest component's magnitude (the rotation is unchanged), so
+    that ``|q|^2`` neither overflows nor underflows (any nonzero finite ``q``)."""
+    return q / q.detach().abs().amax(-1, keepdim=True)
+
+
+def unit_quaternion(q: torch.Tensor) -> torch.Tensor:
+    """``q / |q|``, computed without overflow or underflow for any nonzero finite ``q``."""
+    q = _prescaled(q)
+    return q / q.norm(dim=-1, keepdim=True)
 
 
 def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -77,9 +90,9 @@ def pose_apply(pose: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
 
 def pose_compose(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """The pose ``a * b`` (first ``b``, then ``a``) of (... x 7) poses (broadcast)."""
-    qa = a[..., 3:] / a[..., 3:].norm(dim=-1, keepdim=True)
+    qa = unit_quaternion(a[..., 3:])
     pos = pose_apply(a, b[..., :3])
-    q = quaternion_multiply(qa, b[..., 3:] / b[..., 3:].norm(dim=-1, keepdim=True))
+    q = quaternion_multiply(qa, unit_quaternion(b[..., 3:]))
     return torch.cat((pos, q), dim=-1)
 
 
@@ -143,6 +156,8 @@ def _quadratic(u):
 
 def _unit_tangent(q: torch.Tensor, dq: torch.Tensor):
     """``q / |q|`` (..., 4) and its tangents (..., k, 4) for tangents ``dq`` of ``q``."""
+    a = q.abs().amax(-1, keepdim=True)
+    q, dq = q / a, dq / a.unsqueeze(-2)
     nrm = q.norm(dim=-1, keepdim=True)
     u = q / nrm
     uk = u.unsqueeze(-2)
@@ -166,7 +181,7 @@ def pose_compose_tangent(a: torch.Tensor, b: torch.Tensor, db: torch.Tensor):
     """:func:`pose_compose` ``a * b`` and its tangents (..., k, 7) along ``db (..., k, 7)``
     (``a`` held fixed)."""
     L, K = _constants(a.dtype, a.device)
-    qa = a[..., 3:] / a[..., 3:].norm(dim=-1, keepdim=True)
+    qa = unit_quaternion(a[..., 3:])
     Ra = ((qa.unsqueeze(-1) * qa.unsqueeze(-2)).flatten(-2) @ K).unflatten(-1, (3, 3))
     La = (qa @ L).unflatten(-1, (4, 4))  # qa * x = La x
     qb, dqb = _unit_tangent(b[..., 3:], db[..., 3:])
