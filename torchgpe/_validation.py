@@ -92,3 +92,31 @@ def check_same_dtype_device(ref_name: str, ref: torch.Tensor, /, **others: torch
                 "convert one of them (e.g. geometry.to(torch.float64))")
         if t.device != ref.device:
             raise ValueError(f"{name} is on {t.device} but {ref_name} is on {ref.device}")
+
+
+def check_int(name: str, value, minimum: int = 1) -> int:
+    """``value`` as an int, or a ``ValueError`` naming ``name`` (NaN, inf, non-integral or
+    below ``minimum`` included)."""
+    try:
+        ok = int(value) == value and value >= minimum
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        word = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ValueError(f"{name} must be {word}, got {value!r}")
+    return int(value)
+
+
+def broadcast_batch(**shapes) -> torch.Size:
+    """The broadcast of named batch shapes, or a ``ValueError`` naming them all."""
+    try:
+        return torch.broadcast_shapes(*shapes.values())
+    except RuntimeError:
+        names = ", ".join(f"{k} {tuple(v)}" for k, v in shapes.items())
+        raise ValueError(f"batch shapes do not broadcast: {names}") from None
+
+
+def check_quaternions(name: str, poses: torch.Tensor) -> None:
+    """``ValueError`` naming ``name`` where a pose's quaternion (entries 3:7) is zero."""
+    if not all_true(poses[..., 3:].detach().abs().amax(-1) > 0):
+        raise ValueError(f"{name} has a zero quaternion (entries 3:7 must be nonzero)")

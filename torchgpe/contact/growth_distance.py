@@ -12,7 +12,8 @@ from typing import NamedTuple
 import torch
 
 from .._status import SolverStatus
-from .._validation import all_true, check_float_tensor, check_same_dtype_device, tolerance
+from .._validation import (all_true, check_float_tensor, check_int, check_same_dtype_device,
+                           tolerance)
 from ..geometry._support import support_jvp_params, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix, quaternion_to_matrix_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
@@ -305,8 +306,7 @@ def _check_args(geom_i, pose_i, geom_j, pose_j, max_iterations, tol):
     check_same_dtype_device("geom_i", body_i[0], geom_j=body_j[0])
     _check_pose("pose_i", pose_i, body_i[0])
     _check_pose("pose_j", pose_j, body_i[0])
-    if int(max_iterations) != max_iterations or max_iterations < 1:
-        raise ValueError(f"max_iterations must be a positive integer, got {max_iterations}")
+    check_int("max_iterations", max_iterations, 1)
     tol = tolerance(body_i[0].dtype, "residual") if tol is None else float(tol)
     if not tol > 0:
         raise ValueError(f"tol must be positive, got {tol}")

@@ -14,7 +14,7 @@ import torch.autograd.forward_ad as fwAD
 from torch import nn
 
 from .._status import SolverStatus
-from .._validation import check_float_tensor
+from .._validation import check_float_tensor, check_int
 from .model import ContactModel, ModelOutput
 
 __all__ = ["EstimationResult", "GaussNewtonEstimator", "model_jacobian", "cost_gradient",
@@ -198,18 +198,15 @@ class GaussNewtonEstimator(nn.Module):
                  newton_polish: int = 0, max_step=None, drop_starts: bool = True,
                  damping_factors="auto"):
         super().__init__()
-        if int(num_starts) != num_starts or num_starts < 1:
-            raise ValueError(f"num_starts must be a positive integer, got {num_starts}")
-        if int(max_iterations) != max_iterations or max_iterations < 1:
-            raise ValueError(f"max_iterations must be a positive integer, got {max_iterations}")
+        check_int("num_starts", num_starts, 1)
+        check_int("max_iterations", max_iterations, 1)
         if not (tol > 0 and step_tol > 0 and damping > 0):
             raise ValueError("tol, step_tol and damping must be positive")
         self.model, self.prior = model, prior
         self.num_starts, self.max_iterations = int(num_starts), int(max_iterations)
         self.tol, self.step_tol, self.damping = float(tol), float(step_tol), float(damping)
         self.include_center = bool(include_center)
-        if int(newton_polish) != newton_polish or newton_polish < 0:
-            raise ValueError(f"newton_polish must be an integer >= 0, got {newton_polish}")
+        check_int("newton_polish", newton_polish, 0)
         self.newton_polish = int(newton_polish)
         self.drop_starts = bool(drop_starts)
         if isinstance(damping_factors, str) and damping_factors != "auto":
@@ -473,8 +470,12 @@ class GaussNewtonEstimator(nn.Module):
         else:
             check_float_tensor("initial_xi", initial_xi, last_dims=(model.num_parameters,),
                                min_ndim=2)
-            xi0 = initial_xi.detach().to(model.dtype).expand(
-                batch + initial_xi.shape[-2:])
+            try:
+                xi0 = initial_xi.detach().to(model.dtype).expand(batch + initial_xi.shape[-2:])
+            except RuntimeError:
+                raise ValueError(f"initial_xi of shape {tuple(initial_xi.shape)} does not "
+                                 f"broadcast to the batch {tuple(batch)} + (S, "
+                                 f"{model.num_parameters})") from None
         xi, out, iters, done = self.solve(frame_poses, gamma, xi0)
         trusted = out.trusted_cost
         best = torch.where(torch.isfinite(trusted.amin(-1)), trusted.argmin(-1),

@@ -21,7 +21,8 @@ import torch
 from torch import nn
 
 from .._status import SolverStatus
-from .._validation import check_float_tensor, check_same_dtype_device, scale
+from .._validation import (broadcast_batch, check_float_tensor, check_quaternions,
+                           check_same_dtype_device, scale)
 from ..contact.growth_distance import growth_distance, growth_distance_tangent
 from ..forces.layer import ContactForceLayer, covariance_whitener
 from ..geometry.pose import pose_compose, pose_compose_tangent
@@ -176,6 +177,9 @@ class ContactModel(nn.Module):
         if frame_poses.shape[-2] != gamma.shape[-2]:
             raise ValueError(f"frame_poses has {frame_poses.shape[-2]} steps, gamma "
                              f"{gamma.shape[-2]}")
+        broadcast_batch(frame_poses=frame_poses.shape[:-2], gamma=gamma.shape[:-2])
+        if d == 7:
+            check_quaternions("frame_poses", frame_poses)
 
     def forward(self, xi: torch.Tensor, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
                 initial_normal: torch.Tensor | None = None,

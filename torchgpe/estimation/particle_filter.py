@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .._validation import check_float_tensor
+from .._validation import check_float_tensor, check_int
 from .estimator import EstimationResult, estimation_status, register_bounds
 from .model import ContactModel
 
@@ -42,10 +42,8 @@ class ParticleFilterEstimator(nn.Module):
                  num_rounds: int = 12, temperature: float = 1.0, final_fraction: float = 0.02,
                  bounds=None):
         super().__init__()
-        if int(num_particles) != num_particles or num_particles < 2:
-            raise ValueError(f"num_particles must be an integer >= 2, got {num_particles}")
-        if int(num_rounds) != num_rounds or num_rounds < 1:
-            raise ValueError(f"num_rounds must be a positive integer, got {num_rounds}")
+        check_int("num_particles", num_particles, 2)
+        check_int("num_rounds", num_rounds, 1)
         if not (temperature > 0 and 0 < final_fraction <= 1):
             raise ValueError("temperature must be > 0 and final_fraction in (0, 1]")
         if not hasattr(prior, "low"):
@@ -72,7 +70,12 @@ class ParticleFilterEstimator(nn.Module):
         else:
             check_float_tensor("initial_xi", initial_xi, last_dims=(model.num_parameters,),
                                min_ndim=2)
-            xi = initial_xi.detach().to(dtype).expand(batch + initial_xi.shape[-2:]).clone()
+            try:
+                xi = initial_xi.detach().to(dtype).expand(batch + initial_xi.shape[-2:]).clone()
+            except RuntimeError:
+                raise ValueError(f"initial_xi of shape {tuple(initial_xi.shape)} does not "
+                                 f"broadcast to the batch {tuple(batch)} + (N, "
+                                 f"{model.num_parameters})") from None
             N = xi.shape[-2]
         spread = (self.prior.high - self.prior.low).to(dtype=dtype, device=xi.device) / 12 ** 0.5
         decay = self.final_fraction ** (1.0 / max(self.num_rounds - 1, 1))

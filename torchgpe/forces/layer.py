@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from .._status import SolverStatus
-from .._validation import check_float_tensor, check_same_dtype_device
+from .._validation import check_float_tensor, check_int, check_same_dtype_device
 from ._native import ForceSolveError, NativeForces, _implicit_u
 
 __all__ = ["ContactForceLayer", "ForceSolveError", "ForceSolveInfo"]
@@ -99,10 +99,8 @@ class ContactForceLayer(nn.Module):
         if on_failure not in ("raise", "flag"):
             raise ValueError(f"on_failure must be 'raise' or 'flag', got {on_failure!r}")
         self.on_failure = on_failure
-        if int(num_contacts) != num_contacts or num_contacts < 1:
-            raise ValueError(f"num_contacts must be a positive integer, got {num_contacts}")
-        if int(num_measurements) != num_measurements or num_measurements < 1:
-            raise ValueError(f"num_measurements must be a positive integer, got {num_measurements}")
+        check_int("num_contacts", num_contacts, 1)
+        check_int("num_measurements", num_measurements, 1)
         mu = torch.as_tensor(friction, dtype=torch.float64).reshape(-1)
         if mu.numel() == 1:
             mu = mu.expand(int(num_contacts)).clone()
@@ -124,8 +122,7 @@ class ContactForceLayer(nn.Module):
         if cone_solver_args is not None and solver != "DIFFCP":
             raise ValueError("cone_solver_args applies to solver='DIFFCP' only")
         self.cone_solver_args = dict(cone_solver_args or {})
-        if int(max_iterations) != max_iterations or max_iterations < 1:
-            raise ValueError(f"max_iterations must be a positive integer, got {max_iterations}")
+        check_int("max_iterations", max_iterations, 1)
         self.max_iterations = int(max_iterations)
         self.register_buffer("friction", mu)
         scale = torch.ones(self.m, 3, dtype=torch.float64)
@@ -194,7 +191,12 @@ class ContactForceLayer(nn.Module):
             f0 = None
             if initial_forces is not None:
                 check_float_tensor("initial_forces", initial_forces, last_dims=(m3,))
-                f0 = initial_forces.detach().to(torch.float64).expand(batch + (m3,)).reshape(-1, m3)
+                try:
+                    f0 = initial_forces.detach().to(torch.float64).expand(batch + (m3,))
+                except RuntimeError:
+                    raise ValueError(f"initial_forces of shape {tuple(initial_forces.shape)} does "
+                                     f"not broadcast to the batch {tuple(batch)} + ({m3},)") from None
+                f0 = f0.reshape(-1, m3)
             f, status, iters = self._solve_native(P64, g64, w_rep, f0)
         else:
             f, status, iters = self._solve_cvxpy(P64, g64, w_rep)
@@ -289,6 +291,8 @@ class ContactForceLayer(nn.Module):
         return f, status, iters
 
     def _solve_cvxpy(self, P, gamma, w_rep):
+        if P.shape[0] == 0:  # an empty batch: nothing to solve (as the native backend)
+            return (P.new_zeros(0, 3 * self.m), torch.zeros(0, dtype=torch.int64), None)
         args = ({"solve_method": self.cone_solver, **self.cone_solver_args}
                 if self.solver == "DIFFCP" else {})
         needs_grad = torch.is_grad_enabled() and (P.requires_grad or gamma.requires_grad

@@ -9,7 +9,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .._validation import all_true, check_float_tensor, check_same_dtype_device
+from .._validation import (all_true, broadcast_batch, check_float_tensor, check_int,
+                           check_same_dtype_device)
 from ._support import support_terms
 from .pose import quaternion_to_matrix
 
@@ -122,8 +123,8 @@ class SupportGeometry(nn.Module):
     def box(cls, half_extents, p=10.0, **kwargs) -> "SupportGeometry":
         """Box with (3,) ``half_extents``, centred at the origin (8 vertices)."""
         he = _as_float_tensor("half_extents", half_extents)
-        if he.shape != (3,) or not bool((he > 0).all()):
-            raise ValueError(f"half_extents must be 3 positive numbers, got {he.tolist()}")
+        if he.shape != (3,) or not bool((he > 0).all() & torch.isfinite(he).all()):
+            raise ValueError(f"half_extents must be 3 finite positive numbers, got {he.tolist()}")
         signs = torch.tensor([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
                              dtype=he.dtype)
         return cls(signs * he, p, **kwargs)
@@ -135,8 +136,7 @@ class SupportGeometry(nn.Module):
 
         It has ``2 * sides`` vertices, the first at angle 0 in the x-y plane.
         """
-        if int(sides) != sides or sides < 3:
-            raise ValueError(f"sides must be an integer >= 3, got {sides}")
+        check_int("sides", sides, 3)
         if not (radius > 0 and half_height > 0):
             raise ValueError(f"radius and half_height must be positive, got {radius}, {half_height}")
         ang = torch.arange(int(sides), dtype=dtype) * (2 * math.pi / sides)
@@ -226,7 +226,7 @@ class SupportGeometry(nn.Module):
         if pose is not None:
             check_float_tensor("pose", pose, last_dims=(7,))
             check_same_dtype_device("vertices", self.vertices, pose=pose)
-            shape = torch.broadcast_shapes(x.shape[:-1], pose.shape[:-1])
+            shape = broadcast_batch(x=x.shape[:-1], pose=pose.shape[:-1])
             R = quaternion_to_matrix(pose[..., 3:]).expand(shape + (3, 3))
             x_local = (x.unsqueeze(-2).expand(shape + (1, 3)) @ R).squeeze(-2)
         else:

@@ -1,0 +1,70 @@
+"""Contracts under bad input (issue 10): each reproducer gives a ValueError/TypeError that
+names the argument, or the promised result."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torchgpe as tg
+from torchgpe.datasets import peg_in_hole as pih
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def peg():
+    spec = pih.rect_peg()
+    model = pih.nominal_model(spec)
+    prior, bounds = pih.offset_prior()
+    data = pih.generate_datasets(spec, 3, seed=0)
+    gamma = data.noisy_gamma(1e-3, torch.Generator().manual_seed(0))
+    return model, prior, bounds, data.gripper_poses, gamma
+
+
+def test_errors_name_the_argument(peg):
+    model, prior, bounds, fp, gamma = peg
+    box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0)
+    with pytest.raises(ValueError, match=r"x \(2,\), pose \(3,\)"):
+        box.support(torch.randn(2, 3, dtype=F64), tg.identity_pose((3,)))
+    layer = tg.ContactForceLayer(3, 9, 0.5)
+    with pytest.raises(ValueError, match="initial_forces"):
+        layer(torch.randn(9, 9, dtype=F64), torch.randn(9, dtype=F64), torch.zeros(3, dtype=F64),
+              initial_forces=torch.zeros(4, 9, dtype=F64))
+    est = tg.make_estimator(model, prior, bounds=bounds)
+    pf = tg.make_estimator(model, prior, "particle-filter", bounds=bounds, num_particles=4,
+                           num_rounds=1)
+    for e in (est, pf):
+        with pytest.raises(ValueError, match="frame_poses .*gamma"):
+            e(fp[:2], gamma)
+        with pytest.raises(ValueError, match="initial_xi"):
+            e(fp, gamma, initial_xi=torch.zeros(2, 3, 3, dtype=F64))
+        zero_q = fp.clone()
+        zero_q[0, 0, 3:] = 0
+        with pytest.raises(ValueError, match="frame_poses has a zero quaternion"):
+            e(zero_q, gamma)
+        with pytest.raises(TypeError, match="frame_poses"):
+            e(fp.float(), gamma.float())
+    for bad in (float("nan"), float("inf"), 0, 2.5):
+        with pytest.raises(ValueError, match="max_iterations"):
+            tg.growth_distance(box, tg.identity_pose(), box, tg.identity_pose(),
+                               max_iterations=bad)
+        with pytest.raises(ValueError, match="max_iterations"):
+            tg.GaussNewtonEstimator(model, prior, max_iterations=bad)
+    with pytest.raises(ValueError, match="half_extents"):
+        tg.SupportGeometry.box([0.1, float("inf"), 0.1])
+    with pytest.raises(ValueError, match="smoothing"):
+        tg.ContactForceLayer(3, 9, 0.5, smoothing=float("inf"))
+
+
+@pytest.mark.parametrize("solver", ["native", "MOREAU", "DIFFCP"])
+def test_empty_batches_give_empty_results(solver, peg):
+    layer = tg.ContactForceLayer(3, 9, 0.5, solver=solver)
+    f = layer(torch.zeros(0, 9, 9, dtype=F64), torch.zeros(0, 9, dtype=F64),
+              torch.zeros(0, 3, dtype=F64))
+    assert f.shape == (0, 9)
+    if solver == "native":
+        model, prior, bounds, fp, gamma = peg
+        for method in ("gauss-newton", "particle-filter"):
+            r = tg.make_estimator(model, prior, method, bounds=bounds)(fp[:0], gamma[:0])
+            assert r.xi.shape == (0, 3) and r.status.shape == (0,)
