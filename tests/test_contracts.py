@@ -68,3 +68,25 @@ def test_empty_batches_give_empty_results(solver, peg):
         for method in ("gauss-newton", "particle-filter"):
             r = tg.make_estimator(model, prior, method, bounds=bounds)(fp[:0], gamma[:0])
             assert r.xi.shape == (0, 3) and r.status.shape == (0,)
+
+
+def test_learnable_geometry_is_checked_at_call_time():
+    """After a learning step gone wrong: NaN vertices, zeroed vertices, a body moved off
+    its growth centre: a ValueError naming the geometry, never NaN or a wrong 'converged'."""
+    other = tg.SupportGeometry.box([0.04, 0.04, 0.04], p=20.0)
+    pose = tg.identity_pose()
+    pose[0] = 0.2
+    for breaks, match in ((lambda v: v.__setitem__((0, 0), float("nan")), "non-finite"),
+                          (lambda v: v.zero_(), "growth centre"),
+                          (lambda v: v.add_(torch.tensor([0.2, 0.0, 0.0], dtype=F64)),
+                           "growth centre")):
+        box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0, learnable=True)
+        tg.growth_distance(box, pose, other, tg.identity_pose())  # fine before
+        with torch.no_grad():
+            breaks(box.vertices)
+        for geoms in ((box, other), (other, box), (tg.SupportCompound([other, box]), other)):
+            name = "geom_i" if geoms[0] is not other else "geom_j"
+            if isinstance(geoms[0], tg.SupportCompound):
+                name = "geom_i"
+            with pytest.raises(ValueError, match=f"{name}.*{match}|{name}: the {match}"):
+                tg.growth_distance(geoms[0], pose, geoms[1], tg.identity_pose())

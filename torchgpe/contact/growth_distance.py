@@ -263,17 +263,46 @@ def _differentiable(tensors) -> bool:
 
 
 def _pieces(name: str, geom):
-    """(m x n x 3) centred vertices, (m,) p, (m x 3) centres, and whether it is a compound."""
+    """(m x n x 3) centred vertices, (m,) p, (m x 3) centres, and whether it is a compound.
+
+    Checked at every call (learnable geometry changes between calls): ``p > 2``, finite
+    vertices, and the growth centre inside the hull along 26 directions.
+    """
     if isinstance(geom, SupportGeometry):
         geom.check_p()
-        return (geom.centered_vertices.unsqueeze(0), geom.p.reshape(1),
-                geom.center.unsqueeze(0), False)
-    if isinstance(geom, SupportCompound):
+        out = (geom.centered_vertices.unsqueeze(0), geom.p.reshape(1),
+               geom.center.unsqueeze(0), False)
+    elif isinstance(geom, SupportCompound):
         geom.check_p()
         V, p, c = geom.stacked()
-        return V, p, c, True
-    raise ValueError(f"{name} must be a SupportGeometry or SupportCompound, got "
-                     f"{type(geom).__name__}")
+        out = (V, p, c, True)
+    else:
+        raise ValueError(f"{name} must be a SupportGeometry or SupportCompound, got "
+                         f"{type(geom).__name__}")
+    _check_vertices(name, out[0])
+    return out
+
+
+_DIRECTIONS: dict = {}
+
+
+def _check_vertices(name: str, V: torch.Tensor) -> None:
+    """``ValueError`` for non-finite vertices, or a growth centre that is not inside a
+    piece's hull: along one of the 26 directions of a cube's faces, edges and corners no
+    vertex lies beyond it (a cheap necessary test: a collapsed, zeroed or shifted body)."""
+    Vd = V.detach()
+    if not all_true(torch.isfinite(Vd).all()):
+        raise ValueError(f"{name} has non-finite vertices (a learning step that diverged?)")
+    key = (Vd.dtype, Vd.device)
+    if key not in _DIRECTIONS:
+        d = torch.tensor([[a, b, c] for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                          if (a, b, c) != (0, 0, 0)], dtype=Vd.dtype, device=Vd.device)
+        _DIRECTIONS[key] = d.T.contiguous()
+    reach = (Vd @ _DIRECTIONS[key]).amax(-2)  # (m, 26): the farthest vertex per direction
+    if not all_true((reach > 0).all()):
+        bad = sorted({int(i) for i in (reach <= 0).any(-1).nonzero().reshape(-1)})
+        raise ValueError(f"{name}: the growth centre is not inside the hull of piece(s) {bad} "
+                         "(its vertices collapsed or moved off the centre; re-centre the body)")
 
 
 def _check_pose(name: str, pose, ref: torch.Tensor) -> torch.Tensor:
