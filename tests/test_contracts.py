@@ -90,3 +90,42 @@ def test_learnable_geometry_is_checked_at_call_time():
                 name = "geom_i"
             with pytest.raises(ValueError, match=f"{name}.*{match}|{name}: the {match}"):
                 tg.growth_distance(geoms[0], pose, geoms[1], tg.identity_pose())
+
+
+def test_defaults_constructor_prior_and_numpy_inputs(peg):
+    """A new user's path: ContactModel.from_polytopes with the defaults is the experiments'
+    model; numpy inputs work where tensors do; the prior takes its ranges."""
+    import numpy as np
+
+    model, prior, bounds, fp, gamma = peg
+    spec = pih.rect_peg()
+    user = tg.ContactModel.from_polytopes(
+        spec.peg_vertices, [np.asarray(v) for v in spec.hole_pieces],
+        tg.PlanarGraspOffset(np.asarray(spec.parameterization(F64).nominal)),
+        tg.WristForceTorqueSensor(), environment_pose=pih.hole_pose(F64))
+    assert (user.k1, user.k2) == (model.k1, model.k2)
+    xi = torch.tensor([[1e-3, -5e-4, 0.01]], dtype=F64).expand(3, 3)
+    torch.testing.assert_close(user(xi, fp, gamma).cost, model(xi, fp, gamma).cost,
+                               rtol=1e-12, atol=0)
+    est = tg.make_estimator(user, prior, bounds=bounds)
+    a = est(fp, gamma, generator=torch.Generator().manual_seed(1))
+    b = est(fp.numpy(), gamma.numpy(), generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a.xi, b.xi, rtol=0, atol=0)
+    wide, wide_bounds = pih.offset_prior(max_shift=0.01, max_angle_deg=10.0, bounds_factor=2.0)
+    torch.testing.assert_close(wide.high, torch.tensor([0.01, 0.01, np.radians(10.0)],
+                                                       dtype=F64))
+    torch.testing.assert_close(wide_bounds[1], 2 * wide.high.to(F64))
+    with pytest.raises(ValueError, match="bounds_factor"):
+        pih.offset_prior(bounds_factor=0.5)
+
+
+def test_repeated_vertices_count_once():
+    """Padded or duplicated vertex rows do not change the body (eq. 4 sums over distinct
+    vertices; the centroid is theirs)."""
+    box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0)
+    padded = torch.cat((box.vertices, box.vertices[:3], box.vertices[:1]))
+    again = tg.SupportGeometry(padded, p=20.0, center="centroid")
+    assert again.num_vertices == 8
+    x = torch.randn(16, 3, generator=torch.Generator().manual_seed(0), dtype=F64)
+    torch.testing.assert_close(again.support(x), box.support(x), rtol=1e-14, atol=0)
+    torch.testing.assert_close(again.center, box.vertices.mean(0), rtol=0, atol=1e-16)

@@ -120,3 +120,11 @@ def check_quaternions(name: str, poses: torch.Tensor) -> None:
     """``ValueError`` naming ``name`` where a pose's quaternion (entries 3:7) is zero."""
     if not all_true(poses[..., 3:].detach().abs().amax(-1) > 0):
         raise ValueError(f"{name} has a zero quaternion (entries 3:7 must be nonzero)")
+
+
+def as_tensor(x):
+    """A numpy array as a tensor of its own dtype (anything else unchanged), so that the
+    checks that follow treat numpy and torch inputs alike."""
+    if type(x).__module__ == "numpy" and hasattr(x, "__array__"):
+        return torch.as_tensor(x)
+    return x

@@ -323,12 +323,25 @@ def nominal_model(spec: PegInHoleSpec, *, p: float = 150.0, k1: float = 1e3, k2:
                         environment_pose=hole_pose(dtype))
 
 
-def offset_prior(dtype=torch.float64):
-    """``(prior, bounds)``: uniform over the offsets' support, bounds three times wider."""
+def offset_prior(dtype=torch.float64, *, max_shift: float = MAX_SHIFT,
+                 max_angle_deg: float = MAX_ANGLE_DEG, bounds_factor: float = 3.0):
+    """``(prior, bounds)`` for a planar grasp offset ``(t_a, t_b, theta)``.
+
+    The prior is uniform over ``±max_shift`` (m) and ``±max_angle_deg`` (default: the
+    datasets' support, 3 mm and 3 deg); the bounds, for the estimators' ``bounds``, are
+    ``bounds_factor`` times wider (default 3, the experiments' value).
+    """
     from ..estimation import uniform_prior
 
-    lim = _offset_limits(MAX_SHIFT, MAX_ANGLE_DEG, dtype)
-    return uniform_prior(-lim, lim), (-3 * lim, 3 * lim)
+    for name, v in (("max_shift", max_shift), ("max_angle_deg", max_angle_deg),
+                    ("bounds_factor", bounds_factor)):
+        if not (v > 0 and math.isfinite(v)):
+            raise ValueError(f"{name} must be finite and > 0, got {v}")
+    if bounds_factor < 1:
+        raise ValueError(f"bounds_factor must be >= 1 (the bounds contain the prior), got "
+                         f"{bounds_factor}")
+    lim = _offset_limits(max_shift, max_angle_deg, dtype)
+    return uniform_prior(-lim, lim), (-bounds_factor * lim, bounds_factor * lim)
 
 
 def hole_mesh(spec: PegInHoleSpec):

@@ -14,7 +14,7 @@ import torch.autograd.forward_ad as fwAD
 from torch import nn
 
 from .._status import SolverStatus
-from .._validation import check_float_tensor, check_int
+from .._validation import as_tensor, check_float_tensor, check_int
 from .model import ContactModel, ModelOutput
 
 __all__ = ["EstimationResult", "GaussNewtonEstimator", "model_jacobian", "cost_gradient",
@@ -193,7 +193,7 @@ class GaussNewtonEstimator(nn.Module):
     """
 
     def __init__(self, model: ContactModel, prior, *, num_starts: int = 3,
-                 max_iterations: int = 30, tol: float = 1e-4, step_tol: float = 1e-8,
+                 max_iterations: int = 100, tol: float = 1e-4, step_tol: float = 1e-8,
                  damping: float = 1e-1, include_center: bool = True, bounds=None,
                  newton_polish: int = 0, max_step=None, drop_starts: bool = True,
                  damping_factors="auto"):
@@ -463,6 +463,7 @@ class GaussNewtonEstimator(nn.Module):
             generator: for the prior's samples.
         """
         model = self.model
+        frame_poses, gamma, initial_xi = (as_tensor(t) for t in (frame_poses, gamma, initial_xi))
         model.check_data(frame_poses, gamma)
         batch = torch.broadcast_shapes(frame_poses.shape[:-2], gamma.shape[:-2])
         if initial_xi is None:

@@ -21,8 +21,8 @@ import torch
 from torch import nn
 
 from .._status import SolverStatus
-from .._validation import (broadcast_batch, check_float_tensor, check_quaternions,
-                           check_same_dtype_device, scale)
+from .._validation import (as_tensor, broadcast_batch, check_float_tensor,
+                           check_quaternions, check_same_dtype_device, scale)
 from ..contact.growth_distance import growth_distance, growth_distance_tangent
 from ..forces.layer import ContactForceLayer, covariance_whitener
 from ..geometry.pose import pose_compose, pose_compose_tangent
@@ -109,6 +109,10 @@ class ContactModel(nn.Module):
         k2: complementarity penalty, ``w_k = k2 * relu(g_k)^2`` (Sec. IV-B.2).
         smoothing: barrier weight of the smoothed friction cone, in ``N^2`` units of the
             force problem (0: exact cones).
+
+        The defaults of ``friction``, ``k1``, ``k2`` and ``smoothing`` are the values of
+        the peg-in-hole experiments (:func:`torchgpe.datasets.peg_in_hole.nominal_model`,
+        Table I).
         covariance: optional (n x n) ``Sigma`` of one step's reading.
         environment_pose: (7,) pose of the environment frame; default identity.
         force_layer: optional prebuilt ``ContactForceLayer`` (default: native backend,
@@ -118,7 +122,7 @@ class ContactModel(nn.Module):
 
     def __init__(self, object_geometry, environment_geometry, parameterization: Callable,
                  sensor: nn.Module, *, friction: float = 0.5, k1: float = 1e3,
-                 k2: float = 1e5, smoothing: float = 1e-3, covariance=None,
+                 k2: float = 3e2, smoothing: float = 1e-3, covariance=None,
                  environment_pose: torch.Tensor | None = None,
                  force_layer: ContactForceLayer | None = None, num_parameters: int | None = None):
         super().__init__()
@@ -156,6 +160,38 @@ class ContactModel(nn.Module):
         self.register_buffer("environment_pose", environment_pose.detach().to(dtype).clone())
         self.register_buffer("whitener",
                              covariance_whitener(covariance, self.num_measurements, dtype))
+
+    @classmethod
+    def from_polytopes(cls, object_polytope, environment_polytopes, parameterization,
+                       sensor: nn.Module, *, p: float = 150.0, learnable: bool = False,
+                       dtype=torch.float64, **kwargs) -> "ContactModel":
+        """A model from sharp convex polytopes (or meshes), as the experiments build theirs.
+
+        Each polytope is an ``(n, 3)`` array or tensor of vertices, or a ``trimesh.Trimesh``
+        (its convex hull is used), and becomes the smooth body fitted to it
+        (:meth:`SupportGeometry.fit_polytope`, exponent ``p``; ``learnable`` for the
+        object). A non-convex environment is given as its convex pieces (for example
+        from :meth:`SupportCompound.from_mesh_decomposition`, or by hand).
+
+        Args:
+            object_polytope: the held object.
+            environment_polytopes: one polytope or a list of them (the pieces).
+            parameterization, sensor, kwargs: as the constructor.
+        """
+        def vertices(name, poly):
+            if hasattr(poly, "convex_hull"):  # a trimesh.Trimesh
+                poly = poly.convex_hull.vertices
+            return torch.as_tensor(poly, dtype=dtype)
+
+        obj = SupportGeometry.fit_polytope(vertices("object_polytope", object_polytope), p,
+                                           learnable=learnable)
+        single = as_tensor(environment_polytopes)
+        if hasattr(environment_polytopes, "convex_hull") or (
+                torch.is_tensor(single) and single.ndim == 2):
+            environment_polytopes = [environment_polytopes]
+        env = SupportCompound([SupportGeometry.fit_polytope(vertices("environment_polytopes", v), p)
+                               for v in environment_polytopes])
+        return cls(obj, env, parameterization, sensor, **kwargs)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -196,6 +232,7 @@ class ContactModel(nn.Module):
                 features.
             initial_forces: optional (..., T, 3m) warm start of the force solve.
         """
+        xi, frame_poses, gamma = as_tensor(xi), as_tensor(frame_poses), as_tensor(gamma)
         check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
         T = frame_poses.shape[-2]
         poses = self.sensor.frame_pose(frame_poses) if hasattr(self.sensor, "frame_pose") \

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .._validation import check_float_tensor, scale
+from .._validation import as_tensor, check_float_tensor, scale
 from ..geometry.pose import pose_compose, pose_compose_tangent
 
 __all__ = ["PlanarGraspOffset"]
@@ -36,6 +36,7 @@ class PlanarGraspOffset(nn.Module):
 
     def __init__(self, nominal: torch.Tensor, closing_axis: int = 1):
         super().__init__()
+        nominal = as_tensor(nominal)
         check_float_tensor("nominal", nominal, last_dims=(7,))
         if nominal.ndim != 1:
             raise ValueError(f"nominal must have shape (7,), got {tuple(nominal.shape)}")

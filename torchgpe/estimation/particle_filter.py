@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .._validation import check_float_tensor, check_int
+from .._validation import as_tensor, check_float_tensor, check_int
 from .estimator import EstimationResult, estimation_status, register_bounds
 from .model import ContactModel
 
@@ -62,6 +62,7 @@ class ParticleFilterEstimator(nn.Module):
         ``initial_xi (..., N, n_xi)`` replaces the prior's initial particles.
         """
         model = self.model
+        frame_poses, gamma, initial_xi = (as_tensor(t) for t in (frame_poses, gamma, initial_xi))
         model.check_data(frame_poses, gamma)
         batch = torch.broadcast_shapes(frame_poses.shape[:-2], gamma.shape[:-2])
         N, dtype = self.num_particles, model.dtype

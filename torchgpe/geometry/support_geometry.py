@@ -28,6 +28,19 @@ def _as_float_tensor(name: str, value, dtype=None) -> torch.Tensor:
     return t
 
 
+def _distinct_rows(vertices: torch.Tensor) -> torch.Tensor:
+    """``vertices`` without repeated rows, in their first-seen order. A repeated vertex
+    counts twice in eq. 4 (it scales that vertex's support by ``2^(1/p)``) and in a
+    centroid, so padded or duplicated inputs are reduced to the distinct points."""
+    v = vertices.detach()
+    _, inverse = torch.unique(v, dim=0, return_inverse=True)
+    if int(inverse.max()) + 1 == v.shape[0]:
+        return vertices
+    first = torch.full((int(inverse.max()) + 1,), v.shape[0], dtype=torch.int64)
+    first = first.scatter_reduce(0, inverse, torch.arange(v.shape[0]), reduce="amin")
+    return vertices[first.sort().values]
+
+
 def _interior_margin(vertices: np.ndarray, center: np.ndarray) -> float:
     """Signed distance from ``center`` to the boundary of the hull (positive inside)."""
     from scipy.spatial import ConvexHull, QhullError
@@ -81,6 +94,7 @@ class SupportGeometry(nn.Module):
         check_float_tensor("vertices", vertices, last_dims=(3,))
         if vertices.ndim != 2:
             raise ValueError(f"vertices must have shape (n, 3), got {tuple(vertices.shape)}")
+        vertices = _distinct_rows(vertices)
         if vertices.shape[0] < 4:
             raise ValueError(f"vertices must hold at least 4 points, got {vertices.shape[0]}")
         p_t = _as_float_tensor("p", p, dtype=vertices.dtype)
