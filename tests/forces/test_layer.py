@@ -447,3 +447,34 @@ def test_flagged_failures_stay_in_their_own_problem(kernel):
         ContactForceLayer(3, 9, MU, on_failure="ignore")
     with pytest.raises(ValueError, match="smoothing"):
         ContactForceLayer(3, 9, MU, smoothing=float("inf"))
+
+
+@pytest.mark.parametrize("solver", ["MOREAU", "DIFFCP"])
+def test_cvxpylayers_backends_scale_the_data_and_never_return_a_wrong_answer(solver):
+    """The issue's reproducers (a 1e12 reading, a 1e150 map) give the exact answer, and on
+    badly scaled random problems every answer either agrees with native or is flagged."""
+    from torchgpe import SolverStatus
+
+    eye = torch.eye(3, dtype=F64)
+    layer = ContactForceLayer(1, 3, MU, solver=solver, on_failure="flag")
+    f = layer(eye, torch.tensor([1e12, 0.0, 0.0], dtype=F64), torch.zeros(1, dtype=F64))
+    torch.testing.assert_close(f[0] / 1e12, torch.tensor(1.0, dtype=F64), rtol=1e-4, atol=0)
+    f = layer(1e150 * eye, torch.tensor([1e150, 0.0, 0.0], dtype=F64), torch.zeros(1, dtype=F64))
+    torch.testing.assert_close(f[0], torch.tensor(1.0, dtype=F64), rtol=1e-4, atol=0)
+    gen = make_generator(71)
+    native = ContactForceLayer(3, 6, MU)
+    other = ContactForceLayer(3, 6, MU, solver=solver, on_failure="flag")
+    flagged = 0
+    for _ in range(4):
+        sP, sg = (10 ** (12 * torch.rand(2, generator=gen, dtype=F64) - 6)).tolist()
+        P = sP * torch.randn(8, 6, 9, generator=gen, dtype=F64)
+        gamma = sg * torch.randn(8, 6, generator=gen, dtype=F64)
+        w = torch.zeros(8, 3, dtype=F64)
+        ref = native(P, gamma, w)
+        f, info = other(P, gamma, w, return_info=True)
+        ok = info.status == SolverStatus.CONVERGED
+        flagged += int((~ok).sum())
+        err = (f - ref).abs().amax(-1) / ref.abs().amax(-1).clamp_min(1e-300)
+        assert bool((err[ok] < 2e-2).all()), err[ok].max()
+        assert bool((f[~ok] == 0).all())
+    assert flagged < 16  # most are solved

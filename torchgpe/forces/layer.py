@@ -299,15 +299,64 @@ class ContactForceLayer(nn.Module):
                                                   or w_rep.requires_grad)
         if self.solver == "DIFFCP" and needs_grad:
             args["mode"] = "dense"  # the default lsqr backward is ~5e-4 inaccurate
+        # Scale the data as the native solver does, so that the cone solvers' absolute
+        # tolerances become relative: f = s C f' with c_k per contact (the norm of P's block)
+        # and s the readings' scale, which maps the friction cones onto themselves and the
+        # problem onto one in (P C, gamma / s, w c^2). The barrier of the smoothed cone is
+        # invariant under C but not under s, so s = 1 there. The scales are constants of
+        # the reparametrisation (detached): the optimum does not depend on them.
+        B, m3 = P.shape[0], 3 * self.m
+        with torch.no_grad():
+            blocks = P.detach().reshape(B, self.n, self.m, 3).square().sum((1, 3)).sqrt()
+            c = 1.0 / blocks.clamp_min(1e-300)  # (B, m)
+            c = torch.where(torch.isfinite(c) & (blocks > 0), c, torch.ones_like(c))
+            c3 = c.repeat_interleave(3, -1)  # (B, 3m)
+            s_g = gamma.detach().abs().amax(-1).clamp_min(1e-300)
+            if self.smoothing > 0:
+                s_g = torch.ones_like(s_g)
+        Ps = P * c3.unsqueeze(-2)
         try:
-            (f,) = self._layer(P, gamma, torch.sqrt(w_rep), solver_args=args)
+            (fs,) = self._layer(Ps, gamma / s_g.unsqueeze(-1), torch.sqrt(w_rep) * c3,
+                                solver_args=args)
         except Exception as err:  # cvxpy.SolverError, diffcp failures, ...
             raise ForceSolveError(f"the {self.solver} force solve failed: {err}") from err
-        conv = torch.isfinite(f).all(-1)
+        f = fs * c3 * s_g.unsqueeze(-1)
+        conv = torch.isfinite(f).all(-1) & self._certified(P, gamma, w_rep, f.detach())
         status = torch.where(conv, int(SolverStatus.CONVERGED),
                              int(SolverStatus.NUMERICAL_FAILURE))
         f = torch.where(conv.unsqueeze(-1), f, torch.zeros_like(f))
         return f, status, None
+
+    def _certified(self, P, gamma, w_rep, f, tol: float = 1e-2):
+        """(B,) bool: ``f`` is a solution of eq. 10 to ``tol`` of the problem's scale, by an
+        independent certificate (the cvxpylayers backends report no status). At their
+        default settings they are accurate to about 1e-4 of the scale (tested), so the
+        default ``tol`` of 1e-2 catches wrong answers, not loose ones.
+
+        ``f`` must lie in the friction cones; for the exact problem (no smoothing) the
+        optimality conditions must hold too: with ``g = D f`` and ``z = Q g - c`` (the
+        dual), ``z`` in the cones and ``g . z = 0``.
+        """
+        with torch.no_grad():
+            B = P.shape[0]
+            P, gamma, w_rep, f = (t.detach().to(torch.float64) for t in (P, gamma, w_rep, f))
+            scale = (P.abs().amax((-1, -2)) * f.abs().amax(-1) + gamma.abs().amax(-1)).clamp_min(
+                1e-300)
+            D = self._cone_scale
+            g = (f * D).reshape(B, self.m, 3)
+            feasible = (g[..., 1:].norm(dim=-1) - g[..., 0]).amax(-1) <= tol * f.abs().amax(
+                -1).clamp_min(1e-300)
+            if self.smoothing > 0:
+                return feasible
+            Ps = P / D
+            Q = Ps.transpose(-1, -2) @ Ps + torch.diag_embed(w_rep / (D * D))
+            cvec = (gamma.unsqueeze(-2) @ Ps).squeeze(-2)
+            z = ((Q @ (f * D).unsqueeze(-1)).squeeze(-1) - cvec).reshape(B, self.m, 3)
+            zscale = scale * P.abs().amax((-1, -2)).clamp_min(1e-300)
+            dual = (z[..., 1:].norm(dim=-1) - z[..., 0]).amax(-1) <= tol * zscale
+            gap = (g * z).sum((-1, -2)).abs() <= tol * zscale * f.abs().amax(-1).clamp_min(
+                1e-300)
+            return feasible & dual & gap
 
     def extra_repr(self) -> str:
         return (f"num_contacts={self.m}, num_measurements={self.n}, solver={self.solver!r}, "
