@@ -13,7 +13,8 @@
 /* params[] layout (torchgpe/contact/_solver.py: kernel_params) */
 enum { P_TOL, P_STEP_TOL, P_ETA, P_DELTA0, P_DELTA_MAX, P_STEP_RESIDUAL_FACTOR,
        P_DIRECT_BUDGET, P_STAGE_BUDGET, P_STAGE_TOL, P_P0, P_P_FACTOR, P_MAX_ITERATIONS,
-       P_ST_CONVERGED, P_ST_MAX_ITERATIONS, P_ST_NUMERICAL, P_ST_DEGENERATE, P_COUNT };
+       P_ST_CONVERGED, P_ST_MAX_ITERATIONS, P_ST_NUMERICAL, P_ST_DEGENERATE, P_CERTIFY_TOL,
+       P_COUNT };
 
 #define MAX_THREADS 64
 #define MIN_PAIRS_PER_THREAD 256 /* below this a thread costs more than it saves */
@@ -39,6 +40,7 @@ enum { P_TOL, P_STEP_TOL, P_ETA, P_DELTA0, P_DELTA_MAX, P_STEP_RESIDUAL_FACTOR,
 
 #define REAL float
 #define SUFFIX _f32
+#define TG_CERTIFY_IN_DOUBLE /* float solutions are certified in double */
 #define EXP expf
 #define LOG logf
 #define SQRT sqrtf

@@ -395,6 +395,52 @@ static void FN(sym6_to_full)(const REAL *S, REAL *M) {
     M[6] = S[2]; M[7] = S[4]; M[8] = S[5];
 }
 
+#ifdef TG_CERTIFY_IN_DOUBLE
+/* The smooth support point s (3) of float vertices V (n, 3) at a double direction x, in
+ * double: s = sum_k r_k^(p-1) v_k / (sum_k r_k^p)^((p-1)/p), r_k = max(v_k.x, 0)/max. */
+static void FN(support_in_double)(const REAL *V, int64_t n, double p, const double *x,
+                                  double *s) {
+    double amax = 0;
+    for (int64_t k = 0; k < n; ++k) {
+        double a = V[3 * k] * x[0] + V[3 * k + 1] * x[1] + V[3 * k + 2] * x[2];
+        if (a > amax) amax = a;
+    }
+    s[0] = s[1] = s[2] = 0;
+    if (!(amax > 0)) return;
+    double sum = 0;
+    for (int64_t k = 0; k < n; ++k) {
+        double a = (V[3 * k] * x[0] + V[3 * k + 1] * x[1] + V[3 * k + 2] * x[2]) / amax;
+        if (!(a > 0)) continue;
+        double w = pow(a, p - 1);
+        sum += w * a;
+        for (int q = 0; q < 3; ++q) s[q] += w * V[3 * k + q];
+    }
+    double f = pow(sum, -(p - 1) / p);
+    for (int q = 0; q < 3; ++q) s[q] *= f;
+}
+
+/* |sig (a_i - a_j) + dhat| of eq. 7 in double at a float solution (x world, sig) */
+static double FN(residual_in_double)(const REAL *Ri, const REAL *Rj, const REAL *dh,
+                                     const REAL *Vi, int64_t n_i, REAL p_i, const REAL *Vj,
+                                     int64_t n_j, REAL p_j, const REAL *x, REAL sig) {
+    double xd[3] = {x[0], x[1], x[2]}, nx = sqrt(xd[0] * xd[0] + xd[1] * xd[1] + xd[2] * xd[2]);
+    double xi[3], xj[3], si[3], sj[3], F[3];
+    for (int q = 0; q < 3; ++q) xd[q] /= nx;
+    for (int q = 0; q < 3; ++q) {
+        xi[q] = Ri[q] * xd[0] + Ri[3 + q] * xd[1] + Ri[6 + q] * xd[2];
+        xj[q] = -(Rj[q] * xd[0] + Rj[3 + q] * xd[1] + Rj[6 + q] * xd[2]);
+    }
+    FN(support_in_double)(Vi, n_i, p_i, xi, si);
+    FN(support_in_double)(Vj, n_j, p_j, xj, sj);
+    for (int q = 0; q < 3; ++q) {
+        double ai = Ri[3 * q] * si[0] + Ri[3 * q + 1] * si[1] + Ri[3 * q + 2] * si[2];
+        double aj = Rj[3 * q] * sj[0] + Rj[3 * q + 1] * sj[1] + Rj[3 * q + 2] * sj[2];
+        F[q] = (double)sig * (ai - aj) + dh[q];
+    }
+    return sqrt(F[0] * F[0] + F[1] * F[1] + F[2] * F[2]);
+}
+#endif
+
 /* One pair's solution and the terms at it. */
 typedef struct {
     REAL x[3];        /* unit normal, world */
@@ -448,6 +494,14 @@ static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const 
     FN(set_p)(&P.bi, p_i);
     FN(set_p)(&P.bj, p_j);
     FN(mv)(Ri, x, S->x);
+#ifdef TG_CERTIFY_IN_DOUBLE
+    /* a float solution counts as converged only if eq. 7 holds in double too (float
+     * rounding through a needle's or a plate's sharp faces can fake convergence) */
+    if (o.status == (int64_t)prm[P_ST_CONVERGED] &&
+        !(FN(residual_in_double)(Ri, Rj, dh, Vi, n_i, p_i, Vj, n_j, p_j, S->x, o.sig) <=
+          prm[P_CERTIFY_TOL]))
+        o.status = (int64_t)prm[P_ST_NUMERICAL];
+#endif
     S->sig = o.sig;
     S->res = o.res;
     S->it = o.it;

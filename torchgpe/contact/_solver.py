@@ -70,7 +70,14 @@ def kernel_params(dtype: torch.dtype, max_iterations: int, tol: float) -> tuple[
     return (tol, tolerance(dtype, "step"), _ETA, _DELTA0, _DELTA_MAX, _STEP_RESIDUAL_FACTOR,
             _DIRECT_BUDGET, _STAGE_BUDGET, _STAGE_TOL, _P0, _P_FACTOR, max_iterations,
             SolverStatus.CONVERGED, SolverStatus.MAX_ITERATIONS,
-            SolverStatus.NUMERICAL_FAILURE, SolverStatus.DEGENERATE)
+            SolverStatus.NUMERICAL_FAILURE, SolverStatus.DEGENERATE,
+            certify_tolerance(dtype))
+
+
+def certify_tolerance(dtype: torch.dtype) -> float:
+    """The largest residual of eq. 7, evaluated in float64, that a float32 solution may
+    have and still count as converged (float64 solutions are not re-checked: inf)."""
+    return 50.0 * tolerance(dtype, "residual") if dtype == torch.float32 else float("inf")
 
 
 # ---------------------------------------------------------------- small-dimension algebra
@@ -315,7 +322,26 @@ def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterati
         x[:, idx], sig[idx], it[idx], res[idx], status[idx] = (out[0], out[1], total, out[3],
                                                                 out[4])
     x_world = (R_i @ x.T.unsqueeze(-1)).squeeze(-1)
+    status = certify_float32(status, dhat, R_i, V_i, p_i, R_j, V_j, p_j, x_world, sig)
     return SolveResult(x_world, sig, it, res, status)
+
+
+@torch.no_grad()
+def certify_float32(status, dhat, R_i, V_i, p_i, R_j, V_j, p_j, x, sig):
+    """``status`` with the float32 solutions whose eq. 7 residual, evaluated in float64,
+    exceeds :func:`certify_tolerance` marked ``NUMERICAL_FAILURE`` (float rounding through
+    a needle's or a plate's sharp faces can fake convergence); the kernel does the same."""
+    if x.dtype != torch.float32:
+        return status
+    conv = status == SolverStatus.CONVERGED
+    d = torch.float64
+    xd = x.to(d)
+    xd = xd / xd.norm(dim=-1, keepdim=True)
+    _, _, arm_i, _, _, arm_j = posed_support_terms(
+        R_i.to(d), V_i.to(d), p_i.to(d), R_j.to(d), V_j.to(d), p_j.to(d), xd, hessian=False)
+    res = (sig.to(d).unsqueeze(-1) * (arm_i - arm_j) + dhat.to(d)).norm(dim=-1)
+    bad = conv & ~(res <= certify_tolerance(torch.float32))
+    return torch.where(bad, int(SolverStatus.NUMERICAL_FAILURE), status)
 
 
 def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
