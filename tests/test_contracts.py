@@ -129,3 +129,18 @@ def test_repeated_vertices_count_once():
     x = torch.randn(16, 3, generator=torch.Generator().manual_seed(0), dtype=F64)
     torch.testing.assert_close(again.support(x), box.support(x), rtol=1e-14, atol=0)
     torch.testing.assert_close(again.center, box.vertices.mean(0), rtol=0, atol=1e-16)
+
+
+def test_sensor_protocol_and_float32_covariance_layer():
+    from torchgpe.estimation import JointTorqueSensor, Sensor
+
+    assert isinstance(tg.WristForceTorqueSensor(), Sensor)
+    assert issubclass(JointTorqueSensor, torch.nn.Module)
+    box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0)
+    nominal = tg.identity_pose()
+    with pytest.raises(TypeError, match="sensor must implement"):
+        tg.ContactModel(box, box, tg.PlanarGraspOffset(nominal), torch.nn.Linear(3, 3))
+    layer = tg.ContactForceLayer(2, 6, 0.5, covariance=2 * torch.eye(6, dtype=F64)).to(
+        torch.float32)
+    f = layer(torch.randn(6, 6), torch.randn(6), torch.zeros(2))
+    assert f.dtype == torch.float32 and bool(torch.isfinite(f).all())

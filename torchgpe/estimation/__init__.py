@@ -11,9 +11,10 @@ from .estimator import (EstimationResult, GaussNewtonEstimator, cost_gradient, c
 from .model import ContactModel, ModelOutput
 from .parameterization import PlanarGraspOffset
 from .particle_filter import ParticleFilterEstimator
-from .sensors import JointTorqueSensor, WristForceTorqueSensor
+from .sensors import JointTorqueSensor, Sensor, WristForceTorqueSensor
 
-__all__ = ["PlanarGraspOffset", "WristForceTorqueSensor", "JointTorqueSensor", "ContactModel",
+__all__ = ["PlanarGraspOffset", "Sensor", "WristForceTorqueSensor", "JointTorqueSensor",
+           "ContactModel",
            "ModelOutput",
            "GaussNewtonEstimator", "ParticleFilterEstimator", "EstimationResult",
            "make_estimator", "uniform_prior", "model_jacobian", "cost_gradient",

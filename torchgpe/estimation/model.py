@@ -137,6 +137,12 @@ class ContactModel(nn.Module):
             raise ValueError("num_parameters must be a positive integer (the parameterization "
                              "has no num_parameters attribute)")
         self.num_parameters = int(n_xi)
+        from .sensors import Sensor
+
+        if not isinstance(sensor, Sensor):
+            raise TypeError("sensor must implement torchgpe.estimation.Sensor (num_measurements, "
+                            "frame_dim, frame_pose(frames), sensor(point, force_normal, frames)), "
+                            f"got {type(sensor).__name__}")
         self.sensor = sensor
         self.num_measurements = int(sensor.num_measurements)
         for name, v in (("k1", k1), ("k2", k2), ("smoothing", smoothing)):
@@ -203,7 +209,7 @@ class ContactModel(nn.Module):
         ``d`` is the sensor's ``frame_dim``: 7 for poses (force/torque sensor), the number
         of joints for a :class:`JointTorqueSensor`.
         """
-        d = getattr(self.sensor, "frame_dim", 7)
+        d = self.sensor.frame_dim
         check_float_tensor("frame_poses", frame_poses, last_dims=(d,), min_ndim=2)
         check_float_tensor("gamma", gamma, last_dims=(self.num_measurements,), min_ndim=2)
         check_same_dtype_device("frame_poses", frame_poses, gamma=gamma)
@@ -235,8 +241,7 @@ class ContactModel(nn.Module):
         xi, frame_poses, gamma = as_tensor(xi), as_tensor(frame_poses), as_tensor(gamma)
         check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
         T = frame_poses.shape[-2]
-        poses = self.sensor.frame_pose(frame_poses) if hasattr(self.sensor, "frame_pose") \
-            else frame_poses
+        poses = self.sensor.frame_pose(frame_poses)
         X = pose_compose(poses, self.parameterization(xi).unsqueeze(-2).expand(
             torch.broadcast_shapes(xi.shape[:-1], frame_poses.shape[:-2]) + (T, 7)))
         if _fused_linearize_applies(self, X) and not _wants_derivatives(
@@ -301,8 +306,7 @@ class ContactModel(nn.Module):
                     [torch.eye(k, dtype=xi.dtype, device=xi.device).expand(xi.shape[:-1] + (k, k))],
                     k)
             T = frame_poses.shape[-2]
-            poses = self.sensor.frame_pose(frame_poses) if hasattr(self.sensor, "frame_pose") \
-                else frame_poses
+            poses = self.sensor.frame_pose(frame_poses)
             lead = torch.broadcast_shapes(xi.shape[:-1], frame_poses.shape[:-2])
             X, dX = pose_compose_tangent(poses.expand(lead + (T, 7)),
                                          pose.unsqueeze(-2).expand(lead + (T, 7)),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Protocol, runtime_checkable
+
 import torch
 from torch import nn
 
@@ -9,7 +11,38 @@ from .._validation import check_float_tensor
 from ..forces.maps import joint_torque_map, wrench_map, wrench_map_tangent
 from ..geometry.pose import pose_compose, quaternion_to_matrix
 
-__all__ = ["WristForceTorqueSensor", "JointTorqueSensor"]
+__all__ = ["Sensor", "WristForceTorqueSensor", "JointTorqueSensor"]
+
+
+@runtime_checkable
+class Sensor(Protocol):
+    """What :class:`~torchgpe.estimation.ContactModel` needs of a measurement model.
+
+    A reading is linear in the contact forces, ``gamma = P f`` (Problem 1). The per-step
+    data the estimator is given (``frames``, the ``frame_poses`` argument) are whatever
+    poses the holding frame: its poses (``frame_dim = 7``), or joint angles
+    (:class:`JointTorqueSensor`).
+
+    Attributes:
+        num_measurements: ``n``, the length of one step's reading.
+        frame_dim: the last dimension of the per-step data.
+
+    Methods:
+        frame_pose(frames): (..., 7) world pose of the holding frame.
+        __call__(point, force_normal, frames): ``P (..., n, 3m)`` from world contact points
+            and force normals (..., m, 3).
+        linearize(point, force_normal, frames, d_point, d_normal) (optional): ``P`` and its
+            tangents (..., k, n, 3m); without it the estimator's Jacobian takes forward-mode
+            AD through ``__call__``.
+    """
+
+    num_measurements: int
+    frame_dim: int
+
+    def frame_pose(self, frames: torch.Tensor) -> torch.Tensor: ...
+
+    def __call__(self, point: torch.Tensor, force_normal: torch.Tensor,
+                 frames: torch.Tensor) -> torch.Tensor: ...
 
 
 class WristForceTorqueSensor(nn.Module):

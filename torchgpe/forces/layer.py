@@ -182,9 +182,10 @@ class ContactForceLayer(nn.Module):
         P64 = P.to(torch.float64).expand(batch + (n, m3)).reshape(-1, n, m3)
         g64 = gamma.to(torch.float64).expand(batch + (n,)).reshape(-1, n)
         w64 = w.to(torch.float64).expand(batch + (self.m,)).reshape(-1, self.m)
-        if self.whitener is not None:
-            P64 = self.whitener @ P64
-            g64 = (self.whitener @ g64.unsqueeze(-1)).squeeze(-1)
+        if self.whitener is not None:  # (float64 whatever .to() made of the buffer)
+            W = self.whitener.to(torch.float64)
+            P64 = W @ P64
+            g64 = (W @ g64.unsqueeze(-1)).squeeze(-1)
         w_rep = torch.neg(-self.regularization - w64.unsqueeze(-1).expand(-1, self.m, 3)
                           .reshape(-1, m3))  # w + eps, per force component
         if self.solver == "native":
@@ -255,8 +256,9 @@ class ContactForceLayer(nn.Module):
             g64 = gamma.to(f64).reshape(-1, n)
             dP64 = dP.to(f64).reshape(-1, k, n, m3)
             if self.whitener is not None:
-                P64, dP64 = self.whitener @ P64, self.whitener @ dP64
-                g64 = (self.whitener @ g64.unsqueeze(-1)).squeeze(-1)
+                W = self.whitener.to(f64)
+                P64, dP64 = W @ P64, W @ dP64
+                g64 = (W @ g64.unsqueeze(-1)).squeeze(-1)
             B = P64.shape[0]
             w_rep = (w.to(f64).reshape(B, self.m, 1) + self.regularization).expand(
                 B, self.m, 3).reshape(B, m3)

@@ -128,8 +128,7 @@ def joint_torque_map(chain, q: torch.Tensor, link: str, point_local: torch.Tenso
     check_float_tensor("point_local", point_local, last_dims=(3,))
     check_same_dtype_device("q", q, point_local=point_local, force_normal=force_normal)
     names = chain.get_joint_parameter_names()
-    sub = pk.SerialChain(chain, link, chain._root.name if hasattr(chain, "_root") else "").to(
-        dtype=q.dtype, device=q.device)
+    sub = pk.SerialChain(chain, link).to(dtype=q.dtype, device=q.device)  # from the root
     k = len(sub.get_joint_parameter_names())
     if sub.get_joint_parameter_names() != names[:k]:  # pragma: no cover - serial chains
         raise ValueError(f"link {link!r} is not on the chain's joint path")
