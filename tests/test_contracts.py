@@ -144,3 +144,33 @@ def test_sensor_protocol_and_float32_covariance_layer():
         torch.float32)
     f = layer(torch.randn(6, 6), torch.randn(6), torch.zeros(2))
     assert f.dtype == torch.float32 and bool(torch.isfinite(f).all())
+
+
+def test_force_layer_and_geometry_under_vmap_jacrev_jacfwd():
+    """ContactForceLayer supports torch.func.vmap, jacrev and jacfwd (as growth_distance
+    does), and growth_distance vmaps over a geometry's vertices."""
+    gen = torch.Generator().manual_seed(0)
+    layer = tg.ContactForceLayer(2, 6, 0.5, smoothing=1e-3)
+    P = torch.randn(4, 6, 6, generator=gen, dtype=F64)
+    g = torch.randn(4, 6, generator=gen, dtype=F64)
+    w = torch.tensor([0.0, 3.0], dtype=F64)
+    v = torch.func.vmap(lambda P, g: layer(P, g, w))(P, g)
+    torch.testing.assert_close(v, layer(P, g, w), rtol=0, atol=0)
+    h = 1e-6
+    J_fd = torch.stack([(layer(P[0], g[0] + h * e, w) - layer(P[0], g[0] - h * e, w)) / (2 * h)
+                        for e in torch.eye(6, dtype=F64)], -1)
+    for jac in (torch.func.jacrev, torch.func.jacfwd):
+        J = jac(lambda g: layer(P[0], g, w))(g[0])
+        torch.testing.assert_close(J, J_fd, rtol=1e-6, atol=1e-8)
+    box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0, learnable=True)
+    other = tg.SupportGeometry.box([0.04, 0.04, 0.04], p=20.0)
+    pose = tg.identity_pose()
+    pose[0] = 0.2
+    Vs = box.vertices.detach() * torch.tensor([1.0, 1.1, 1.2], dtype=F64).reshape(3, 1, 1)
+
+    def sigma(V):
+        with torch.nn.utils.stateless._reparametrize_module(box, {"vertices": V}):
+            return tg.growth_distance(box, pose, other, tg.identity_pose()).sigma
+
+    torch.testing.assert_close(torch.func.vmap(sigma)(Vs), torch.stack([sigma(V) for V in Vs]),
+                               rtol=1e-12, atol=0)

@@ -443,7 +443,8 @@ def _prepare(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal
 
     dvec = cw_i - cw_j
     dd = _dot(dvec, dvec)
-    scale = max(float(V_i.detach().abs().max()), float(V_j.detach().abs().max()))
+    # (a tensor, not a float: vmap over the vertices cannot read values)
+    scale = torch.maximum(V_i.detach().abs().amax(), V_j.detach().abs().amax())
     degenerate = dd <= (tolerance(dtype, "degenerate") * scale) ** 2
     dist = torch.where(degenerate, torch.zeros_like(dd),
                        torch.sqrt(torch.where(degenerate, torch.ones_like(dd), dd)))

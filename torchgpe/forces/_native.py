@@ -28,6 +28,7 @@ from __future__ import annotations
 import torch
 
 from .._status import SolverStatus
+from .._validation import all_true
 from . import _ckernel
 from ._pdip import add_block_diagonal, pdip_solve
 
@@ -84,14 +85,23 @@ def sensitivity_solve(Q, g, z, tau, rhs):
     return sol[:, :n], (info != 0) | ~torch.isfinite(sol).all(-1)
 
 
+def _wrapped(t) -> bool:
+    """Whether ``t`` is a functorch tensor (batched under vmap, or a grad wrapper)."""
+    try:
+        return torch._C._functorch.is_functorch_wrapped_tensor(t)
+    except AttributeError:  # pragma: no cover - older torch
+        return False
+
+
 def _sensitivity(Q, g, z, tau, rhs):
     """:func:`sensitivity_solve` (by the compiled kernel on CPU); both paths raise on a
     singular system rather than hand back NaN derivatives."""
-    if g.device.type == "cpu" and _ckernel.kernel_available():
+    if g.device.type == "cpu" and _ckernel.kernel_available() and not any(
+            _wrapped(t) for t in (Q, g, z, tau, rhs)):
         u, singular = _ckernel.socp_sensitivity(Q, g, z, tau, rhs)
-    else:
+    else:  # (under vmap / jacrev / jacfwd the PyTorch twin: the kernel needs plain memory)
         u, singular = sensitivity_solve(Q, g, z, tau, rhs)
-    if bool(singular.any()):
+    if not all_true(~singular):
         raise ForceSolveError(
             f"the force solve's sensitivity system is singular for {int(singular.sum())} of "
             f"{singular.numel()} problems: their derivatives do not exist")
@@ -157,6 +167,25 @@ class NativeForces(torch.autograd.Function):
         g, status, it, z, tau = _solve(Q, c, smoothing, max_newton, initial)
         conv = (status == SolverStatus.CONVERGED).unsqueeze(-1)
         return torch.where(conv, g * D_inv, torch.zeros_like(g)), status, it, Q, z, tau
+
+    @staticmethod
+    def vmap(info, in_dims, P, gamma, w, D_inv, smoothing, max_newton, initial=None):
+        # fold the vmapped dimension into the batch (every problem is independent)
+        S = info.batch_size
+        B = next(t.shape[1 if d is not None else 0] for t, d in
+                 ((P, in_dims[0]), (gamma, in_dims[1]), (w, in_dims[2])))
+
+        def fold(t, d):
+            if t is None:
+                return None
+            t = t.movedim(d, 0) if d is not None else t.unsqueeze(0).expand((S,) + t.shape)
+            return t.reshape((S * B,) + t.shape[2:])
+
+        D = D_inv if in_dims[3] is None else D_inv.movedim(in_dims[3], 0)[0]
+        outs = NativeForces.apply(fold(P, in_dims[0]), fold(gamma, in_dims[1]),
+                                  fold(w, in_dims[2]), D, smoothing, max_newton,
+                                  fold(initial, in_dims[6] if len(in_dims) > 6 else None))
+        return tuple(o.reshape((S, B) + o.shape[1:]) for o in outs), (0,) * len(outs)
 
     @staticmethod
     def setup_context(ctx, inputs, output):

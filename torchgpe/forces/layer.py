@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from .._status import SolverStatus
-from .._validation import check_float_tensor, check_int, check_same_dtype_device
+from .._validation import all_true, check_float_tensor, check_int, check_same_dtype_device
 from ._native import ForceSolveError, NativeForces, _implicit_u
 
 __all__ = ["ContactForceLayer", "ForceSolveError", "ForceSolveInfo"]
@@ -170,7 +170,7 @@ class ContactForceLayer(nn.Module):
         check_float_tensor("gamma", gamma, last_dims=(n,))
         check_float_tensor("w", w, last_dims=(self.m,))
         check_same_dtype_device("P", P, gamma=gamma, w=w)
-        if bool((w < 0).any()):
+        if not all_true(w >= 0):
             raise ValueError("w must be >= 0 (penalty weights)")
         dtype = P.dtype
         try:
@@ -210,8 +210,8 @@ class ContactForceLayer(nn.Module):
 
     def _check_status(self, status):
         """Raise for failed problems unless failures are flagged (``on_failure="flag"``)."""
-        if self.on_failure == "raise" and status.numel() and bool(
-                (status != SolverStatus.CONVERGED).any()):
+        if self.on_failure == "raise" and status.numel() and not all_true(
+                status == SolverStatus.CONVERGED):  # (not inspectable under vmap: skipped)
             bad = status != SolverStatus.CONVERGED
             raise ForceSolveError(
                 f"the {self.solver} force solve did not converge for {int(bad.sum())} of "

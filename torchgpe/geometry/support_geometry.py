@@ -228,7 +228,10 @@ class SupportGeometry(nn.Module):
 
     def check_p(self) -> None:
         """Raise ``ValueError`` if a learnable ``p`` has left the valid range ``p > 2``."""
-        p = float(self.p.detach())
+        pt = self.p.detach()
+        if all_true((pt > 2.0) & torch.isfinite(pt)):  # (skipped under vmap)
+            return
+        p = float(pt)
         if not p > 2.0 or not math.isfinite(p):
             raise ValueError(f"p must stay > 2, but the geometry's p is {p}; "
                              "lower the learning rate or constrain p")
