@@ -33,7 +33,9 @@ class EstimationResult:
             met the stopping test within the budget (a particle filter: its best particle
             is trusted) and all its contact features and force solves converged;
             ``NUMERICAL_FAILURE``: they did not, at the estimate (its cost is not to be
-            trusted); ``MAX_ITERATIONS``: the iteration cap came first.
+            trusted); ``MAX_ITERATIONS``: the iteration cap came first. Converged says
+            that the method ended as it should, not that the estimate is accurate: a
+            local minimum, or a particle filter whose prior excludes the truth, converges.
         iterations: (...) int64 iterations of the chosen start (filter rounds for a
             particle filter).
         start_costs: (..., S) final cost of every start (or the particle costs).
