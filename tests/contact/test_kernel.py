@@ -102,18 +102,24 @@ def test_threads_give_bitwise_identical_results():
     gen = make_generator(73)
     box, body = _bodies(gen)
     pose_i, pose_j = random_pose((3000,), gen, scale=0.02), random_pose((3000,), gen, scale=1.5)
+    _assert_thread_independent(box, pose_i, body, pose_j)
+
+
+def _assert_thread_independent(geom_i, pose_i, geom_j, pose_j):
+    """Bitwise the same results on 1, 2 and 4 threads; returns the 1-thread result."""
     threads = torch.get_num_threads()
     out = []
     try:
         for n in (1, 2, 4):
             torch.set_num_threads(n)
             with torch.no_grad():
-                out.append(tg.growth_distance(box, pose_i, body, pose_j))
+                out.append(tg.growth_distance(geom_i, pose_i, geom_j, pose_j))
     finally:
         torch.set_num_threads(threads)
     for r in out[1:]:
         for f in FIELDS + ("iterations", "status"):
             assert torch.equal(getattr(r, f), getattr(out[0], f))
+    return out[0]
 
 
 @needs_kernel
@@ -285,21 +291,10 @@ def test_posed_kernel_threads_and_float32():
     gen = make_generator(79)
     obj, env, pose_i, pose_j = _posed_case(gen)
     pose_i = random_pose((300,), gen, scale=0.08)  # 1800 pairs: several threads
-    threads = torch.get_num_threads()
-    out = []
-    try:
-        for n in (1, 2, 4):
-            torch.set_num_threads(n)
-            with torch.no_grad():
-                out.append(tg.growth_distance(obj, pose_i, env, pose_j))
-    finally:
-        torch.set_num_threads(threads)
-    for r in out[1:]:
-        for f in FIELDS + ("iterations", "status"):
-            assert torch.equal(getattr(r, f), getattr(out[0], f))
+    r64 = _assert_thread_independent(obj, pose_i, env, pose_j)
     with torch.no_grad():
         r32 = tg.growth_distance(obj.to(F32), pose_i.float(), env.to(F32), pose_j.float())
-    both = r32.converged & out[0].converged
+    both = r32.converged & r64.converged
     assert r32.sigma.dtype == F32 and float(both.float().mean()) > 0.95
-    torch.testing.assert_close(r32.sigma[both].double(), out[0].sigma[both], rtol=1e-4,
+    torch.testing.assert_close(r32.sigma[both].double(), r64.sigma[both], rtol=1e-4,
                                atol=1e-5)

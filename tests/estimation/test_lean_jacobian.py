@@ -121,17 +121,23 @@ def _peg_data(peg, n=6):
     return spec, data.gripper_poses, gamma
 
 
+def _model(spec, *, covariance: bool):
+    """The peg's nominal model, optionally with a reading covariance (a whitener)."""
+    model = pih.nominal_model(spec)
+    if not covariance:
+        return model
+    cov = torch.diag(torch.tensor([1.0, 2.0, 0.5, 1e-3, 2e-3, 1e-3], dtype=F64))
+    return tg.ContactModel(model.object_geometry, model.environment_geometry,
+                           model.parameterization, model.sensor, friction=spec.friction,
+                           k1=model.k1, k2=model.k2, smoothing=1e-3, covariance=cov,
+                           environment_pose=model.environment_pose)
+
+
 @pytest.mark.parametrize("peg", ["rect", "hexa"])
 @pytest.mark.parametrize("variant", ["plain", "covariance", "fallback-parameterization"])
 def test_linearize_matches_forward_ad(gen, peg, variant):
     spec, fp, gamma = _peg_data(peg)
-    model = pih.nominal_model(spec)
-    if variant == "covariance":
-        cov = torch.diag(torch.tensor([1.0, 2.0, 0.5, 1e-3, 2e-3, 1e-3], dtype=F64))
-        model = tg.ContactModel(model.object_geometry, model.environment_geometry,
-                                model.parameterization, model.sensor, friction=spec.friction,
-                                k1=model.k1, k2=model.k2, smoothing=1e-3, covariance=cov,
-                                environment_pose=model.environment_pose)
+    model = _model(spec, covariance=variant == "covariance")
     if variant == "fallback-parameterization":
         model.parameterization = _NoLinearize(model.parameterization)
     # starts spread over the prior: contacts penetrating, touching and separated
@@ -173,13 +179,7 @@ def test_compiled_model_kernel_matches_the_eager_lean_path(gen, peg, variant, mo
     if not _kernels.available():
         pytest.skip("kernels disabled")
     spec, fp, gamma = _peg_data(peg)
-    model = pih.nominal_model(spec)
-    if variant == "covariance":
-        cov = torch.diag(torch.tensor([1.0, 2.0, 0.5, 1e-3, 2e-3, 1e-3], dtype=F64))
-        model = tg.ContactModel(model.object_geometry, model.environment_geometry,
-                                model.parameterization, model.sensor, friction=spec.friction,
-                                k1=model.k1, k2=model.k2, smoothing=1e-3, covariance=cov,
-                                environment_pose=model.environment_pose)
+    model = _model(spec, covariance=variant == "covariance")
     xi = 0.004 * torch.randn(fp.shape[0], 3, 3, generator=gen, dtype=F64)
     xi[..., 2] *= 10
     fp3, g3 = fp.unsqueeze(-3), gamma.unsqueeze(-3)
