@@ -148,3 +148,40 @@ def test_invalid_geometry_raises_value_errors_naming_the_argument(log_scale, log
         tg.SupportGeometry.box([10 ** log_scale, math.inf, 1.0])
     with pytest.raises(ValueError, match="p must"):
         tg.SupportGeometry.box([1.0, 1.0, 1.0], p=p_bad)
+
+
+@st.composite
+def force_problems(draw):
+    m = draw(st.integers(1, 4))
+    n = draw(st.integers(1, 3 * m + 3))
+    seed = draw(st.integers(0, 2 ** 31 - 1))
+    gen = torch.Generator().manual_seed(seed)
+    sP, sg = 10 ** draw(st.floats(-4, 4)), 10 ** draw(st.floats(-4, 4))
+    P = sP * torch.randn(5, n, 3 * m, generator=gen, dtype=F64)
+    gamma = sg * torch.randn(5, n, generator=gen, dtype=F64)
+    gamma[draw(st.integers(0, 4))] = 0.0  # a touch that missed
+    w = torch.where(torch.rand(5, m, generator=gen) < 0.3,
+                    10 ** (8 * torch.rand(5, m, generator=gen, dtype=F64) - 4), 0.0)
+    return m, n, draw(st.floats(0.1, 2.0)), P, gamma, w
+
+
+@PROFILE
+@given(force_problems(), st.sampled_from([0.0, 1e-3]))
+def test_force_solutions_are_certified_and_batch_independent(problem, smoothing):
+    """Every native force solve (exact or smoothed, zero readings, data scaled 1e-4..1e4)
+    converges; exact solutions pass the independent optimality certificate, smoothed ones
+    lie strictly inside the cones; a problem alone gets what it gets in the batch."""
+    m, n, mu, P, gamma, w = problem
+    layer = tg.ContactForceLayer(m, n, mu, smoothing=smoothing, on_failure="flag")
+    f, info = layer(P, gamma, w, return_info=True)
+    assert bool(info.converged.all()), info.status
+    w_rep = (w.unsqueeze(-1) + layer.regularization).expand(5, m, 3).reshape(5, 3 * m)
+    data = gamma.abs().amax(-1) > 0  # (zero readings: the exact answer is f = 0)
+    assert bool(layer._certified(P[data], gamma[data], w_rep[data], f[data], tol=1e-6).all())
+    if smoothing == 0:
+        assert bool((f[~data].abs() <= 1e-100).all())
+    else:  # smoothed: strictly inside the cones
+        g = f.reshape(5, m, 3) * layer._cone_scale.reshape(m, 3)
+        assert bool((g[..., 0] > g[..., 1:].norm(dim=-1)).all())
+    one = layer(P[2:3], gamma[2:3], w[2:3])
+    torch.testing.assert_close(one, f[2:3], rtol=0, atol=0)

@@ -342,22 +342,24 @@ class ContactForceLayer(nn.Module):
         with torch.no_grad():
             B = P.shape[0]
             P, gamma, w_rep, f = (t.detach().to(torch.float64) for t in (P, gamma, w_rep, f))
-            scale = (P.abs().amax((-1, -2)) * f.abs().amax(-1) + gamma.abs().amax(-1)).clamp_min(
+            # the problem's force scale: the solution's, or the data's (|gamma| / |P|) where
+            # the solution sits at the cones' apex
+            p_max = P.abs().amax((-1, -2)).clamp_min(1e-300)
+            f_scale = torch.maximum(f.abs().amax(-1), gamma.abs().amax(-1) / p_max).clamp_min(
                 1e-300)
+            scale = p_max * f_scale + gamma.abs().amax(-1)
             D = self._cone_scale
             g = (f * D).reshape(B, self.m, 3)
-            feasible = (g[..., 1:].norm(dim=-1) - g[..., 0]).amax(-1) <= tol * f.abs().amax(
-                -1).clamp_min(1e-300)
+            feasible = (g[..., 1:].norm(dim=-1) - g[..., 0]).amax(-1) <= tol * f_scale
             if self.smoothing > 0:
                 return feasible
             Ps = P / D
             Q = Ps.transpose(-1, -2) @ Ps + torch.diag_embed(w_rep / (D * D))
             cvec = (gamma.unsqueeze(-2) @ Ps).squeeze(-2)
             z = ((Q @ (f * D).unsqueeze(-1)).squeeze(-1) - cvec).reshape(B, self.m, 3)
-            zscale = scale * P.abs().amax((-1, -2)).clamp_min(1e-300)
+            zscale = scale * p_max
             dual = (z[..., 1:].norm(dim=-1) - z[..., 0]).amax(-1) <= tol * zscale
-            gap = (g * z).sum((-1, -2)).abs() <= tol * zscale * f.abs().amax(-1).clamp_min(
-                1e-300)
+            gap = (g * z).sum((-1, -2)).abs() <= tol * zscale * f_scale
             return feasible & dual & gap
 
     def extra_repr(self) -> str:
