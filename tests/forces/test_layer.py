@@ -474,7 +474,11 @@ def test_cvxpylayers_backends_scale_the_data_and_never_return_a_wrong_answer(sol
         f, info = other(P, gamma, w, return_info=True)
         ok = info.status == SolverStatus.CONVERGED
         flagged += int((~ok).sum())
-        err = (f - ref).abs().amax(-1) / ref.abs().amax(-1).clamp_min(1e-300)
+        # relative to the problem's force scale (the solution's, or the data's where the
+        # answer is the cones' apex): the issue's "off by 100% of the data scale"
+        scale = torch.maximum(ref.abs().amax(-1),
+                              gamma.abs().amax(-1) / P.abs().amax((-1, -2)))
+        err = (f - ref).abs().amax(-1) / scale
         assert bool((err[ok] < 2e-2).all()), err[ok].max()
         assert bool((f[~ok] == 0).all())
     assert flagged < 16  # most are solved

@@ -347,7 +347,7 @@ class ContactForceLayer(nn.Module):
             p_max = P.abs().amax((-1, -2)).clamp_min(1e-300)
             f_scale = torch.maximum(f.abs().amax(-1), gamma.abs().amax(-1) / p_max).clamp_min(
                 1e-300)
-            scale = p_max * f_scale + gamma.abs().amax(-1)
+            scale = p_max * f.abs().amax(-1) + gamma.abs().amax(-1)
             D = self._cone_scale
             g = (f * D).reshape(B, self.m, 3)
             feasible = (g[..., 1:].norm(dim=-1) - g[..., 0]).amax(-1) <= tol * f_scale
