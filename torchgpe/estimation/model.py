@@ -23,7 +23,7 @@ from torch import nn
 from .._status import SolverStatus
 from .._validation import (as_tensor, broadcast_batch, check_float_tensor,
                            check_quaternions, check_same_dtype_device, scale)
-from ..contact.growth_distance import growth_distance, growth_distance_tangent
+from ..contact.growth_distance import _differentiable, growth_distance, growth_distance_tangent
 from ..forces.layer import ContactForceLayer, covariance_whitener
 from ..geometry.pose import pose_compose, pose_compose_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
@@ -184,18 +184,18 @@ class ContactModel(nn.Module):
             environment_polytopes: one polytope or a list of them (the pieces).
             parameterization, sensor, kwargs: as the constructor.
         """
-        def vertices(name, poly):
+        def vertices(poly):
             if hasattr(poly, "convex_hull"):  # a trimesh.Trimesh
                 poly = poly.convex_hull.vertices
             return torch.as_tensor(poly, dtype=dtype)
 
-        obj = SupportGeometry.fit_polytope(vertices("object_polytope", object_polytope), p,
+        obj = SupportGeometry.fit_polytope(vertices(object_polytope), p,
                                            learnable=learnable)
         single = as_tensor(environment_polytopes)
         if hasattr(environment_polytopes, "convex_hull") or (
                 torch.is_tensor(single) and single.ndim == 2):
             environment_polytopes = [environment_polytopes]
-        env = SupportCompound([SupportGeometry.fit_polytope(vertices("environment_polytopes", v), p)
+        env = SupportCompound([SupportGeometry.fit_polytope(vertices(v), p)
                                for v in environment_polytopes])
         return cls(obj, env, parameterization, sensor, **kwargs)
 
@@ -244,7 +244,7 @@ class ContactModel(nn.Module):
         poses = self.sensor.frame_pose(frame_poses)
         X = pose_compose(poses, self.parameterization(xi).unsqueeze(-2).expand(
             torch.broadcast_shapes(xi.shape[:-1], frame_poses.shape[:-2]) + (T, 7)))
-        if _fused_linearize_applies(self, X) and not _wants_derivatives(
+        if _fused_linearize_applies(self, X) and not _differentiable(
                 [X, gamma] + list(self.parameters())):
             # values only (inference, the particle filter): one call of the compiled model
             return _fused_linearize(self, X, X.new_empty(X.shape[:-1] + (0, 7)), frame_poses,
@@ -358,12 +358,6 @@ class ContactModel(nn.Module):
             out = ModelOutput(residual, 0.5 * (residual * residual).sum(-1), f, pred, gap,
                               feats.normal.reshape(lt + feats.normal.shape[-3:]), conv)
         return out, J
-
-
-def _wants_derivatives(tensors) -> bool:
-    from ..contact.growth_distance import _differentiable
-
-    return _differentiable(tensors)
 
 
 def _fused_linearize_applies(model: ContactModel, X: torch.Tensor) -> bool:
