@@ -24,6 +24,18 @@ def reference_path():
         yield
 
 
+@contextlib.contextmanager
+def general_kernel_path():
+    """Route growth_distance past its one-call pairs kernel to the general path: flat pairs
+    set up by tensor ops, the batch solve kernel and GrowthDistance's autograd rules."""
+    import importlib
+
+    module = importlib.import_module("torchgpe.contact.growth_distance")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(module, "_on_kernel", lambda *args, **kwargs: None)
+        yield
+
+
 def make_generator(seed: int = 0) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 

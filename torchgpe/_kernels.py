@@ -75,9 +75,18 @@ _GD_ARGS = ([_i64, _i64, _ptr, _ptr, _ptr, _ptr, _i64, _i64, _ptr, _i64,
 #   status, d_sigma, d_x, d_point)
 _GD_POSED_ARGS = ([_i64, _i64, _ptr, _ptr, _i64, _ptr, _i64, _i64, _ptr, _ptr, _ptr, _ptr,
                    _i64, _i64, _ptr, _ptr, _ptr, _f64] + [_ptr] * 12)
+# tg_gd_pairs_{f64,f32}(Bo, nthreads, params, X, X_stride, Xj, Xj_stride, m_i, n_i, V_i,
+#   o_i, p_i, c_i, m_j, n_j, V_j, o_j, p_j, c_j, deg_rel, x0, sigma, x, point, witness_i,
+#   witness_j, iters, res, status)
+_GD_PAIRS_IN = ([_i64, _i64, _ptr, _ptr, _i64, _ptr, _i64, _i64, _i64] + [_ptr] * 4
+                + [_i64, _i64] + [_ptr] * 4 + [_f64])
+# tg_gd_pairs_vjp_{f64,f32}(<the inputs of tg_gd_pairs up to deg_rel>, sigma, x, status,
+#   g_sigma, g_x, g_point, g_witness_i, g_witness_j, gX, gXj, gV_i, gp_i, gV_j, gp_j)
 for _s in ("f64", "f32"):
     _SIGNATURES[f"tg_gd_solve_{_s}"] = (_i64, _GD_ARGS)
     _SIGNATURES[f"tg_gd_posed_{_s}"] = (_i64, _GD_POSED_ARGS)
+    _SIGNATURES[f"tg_gd_pairs_{_s}"] = (_i64, _GD_PAIRS_IN + [_ptr] * 9)
+    _SIGNATURES[f"tg_gd_pairs_vjp_{_s}"] = (_i64, _GD_PAIRS_IN + [_ptr] * 14)
 
 
 def source_digest() -> str:

@@ -9,7 +9,8 @@ import torch
 
 import torchgpe as tg
 from torchgpe import SolverStatus, _kernels
-from _helpers import make_generator, random_body, random_pose, reference_path
+from _helpers import (general_kernel_path, make_generator, random_body, random_pose,
+                      reference_path)
 
 F64, F32 = torch.float64, torch.float32
 FIELDS = ("sigma", "normal", "point", "witness_i", "witness_j")
@@ -128,12 +129,23 @@ def test_growth_distance_really_runs_on_the_kernel():
     assert _kernels.available(), _kernels.unavailable_reason()
     gen = make_generator(74)
     box, body = _bodies(gen)
-    before = _kernels.calls["growth_distance"]
+    before = _kernels.calls.copy()
     with torch.no_grad():
         tg.growth_distance(box, random_pose((3,), gen), body, random_pose((3,), gen))
     r = tg.growth_distance(box, random_pose((3,), gen), body, random_pose((3,), gen))
     r.sigma.sum().backward()
-    assert _kernels.calls["growth_distance"] == before + 2
+    assert _kernels.calls["growth_distance_pairs"] == before["growth_distance_pairs"] + 2
+    assert _kernels.calls["growth_distance_pairs_vjp"] == \
+        before["growth_distance_pairs_vjp"] + 1
+    # forward mode and the general path: the batch solve kernel
+    with torch.autograd.forward_ad.dual_level():
+        pose = torch.autograd.forward_ad.make_dual(random_pose((3,), gen),
+                                                   torch.randn(3, 7, generator=gen, dtype=F64))
+        tg.growth_distance(box, pose, body, random_pose((3,), gen))
+    with general_kernel_path():
+        tg.growth_distance(box, random_pose((3,), gen), body, random_pose((3,), gen))
+    assert _kernels.calls["growth_distance"] == before["growth_distance"] + 2
+    assert _kernels.calls["growth_distance_pairs"] == before["growth_distance_pairs"] + 2
 
 
 def test_status_is_reported_and_converged_derives_from_it():
@@ -254,20 +266,22 @@ def test_posed_kernel_matches_the_general_paths(kw):
     obj, env, pose_i, pose_j = _posed_case(gen)
     if "initial_normal" in kw:
         kw = {"initial_normal": torch.randn(4, 5, 2, 3, 3, generator=gen, dtype=F64)}
-    before = _kernels.calls["growth_distance_posed"]
+    before = _kernels.calls["growth_distance_pairs"]
     with torch.no_grad():
         fused = tg.growth_distance(obj, pose_i, env, pose_j, **kw)
-        general = tg.growth_distance(obj, pose_i, env, pose_j.expand(4, 5, 7), **kw)
+        per_pair = tg.growth_distance(obj, pose_i, env, pose_j.expand(4, 5, 7), **kw)
+        with general_kernel_path():
+            general = tg.growth_distance(obj, pose_i, env, pose_j, **kw)
         with reference_path():
             ref = tg.growth_distance(obj, pose_i, env, pose_j, **kw)
-    assert _kernels.calls["growth_distance_posed"] == before + 1
+    assert _kernels.calls["growth_distance_pairs"] == before + 2
     assert fused.sigma.shape == (4, 5, 2, 3)
     assert int(fused.status[-1, -1, 0, 1]) == int(SolverStatus.DEGENERATE)
     if "max_iterations" not in kw:
         assert int(fused.converged.sum()) == fused.sigma.numel() - 1
     else:
         assert bool((fused.status == SolverStatus.MAX_ITERATIONS).any())
-    for other in (general, ref):
+    for other in (per_pair, general, ref):
         assert torch.equal(fused.status, other.status)
         for f in FIELDS:
             torch.testing.assert_close(getattr(fused, f), getattr(other, f), rtol=1e-10,
@@ -298,3 +312,156 @@ def test_posed_kernel_threads_and_float32():
     assert r32.sigma.dtype == F32 and float(both.float().mean()) > 0.95
     torch.testing.assert_close(r32.sigma[both].double(), r64.sigma[both], rtol=1e-4,
                                atol=1e-5)
+
+
+# ---- the one-call pairs kernel: growth_distance with a compiled backward on the CPU
+
+
+def _learnable_posed_case(gen):
+    obj, env, pose_i, pose_j = _posed_case(gen)
+    for piece in list(obj.pieces) + list(env.pieces):
+        piece.vertices = torch.nn.Parameter(piece.vertices.detach().clone())
+        piece.p = torch.nn.Parameter(piece.p.detach().clone())
+    return obj, env, pose_i, pose_j
+
+
+def _pairs_case(name, gen):
+    """(geom_i, pose_i, geom_j, pose_j, kwargs) for each way a call can be shaped."""
+    box, body = _bodies(gen)
+    if name == "per-pair":
+        return box, random_pose((6,), gen, scale=0.02), body, random_pose((6,), gen, scale=1.5), {}
+    if name == "shared-pose_i":
+        return box, random_pose((), gen, scale=0.02), body, random_pose((2, 3), gen, scale=1.5), {}
+    if name == "broadcast":
+        return box, random_pose((5, 1), gen, scale=0.02), body, random_pose((1, 4), gen,
+                                                                            scale=1.5), {}
+    obj, env, pose_i, pose_j = _learnable_posed_case(gen)
+    if name == "compounds-warm":
+        warm = torch.randn(4, 5, 2, 3, 3, generator=gen, dtype=F64)
+        return obj, pose_i, env, pose_j, {"initial_normal": warm}
+    if name == "compounds-capped":  # MAX_ITERATIONS elements and a DEGENERATE pair
+        return obj, pose_i, env, pose_j, {"max_iterations": 3}
+    if name == "compound-j-shared-pose_i":
+        return box, random_pose((), gen, scale=0.02), env, random_pose((7,), gen, scale=0.3), {}
+    raise KeyError(name)
+
+
+def _values_and_grads(geom_i, pose_i, geom_j, pose_j, kw, gen, create_graph=False):
+    pi = pose_i.detach().clone().requires_grad_()
+    pj = pose_j.detach().clone().requires_grad_()
+    params = [t for t in list(geom_i.parameters()) + list(geom_j.parameters())]
+    r = tg.growth_distance(geom_i, pi, geom_j, pj, **kw)
+    weights = [torch.randn(getattr(r, f).shape, generator=gen, dtype=F64) for f in FIELDS]
+    loss = sum((getattr(r, f) * w).sum() for f, w in zip(FIELDS, weights))
+    grads = torch.autograd.grad(loss, [pi, pj] + params, create_graph=create_graph)
+    return r, grads, (pi, pj, params)
+
+
+@needs_kernel
+@pytest.mark.parametrize("name", ["per-pair", "shared-pose_i", "broadcast", "compounds-warm",
+                                  "compounds-capped", "compound-j-shared-pose_i"])
+def test_pairs_kernel_matches_the_general_path(name):
+    """Values, statuses and every gradient (both poses, every piece's vertices and p) of the
+    one-call kernel and its compiled backward, against the general path (tensor-op set-up,
+    GrowthDistance's autograd rules), to 1e-10 in float64; elements that did not converge
+    carry exactly zero gradient."""
+    geom_i, pose_i, geom_j, pose_j, kw = _pairs_case(name, make_generator(80))
+    before = _kernels.calls.copy()
+    r_k, g_k, _ = _values_and_grads(geom_i, pose_i, geom_j, pose_j, kw, make_generator(1))
+    assert _kernels.calls["growth_distance_pairs"] == before["growth_distance_pairs"] + 1
+    assert _kernels.calls["growth_distance_pairs_vjp"] == \
+        before["growth_distance_pairs_vjp"] + 1
+    with general_kernel_path():
+        r_g, g_g, _ = _values_and_grads(geom_i, pose_i, geom_j, pose_j, kw, make_generator(1))
+    assert _kernels.calls["growth_distance_pairs"] == before["growth_distance_pairs"] + 1
+    assert torch.equal(r_k.status, r_g.status)  # (rotations rounded apart: +-1 iteration)
+    assert (r_k.iterations - r_g.iterations).abs().max() <= 1
+    for f in FIELDS:
+        torch.testing.assert_close(getattr(r_k, f), getattr(r_g, f), rtol=1e-10, atol=1e-10)
+    for a, b in zip(g_k, g_g):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-10 * max(1.0, float(b.abs().max())))
+    if name == "compounds-capped":
+        assert not r_k.converged.all() and r_k.converged.any()
+        assert (r_k.status == SolverStatus.DEGENERATE).sum() == 1
+        # an object pose whose every pair failed gets exactly zero gradient
+        dead = ~r_k.converged.reshape(20, -1).any(-1)
+        if bool(dead.any()):
+            assert bool((g_k[0].reshape(20, 7)[dead] == 0).all())
+
+
+@needs_kernel
+def test_pairs_kernel_gradcheck_and_double_backward():
+    """gradcheck of the compiled backward in float64 (poses, vertices, p), and a backward
+    taken with create_graph=True (it differentiates the general path) gives the general
+    path's second derivatives."""
+    gen = make_generator(81)
+    a = random_body(gen, n=8, p=6.0)  # buffers: replaced by the inputs below
+    b = random_body(gen, n=9, p=7.0)
+    pi, pj = random_pose((2,), gen, scale=0.1), random_pose((2,), gen, offset=(1.4, 0, 0))
+
+    def f(pi, pj, Va, pa):
+        a.vertices, a.p = Va, pa
+        r = tg.growth_distance(a, pi, b, pj)
+        return r.sigma, r.point, r.normal, r.witness_j
+
+    Va, pa = a.vertices.detach().clone(), a.p.detach().clone()
+    inputs = [t.clone().requires_grad_() for t in (pi, pj, Va, pa)]
+    before = _kernels.calls["growth_distance_pairs_vjp"]
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+    assert _kernels.calls["growth_distance_pairs_vjp"] > before
+
+    def hessian_row():
+        x = pj.clone().requires_grad_()
+        r = tg.growth_distance(a, pi, b, x)
+        (g,) = torch.autograd.grad(r.sigma.sum(), [x], create_graph=True)
+        (h,) = torch.autograd.grad(g[:, 0].sum(), [x])
+        return g.detach(), h
+
+    g_k, h_k = hessian_row()
+    with general_kernel_path():
+        g_g, h_g = hessian_row()
+    torch.testing.assert_close(g_k, g_g, rtol=0, atol=1e-12)
+    torch.testing.assert_close(h_k, h_g, rtol=1e-9, atol=1e-9)
+
+
+@needs_kernel
+def test_pairs_kernel_gradients_are_deterministic_and_thread_independent():
+    """Shared gradients (vertices, p, a shared pose) are summed per range and then in range
+    order: repeated runs are bitwise equal, and 1, 2 and 4 threads agree to rounding."""
+    gen = make_generator(82)
+    box, body = _bodies(gen)
+    pose_i, pose_j = random_pose((), gen, scale=0.02), random_pose((3000,), gen, scale=1.5)
+    threads = torch.get_num_threads()
+    out = {}
+    try:
+        for n in (1, 2, 4, 4):
+            torch.set_num_threads(n)
+            _, grads, _ = _values_and_grads(box, pose_i, body, pose_j, {}, make_generator(2))
+            if n in out:
+                assert all(torch.equal(a, b) for a, b in zip(grads, out[n]))
+            out[n] = grads
+    finally:
+        torch.set_num_threads(threads)
+    for n in (2, 4):
+        for a, b in zip(out[n], out[1]):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+
+
+@needs_kernel
+def test_pairs_kernel_float32_gradients_follow_float64():
+    gen = make_generator(83)
+    box, body = _bodies(gen)
+    pose_i, pose_j = random_pose((64,), gen, scale=0.02), random_pose((64,), gen, scale=1.5)
+    _, g64, _ = _values_and_grads(box, pose_i, body, pose_j, {}, make_generator(3))
+    box32, body32 = box.to(F32), body.to(F32)
+    pi = pose_i.float().requires_grad_()
+    pj = pose_j.float().requires_grad_()
+    r = tg.growth_distance(box32, pi, body32, pj)
+    gen3 = make_generator(3)  # the float64 run's weights: the same seed, the same order
+    ws = [torch.randn(getattr(r, f).shape, generator=gen3, dtype=F64).float() for f in FIELDS]
+    loss = sum((getattr(r, f) * w).sum() for f, w in zip(FIELDS, ws))
+    g32 = torch.autograd.grad(loss, [pi, pj, box32.vertices, box32.p, body32.vertices,
+                                     body32.p])
+    assert r.converged.all()
+    for a, b in zip(g32, g64):
+        torch.testing.assert_close(a.double(), b, rtol=0, atol=2e-3 * float(b.abs().max()))

@@ -9,12 +9,17 @@
 #include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <string.h>
 
 /* params[] layout (torchgpe/contact/_solver.py: kernel_params) */
 enum { P_TOL, P_STEP_TOL, P_ETA, P_DELTA0, P_DELTA_MAX, P_STEP_RESIDUAL_FACTOR,
        P_DIRECT_BUDGET, P_STAGE_BUDGET, P_STAGE_TOL, P_P0, P_P_FACTOR, P_MAX_ITERATIONS,
        P_ST_CONVERGED, P_ST_MAX_ITERATIONS, P_ST_NUMERICAL, P_ST_DEGENERATE, P_CERTIFY_TOL,
        P_COUNT };
+
+/* growth_distance's input checks (tg_gd_pairs): a code per failed check */
+enum { CHECK_OK, CHECK_POSE_NONFINITE, CHECK_POSE_ZERO_QUAT, CHECK_P, CHECK_VERTICES_NONFINITE,
+       CHECK_CENTRE_OUTSIDE };
 
 #define MAX_THREADS 64
 #define MIN_PAIRS_PER_THREAD 256 /* below this a thread costs more than it saves */

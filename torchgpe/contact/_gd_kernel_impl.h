@@ -609,6 +609,7 @@ typedef struct {
     int64_t n_max, k, m_i, n_i, m_j, n_j;
     const double *prm;
     const REAL *X, *dX, *V_i, *p_i, *c_i, *Xj, *V_j, *p_j, *c_j, *x0;
+    int64_t X_stride, Xj_stride; /* 7 per object, or 0: one pose shared by all */
     REAL deg2;
     REAL *sigma, *x, *point, *wit_i, *wit_j, *res, *d_sigma, *d_x, *d_point;
     int64_t *iters, *status;
@@ -641,6 +642,28 @@ static void FN(quat_matrix)(const REAL *q, const REAL *dq, REAL *R, REAL *dR) {
     dR[8] = -4 * (x * dx + y * dy);
 }
 
+/* A pair's frame: R_i of the pose X, the world growth centres cw_i = t_i + R_i c_i and
+ * cw_j = t_j + R_j c_j, the centre distance and the unit direction dh = (cw_i - cw_j) /
+ * dist (-e_x, dist = 0 where dist^2 <= deg2). Returns whether the pair is degenerate. */
+static int FN(pair_frame)(const REAL *X, const REAL *Xj, const REAL *c_i, const REAL *c_j,
+                          const REAL *Rj, REAL deg2, REAL *Ri, REAL *cw_i, REAL *cw_j,
+                          REAL *dh, REAL *dist) {
+    REAL dvec[3];
+    FN(quat_matrix)(X + 3, 0, Ri, 0);
+    FN(mv)(Ri, c_i, cw_i);
+    FN(mv)(Rj, c_j, cw_j);
+    for (int q = 0; q < 3; ++q) {
+        cw_i[q] += X[q];
+        cw_j[q] += Xj[q];
+        dvec[q] = cw_i[q] - cw_j[q];
+    }
+    const REAL dd = FN(dot)(dvec, dvec);
+    const int degenerate = dd <= deg2;
+    *dist = degenerate ? 0 : SQRT(dd);
+    for (int q = 0; q < 3; ++q) dh[q] = degenerate ? (q == 0 ? -1 : 0) : dvec[q] / *dist;
+    return degenerate;
+}
+
 static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(posed_t) *J = (const FN(posed_t) *)ctx;
     REAL *scratch = (REAL *)malloc(sizeof(REAL) * 2 * (size_t)(J->n_max > 0 ? J->n_max : 1));
@@ -654,20 +677,11 @@ static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) 
     FN(quat_matrix)(J->Xj + 3, 0, Rj, 0);
     for (int64_t b = lo; b < hi; ++b) {
         const int64_t o = b / per, a = (b / J->m_j) % J->m_i, c = b % J->m_j;
-        const REAL *X = J->X + 7 * o;
-        REAL Ri[9], cw_i[3], cw_j[3], dvec[3], dh[3];
-        FN(quat_matrix)(X + 3, 0, Ri, 0);
-        FN(mv)(Ri, J->c_i + 3 * a, cw_i);
-        FN(mv)(Rj, J->c_j + 3 * c, cw_j);
-        for (int q = 0; q < 3; ++q) {
-            cw_i[q] += X[q];
-            cw_j[q] += J->Xj[q];
-            dvec[q] = cw_i[q] - cw_j[q];
-        }
-        const REAL dd = FN(dot)(dvec, dvec);
-        const int degenerate = dd <= J->deg2;
-        const REAL dist = degenerate ? 0 : SQRT(dd);
-        for (int q = 0; q < 3; ++q) dh[q] = degenerate ? (q == 0 ? -1 : 0) : dvec[q] / dist;
+        const REAL *X = J->X + J->X_stride * o, *Xj = J->Xj + J->Xj_stride * o;
+        REAL Ri[9], cw_i[3], cw_j[3], dh[3], dist;
+        if (J->Xj_stride) FN(quat_matrix)(Xj + 3, 0, Rj, 0);
+        const int degenerate = FN(pair_frame)(X, Xj, J->c_i + 3 * a, J->c_j + 3 * c, Rj,
+                                              J->deg2, Ri, cw_i, cw_j, dh, &dist);
         FN(sol_t) S;
         FN(solve_one)(Ri, Rj, dh, J->V_i + 3 * J->n_i * a, J->n_i, J->p_i[a],
                       J->V_j + 3 * J->n_j * c, J->n_j, J->p_j[c], J->x0 ? J->x0 + 3 * b : 0,
@@ -742,8 +756,8 @@ int64_t FN(tg_gd_posed)(int64_t Bo, int64_t nthreads, const double *prm, const R
                         REAL *wit_i, REAL *wit_j, int64_t *iters, REAL *res, int64_t *status,
                         REAL *d_sigma, REAL *d_x, REAL *d_point) {
     FN(posed_t) job = {n_i > n_j ? n_i : n_j, k, m_i, n_i, m_j, n_j, prm, X, dX, V_i, p_i,
-                       c_i, Xj, V_j, p_j, c_j, x0, (REAL)deg2, sigma, x, point, wit_i, wit_j,
-                       res, d_sigma, d_x, d_point, iters, status};
+                       c_i, Xj, V_j, p_j, c_j, x0, 7, 0, (REAL)deg2, sigma, x, point, wit_i,
+                       wit_j, res, d_sigma, d_x, d_point, iters, status};
     return FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
 }
 
@@ -764,6 +778,369 @@ int64_t FN(tg_gd_solve)(int64_t B, int64_t nthreads, const double *prm, const RE
                      y, Ainv, xl_i, h_i, s_i, H_i, w_i, e_i, lu_i,
                      xl_j, h_j, s_j, H_j, w_j, e_j, lu_j};
     return FN(parallel_for)(FN(run), &job, B, nthreads);
+}
+
+/* ---- differentiable pairs (growth_distance's autograd path on the CPU): checks, forward
+ * from poses and raw vertices, and the reverse-mode product of the whole map */
+
+/* The checks of growth_distance's contract, once per call. Returns 0 or a positive code
+ * (CHECK_*, for which body or pose) that Python turns into its ValueError. */
+static int64_t FN(check_poses)(const REAL *X, int64_t count) {
+    for (int64_t o = 0; o < count; ++o) {
+        const REAL *x = X + 7 * o;
+        REAL amax = 0;
+        for (int q = 0; q < 7; ++q)
+            if (!isfinite(x[q])) return CHECK_POSE_NONFINITE;
+        for (int q = 3; q < 7; ++q) amax = fabs(x[q]) > amax ? fabs(x[q]) : amax;
+        if (!(amax > 0)) return CHECK_POSE_ZERO_QUAT;
+    }
+    return CHECK_OK;
+}
+
+/* centred vertices Vc = V - o (o NULL: V as is) of m pieces, checked: p > 2 and finite,
+ * finite vertices, and along each of the 26 directions of a cube's faces, edges and
+ * corners some vertex lies beyond the centre (growth_distance._check_vertices) */
+static int64_t FN(centred_body)(int64_t m, int64_t n, const REAL *V, const REAL *o,
+                                const REAL *p, REAL *Vc, REAL *scale) {
+    for (int64_t a = 0; a < m; ++a)
+        if (!(isfinite(p[a]) && p[a] > 2)) return CHECK_P;
+    for (int64_t t = 0; t < m * n * 3; ++t)
+        if (!isfinite(V[t])) return CHECK_VERTICES_NONFINITE;
+    REAL big = 0;
+    for (int64_t a = 0; a < m; ++a) {
+        for (int64_t v = 0; v < n; ++v)
+            for (int q = 0; q < 3; ++q) {
+                REAL c = V[3 * (a * n + v) + q] - (o ? o[3 * a + q] : 0);
+                Vc[3 * (a * n + v) + q] = c;
+                big = fabs(c) > big ? fabs(c) : big;
+            }
+        for (int d = 0; d < 27; ++d) {
+            const REAL dir[3] = {(REAL)(d / 9 - 1), (REAL)((d / 3) % 3 - 1), (REAL)(d % 3 - 1)};
+            if (d == 13) continue; /* (0, 0, 0) */
+            REAL reach = -INFINITY;
+            for (int64_t v = 0; v < n; ++v) {
+                REAL r = FN(dot)(Vc + 3 * (a * n + v), dir);
+                reach = r > reach ? r : reach;
+            }
+            if (!(reach > 0)) return CHECK_CENTRE_OUTSIDE;
+        }
+    }
+    *scale = big;
+    return CHECK_OK;
+}
+
+/* Checks, centred copies and deg2 for a pairs call. Returns 0, -1 (memory) or a code
+ * 10 * which + CHECK_* (which: 1 pose_i, 2 pose_j, 3 geom_i, 4 geom_j). */
+static int64_t FN(pairs_setup)(int64_t Bo, const REAL *X, int64_t X_stride, const REAL *Xj,
+                               int64_t Xj_stride, int64_t m_i, int64_t n_i, const REAL *V_i,
+                               const REAL *o_i, const REAL *p_i, int64_t m_j, int64_t n_j,
+                               const REAL *V_j, const REAL *o_j, const REAL *p_j,
+                               double deg_rel, REAL **Vc, REAL *deg2) {
+    int64_t rc;
+    if ((rc = FN(check_poses)(X, X_stride ? Bo : 1))) return 10 + rc;
+    if ((rc = FN(check_poses)(Xj, Xj_stride ? Bo : 1))) return 20 + rc;
+    *Vc = (REAL *)malloc(sizeof(REAL) * 3 * (size_t)(m_i * n_i + m_j * n_j));
+    if (!*Vc) return -1;
+    REAL s_i = 0, s_j = 0;
+    if ((rc = FN(centred_body)(m_i, n_i, V_i, o_i, p_i, *Vc, &s_i))) rc += 30;
+    else if ((rc = FN(centred_body)(m_j, n_j, V_j, o_j, p_j, *Vc + 3 * m_i * n_i, &s_j)))
+        rc += 40;
+    if (rc) {
+        free(*Vc);
+        *Vc = 0;
+        return rc;
+    }
+    REAL scale = s_i > s_j ? s_i : s_j, d = (REAL)deg_rel * scale;
+    *deg2 = d * d;
+    return 0;
+}
+
+/* growth_distance of Bo pose pairs (X (Bo or 1, 7) by X_stride 7 or 0, likewise Xj)
+ * between the m_i pieces of body i (raw vertices V_i (m_i, n_i, 3) minus offsets o_i
+ * (m_i, 3) or NULL, exponents p_i (m_i,), growth centres c_i (m_i, 3)) and the m_j of body
+ * j; pairs and outputs as tg_gd_posed (B = Bo m_i m_j, piece j fastest). The inputs are
+ * checked first (see pairs_setup for the return codes). */
+int64_t FN(tg_gd_pairs)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
+                        int64_t X_stride, const REAL *Xj, int64_t Xj_stride, int64_t m_i,
+                        int64_t n_i, const REAL *V_i, const REAL *o_i, const REAL *p_i,
+                        const REAL *c_i, int64_t m_j, int64_t n_j, const REAL *V_j,
+                        const REAL *o_j, const REAL *p_j, const REAL *c_j, double deg_rel,
+                        const REAL *x0, REAL *sigma, REAL *x, REAL *point, REAL *wit_i,
+                        REAL *wit_j, int64_t *iters, REAL *res, int64_t *status) {
+    REAL *Vc, deg2;
+    int64_t rc = FN(pairs_setup)(Bo, X, X_stride, Xj, Xj_stride, m_i, n_i, V_i, o_i, p_i, m_j,
+                                 n_j, V_j, o_j, p_j, deg_rel, &Vc, &deg2);
+    if (rc) return rc;
+    FN(posed_t) job = {n_i > n_j ? n_i : n_j, 0, m_i, n_i, m_j, n_j, prm, X, 0, Vc, p_i,
+                       c_i, Xj, Vc + 3 * m_i * n_i, p_j, c_j, x0, X_stride, Xj_stride, deg2,
+                       sigma, x, point, wit_i, wit_j, res, 0, 0, 0, iters, status};
+    rc = FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
+    free(Vc);
+    return rc;
+}
+
+/* the cotangent of the unit quaternion map: g_q = dR/dq^T G for R(q / |q|), G (9) */
+static void FN(quat_vjp)(const REAL *q, const REAL *G, REAL *gq) {
+    REAL amax = 0;
+    for (int i = 0; i < 4; ++i) amax = fabs(q[i]) > amax ? fabs(q[i]) : amax;
+    REAL qs[4] = {q[0] / amax, q[1] / amax, q[2] / amax, q[3] / amax};
+    REAL nq = SQRT(qs[0] * qs[0] + qs[1] * qs[1] + qs[2] * qs[2] + qs[3] * qs[3]);
+    REAL w = qs[0] / nq, x = qs[1] / nq, y = qs[2] / nq, z = qs[3] / nq;
+    nq *= amax;
+    REAL gw = 2 * (-z * G[1] + y * G[2] + z * G[3] - x * G[5] - y * G[6] + x * G[7]);
+    REAL gx = 2 * (y * G[1] + z * G[2] + y * G[3] - 2 * x * G[4] - w * G[5] + z * G[6] +
+                   w * G[7] - 2 * x * G[8]);
+    REAL gy = 2 * (-2 * y * G[0] + x * G[1] + w * G[2] + x * G[3] + z * G[5] - w * G[6] +
+                   z * G[7] - 2 * y * G[8]);
+    REAL gz = 2 * (-2 * z * G[0] - w * G[1] + x * G[2] + w * G[3] - 2 * z * G[4] + y * G[5] +
+                   x * G[6] + y * G[7]);
+    REAL ud = w * gw + x * gx + y * gy + z * gz; /* through u = q / |q| */
+    gq[0] = (gw - w * ud) / nq;
+    gq[1] = (gx - x * ud) / nq;
+    gq[2] = (gy - y * ud) / nq;
+    gq[3] = (gz - z * ud) / nq;
+}
+
+/* the vjp of a centred body's support point s(xl; V, p) with local cotangent g
+ * (geometry._support.support_vjp_params), accumulated into gV (n, 3) and gp (1) */
+static void FN(support_vjp)(const FN(body_t) *b, const REAL *xl, REAL h, const REAL *s,
+                            const REAL *w, const REAL *e, const REAL *lu, const REAL *g,
+                            REAL *gV, REAL *gp) {
+    const REAL pm1 = b->p - 1, sg = FN(dot)(s, g), c = pm1 / h;
+    REAL m[3] = {0, 0, 0}, L = 0;
+    for (int64_t k = 0; k < b->n; ++k) {
+        if (w[k] == 0) continue;
+        const REAL *v = b->V + 3 * k;
+        const REAL coef = c * (e[k] * FN(dot)(v, g) - sg * w[k]);
+        for (int q = 0; q < 3; ++q) gV[3 * k + q] += coef * xl[q] + w[k] * g[q];
+        const REAL wl = w[k] * lu[k];
+        for (int q = 0; q < 3; ++q) m[q] += wl * v[q];
+        L += wl * EXP(lu[k]);
+    }
+    *gp += FN(dot)(g, m) - pm1 / b->p * L * sg;
+}
+
+typedef struct {
+    int64_t n_max, Bo, m_i, n_i, m_j, n_j, X_stride, Xj_stride;
+    const double *prm;
+    const REAL *X, *Xj, *V_i, *p_i, *c_i, *V_j, *p_j, *c_j;
+    REAL deg2;
+    const REAL *sigma, *x, *g_sigma, *g_x, *g_point, *g_wi, *g_wj;
+    const int64_t *status;
+    REAL *gX, *gXj, *gV_i, *gp_i, *gV_j, *gp_j;
+    int64_t nthreads;   /* the ranges: [Bo t / nthreads, Bo (t + 1) / nthreads) */
+    REAL **partial;     /* (nthreads) each range's private sums of the shared gradients */
+} FN(pairs_vjp_t);
+
+/* one range of objects [lo, hi): shared gradients (vertices, exponents, a shared pose)
+ * go to the range's private buffer, summed in range order afterwards (so that the result
+ * does not depend on which thread finishes first) */
+static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
+    const FN(pairs_vjp_t) *J = (const FN(pairs_vjp_t) *)ctx;
+    const int64_t m_i = J->m_i, n_i = J->n_i, m_j = J->m_j, n_j = J->n_j;
+    const int64_t nV_i = 3 * m_i * n_i, nV_j = 3 * m_j * n_j;
+    const int64_t n_acc = nV_i + m_i + nV_j + m_j + 14;
+    REAL *acc = (REAL *)calloc((size_t)n_acc, sizeof(REAL));
+    REAL *scratch = (REAL *)malloc(sizeof(REAL) * (size_t)(2 * J->n_max + 3 * n_i + 3 * n_j + 1));
+    int64_t slot = 0;
+    while (slot + 1 < J->nthreads && J->Bo * (slot + 1) / J->nthreads <= lo)
+        ++slot;
+    if (!acc || !scratch) {
+        free(acc);
+        free(scratch);
+        *failed = 1;
+        return;
+    }
+    J->partial[slot] = acc;
+    REAL *aV_i = acc, *ap_i = aV_i + nV_i, *aV_j = ap_i + m_i, *ap_j = aV_j + nV_j;
+    REAL *aX = ap_j + m_j, *aXj = aX + 7;
+    REAL *w_i = scratch + 2 * J->n_max, *e_i = w_i + n_i, *lu_i = e_i + n_i;
+    REAL *w_j = lu_i + n_i, *e_j = w_j + n_j, *lu_j = e_j + n_j;
+    const int64_t conv = (int64_t)J->prm[P_ST_CONVERGED], per = m_i * m_j;
+    static const REAL zero3[3] = {0, 0, 0};
+    for (int64_t o = lo; o < hi; ++o) {
+        const REAL *X = J->X + J->X_stride * o, *Xj = J->Xj + J->Xj_stride * o;
+        REAL *gX = J->X_stride ? J->gX + 7 * o : aX, *gXj = J->Xj_stride ? J->gXj + 7 * o : aXj;
+        REAL GRi[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0}, GRj[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+        REAL Rj[9];
+        FN(quat_matrix)(Xj + 3, 0, Rj, 0);
+        int any = 0;
+        for (int64_t pc = 0; pc < per; ++pc) {
+            const int64_t b = o * per + pc, a = pc / m_j, c = pc % m_j;
+            if (J->status[b] != conv) continue; /* no derivative at all (the contract) */
+            any = 1;
+            REAL Ri[9], cw_i[3], cw_j[3], dh[3], dist;
+            FN(pair_frame)(X, Xj, J->c_i + 3 * a, J->c_j + 3 * c, Rj, J->deg2, Ri, cw_i, cw_j,
+                           dh, &dist);
+            FN(body_t) bi, bj;
+            bi.V = J->V_i + 3 * n_i * a;
+            bi.n = n_i;
+            bj.V = J->V_j + 3 * n_j * c;
+            bj.n = n_j;
+            FN(set_p)(&bi, J->p_i[a]);
+            FN(set_p)(&bj, J->p_j[c]);
+            const REAL *x = J->x + 3 * b;
+            const REAL sigma = J->sigma[b], sig = sigma / dist;
+            REAL xl_i[3], xl_j[3], s_i[3], s_j[3], Hi[6], Hj[6], a_i[3], a_j[3], y[3];
+            FN(mtv)(Ri, x, xl_i);
+            FN(mtv)(Rj, x, xl_j);
+            for (int q = 0; q < 3; ++q) xl_j[q] = -xl_j[q];
+            const REAL h_i = FN(support)(&bi, xl_i, s_i, Hi, scratch, scratch + J->n_max, w_i,
+                                         e_i, lu_i);
+            const REAL h_j = FN(support)(&bj, xl_j, s_j, Hj, scratch, scratch + J->n_max, w_j,
+                                         e_j, lu_j);
+            FN(mv)(Ri, s_i, a_i);
+            FN(mv)(Rj, s_j, a_j);
+            for (int q = 0; q < 3; ++q) y[q] = a_i[q] - a_j[q];
+            /* A_hat^-1 in the world (solve_one's terms) */
+            REAL Rij[9], Hc[6], A[6], Ainv_l[6], Ainv[6];
+            for (int r = 0; r < 3; ++r)
+                for (int cc = 0; cc < 3; ++cc)
+                    Rij[3 * r + cc] = Ri[r] * Rj[cc] + Ri[3 + r] * Rj[3 + cc] + Ri[6 + r] * Rj[6 + cc];
+            FN(congruence)(Rij, Hj, Hc);
+            for (int q = 0; q < 6; ++q) A[q] = sig * (Hi[q] + Hc[q]);
+            FN(bordered_inverse)(A, xl_i, Ainv_l);
+            FN(congruence)(Ri, Ainv_l, Ainv);
+            /* output cotangents -> those of (x, sig, a_i, a_j) and of the centres */
+            const REAL *gs = J->g_sigma ? J->g_sigma + b : 0;
+            const REAL *gx = J->g_x ? J->g_x + 3 * b : zero3;
+            const REAL *gpt = J->g_point ? J->g_point + 3 * b : zero3;
+            const REAL *gwi = J->g_wi ? J->g_wi + 3 * b : zero3;
+            const REAL *gwj = J->g_wj ? J->g_wj + 3 * b : zero3;
+            const REAL g_sigma = (gs ? *gs : 0) + FN(dot)(gpt, a_i);
+            REAL g_ai[3], g_cwi[3], g_cwj[3];
+            for (int q = 0; q < 3; ++q) {
+                g_ai[q] = sigma * gpt[q] + gwi[q];
+                g_cwi[q] = gpt[q] + gwi[q];
+                g_cwj[q] = gwj[q];
+            }
+            const REAL g_dist = g_sigma * sig, g_sig = g_sigma * dist;
+            /* GrowthDistance.backward */
+            REAL la[3], t1[3], t2[3], gxt[3], bb[3], cot[3], cy_i[3], cy_j[3], g_i[3], g_j[3];
+            FN(mtv)(Ri, g_ai, la);
+            FN(smv)(Hi, la, t1);
+            FN(mv)(Ri, t1, t2);
+            for (int q = 0; q < 3; ++q) gxt[q] = gx[q] + t2[q];
+            FN(mtv)(Rj, gwj, la);
+            FN(smv)(Hj, la, t1);
+            FN(mv)(Rj, t1, t2);
+            for (int q = 0; q < 3; ++q) gxt[q] -= t2[q];
+            FN(smv)(Ainv, gxt, bb);
+            const REAL cc = (g_sig - FN(dot)(y, bb)) / FN(dot)(x, y);
+            for (int q = 0; q < 3; ++q) {
+                cot[q] = -(bb[q] + cc * x[q]);
+                cy_i[q] = sig * cot[q] + g_ai[q];
+                cy_j[q] = -sig * cot[q] + gwj[q];
+            }
+            FN(mtv)(Ri, cy_i, g_i);
+            FN(mtv)(Rj, cy_j, g_j);
+            REAL Hg_i[3], Hg_j[3];
+            FN(smv)(Hi, g_i, Hg_i);
+            FN(smv)(Hj, g_j, Hg_j);
+            FN(support_vjp)(&bi, xl_i, h_i, s_i, w_i, e_i, lu_i, g_i,
+                            J->gV_i ? aV_i + 3 * n_i * a : aV_i, J->gp_i ? ap_i + a : ap_i);
+            FN(support_vjp)(&bj, xl_j, h_j, s_j, w_j, e_j, lu_j, g_j,
+                            J->gV_j ? aV_j + 3 * n_j * c : aV_j, J->gp_j ? ap_j + c : ap_j);
+            /* dh = dvec / dist, dvec = cw_i - cw_j */
+            const REAL cd = FN(dot)(cot, dh);
+            for (int q = 0; q < 3; ++q) {
+                const REAL gdv = (cot[q] - cd * dh[q]) / dist + g_dist * dh[q];
+                g_cwi[q] += gdv;
+                g_cwj[q] -= gdv;
+            }
+            /* the centres cw = t + R c and the arms' rotations */
+            const REAL *ci = J->c_i + 3 * a, *cj = J->c_j + 3 * c;
+            for (int r = 0; r < 3; ++r) {
+                gX[r] += g_cwi[r];
+                gXj[r] += g_cwj[r];
+                for (int q = 0; q < 3; ++q) {
+                    GRi[3 * r + q] += cy_i[r] * s_i[q] + x[r] * Hg_i[q] + g_cwi[r] * ci[q];
+                    GRj[3 * r + q] += cy_j[r] * s_j[q] - x[r] * Hg_j[q] + g_cwj[r] * cj[q];
+                }
+            }
+        }
+        if (!any) continue;
+        REAL gq[4];
+        FN(quat_vjp)(X + 3, GRi, gq);
+        for (int q = 0; q < 4; ++q) gX[3 + q] += gq[q];
+        FN(quat_vjp)(Xj + 3, GRj, gq);
+        for (int q = 0; q < 4; ++q) gXj[3 + q] += gq[q];
+    }
+    free(scratch); /* acc stays, for the entry's ordered sum */
+}
+
+/* The reverse-mode product of tg_gd_pairs: from the cotangents of (sigma (B), x, point,
+ * witness_i, witness_j (B, 3); NULL for none) at a solution (sigma, x, status from
+ * tg_gd_pairs, same inputs), the gradients to the poses gX, gXj (shaped like X, Xj), the raw
+ * vertices gV_i, gV_j (m, n, 3) and the exponents gp_i, gp_j (m,); any gradient may be NULL
+ * (not wanted). All are overwritten. Elements that did not converge contribute nothing.
+ * Returns 0, -1 (memory), or a check code as tg_gd_pairs. */
+int64_t FN(tg_gd_pairs_vjp)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
+                            int64_t X_stride, const REAL *Xj, int64_t Xj_stride, int64_t m_i,
+                            int64_t n_i, const REAL *V_i, const REAL *o_i, const REAL *p_i,
+                            const REAL *c_i, int64_t m_j, int64_t n_j, const REAL *V_j,
+                            const REAL *o_j, const REAL *p_j, const REAL *c_j, double deg_rel,
+                            const REAL *sigma, const REAL *x, const int64_t *status,
+                            const REAL *g_sigma, const REAL *g_x, const REAL *g_point,
+                            const REAL *g_wi, const REAL *g_wj, REAL *gX, REAL *gXj,
+                            REAL *gV_i, REAL *gp_i, REAL *gV_j, REAL *gp_j) {
+    REAL *Vc, deg2;
+    int64_t rc = FN(pairs_setup)(Bo, X, X_stride, Xj, Xj_stride, m_i, n_i, V_i, o_i, p_i, m_j,
+                                 n_j, V_j, o_j, p_j, deg_rel, &Vc, &deg2);
+    if (rc) return rc;
+    if (gX) memset(gX, 0, sizeof(REAL) * 7 * (size_t)(X_stride ? Bo : 1));
+    if (gXj) memset(gXj, 0, sizeof(REAL) * 7 * (size_t)(Xj_stride ? Bo : 1));
+    if (gV_i) memset(gV_i, 0, sizeof(REAL) * 3 * (size_t)(m_i * n_i));
+    if (gp_i) memset(gp_i, 0, sizeof(REAL) * (size_t)m_i);
+    if (gV_j) memset(gV_j, 0, sizeof(REAL) * 3 * (size_t)(m_j * n_j));
+    if (gp_j) memset(gp_j, 0, sizeof(REAL) * (size_t)m_j);
+    /* per-object pose gradients that are not wanted go to a scrap row per object: keep
+     * them real buffers so that the range function needs no tests */
+    REAL *tmpX = 0, *tmpXj = 0;
+    if (!gX && X_stride) tmpX = (REAL *)malloc(sizeof(REAL) * 7 * (size_t)Bo);
+    if (!gXj && Xj_stride) tmpXj = (REAL *)malloc(sizeof(REAL) * 7 * (size_t)Bo);
+    if ((!gX && X_stride && !tmpX) || (!gXj && Xj_stride && !tmpXj)) {
+        free(Vc); free(tmpX); free(tmpXj);
+        return -1;
+    }
+    if (tmpX) memset(tmpX, 0, sizeof(REAL) * 7 * (size_t)Bo);
+    if (tmpXj) memset(tmpXj, 0, sizeof(REAL) * 7 * (size_t)Bo);
+    /* the thread count parallel_for will use (it clamps the same way) */
+    if (nthreads > Bo / MIN_PAIRS_PER_THREAD) nthreads = Bo / MIN_PAIRS_PER_THREAD;
+    if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
+    if (nthreads < 1) nthreads = 1;
+    REAL *partial[MAX_THREADS];
+    for (int64_t t = 0; t < MAX_THREADS; ++t) partial[t] = 0;
+    FN(pairs_vjp_t) job = {n_i > n_j ? n_i : n_j, Bo, m_i, n_i, m_j, n_j, X_stride, Xj_stride,
+                           prm, X, Xj, Vc, p_i, c_i, Vc + 3 * m_i * n_i, p_j, c_j, deg2, sigma,
+                           x, g_sigma, g_x, g_point, g_wi, g_wj, status,
+                           gX ? gX : tmpX, gXj ? gXj : tmpXj, gV_i, gp_i, gV_j, gp_j, nthreads,
+                           partial};
+    rc = FN(parallel_for)(FN(run_pairs_vjp), &job, Bo, nthreads);
+    const int64_t nV_i = 3 * m_i * n_i, nV_j = 3 * m_j * n_j;
+    for (int64_t t = 0; t < nthreads; ++t) { /* in range order: deterministic */
+        REAL *acc = partial[t];
+        if (!acc) continue;
+        REAL *aV_i = acc, *ap_i = aV_i + nV_i, *aV_j = ap_i + m_i, *ap_j = aV_j + nV_j;
+        REAL *aX = ap_j + m_j, *aXj = aX + 7;
+        if (gV_i)
+            for (int64_t q = 0; q < nV_i; ++q) gV_i[q] += aV_i[q];
+        if (gp_i)
+            for (int64_t q = 0; q < m_i; ++q) gp_i[q] += ap_i[q];
+        if (gV_j)
+            for (int64_t q = 0; q < nV_j; ++q) gV_j[q] += aV_j[q];
+        if (gp_j)
+            for (int64_t q = 0; q < m_j; ++q) gp_j[q] += ap_j[q];
+        if (!X_stride && gX)
+            for (int q = 0; q < 7; ++q) gX[q] += aX[q];
+        if (!Xj_stride && gXj)
+            for (int q = 0; q < 7; ++q) gXj[q] += aXj[q];
+        free(acc);
+    }
+    free(Vc);
+    free(tmpX);
+    free(tmpXj);
+    return rc;
 }
 
 #undef FN

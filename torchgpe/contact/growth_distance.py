@@ -17,7 +17,8 @@ from .._validation import (all_true, check_float_tensor, check_int, check_same_d
 from ..geometry._support import support_jvp_params, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix, quaternion_to_matrix_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
-from ._kernel import kernel_posed, kernel_solve, use_kernel
+from ._kernel import (PairsCheckError, PairsSpec, kernel_pairs, kernel_pairs_vjp, kernel_posed,
+                      kernel_solve, use_kernel)
 from ._solver import (_sym33, _sym_mv, ellipsoid_guess, newton_direction, posed_support_terms, solution_terms,
                       solve_growth_distance)
 
@@ -393,8 +394,15 @@ def _prepare(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal
              dpose_i=None) -> _Pairs:
     """Validate, broadcast and flatten the inputs of :func:`growth_distance` (and tangents
     ``dpose_i (..., k, 7)`` of ``pose_i``, for :func:`growth_distance_tangent`)."""
-    (V_i, p_i, c_i, comp_i), (V_j, p_j, c_j, comp_j), tol = _check_args(
-        geom_i, pose_i, geom_j, pose_j, max_iterations, tol)
+    body_i, body_j, tol = _check_args(geom_i, pose_i, geom_j, pose_j, max_iterations, tol)
+    return _prepare_bodies(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial_normal,
+                           dpose_i)
+
+
+def _prepare_bodies(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial_normal,
+                    dpose_i=None) -> _Pairs:
+    """:func:`_prepare` for checked bodies ``(V, p, c, compound)`` (:func:`_pieces`)."""
+    (V_i, p_i, c_i, comp_i), (V_j, p_j, c_j, comp_j) = body_i, body_j
     dtype = V_i.dtype
 
     try:
@@ -464,6 +472,150 @@ def _prepare(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal
                   int(max_iterations), tol, tangents)
 
 
+def _raw_body(geom):
+    """``(vertices, offsets, p, centres, pieces, compound)`` for the kernel: a body's own raw
+    vertices (n, 3) with its centre as the offset, or a compound's stacked, centred ones."""
+    if isinstance(geom, SupportGeometry):
+        return geom.vertices, geom.center, geom.p, geom.center, 1, False
+    if isinstance(geom, SupportCompound):
+        V, p, c = geom.stacked()
+        return V, None, p, c, V.shape[0], True
+    return None
+
+
+def _kernel_applies(tensors) -> bool:
+    """Whether the pairs kernel can take these tensors (CPU, one float dtype, no forward AD
+    or functorch transform in effect: those take the general path)."""
+    t0 = tensors[0]
+    if not use_kernel(t0):
+        return False
+    for t in tensors:
+        if t.dtype != t0.dtype or t.device != t0.device:
+            return False
+    if torch.autograd.forward_ad._current_level >= 0:
+        return False
+    try:
+        return torch._C._functorch.peek_interpreter_stack() is None
+    except AttributeError:  # pragma: no cover - older torch
+        return False
+
+
+class _KernelPairs(torch.autograd.Function):
+    """:func:`growth_distance` on the CPU kernel, from the poses and the raw vertices, with
+    a compiled backward (``tg_gd_pairs_vjp``: the rule of :meth:`GrowthDistance.backward`
+    composed with the centres, the rotations and the outputs' maps). A backward that is
+    itself differentiated (``create_graph=True``) re-runs the general path and
+    differentiates that instead, so that higher derivatives stay exact."""
+
+    @staticmethod
+    def forward(ctx, X, Xj, V_i, p_i, V_j, p_j, spec, bodies):
+        outs = kernel_pairs(spec, X, Xj, V_i, p_i, V_j, p_j)
+        sigma, x, status = outs[0], outs[1], outs[7]
+        ctx.spec, ctx.bodies = spec, bodies
+        ctx.set_materialize_grads(False)  # unused outputs: no zero cotangents
+        ctx.save_for_backward(X, Xj, V_i, p_i, V_j, p_j, sigma, x, status)
+        ctx.mark_non_differentiable(*outs[5:])
+        return outs
+
+    @staticmethod
+    def backward(ctx, g_sigma, g_x, g_point, g_wi, g_wj, *unused):
+        X, Xj, V_i, p_i, V_j, p_j, sigma, x, status = ctx.saved_tensors
+        needs = ctx.needs_input_grad[:6]
+        cots = (g_sigma, g_x, g_point, g_wi, g_wj)
+        if torch.is_grad_enabled():  # create_graph: differentiate the general path
+            return _KernelPairs._differentiable_backward(ctx, (X, Xj, V_i, p_i, V_j, p_j),
+                                                         cots, needs)
+        grads = kernel_pairs_vjp(ctx.spec, X, Xj, V_i, p_i, V_j, p_j, sigma, x, status, cots,
+                                 needs)
+        return (*grads, None, None)
+
+    @staticmethod
+    def _differentiable_backward(ctx, inputs, cots, needs):
+        spec = ctx.spec
+        X, Xj, V_i, p_i, V_j, p_j = inputs
+
+        def body(V, o, p, c, m, comp):
+            Vc = (V - o if o is not None else V).reshape(m, V.shape[-2], 3)
+            return Vc, p.reshape(m), c.reshape(m, 3), comp
+
+        (_, o_i, _, c_i, m_i, comp_i), (_, o_j, _, c_j, m_j, comp_j) = ctx.bodies
+        r = _general(body(V_i, o_i, p_i, c_i, m_i, comp_i), X,
+                     body(V_j, o_j, p_j, c_j, m_j, comp_j), Xj, spec.max_iterations, spec.tol,
+                     None if spec.x0 is None else spec.x0.reshape(spec.out_shape + (3,)))
+        outs = (r.sigma, r.normal, r.point, r.witness_i, r.witness_j)
+        pairs = [(o, g) for o, g in zip(outs, cots) if g is not None]
+        wanted = [t for t, need in zip(inputs, needs) if need]
+        got = iter(torch.autograd.grad([o for o, _ in pairs], wanted, [g for _, g in pairs],
+                                       create_graph=True, allow_unused=True))
+        grads = [next(got) if need else None for need in needs]
+        grads = [torch.zeros_like(t) if need and g is None else g
+                 for t, g, need in zip(inputs, grads, needs)]
+        return (*grads, None, None)
+
+
+def _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal):
+    """:func:`growth_distance` as one kernel call (and one compiled backward), with every
+    check of the contract done inside the kernel; None where it does not apply (another
+    device or dtype, forward AD, a functorch transform, or arguments that the general path
+    must reject with its own message)."""
+    if not (isinstance(pose_i, torch.Tensor) and isinstance(pose_j, torch.Tensor)) or \
+            pose_i.ndim == 0 or pose_j.ndim == 0 or pose_i.shape[-1] != 7 or \
+            pose_j.shape[-1] != 7:
+        return None
+    raw_i, raw_j = _raw_body(geom_i), _raw_body(geom_j)
+    if raw_i is None or raw_j is None:
+        return None
+    V_i, o_i, p_i, c_i, m_i, comp_i = raw_i
+    V_j, o_j, p_j, c_j, m_j, comp_j = raw_j
+    if not _kernel_applies((V_i, V_j, pose_i, pose_j, p_i, p_j)):
+        return None
+    if not (isinstance(max_iterations, int) and max_iterations >= 1) or \
+            not (tol is None or (isinstance(tol, (int, float)) and tol > 0)):
+        return None
+    dtype = V_i.dtype
+    tol = tolerance(dtype, "residual") if tol is None else float(tol)
+    batch_i, batch_j = pose_i.shape[:-1], pose_j.shape[:-1]
+    if batch_i == batch_j:
+        batch = batch_i
+    else:
+        try:
+            batch = torch.broadcast_shapes(batch_i, batch_j)
+        except RuntimeError:
+            return None
+    X, Xj, X_stride, Xj_stride = pose_i, pose_j, 7, 7
+    if batch_i != batch:
+        if pose_i.numel() == 7:
+            X_stride = 0
+        else:
+            X = pose_i.expand(batch + (7,))
+    if batch_j != batch:
+        if pose_j.numel() == 7:
+            Xj_stride = 0
+        else:
+            Xj = pose_j.expand(batch + (7,))
+    Bo = 1
+    for d in batch:
+        Bo *= d
+    out_shape = batch + ((m_i,) if comp_i else ()) + ((m_j,) if comp_j else ())
+    x0 = None
+    if initial_normal is not None:
+        x0 = _initial_normals(initial_normal, out_shape, Bo * m_i * m_j, dtype).contiguous()
+    spec = PairsSpec(Bo, m_i, m_j, X_stride, Xj_stride, o_i, c_i, o_j, c_j,
+                     tolerance(dtype, "degenerate"), x0, out_shape, max_iterations, tol)
+    tensors = (X, Xj, V_i, p_i, V_j, p_j)
+    try:
+        if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+            outs = _KernelPairs.apply(*tensors, spec, (raw_i, raw_j))
+        else:
+            outs = kernel_pairs(spec, *tensors)
+    except PairsCheckError:
+        _check_args(geom_i, pose_i, geom_j, pose_j, max_iterations, tol)  # its own message
+        raise
+    sigma, x, point, wit_i, wit_j, iters, res, status = outs
+    return GrowthDistanceResult(sigma=sigma, normal=x, point=point, witness_i=wit_i,
+                                witness_j=wit_j, status=status, iterations=iters, residual=res)
+
+
 def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, *,
                     max_iterations: int = 50, tol: float | None = None,
                     initial_normal: torch.Tensor | None = None) -> GrowthDistanceResult:
@@ -485,11 +637,19 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
         :class:`GrowthDistanceResult` with shape ``batch (+ (m_i,)) (+ (m_j,))``, a piece
         dimension for each compound.
     """
-    fused = _posed_on_kernel(geom_i, pose_i, None, geom_j, pose_j, max_iterations, tol,
-                             initial_normal)
-    if fused is not None:  # inference on the CPU: one kernel call from the poses
-        return fused[0]
-    pairs = _prepare(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal)
+    fast = _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal)
+    if fast is not None:  # the CPU: one kernel call from the poses (and one for backward)
+        return fast
+    body_i, body_j, tol = _check_args(geom_i, pose_i, geom_j, pose_j, max_iterations, tol)
+    return _general(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial_normal)
+
+
+def _general(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial_normal):
+    """:func:`growth_distance` for checked bodies on the general path: flat pairs set up by
+    tensor ops, the solve (kernel or PyTorch) and autograd through :class:`GrowthDistance`
+    (reverse, forward and functorch modes)."""
+    pairs = _prepare_bodies(body_i, pose_i, body_j, pose_j, max_iterations, tol,
+                            initial_normal)
     inputs, x0, cw_i, cw_j, dist, degenerate, out_shape = pairs[:7]
     max_iterations, tol = pairs.max_iterations, pairs.tol
     dhat, Ri, Vi, pi, Rj, Vj, pj = inputs
