@@ -69,8 +69,11 @@ def test_converged_elements_are_certified_in_float64(scene):
     conv = r.converged
     if not bool(conv.any()):
         return
-    # the float64 certificate, by the public support functions of float64 copies
-    ci, cj = _bodies(ext_i, p_i, ext_j, p_j, F64)
+    # the float64 certificate, by the public support functions of float64 copies of the
+    # problem that was solved (float32 inputs rounded: a 1000:1 plate at p = 60 moves its
+    # support point by ~1e-2 of its size for a 1e-7 turn, so the float64 problem is another)
+    ci, cj = (g.to(F64) for g in _bodies(ext_i, p_i, ext_j, p_j, dtype))
+    pose_i, pose_j = pose_i.to(dtype).to(F64), pose_j.to(dtype).to(F64)
     x = r.normal.to(F64)
     x = x / x.norm(dim=-1, keepdim=True)
     sigma = r.sigma.to(F64)

@@ -58,13 +58,16 @@ static REAL FN(support)(const FN(body_t) *b, const REAL *x, REAL *s, REAL *H, RE
     if (!(amax > 0)) return 0;
     const REAL inv_amax = 1 / amax;
     const REAL r_min = b->r_min;
+    /* with r_k = a_k / max_k a_k: S = sum_k r_k^p, h = amax S^(1/p), u_k = r_k S^(-1/p),
+     * and e_k = u_k^(p-2) = r_k^(p-2) S^(-(p-2)/p): one power per vertex, no division.
+     * rp[k] holds r_k^(p-2) (0 where r_k^p is negligible). */
     REAL S = 0;
     for (int64_t k = 0; k < n; ++k) {
         REAL r = a[k] * inv_amax;
         if (r > r_min) {
-            REAL t = b->p_int ? FN(ipow)(r, b->p_int) : EXP(p * LOG(r));
-            rp[k] = t;
-            S += t;
+            REAL t2 = b->p_int ? FN(ipow)(r, b->p_int - 2) : EXP((p - 2) * LOG(r));
+            rp[k] = t2;
+            S += t2 * r * r;
         } else {
             rp[k] = 0;
         }
@@ -72,14 +75,15 @@ static REAL FN(support)(const FN(body_t) *b, const REAL *x, REAL *s, REAL *H, RE
     const REAL logS_p = LOG(S) / p;          /* S >= 1 (the largest vertex gives 1) */
     const REAL h = amax * EXP(logS_p);
     const REAL inv_h = 1 / h;
-    const REAL inv_S = 1 / S;
+    const REAL g = amax * inv_h;             /* S^(-1/p) */
+    const REAL C = b->p_int ? FN(ipow)(g, b->p_int - 2) : EXP(-(p - 2) * logS_p);
     REAL M[6] = {0, 0, 0, 0, 0, 0};
     for (int64_t k = 0; k < n; ++k) {
         if (rp[k] == 0) continue;
         const REAL *v = V + 3 * k;
-        REAL u = a[k] * inv_h;
-        REAL up = rp[k] * inv_S;             /* u^p */
-        REAL e = up / (u * u);               /* u^(p-2); u^2 >= r_min^2 stays normal */
+        REAL r = a[k] * inv_amax;
+        REAL u = r * g;
+        REAL e = rp[k] * C;                  /* u^(p-2), normal: r > r_min */
         REAL w = e * u;
         s[0] += w * v[0];
         s[1] += w * v[1];
