@@ -25,9 +25,10 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
                       int64_t max_iter, int64_t warm_budget, const double *tols,
                       double *g_out, double *z_out, double *tau_out, int64_t *iters_out,
                       int64_t *status_out);
-int64_t tg_socp_sensitivity(int64_t B, int64_t m, const double *Q_all, const double *g_all,
-                            const double *z_all, const double *tau_all, const double *rhs_all,
-                            double *u_out);
+int64_t tg_socp_sensitivity_multi(int64_t B, int64_t m, int64_t nrhs, const double *Q_all,
+                                  const double *g_all, const double *z_all,
+                                  const double *tau_all, const double *rhs_all,
+                                  double *u_out);
 
 #define NM 6 /* readings of a wrist force/torque sensor */
 
@@ -126,7 +127,7 @@ int64_t tg_wrist_model_linearize(
     const size_t nn = (size_t)n3 * n3;
     /* workspace */
     size_t sz = (size_t)Bp * (1 + 3 + 3 + 3 + k + 3 * k + 3 * k) + (size_t)N * (NM * n3)
-                + (size_t)N * k * NM * n3 + (size_t)N * (nn + 4 * n3 + 2) + (size_t)k * (nn + 3 * n3 + 1)
+                + (size_t)N * k * NM * n3 + (size_t)N * (nn + 4 * n3 + 2) + (size_t)k * n3
                 + 64 + 18 * (size_t)k + 2 * (size_t)NM * (k + 1);
     double *work = (double *)malloc(sizeof(double) * sz);
     int64_t *iwork = (int64_t *)malloc(sizeof(int64_t) * (size_t)(2 * Bp + N + 1));
@@ -141,8 +142,7 @@ int64_t tg_wrist_model_linearize(
     double *Q = dP + (size_t)N * k * NM * n3, *c = Q + (size_t)N * nn, *g = c + (size_t)N * n3;
     double *z = g + (size_t)N * n3, *g0 = z + (size_t)N * n3, *taus = g0 + (size_t)N * n3;
     double *tau_out = taus + N;
-    double *Qk = tau_out + N, *gk = Qk + (size_t)k * nn, *zk = gk + (size_t)k * n3;
-    double *rhs = zk + (size_t)k * n3, *tk = rhs + (size_t)k * n3, *tmp = tk + k;
+    double *rhs = tau_out + N, *tmp = rhs + (size_t)k * n3;
     double *C = tmp + 2 * NM * (k + 1), *dC = C + 9;
     int64_t *gd_iters = iwork, *f_iters = iwork + Bp;
     if (k > 64) { /* the tangents of one normal live on the stack below */
@@ -264,12 +264,10 @@ int64_t tg_wrist_model_linearize(
                     s -= 2 * k2 * pos * dsig[b * k + t] * f[i];
                     rhs[t * n3 + i] = s * D_inv[i];
                 }
-                memcpy(Qk + (size_t)t * nn, Q + (size_t)e * nn, sizeof(double) * nn);
-                memcpy(gk + t * n3, g + e * n3, sizeof(double) * (size_t)n3);
-                memcpy(zk + t * n3, z + e * n3, sizeof(double) * (size_t)n3);
-                tk[t] = tau_out[e];
             }
-            int64_t bad = tg_socp_sensitivity(k, m, Qk, gk, zk, tk, rhs, u);
+            /* one elimination for the k tangents */
+            int64_t bad = tg_socp_sensitivity_multi(1, m, k, Q + (size_t)e * nn, g + e * n3,
+                                                    z + e * n3, tau_out + e, rhs, u);
             if (bad < 0) { rc = -1; goto done; }
             if (bad == 0) break;
             conv = 0; /* no derivatives: flagged as a numerical failure */

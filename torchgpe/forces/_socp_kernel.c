@@ -366,70 +366,93 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
  * well-conditioned form of (Q + tau hess phi(g)) u = rhs; see sensitivity_solve in
  * _native.py) by Gaussian elimination with partial pivoting. Returns the number of
  * problems whose system was singular (their u is NaN). */
+int64_t tg_socp_sensitivity_multi(int64_t B, int64_t m, int64_t nrhs, const double *Q_all,
+                                  const double *g_all, const double *z_all,
+                                  const double *tau_all, const double *rhs_all,
+                                  double *u_out);
+
+/* One problem's system with nrhs right-hand sides rhs (nrhs, n) -> u (nrhs, n), sharing
+ * one elimination (the same pivots and operations as nrhs separate solves). K holds
+ * N (N + nrhs) doubles. Returns 1 if the system is singular (u is NaN), else 0. */
+static int sensitivity_solve(int64_t m, const double *Q, const double *g, const double *z,
+                             double tau, int64_t nrhs, const double *rhs, double *u,
+                             double *K) {
+    const int n = (int)(3 * m), N = (int)(4 * m), W = N + (int)nrhs; /* [K | X] row width */
+    memset(K, 0, sizeof(double) * (size_t)N * W);
+    for (int i = 0; i < n; ++i)
+        for (int j = 0; j < n; ++j) K[(size_t)i * W + j] = Q[(size_t)i * n + j];
+    for (int k = 0; k < m; ++k) {
+        const double *gk = g + 3 * k;
+        double a = z[3 * k] / gk[0];
+        double nrm2 = gk[0] * gk[0] + gk[1] * gk[1] + gk[2] * gk[2], nrm = sqrt(nrm2);
+        double beta = a * a * nrm2 / tau;
+        double v[3] = {gk[0] / nrm, -gk[1] / nrm, -gk[2] / nrm};
+        K[(size_t)(3 * k) * W + 3 * k] -= a;
+        K[(size_t)(3 * k + 1) * W + 3 * k + 1] += a;
+        K[(size_t)(3 * k + 2) * W + 3 * k + 2] += a;
+        for (int i = 0; i < 3; ++i) {
+            K[(size_t)(3 * k + i) * W + n + k] = v[i];
+            K[(size_t)(n + k) * W + 3 * k + i] = v[i];
+        }
+        K[(size_t)(n + k) * W + n + k] = -1.0 / beta;
+    }
+    for (int64_t r = 0; r < nrhs; ++r)
+        for (int i = 0; i < n; ++i) K[(size_t)i * W + N + r] = rhs[(size_t)r * n + i];
+    int ok = 1;
+    for (int col = 0; col < N && ok; ++col) {
+        int piv = col;
+        double best = fabs(K[(size_t)col * W + col]);
+        for (int i = col + 1; i < N; ++i)
+            if (fabs(K[(size_t)i * W + col]) > best) { best = fabs(K[(size_t)i * W + col]); piv = i; }
+        if (!(best > 0.0) || !isfinite(best)) { ok = 0; break; }
+        if (piv != col)
+            for (int j = col; j < W; ++j) {
+                double t = K[(size_t)col * W + j];
+                K[(size_t)col * W + j] = K[(size_t)piv * W + j];
+                K[(size_t)piv * W + j] = t;
+            }
+        const double *Kc = K + (size_t)col * W;
+        for (int i = col + 1; i < N; ++i) {
+            double *Ki = K + (size_t)i * W;
+            double f = Ki[col] / Kc[col];
+            if (f == 0.0) continue;
+            for (int j = col; j < W; ++j) Ki[j] -= f * Kc[j];
+        }
+    }
+    for (int64_t r = 0; r < nrhs; ++r) {
+        if (ok) /* back substitution in the rhs column, in place */
+            for (int i = N - 1; i >= 0; --i) {
+                const double *Ki = K + (size_t)i * W;
+                double t = Ki[N + r];
+                for (int j = i + 1; j < N; ++j) t -= Ki[j] * K[(size_t)j * W + N + r];
+                K[(size_t)i * W + N + r] = t / Ki[i];
+            }
+        for (int i = 0; i < n; ++i) u[(size_t)r * n + i] = ok ? K[(size_t)i * W + N + r] : NAN;
+    }
+    return !ok;
+}
+
 int64_t tg_socp_sensitivity(int64_t B, int64_t m, const double *Q_all, const double *g_all,
                             const double *z_all, const double *tau_all, const double *rhs_all,
                             double *u_out) {
-    const int n = (int)(3 * m), N = (int)(4 * m);
-    double *K = (double *)malloc(sizeof(double) * ((size_t)N * N + N));
+    return tg_socp_sensitivity_multi(B, m, 1, Q_all, g_all, z_all, tau_all, rhs_all, u_out);
+}
+
+/* tg_socp_sensitivity with nrhs right-hand sides per problem: rhs_all (B, nrhs, n) ->
+ * u_out (B, nrhs, n), one elimination per problem. */
+int64_t tg_socp_sensitivity_multi(int64_t B, int64_t m, int64_t nrhs, const double *Q_all,
+                                  const double *g_all, const double *z_all,
+                                  const double *tau_all, const double *rhs_all,
+                                  double *u_out) {
+    const int64_t n = 3 * m, N = 4 * m;
+    double *K = (double *)malloc(sizeof(double) * ((size_t)N * (N + nrhs) + 1));
     if (!K) return -1;
-    double *x = K + (size_t)N * N;
     int64_t singular = 0;
-    for (int64_t b = 0; b < B; ++b) {
-        const double *Q = Q_all + (size_t)b * n * n, *g = g_all + (size_t)b * n;
-        const double *z = z_all + (size_t)b * n, *rhs = rhs_all + (size_t)b * n;
-        memset(K, 0, sizeof(double) * (size_t)N * N);
-        for (int i = 0; i < n; ++i)
-            for (int j = 0; j < n; ++j) K[(size_t)i * N + j] = Q[(size_t)i * n + j];
-        for (int k = 0; k < m; ++k) {
-            const double *gk = g + 3 * k;
-            double a = z[3 * k] / gk[0];
-            double nrm2 = gk[0] * gk[0] + gk[1] * gk[1] + gk[2] * gk[2], nrm = sqrt(nrm2);
-            double beta = a * a * nrm2 / tau_all[b];
-            double v[3] = {gk[0] / nrm, -gk[1] / nrm, -gk[2] / nrm};
-            K[(size_t)(3 * k) * N + 3 * k] -= a;
-            K[(size_t)(3 * k + 1) * N + 3 * k + 1] += a;
-            K[(size_t)(3 * k + 2) * N + 3 * k + 2] += a;
-            for (int i = 0; i < 3; ++i) {
-                K[(size_t)(3 * k + i) * N + n + k] = v[i];
-                K[(size_t)(n + k) * N + 3 * k + i] = v[i];
-            }
-            K[(size_t)(n + k) * N + n + k] = -1.0 / beta;
-        }
-        for (int i = 0; i < N; ++i) x[i] = i < n ? rhs[i] : 0.0;
-        int ok = 1;
-        for (int col = 0; col < N && ok; ++col) {
-            int piv = col;
-            double best = fabs(K[(size_t)col * N + col]);
-            for (int i = col + 1; i < N; ++i)
-                if (fabs(K[(size_t)i * N + col]) > best) { best = fabs(K[(size_t)i * N + col]); piv = i; }
-            if (!(best > 0.0) || !isfinite(best)) { ok = 0; break; }
-            if (piv != col) {
-                for (int j = col; j < N; ++j) {
-                    double t = K[(size_t)col * N + j];
-                    K[(size_t)col * N + j] = K[(size_t)piv * N + j];
-                    K[(size_t)piv * N + j] = t;
-                }
-                double t = x[col]; x[col] = x[piv]; x[piv] = t;
-            }
-            const double *Kc = K + (size_t)col * N;
-            for (int i = col + 1; i < N; ++i) {
-                double *Ki = K + (size_t)i * N;
-                double f = Ki[col] / Kc[col];
-                if (f == 0.0) continue;
-                for (int j = col; j < N; ++j) Ki[j] -= f * Kc[j];
-                x[i] -= f * x[col];
-            }
-        }
-        if (ok)
-            for (int i = N - 1; i >= 0; --i) {
-                const double *Ki = K + (size_t)i * N;
-                double t = x[i];
-                for (int j = i + 1; j < N; ++j) t -= Ki[j] * x[j];
-                x[i] = t / Ki[i];
-            }
-        for (int i = 0; i < n; ++i) u_out[(size_t)b * n + i] = ok ? x[i] : NAN;
-        singular += !ok;
-    }
+    for (int64_t b = 0; b < B; ++b)
+        singular += sensitivity_solve(m, Q_all + (size_t)b * n * n, g_all + (size_t)b * n,
+                                      z_all + (size_t)b * n, tau_all[b], nrhs,
+                                      rhs_all + (size_t)b * nrhs * n,
+                                      u_out + (size_t)b * nrhs * n, K);
     free(K);
     return singular;
 }
