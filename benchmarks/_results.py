@@ -22,4 +22,11 @@ def write_results(out_dir: str, name: str, rows: list[dict], columns, preamble: 
         fh.write("| " + " | ".join(h for h, _, _ in columns) + " |\n")
         fh.write("|" + "---|" * len(columns) + "\n")
         for r in rows:
-            fh.write("| " + " | ".join(format(r[k], f) for _, k, f in columns) + " |\n")
+            fh.write("| " + " | ".join(_cell(r[k], f) for _, k, f in columns) + " |\n")
+
+
+def _cell(value, fmt: str) -> str:
+    """A table cell; NaN (not measured) shows as a dash."""
+    if isinstance(value, float) and value != value:
+        return "-"
+    return format(value, fmt)

@@ -48,6 +48,19 @@ def test_estimation_benchmark_quick(tmp_path):
         assert (tmp_path / f"bench_estimation_quick.{ext}").exists()
 
 
+def test_kernel_mechanisms_benchmark_quick(tmp_path):
+    """numba's port of the solve agrees with the C kernel; every mechanism gets a row."""
+    pytest.importorskip("numba")
+    out = run("benchmarks/bench_kernel_mechanisms.py", "--quick", "--out", str(tmp_path))
+    for line in out.splitlines():
+        if "max |sigma diff|" in line:
+            assert float(line.split("max |sigma diff|")[1].split(";")[0]) < 1e-9
+    assert "max |sigma diff|" in out and "numba: cold first call" in out
+    assert "torch.library custom op" in out
+    rows = (tmp_path / "bench_kernel_mechanisms_quick.csv").read_text().splitlines()
+    assert len(rows) == 5
+
+
 def test_force_layer_benchmark_quick(tmp_path):
     out = run("benchmarks/bench_force_layer.py", "--quick", "--out", str(tmp_path))
     assert "of MOREAU" in out
