@@ -114,9 +114,12 @@ def bench_coal(n_pairs: int, p: float):
         return out
 
     run()  # warm-up
-    t0 = time.perf_counter()
-    run()
-    return (time.perf_counter() - t0) / n_pairs
+    best = float("inf")
+    for _ in range(3):  # the fastest of three passes (one pass moved by 1.5x between runs)
+        t0 = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - t0)
+    return best / n_pairs
 
 
 def main():

@@ -65,6 +65,24 @@ def c_build_seconds() -> float:
         return time.perf_counter() - t0
 
 
+C_CHILD = """
+import ctypes, time
+t0 = time.perf_counter()
+lib = ctypes.CDLL({path!r})
+lib.tg_source_digest.restype = ctypes.c_char_p
+lib.tg_source_digest()
+print(time.perf_counter() - t0)
+"""
+
+
+def c_first_call() -> float:
+    """Seconds to load the installed library and read its digest, in a fresh process."""
+    code = C_CHILD.format(path=str(_kernels._library_path()))
+    return min(float(subprocess.run([sys.executable, "-c", code], check=True,
+                                    capture_output=True, text=True).stdout)
+               for _ in range(3))
+
+
 NUMBA_CHILD = """
 import sys, time
 sys.path.insert(0, {here!r})
@@ -194,7 +212,7 @@ def main():
     batch, repeats = (1024, 2) if args.quick else (args.batch, 5)
     rows = []
     t_build = c_build_seconds()
-    t_load = best_of(lambda: __import__("ctypes").CDLL(str(_kernels._library_path())), 3)
+    t_load = c_first_call()
     with tempfile.TemporaryDirectory() as cache:
         imp_cold, first_cold = numba_first_call(cache)
         imp_warm, first_warm = numba_first_call(cache)
@@ -205,7 +223,8 @@ def main():
         print(f"{th} thread(s), batch {batch}: C {t_c * 1e6:.2f} us/pair, numba "
               f"{t_nb * 1e6:.2f} us/pair ({t_nb / t_c:.2f}x C); max |sigma diff| {agree:.1e}; "
               f"converged C {conv_c:.4f} numba {conv_nb:.4f}")
-    print(f"C: install-time build {t_build:.2f} s (gcc), library load {t_load * 1e3:.2f} ms")
+    print(f"C: install-time build {t_build:.2f} s (gcc), library load in a fresh process "
+          f"{t_load * 1e3:.2f} ms")
     print(f"numba: cold first call {imp_cold + first_cold:.2f} s (import {imp_cold:.2f} + JIT "
           f"{first_cold:.2f}), cached {imp_warm + first_warm:.2f} s")
     print(f"cpp_extension.load_inline, one trivial op: "
@@ -237,7 +256,7 @@ def main():
     write_results(
         args.out, "bench_kernel_mechanisms" + ("_quick" if args.quick else ""), rows,
         [("mechanism", "mechanism", "s"), ("a user needs", "needs", "s"),
-         ("build s", "build_s", ".2f"), ("first call s", "first_call_s", ".3f"),
+         ("build s", "build_s", ".2f"), ("first call s", "first_call_s", ".4f"),
          ("us/pair, 1 thread", "us_per_pair_1t", ".2f"),
          ("us/pair, 2 threads", "us_per_pair_2t", ".2f"), ("/ C, 1 thread", "vs_c_1t", ".2f"),
          ("one pair, one call us", "one_pair_call_us", ".1f")],
