@@ -55,6 +55,56 @@ def _interior_margin(vertices: np.ndarray, center: np.ndarray) -> float:
     return float(-(normals @ center + offsets).max())
 
 
+def _max_facet_vertices(v: np.ndarray) -> int:
+    """The most vertices of ``v`` on one facet plane of their hull."""
+    from scipy.spatial import ConvexHull
+
+    tol = 1e-9 * (1 + np.abs(v).max())
+    return max(int((np.abs(v @ eq[:3] + eq[3]) <= tol).sum()) for eq in ConvexHull(v).equations)
+
+
+def _gauge(kept: np.ndarray, c: np.ndarray, points: np.ndarray) -> float:
+    """The smallest ``g >= 1`` with ``points`` inside ``c + g (hull(kept) - c)``."""
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(kept).equations  # n . x + b <= 0 inside
+    depth = -(eq[:, :3] @ c + eq[:, 3])  # > 0: c is inside
+    ratio = ((points - c) @ eq[:, :3].T) / depth
+    return max(1.0, float(ratio.max()))
+
+
+def _select_vertices(hull: np.ndarray, c: np.ndarray, budget: int) -> np.ndarray:
+    """At most ``budget`` of the hull vertices: the extremes along +-x, +-y, +-z, then
+    repeatedly the vertex farthest outside the hull of those kept (gauge about ``c``)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    if len(hull) <= budget:
+        return hull
+    keep = []
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            k = int(np.argmax(sign * (hull[:, axis] - c[axis])))
+            if k not in keep:
+                keep.append(k)
+    # a fourth point off the plane of the first ones, if they are coplanar
+    while len(keep) < budget:
+        try:
+            eq = ConvexHull(hull[keep]).equations
+        except (QhullError, ValueError):
+            d = np.linalg.norm(hull - hull[keep].mean(0), axis=1)
+            d[keep] = -1
+            keep.append(int(np.argmax(d)))
+            continue
+        depth = -(eq[:, :3] @ c + eq[:, 3])
+        ratio = (((hull - c) @ eq[:, :3].T) / depth).max(1)
+        ratio[keep] = -np.inf
+        k = int(np.argmax(ratio))
+        if ratio[k] <= 1.0 + 1e-12:
+            break
+        keep.append(k)
+    return hull[sorted(keep)]
+
+
 def fibonacci_sphere(n: int, *, dtype: torch.dtype = torch.float64) -> torch.Tensor:
     """``n`` nearly uniform unit directions (n x 3)."""
     i = torch.arange(n, dtype=dtype) + 0.5
@@ -131,6 +181,9 @@ class SupportGeometry(nn.Module):
             self.register_buffer("vertices", vertices)
             self.register_buffer("p", p_t.detach().clone())
         self.register_buffer("center", c.clone())
+        #: ``(lo, hi)`` bounds of ``h_model / h_source`` over all directions, where a
+        #: constructor approximated a source shape (fit_polytope, from_mesh), else None
+        self.support_bounds: tuple[float, float] | None = None
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -196,25 +249,70 @@ class SupportGeometry(nn.Module):
         kwargs.setdefault("center", "centroid")
         body = cls.from_points(points, p, **kwargs)
         v = body.vertices.detach().cpu().double().numpy()
-        # vertices on the plane of each hull simplex (unit normal n, offset d): the largest
-        # count is the facet with the most vertices
-        tol = 1e-9 * (1 + np.abs(v).max())
-        k_max = max(int((np.abs(v @ eq[:3] + eq[3]) <= tol).sum())
-                    for eq in ConvexHull(v).equations)
+        k_max = _max_facet_vertices(v)
         scale = k_max ** (-1.0 / (2.0 * float(body.p.detach())))
         c = body.center
         fitted = (body.vertices.detach() - c) * scale + c
         kwargs["center"] = c
-        return cls(fitted, p, **kwargs)
+        out = cls(fitted, p, **kwargs)
+        out.support_bounds = (scale, 1.0 / scale)  # k_max^(-+1/(2p))
+        return out
 
     @classmethod
-    def from_mesh(cls, mesh, p=10.0, *, dtype: torch.dtype = torch.float64,
-                  **kwargs) -> "SupportGeometry":
-        """Body from the convex hull of a ``trimesh.Trimesh``'s vertices."""
+    def from_mesh(cls, mesh, p=10.0, *, max_vertices: int | None = None, fit: bool = False,
+                  dtype: torch.dtype = torch.float64, **kwargs) -> "SupportGeometry":
+        """Body from the convex hull of a mesh: a ``trimesh.Trimesh``, or a file path that
+        ``trimesh.load`` reads (STL, OBJ, PLY, ...).
+
+        Args:
+            mesh: the mesh or its path.
+            p: the exponent.
+            max_vertices: keep at most this many hull vertices (at least 4). They are chosen
+                greedily: each added vertex is the hull vertex farthest outside the hull of
+                those kept so far (in the gauge about the growth centre), starting from the
+                extremes along the axes. None keeps every hull vertex.
+            fit: scale the kept vertices as :meth:`fit_polytope` does, which splits the
+                smoothing error between inside and outside.
+            **kwargs: as for the constructor (``center``, ``learnable``).
+
+        The result's ``support_bounds = (lo, hi)`` bound its support function against the
+        mesh hull's about the growth centre: ``lo <= h_model(d) / h_hull(d) <= hi``. ``lo``
+        is exact for the vertex selection (the kept hull scaled by ``1 / lo`` contains the
+        mesh); the smoothing factors are :meth:`fit_polytope`'s ``k^(+-1/(2p))`` (fitted)
+        or ``1`` and ``k^(1/p)`` (not), ``k`` the most vertices on one facet.
+        """
+        if isinstance(mesh, (str, bytes)) or hasattr(mesh, "__fspath__"):
+            import trimesh
+
+            path = mesh
+            try:
+                mesh = trimesh.load(path, force="mesh")
+            except Exception as err:  # noqa: BLE001 - trimesh raises many types
+                raise ValueError(f"mesh: trimesh could not read {path!r} ({err})") from None
         if not hasattr(mesh, "vertices"):
-            raise ValueError(f"mesh must be a trimesh.Trimesh, got {type(mesh).__name__}")
-        return cls.from_points(torch.as_tensor(np.asarray(mesh.vertices), dtype=dtype), p,
-                               **kwargs)
+            raise ValueError(f"mesh must be a trimesh.Trimesh or a path, got "
+                             f"{type(mesh).__name__}")
+        pts = np.asarray(mesh.vertices, dtype=float)
+        if max_vertices is not None:
+            check_int("max_vertices", max_vertices, 4)
+        body = cls.from_points(torch.as_tensor(pts, dtype=dtype), p, **kwargs)
+        hull = body.vertices.detach().cpu().double().numpy()
+        c = body.center.detach().cpu().double().numpy()
+        kept = hull if max_vertices is None else _select_vertices(hull, c, int(max_vertices))
+        gauge = _gauge(kept, c, hull) if max_vertices is not None else 1.0
+        kwargs["center"] = body.center
+        k_max = _max_facet_vertices(kept)
+        pf = float(p)
+        verts = torch.as_tensor(kept, dtype=dtype)
+        if fit:
+            scale = k_max ** (-1.0 / (2.0 * pf))
+            verts = (verts - body.center) * scale + body.center
+            bounds = (scale / gauge, 1.0 / scale)
+        else:
+            bounds = (1.0 / gauge, k_max ** (1.0 / pf))
+        out = cls(verts, p, **kwargs)
+        out.support_bounds = bounds
+        return out
 
     # ------------------------------------------------------------------ evaluation
     @property

@@ -1,0 +1,406 @@
+"""Dish placing (paper Sec. V-B) in MuJoCo: mesh dishes, floor touches, a narrow rack.
+
+A dish is held by its rim between the two fingers of a parallel gripper, at an unknown
+grasp offset ``xi = (dx, dz, theta)`` in the gripper's closing plane
+(:class:`torchgpe.estimation.PlanarGraspOffset`, closing axis y). The fingers press on
+the rim's two faces, so the closing axis is the rim's surface normal: it is tilted from
+the dish's own axis by the rim's slope, which is what makes a turn about it tilt the dish.
+The robot touches the floor with the dish's edge ``k`` times at different gripper tilts
+(guarded moves, a wrist force/torque sensor), estimates ``xi`` and then stands the dish in
+one slot of a narrow rack, with the gripper pose computed from the estimate.
+
+Geometry. The dishes are revolved profiles built with trimesh (no downloads):
+:func:`dinner_plate`, :func:`deep_plate` and :func:`saucer`; :func:`dish_from_mesh` takes
+a user's own mesh (a ``trimesh.Trimesh`` or a file) instead. Every dish is expressed in its
+*grasp frame*, whose origin is the grasp point on the rim and whose axes are the gripper's
+at the nominal grasp. MuJoCo collides the dish by its CoACD convex pieces; the estimator
+sees only floor contacts, and a floor touches a body only through the body's convex hull,
+so its model is the smoothed hull (:meth:`SupportGeometry.from_mesh`, at most 64 vertices,
+with its ``support_bounds``). The rack never enters the estimator: it is only simulated.
+
+Simulation. The touches run as in :mod:`torchgpe.datasets.peg_in_hole` (gravity off, the
+dish a rigid child of a free gripper welded to a mocap target, the sensor at the wrist).
+The placement runs in a second scene with gravity on, where the dish is a free body welded
+to the gripper by an equality that is switched off at release. :func:`placement_success`
+is the success test, in code. Requires ``mujoco`` (the ``experiments`` extra).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..estimation.parameterization import PlanarGraspOffset
+from ..geometry.pose import axis_angle_to_quaternion, pose_compose, quaternion_to_matrix
+from .peg_in_hole import Touch, _invert, _mesh_xml, _quat_str, _rotation
+
+__all__ = ["DishSpec", "RackSpec", "DishDataset", "PlacementOutcome", "dinner_plate",
+           "deep_plate", "saucer", "dish_from_mesh", "revolve_profile", "simulate_touches",
+           "generate_grasps", "nominal_model", "offset_prior", "placement_pose",
+           "simulate_placement", "placement_success", "rack_for"]
+
+FINGER_LENGTH = 0.05  # grasp point below the wrist (gripper origin), metres
+MAX_SHIFT, MAX_ANGLE_DEG = 0.015, 10.0  # support of the true grasp offsets
+
+
+# ---------------------------------------------------------------------------- geometry
+def revolve_profile(profile, sections: int = 32):
+    """A watertight ``trimesh.Trimesh`` of the closed (r, z) profile revolved about z.
+
+    ``profile`` is a (k, 2) polygon in the r-z half plane (r >= 0), counter-clockwise, not
+    closed (the last point connects to the first); points on the axis (r = 0) are shared.
+    """
+    import trimesh
+
+    prof = np.asarray(profile, dtype=float)
+    if prof.ndim != 2 or prof.shape[1] != 2 or len(prof) < 3 or (prof[:, 0] < 0).any():
+        raise ValueError("profile must be a (k >= 3, 2) array of (r >= 0, z) points")
+    ang = np.arange(sections) * 2 * np.pi / sections
+    verts, index = [], {}
+    for i, (r, z) in enumerate(prof):
+        if r == 0:
+            index[i] = [len(verts)] * sections
+            verts.append((0.0, 0.0, z))
+        else:
+            index[i] = list(range(len(verts), len(verts) + sections))
+            verts += [(r * math.cos(a), r * math.sin(a), z) for a in ang]
+    faces = []
+    k = len(prof)
+    for i in range(k):
+        a, b = index[i], index[(i + 1) % k]
+        for s in range(sections):
+            t = (s + 1) % sections
+            quad = (a[s], b[s], b[t], a[t])
+            for tri in ((quad[0], quad[1], quad[2]), (quad[0], quad[2], quad[3])):
+                if len(set(tri)) == 3:
+                    faces.append(tri)
+    mesh = trimesh.Trimesh(np.array(verts), np.array(faces), process=True)
+    trimesh.repair.fix_normals(mesh)
+    if not mesh.is_watertight:
+        raise ValueError("the revolved profile is not watertight (self-intersecting profile?)")
+    return mesh
+
+
+@dataclass
+class DishSpec:
+    """A dish in its grasp frame, and how it is touched on the floor.
+
+    Attributes:
+        name: a label.
+        mesh: the dish (``trimesh.Trimesh``) in the grasp frame (metres).
+        radius: the rim's outer radius.
+        depth: the dish's overall thickness along its axis (what a rack slot must fit).
+        axis: (3,) the dish's axis in the grasp frame (unit).
+        center: (3,) the dish's axis point at the bottom (the foot's plane), grasp frame.
+        touches: the guarded floor touches.
+        friction: Coulomb friction of every MuJoCo geom (also the estimator's ``mu``).
+        mass: kilograms (the placement scene has gravity).
+        nominal: (7,) nominal pose of the grasp frame in the gripper frame.
+    """
+
+    name: str
+    mesh: object
+    radius: float
+    depth: float
+    axis: np.ndarray
+    center: np.ndarray
+    touches: list[Touch]
+    friction: float = 0.5
+    mass: float = 0.5
+    nominal: np.ndarray = field(default_factory=lambda: np.array(
+        [0.0, 0.0, -FINGER_LENGTH, 1.0, 0.0, 0.0, 0.0]))
+
+    def parameterization(self, dtype=torch.float64) -> PlanarGraspOffset:
+        return PlanarGraspOffset(torch.tensor(self.nominal, dtype=dtype), closing_axis=1)
+
+
+def _grasp_frame(mesh, grasp_radius: float):
+    """(R, t): the grasp frame in the dish frame (dish axis z, foot at z = 0): origin on
+    the rim's mid-surface at radius ``grasp_radius`` on +x, y along the rim's upper
+    surface normal (the closing axis), z along the rim outwards (towards the wrist)."""
+    import trimesh
+
+    # the dish's section in the x-z plane, and its crossings with the line x = grasp_radius
+    segs = trimesh.intersections.mesh_plane(mesh, plane_normal=[0.0, 1.0, 0.0],
+                                            plane_origin=[0.0, 0.0, 0.0])
+    crossings = []  # (z, slope dz/dx)
+    for a, b in segs:
+        if (a[0] - grasp_radius) * (b[0] - grasp_radius) <= 0 and a[0] != b[0]:
+            u = (grasp_radius - a[0]) / (b[0] - a[0])
+            crossings.append((a[2] + u * (b[2] - a[2]), (b[2] - a[2]) / (b[0] - a[0])))
+    if len(crossings) < 2:
+        raise ValueError(f"the dish has no rim at radius {grasp_radius:g}")
+    crossings.sort()
+    (z_bot, _), (z_top, slope) = crossings[0], crossings[-1]
+    n = np.array([-slope, 0.0, 1.0]) / math.hypot(slope, 1.0)  # upper surface, upwards
+    z = np.array([n[2], 0.0, -n[0]])  # along the rim, outwards
+    x = np.cross(n, z)
+    origin = np.array([grasp_radius, 0.0, 0.5 * (z_bot + z_top)])
+    return np.stack((x, n, z), axis=1), origin
+
+
+def _as_grasp_frame(mesh, grasp_radius: float):
+    """The mesh moved into its grasp frame, with the dish axis and foot centre there."""
+    R, t = _grasp_frame(mesh, grasp_radius)
+    T = np.eye(4)
+    T[:3, :3] = R.T
+    T[:3, 3] = -R.T @ t
+    out = mesh.copy()
+    out.apply_transform(T)
+    return out, R.T @ np.array([0.0, 0.0, 1.0]), -R.T @ t
+
+
+def _floor_touches(tilt_deg: float) -> list[Touch]:
+    """Four guarded moves straight down: the gripper tilted about its closing axis (the
+    dish's low edge rolls round the rim) and about its x axis (the dish's plane tips)."""
+    t = math.radians(tilt_deg)
+    return [Touch(tilt=(0.0, t, 0.0), tip=(0.0, 0.0, 0.008)),
+            Touch(tilt=(0.0, -t, 0.0), tip=(0.0, 0.0, 0.008)),
+            Touch(tilt=(0.6 * t, 0.3 * t, 0.0), tip=(0.0, 0.0, 0.008)),
+            Touch(tilt=(-0.6 * t, -0.3 * t, 0.0), tip=(0.0, 0.0, 0.008))]
+
+
+def dish_from_mesh(mesh, name: str = "dish", *, grasp_inset: float = 0.012,
+                   tilt_deg: float = 25.0, friction: float = 0.5,
+                   mass: float = 0.5) -> DishSpec:
+    """A :class:`DishSpec` from a dish mesh (``trimesh.Trimesh`` or a file path), given in
+    the dish frame: axis z, the foot on z = 0, rotationally symmetric or nearly so.
+
+    The grasp point is on the rim, ``grasp_inset`` inside its outer radius on +x.
+    """
+    import trimesh
+
+    if not hasattr(mesh, "vertices"):
+        mesh = trimesh.load(mesh, force="mesh")
+    v = np.asarray(mesh.vertices)
+    radius = float(np.hypot(v[:, 0], v[:, 1]).max())
+    depth = float(v[:, 2].max() - v[:, 2].min())
+    grasped, axis, centre = _as_grasp_frame(mesh, radius - grasp_inset)
+    return DishSpec(name, grasped, radius, depth, axis, centre, _floor_touches(tilt_deg),
+                    friction, mass)
+
+
+def dinner_plate(**kwargs) -> DishSpec:
+    """A dinner plate: 26 cm across, 2 cm high, 4 mm thick, a foot ring, a 16 deg rim
+    tapering to its lip (the hull is the foot ring and the lip: 64 vertices)."""
+    profile = [(0.0, 0.003), (0.058, 0.003), (0.060, 0.0), (0.072, 0.0), (0.074, 0.003),
+               (0.130, 0.020), (0.085, 0.007), (0.0, 0.007)]
+    return dish_from_mesh(revolve_profile(profile), "dinner plate", **kwargs)
+
+
+def deep_plate(**kwargs) -> DishSpec:
+    """A deep plate (a wide, straight-walled bowl): 20 cm across, 5 cm deep, 4 mm walls at
+    48 deg, a foot ring."""
+    profile = [(0.0, 0.004), (0.033, 0.004), (0.035, 0.0), (0.045, 0.0), (0.100, 0.050),
+               (0.094, 0.050), (0.041, 0.008), (0.0, 0.008)]
+    return dish_from_mesh(revolve_profile(profile), "deep plate", grasp_inset=0.010,
+                          mass=0.45, **kwargs)
+
+
+def saucer(**kwargs) -> DishSpec:
+    """A saucer: 16 cm across, 1.6 cm high, 4 mm thick, a 20 deg rim tapering to its lip."""
+    profile = [(0.0, 0.003), (0.032, 0.003), (0.034, 0.0), (0.042, 0.0), (0.044, 0.003),
+               (0.080, 0.016), (0.051, 0.007), (0.0, 0.007)]
+    return dish_from_mesh(revolve_profile(profile), "saucer", grasp_inset=0.010, mass=0.2,
+                          **kwargs)
+
+
+# ---------------------------------------------------------------------------- MuJoCo scenes
+def _sim_pieces(spec: DishSpec) -> list[np.ndarray]:
+    """The dish's convex pieces for MuJoCo (CoACD, cached on disk), grasp frame."""
+    from ..geometry import convex_decomposition
+
+    return convex_decomposition(spec.mesh, threshold=0.05)
+
+
+def _finger_geoms() -> str:
+    """Two fingers and a palm, drawn only (contype 0): the grasp is the weld."""
+    style = 'contype="0" conaffinity="0" rgba="0.3 0.3 0.35 1"'
+    return (f'<geom type="box" size="0.012 0.004 0.025" pos="0 0.009 -0.028" {style}/>'
+            f'<geom type="box" size="0.012 0.004 0.025" pos="0 -0.009 -0.028" {style}/>'
+            f'<geom type="box" size="0.02 0.02 0.004" pos="0 0 0" {style}/>')
+
+
+def touch_scene_xml(spec: DishSpec, grasp_offset: np.ndarray, timestep: float = 0.001) -> str:
+    """MJCF of the floor touches with the dish held at ``grasp_offset`` (7,) (gripper frame)."""
+    mu = spec.friction
+    pieces = _sim_pieces(spec)
+    assets = "".join(_mesh_xml(f"dish{k}", v) for k, v in enumerate(pieces))
+    contact = f'friction="{mu} 0.005 0.0001" solref="0.004 1"'
+    geoms = "\n".join(f'<geom type="mesh" mesh="dish{k}" mass="{spec.mass / len(pieces):.6g}" '
+                      f'{contact}/>' for k in range(len(pieces)))
+    inv = _invert(grasp_offset)
+    return f"""
+<mujoco model="dish_touches">
+  <option gravity="0 0 0" timestep="{timestep}" cone="elliptic" impratio="10"/>
+  <asset>{assets}</asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="1 1 0.1" {contact}/>
+    <body name="target" mocap="true"/>
+    <body name="gripper">
+      <freejoint/>
+      <inertial pos="0 0 0" mass="5.0" diaginertia="1 1 1"/>
+      {_finger_geoms()}
+      <body name="dish" pos="{_quat_str(grasp_offset[:3])}" quat="{_quat_str(grasp_offset[3:])}">
+        {geoms}
+        <site name="ft" pos="{_quat_str(inv[:3])}" quat="{_quat_str(inv[3:])}"/>
+      </body>
+    </body>
+  </worldbody>
+  <equality><weld body1="gripper" body2="target" solref="0.02 1"/></equality>
+  <sensor><force site="ft"/><torque site="ft"/></sensor>
+</mujoco>"""
+
+
+def _approach_pose(spec: DishSpec, touch: Touch) -> np.ndarray:
+    """Gripper pose that puts the *nominal* dish's lowest point at ``touch.tip``."""
+    q = axis_angle_to_quaternion(torch.tensor(touch.tilt, dtype=torch.float64)).numpy()
+    R = _rotation(q)
+    Rn = _rotation(spec.nominal[3:])
+    pts = (R @ (Rn @ np.asarray(spec.mesh.vertices).T + spec.nominal[:3, None])).T
+    return np.concatenate((np.asarray(touch.tip) - pts[np.argmin(pts[:, 2])], q))
+
+
+def simulate_touches(spec: DishSpec, xi: np.ndarray, *, force_threshold: float = 5.0,
+                     fast: float = 0.02, slow: float = 0.001, start_height: float = 0.07,
+                     settle_s: float = 0.3, max_travel: float = 0.15):
+    """The floor touches with the dish held at grasp offset ``xi`` (3,).
+
+    Each touch starts with the nominal dish's lowest point ``start_height`` above the floor
+    (the true dish, up to 15 mm and 10 deg off, swings its far rim by several cm), moves
+    down fast until the first contact (0.5 N), stops there, and then moves down slowly
+    until the sensed force passes ``force_threshold``; the scene then settles.
+
+    Returns ``(gamma (T, 6), gripper_poses (T, 7))``: the settled force/torque readings and
+    the settled gripper poses.
+    """
+    import mujoco
+
+    offset = spec.parameterization()(torch.as_tensor(xi, dtype=torch.float64)).numpy()
+    model = mujoco.MjModel.from_xml_string(touch_scene_xml(spec, offset))
+    dt = model.opt.timestep
+    gammas, poses = [], []
+    for touch in spec.touches:
+        data = mujoco.MjData(model)
+        start = _approach_pose(spec, touch)
+        start[2] += start_height - touch.tip[2]
+        data.qpos[:7] = start
+        data.mocap_pos[0], data.mocap_quat[0] = start[:3], start[3:]
+        mujoco.mj_forward(model, data)
+        if np.linalg.norm(data.sensordata[:3]) > 0:
+            raise RuntimeError(f"touch {touch} starts in contact")
+        d = np.asarray(touch.direction, dtype=float)
+        travelled = 0.0
+        for speed, threshold in ((fast, 0.5), (slow, force_threshold)):
+            while np.linalg.norm(data.sensordata[:3]) < threshold:
+                if travelled > max_travel:
+                    raise RuntimeError(f"touch {touch} made no contact within {max_travel} m")
+                data.mocap_pos[0] = data.mocap_pos[0] + speed * dt * d
+                travelled += speed * dt
+                mujoco.mj_step(model, data)
+            if speed == fast:  # stop where the gripper is, then go on slowly
+                data.mocap_pos[0] = data.qpos[:3]
+        for _ in range(int(settle_s / dt)):
+            mujoco.mj_step(model, data)
+        gammas.append(data.sensordata[:6].copy())
+        q = data.qpos[3:7] / np.linalg.norm(data.qpos[3:7])
+        poses.append(np.concatenate((data.qpos[:3], q)))
+    return np.stack(gammas), np.stack(poses)
+
+
+@dataclass
+class DishDataset:
+    """``N`` grasps of one dish: truths, noise-free readings and gripper poses (float64).
+
+    Attributes:
+        xi: (N, 3) true grasp offsets.
+        gamma: (N, T, 6) readings without noise.
+        gripper_poses: (N, T, 7) settled gripper poses.
+    """
+
+    spec: DishSpec
+    xi: torch.Tensor
+    gamma: torch.Tensor
+    gripper_poses: torch.Tensor
+
+    def noisy_gamma(self, std, generator: torch.Generator) -> torch.Tensor:
+        """(N, T, 6) readings with Gaussian noise, ``std`` a float or per channel (6,)."""
+        std = torch.as_tensor(std, dtype=self.gamma.dtype)
+        noise = torch.randn(self.gamma.shape, generator=generator, dtype=self.gamma.dtype)
+        return self.gamma + std * noise
+
+
+def sample_offsets(n: int, generator: torch.Generator, *, max_shift: float = MAX_SHIFT,
+                   max_angle_deg: float = MAX_ANGLE_DEG) -> torch.Tensor:
+    """(n, 3) grasp offsets uniform in ``±max_shift`` (m) and ``±max_angle_deg``."""
+    lim = torch.tensor([max_shift, max_shift, math.radians(max_angle_deg)], dtype=torch.float64)
+    return (2 * torch.rand(n, 3, generator=generator, dtype=torch.float64) - 1) * lim
+
+
+def generate_grasps(spec: DishSpec, n: int, *, seed: int = 0,
+                    progress: bool = False) -> DishDataset:
+    """Simulate the touches of ``n`` random grasps (their own random stream, ``seed``)."""
+    gen = torch.Generator().manual_seed(104729 + seed)
+    xi = sample_offsets(n, gen)
+    it = range(n)
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(it, desc=f"MuJoCo {spec.name} touches", leave=False)
+    out = [simulate_touches(spec, xi[i].numpy()) for i in it]
+    g, p = (torch.as_tensor(np.stack(a)) for a in zip(*out))
+    return DishDataset(spec, xi, g, p)
+
+
+# ---------------------------------------------------------------------------- estimation set-up
+FLOOR_HALF = 0.3  # the estimator's floor: a 0.6 m cube under z = 0 (see floor_geometry)
+
+
+def floor_geometry(p: float = 300.0, dtype=torch.float64):
+    """``(geometry, pose)`` of the floor for the estimator: a cube of side 0.6 m, fitted at
+    exponent ``p``, posed so that its smoothed top face is at z = 0 where the dishes touch
+    (above the cube's centre). A thick body keeps the growth distance well conditioned; at
+    ``p = 300`` the smoothed face stays within 0.2 mm of flat over the touch region."""
+    from ..geometry import SupportGeometry
+
+    h = FLOOR_HALF
+    box = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
+    geom = SupportGeometry.fit_polytope(torch.as_tensor(box, dtype=dtype), p)
+    up = torch.tensor([[0.0, 0.0, 1.0]], dtype=dtype)
+    top = float(geom.support(up)[0])  # about the cube's own centre (the origin)
+    return geom, torch.tensor([0.0, 0.0, -top, 1.0, 0.0, 0.0, 0.0], dtype=dtype)
+
+
+def dish_geometry(spec: DishSpec, p: float = 300.0, max_vertices: int = 64,
+                  dtype=torch.float64, learnable: bool = False):
+    """The dish for the estimator: its hull, at most ``max_vertices`` vertices, fitted at
+    ``p`` (:meth:`SupportGeometry.from_mesh`; ``support_bounds`` says how close)."""
+    from ..geometry import SupportGeometry
+
+    return SupportGeometry.from_mesh(spec.mesh, p, max_vertices=max_vertices, fit=True,
+                                     center="centroid", dtype=dtype, learnable=learnable)
+
+
+def nominal_model(spec: DishSpec, *, p: float = 300.0, max_vertices: int = 64,
+                  k1: float = 1e3, k2: float = 3e2, smoothing: float = 1e-3, covariance=None,
+                  dtype=torch.float64):
+    """The estimator's :class:`~torchgpe.estimation.ContactModel`: the dish's smoothed hull
+    against the floor, a wrist sensor, the planar grasp offset."""
+    from ..estimation import ContactModel, WristForceTorqueSensor
+
+    floor, floor_pose = floor_geometry(p, dtype)
+    return ContactModel(dish_geometry(spec, p, max_vertices, dtype), floor,
+                        spec.parameterization(dtype), WristForceTorqueSensor(),
+                        friction=spec.friction, k1=k1, k2=k2, smoothing=smoothing,
+                        covariance=covariance, environment_pose=floor_pose)
+
+
+def offset_prior(dtype=torch.float64, *, max_shift: float = MAX_SHIFT,
+                 max_angle_deg: float = MAX_ANGLE_DEG, bounds_factor: float = 1.5):
+    """``(prior, bounds)`` over the grasp offsets (see ``peg_in_hole.offset_prior``)."""
+    from .peg_in_hole import offset_prior as planar_prior
+
+    return planar_prior(dtype, max_shift=max_shift, max_angle_deg=max_angle_deg,
+                        bounds_factor=bounds_factor)
