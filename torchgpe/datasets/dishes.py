@@ -98,6 +98,8 @@ class DishSpec:
         touches: the guarded floor touches.
         friction: Coulomb friction of every MuJoCo geom (also the estimator's ``mu``).
         mass: kilograms (the placement scene has gravity).
+        dish_frame: (7,) pose of the dish frame (axis z, foot on z = 0, grasp point on +x)
+            in the grasp frame.
         nominal: (7,) nominal pose of the grasp frame in the gripper frame.
     """
 
@@ -108,6 +110,7 @@ class DishSpec:
     axis: np.ndarray
     center: np.ndarray
     touches: list[Touch]
+    dish_frame: np.ndarray
     friction: float = 0.5
     mass: float = 0.5
     nominal: np.ndarray = field(default_factory=lambda: np.array(
@@ -143,14 +146,18 @@ def _grasp_frame(mesh, grasp_radius: float):
 
 
 def _as_grasp_frame(mesh, grasp_radius: float):
-    """The mesh moved into its grasp frame, with the dish axis and foot centre there."""
+    """The mesh moved into its grasp frame, with the dish axis, the foot centre and the
+    dish frame's pose there."""
     R, t = _grasp_frame(mesh, grasp_radius)
     T = np.eye(4)
     T[:3, :3] = R.T
     T[:3, 3] = -R.T @ t
     out = mesh.copy()
     out.apply_transform(T)
-    return out, R.T @ np.array([0.0, 0.0, 1.0]), -R.T @ t
+    from trimesh.transformations import quaternion_from_matrix  # (w, x, y, z)
+
+    q = quaternion_from_matrix(T)
+    return out, R.T @ np.array([0.0, 0.0, 1.0]), -R.T @ t, np.concatenate((-R.T @ t, q))
 
 
 def _floor_touches(tilt_deg: float) -> list[Touch]:
@@ -178,9 +185,9 @@ def dish_from_mesh(mesh, name: str = "dish", *, grasp_inset: float = 0.012,
     v = np.asarray(mesh.vertices)
     radius = float(np.hypot(v[:, 0], v[:, 1]).max())
     depth = float(v[:, 2].max() - v[:, 2].min())
-    grasped, axis, centre = _as_grasp_frame(mesh, radius - grasp_inset)
+    grasped, axis, centre, frame = _as_grasp_frame(mesh, radius - grasp_inset)
     return DishSpec(name, grasped, radius, depth, axis, centre, _floor_touches(tilt_deg),
-                    friction, mass)
+                    frame, friction, mass)
 
 
 def dinner_plate(**kwargs) -> DishSpec:
@@ -264,14 +271,14 @@ def _approach_pose(spec: DishSpec, touch: Touch) -> np.ndarray:
     return np.concatenate((np.asarray(touch.tip) - pts[np.argmin(pts[:, 2])], q))
 
 
-def simulate_touches(spec: DishSpec, xi: np.ndarray, *, force_threshold: float = 5.0,
-                     fast: float = 0.02, slow: float = 0.001, start_height: float = 0.07,
+def simulate_touches(spec: DishSpec, xi: np.ndarray, *, force_threshold: float = 15.0,
+                     fast: float = 0.02, slow: float = 0.0005, start_height: float = 0.07,
                      settle_s: float = 0.3, max_travel: float = 0.15):
     """The floor touches with the dish held at grasp offset ``xi`` (3,).
 
     Each touch starts with the nominal dish's lowest point ``start_height`` above the floor
     (the true dish, up to 15 mm and 10 deg off, swings its far rim by several cm), moves
-    down fast until the first contact (0.5 N), stops there, and then moves down slowly
+    down fast until the first contact (0.5 N), backs off 3 mm, and then moves down slowly
     until the sensed force passes ``force_threshold``; the scene then settles.
 
     Returns ``(gamma (T, 6), gripper_poses (T, 7))``: the settled force/torque readings and
@@ -301,8 +308,10 @@ def simulate_touches(spec: DishSpec, xi: np.ndarray, *, force_threshold: float =
                 data.mocap_pos[0] = data.mocap_pos[0] + speed * dt * d
                 travelled += speed * dt
                 mujoco.mj_step(model, data)
-            if speed == fast:  # stop where the gripper is, then go on slowly
-                data.mocap_pos[0] = data.qpos[:3]
+            if speed == fast:  # found the floor: back off 3 mm, let go, then come back slowly
+                data.mocap_pos[0] = data.qpos[:3] - 0.003 * d
+                for _ in range(int(0.15 / dt)):
+                    mujoco.mj_step(model, data)
         for _ in range(int(settle_s / dt)):
             mujoco.mj_step(model, data)
         gammas.append(data.sensordata[:6].copy())
@@ -404,3 +413,243 @@ def offset_prior(dtype=torch.float64, *, max_shift: float = MAX_SHIFT,
 
     return planar_prior(dtype, max_shift=max_shift, max_angle_deg=max_angle_deg,
                         bounds_factor=bounds_factor)
+
+
+# ---------------------------------------------------------------------------- the rack
+@dataclass(frozen=True)
+class RackSpec:
+    """A dish rack: a base plate and rows of tines (thin vertical bars) between slots.
+
+    Slots run along world x; slot ``k`` is centred at ``y = (k - (slots - 1) / 2) *
+    pitch``; each tine row has three tines, at ``x = -tine_x, 0, tine_x``. ``width`` is the clear gap between two tine
+    rows (the dish's depth plus the clearance).
+
+    Attributes:
+        width, pitch, slots: slot gap, slot spacing (m) and count.
+        tine_height: above the base's top; tine_size: the bars' square side.
+        base_top: the base plate's top (m above the floor).
+    """
+
+    width: float
+    slots: int = 3
+    tine_height: float = 0.10
+    tine_size: float = 0.006
+    tine_x: float = 0.06
+    base_top: float = 0.01
+    friction: float = 0.6
+
+    @property
+    def pitch(self) -> float:
+        return self.width + self.tine_size
+
+    def slot_y(self, k: int) -> float:
+        return (k - (self.slots - 1) / 2) * self.pitch
+
+    def slot_bounds(self, k: int) -> tuple[float, float]:
+        """The clear gap ``(y_lo, y_hi)`` of slot ``k`` between its two tine rows."""
+        y = self.slot_y(k)
+        return y - self.width / 2, y + self.width / 2
+
+    def tine_rows(self) -> list[float]:
+        """The y of every tine row (one between, and one outside, every slot)."""
+        return [self.slot_y(0) - self.pitch / 2 + k * self.pitch for k in range(self.slots + 1)]
+
+
+def rack_for(spec: DishSpec, clearance: float = 0.006, **kwargs) -> RackSpec:
+    """A rack whose slots fit ``spec`` with ``clearance`` to spare (the issue: a few mm)."""
+    return RackSpec(width=spec.depth + clearance, **kwargs)
+
+
+def _rack_geoms(rack: RackSpec) -> str:
+    mu = f'friction="{rack.friction} 0.005 0.0001" solref="0.004 1"'
+    half_y = (rack.slots + 1) * rack.pitch / 2 + 0.02
+    out = [f'<geom name="base" type="box" size="0.2 {half_y:.6g} {rack.base_top / 2:.6g}" '
+           f'pos="0 0 {rack.base_top / 2:.6g}" {mu} rgba="0.55 0.45 0.35 1"/>']
+    h, t = rack.tine_height / 2, rack.tine_size / 2
+    for r, y in enumerate(rack.tine_rows()):
+        for k, x in enumerate((-rack.tine_x, 0.0, rack.tine_x)):
+            out.append(f'<geom name="tine{r}_{k}" type="box" size="{t:.6g} {t:.6g} '
+                       f'{h:.6g}" pos="{x:.6g} {y:.6g} {rack.base_top + h:.6g}" '
+                       f'{mu} rgba="0.7 0.7 0.75 1"/>')
+    return "\n    ".join(out)
+
+
+def placement_scene_xml(spec: DishSpec, rack: RackSpec, grasp_offset: np.ndarray,
+                        timestep: float = 0.001) -> str:
+    """MJCF of the placement: gravity on, the rack on the floor, the gripper welded to a
+    mocap target, the dish a free body welded to the gripper at ``grasp_offset`` (the
+    ``grasp`` equality, switched off at release)."""
+    pieces = _sim_pieces(spec)
+    assets = "".join(_mesh_xml(f"dish{k}", v) for k, v in enumerate(pieces))
+    mu = f'friction="{spec.friction} 0.005 0.0001" solref="0.004 1"'
+    geoms = "\n        ".join(
+        f'<geom name="dish{k}" type="mesh" mesh="dish{k}" mass="{spec.mass / len(pieces):.6g}" '
+        f'{mu} rgba="0.92 0.92 0.88 1"/>' for k in range(len(pieces)))
+    rel = " ".join(f"{v:.12g}" for v in grasp_offset)
+    return f"""
+<mujoco model="dish_placing">
+  <option gravity="0 0 -9.81" timestep="{timestep}" cone="elliptic" impratio="10"/>
+  <asset>{assets}</asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="1 1 0.1" {mu}/>
+    {_rack_geoms(rack)}
+    <body name="target" mocap="true"/>
+    <body name="gripper">
+      <freejoint/>
+      <inertial pos="0 0 0" mass="5.0" diaginertia="0.05 0.05 0.05"/>
+      {_finger_geoms()}
+    </body>
+    <body name="dish">
+      <freejoint/>
+      {geoms}
+    </body>
+  </worldbody>
+  <equality>
+    <weld name="arm" body1="gripper" body2="target" solref="0.004 1"/>
+    <weld name="grasp" body1="gripper" body2="dish" relpose="{rel}" solref="0.005 1"/>
+  </equality>
+</mujoco>"""
+
+
+def _pose_inverse(pose: np.ndarray) -> np.ndarray:
+    return _invert(np.asarray(pose, dtype=float))
+
+
+def _compose(a, b) -> np.ndarray:
+    return pose_compose(torch.as_tensor(np.asarray(a, dtype=float)),
+                        torch.as_tensor(np.asarray(b, dtype=float))).numpy()
+
+
+def placement_pose(spec: DishSpec, rack: RackSpec, xi, slot: int = 1,
+                   lift: float = 0.003) -> np.ndarray:
+    """The gripper pose (7,) that stands the dish, held at grasp offset ``xi`` (as the
+    estimator believes it), upright in ``slot``: its axis along world +y, centred in the
+    gap, the grasp point on top and its lowest point ``lift`` above the base."""
+    # the dish frame in the world: its x (towards the grasp point) up, its axis along +y
+    R = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # columns: x, y, z
+    from trimesh.transformations import quaternion_from_matrix
+
+    T = np.eye(4)
+    T[:3, :3] = R
+    q = quaternion_from_matrix(T)
+    low = np.array([-spec.radius, 0.0, _lip_height(spec)])  # the lowest point, dish frame
+    y = rack.slot_y(slot) - spec.depth / 2
+    pos = np.array([0.0, y, rack.base_top + lift]) - R @ low + np.array([0.0, 0.0, 0.0])
+    pos[1] = y  # the foot's plane at the gap's side, the dish spanning its depth
+    X_wd = np.concatenate((pos, q))
+    grasp = spec.parameterization()(torch.as_tensor(np.asarray(xi, dtype=float))).numpy()
+    X_gd = _compose(grasp, spec.dish_frame)
+    return _compose(X_wd, _pose_inverse(X_gd))
+
+
+def _lip_height(spec: DishSpec) -> float:
+    """The height (along the dish axis, above the foot) of the rim's outermost point."""
+    T = _compose(_pose_inverse(spec.dish_frame), np.array([0, 0, 0, 1.0, 0, 0, 0]))
+    R = _rotation(T[3:])
+    v = np.asarray(spec.mesh.vertices) @ R.T + T[:3]  # dish frame
+    r = np.hypot(v[:, 0], v[:, 1])
+    return float(v[np.argmax(r), 2])
+
+
+@dataclass
+class PlacementOutcome:
+    """What happened to one placement (see :func:`placement_success`)."""
+
+    success: bool
+    reason: str
+    dish_pose: np.ndarray  # (7,) final pose of the grasp frame in the world
+    max_rack_penetration: float  # metres, deepest contact with a tine or the base
+    lowest: np.ndarray  # (3,) the dish's lowest point at the end
+
+
+def placement_success(spec: DishSpec, rack: RackSpec, dish_pose: np.ndarray, slot: int,
+                      max_rack_penetration: float, *, penetration_tol: float = 1e-3,
+                      rest_tol: float = 3e-3, max_lean_deg: float = 30.0):
+    """The success test: ``(success, reason)`` for the dish's final pose.
+
+    A placement succeeds when, 2 s after release:
+
+    - the dish's lowest point lies between the slot's two tine rows (in y) and within the
+      rack's length (in x), and rests on the base (at most ``rest_tol`` above it);
+    - every point of the dish below the tines' tops lies within the slot's gap, widened by
+      half a tine (no part of it is in a neighbouring slot or on a tine);
+    - it stands: its axis is within ``max_lean_deg`` of horizontal;
+    - no tine, and not the base, was ever penetrated by more than ``penetration_tol``
+      (MuJoCo's soft contacts give a fraction of a millimetre at these forces; more is a
+      dish driven into the rack by the arm).
+    """
+    R = _rotation(dish_pose[3:])
+    v = np.asarray(spec.mesh.vertices) @ R.T + dish_pose[:3]
+    low = v[np.argmin(v[:, 2])]
+    y_lo, y_hi = rack.slot_bounds(slot)
+    slack = rack.tine_size / 2
+    axis = R @ spec.axis
+    lean = math.degrees(math.asin(min(1.0, abs(float(axis[2])))))
+    below = v[v[:, 2] < rack.base_top + rack.tine_height]
+    if max_rack_penetration > penetration_tol:
+        return False, f"the rack was penetrated by {max_rack_penetration * 1e3:.2f} mm"
+    if not (y_lo <= low[1] <= y_hi and abs(low[0]) <= 0.2):
+        return False, f"the lowest point is outside the slot (y = {low[1] * 1e3:.1f} mm)"
+    if low[2] > rack.base_top + rest_tol:
+        return False, f"the dish does not rest on the base ({(low[2] - rack.base_top) * 1e3:.1f} mm above)"
+    if below.size and (below[:, 1].min() < y_lo - slack or below[:, 1].max() > y_hi + slack):
+        return False, "the dish leaves its slot below the tines' tops"
+    if lean > max_lean_deg:
+        return False, f"the dish lies down (axis {lean:.0f} deg from horizontal)"
+    return True, "standing in the slot"
+
+
+def simulate_placement(spec: DishSpec, rack: RackSpec, xi_true, xi_used, *, slot: int = 1,
+                       approach: float = 0.15, speed: float = 0.05, hold_s: float = 2.0,
+                       frames: list | None = None) -> PlacementOutcome:
+    """Execute one placement in MuJoCo: the dish is held at ``xi_true``; the gripper goes to
+    :func:`placement_pose` for ``xi_used`` (the estimate), ``approach`` above it, straight
+    down into the slot, releases, withdraws, and the scene runs ``hold_s`` more seconds.
+    ``frames``, a list, collects ``(t, dish_pose)`` for drawing."""
+    import mujoco
+
+    offset = spec.parameterization()(torch.as_tensor(np.asarray(xi_true, dtype=float))).numpy()
+    model = mujoco.MjModel.from_xml_string(placement_scene_xml(spec, rack, offset))
+    data = mujoco.MjData(model)
+    dt = model.opt.timestep
+    goal = placement_pose(spec, rack, xi_used, slot)
+    start = goal.copy()
+    start[2] += approach
+    dish0 = _compose(start, offset)
+    data.qpos[:7] = start
+    data.qpos[7:14] = dish0
+    data.mocap_pos[0], data.mocap_quat[0] = start[:3], start[3:]
+    mujoco.mj_forward(model, data)
+    dish_geoms = {model.geom(f"dish{k}").id for k in range(len(_sim_pieces(spec)))}
+    rack_geoms = {i for i in range(model.ngeom)
+                  if model.geom(i).name.startswith("tine") or model.geom(i).name == "base"}
+    worst = 0.0
+
+    def step():
+        nonlocal worst
+        mujoco.mj_step(model, data)
+        for c in data.contact[:data.ncon]:
+            if (c.geom1 in rack_geoms and c.geom2 in dish_geoms) or \
+                    (c.geom2 in rack_geoms and c.geom1 in dish_geoms):
+                worst = max(worst, -float(c.dist))
+        if frames is not None and int(round(data.time / dt)) % 20 == 0:
+            frames.append((data.time, data.qpos[7:14].copy()))
+
+    for _ in range(int(approach / speed / dt)):  # straight down
+        data.mocap_pos[0] = data.mocap_pos[0] - np.array([0.0, 0.0, speed * dt])
+        step()
+    data.mocap_pos[0] = goal[:3]
+    for _ in range(int(0.3 / dt)):
+        step()
+    data.eq_active[model.equality("grasp").id] = 0  # release
+    for _ in range(int(0.5 / dt)):  # withdraw upwards
+        data.mocap_pos[0] = data.mocap_pos[0] + np.array([0.0, 0.0, 0.2 * dt])
+        step()
+    for _ in range(int(hold_s / dt)):
+        step()
+    pose = data.qpos[7:14].copy()
+    pose[3:] /= np.linalg.norm(pose[3:])
+    ok, reason = placement_success(spec, rack, pose, slot, worst)
+    R = _rotation(pose[3:])
+    v = np.asarray(spec.mesh.vertices) @ R.T + pose[:3]
+    return PlacementOutcome(ok, reason, pose, worst, v[np.argmin(v[:, 2])])
