@@ -8,7 +8,7 @@ on every channel) and an ATI-class level (0.05 N, 0.005 N m). Four conditions pl
 same grasps into the middle slot of a rack whose gap is the dish's depth plus 6 mm:
 
   nominal   the gripper pose for xi = 0 (no estimation)
-  Ours      Gauss-Newton (3 starts) on the touches
+  Ours      Gauss-Newton (10 starts, see NUM_STARTS) on the touches
   PF50      the particle filter, 50 particles
   true      the true offset: the upper bound, which checks the placement itself
 
@@ -48,6 +48,10 @@ OUT = os.path.join(os.path.dirname(__file__), "results")
 ATI = (0.05, 0.05, 0.05, 0.005, 0.005, 0.005)
 NOISES = (("low", (1e-3,) * 6), ("ATI", ATI))
 SLOT = 1
+#: Gauss-Newton starts. The paper's 3 were for peg-in-hole's +-3 mm, +-3 deg; over this
+#: wider prior 3 starts left 6-9 of 30 grasps in a wrong minimum (a turn of 7-9 deg that a
+#: shift nearly cancels), 10 left 1 (measured on the deep plate and the saucer).
+NUM_STARTS = 10
 
 
 def estimators(spec):
@@ -58,7 +62,8 @@ def estimators(spec):
     model = dishes.nominal_model(spec)
     prior, bounds = dishes.offset_prior()
     return model, {
-        "Ours": tg.make_estimator(model, prior, "gauss-newton", bounds=bounds, num_starts=3),
+        "Ours": tg.make_estimator(model, prior, "gauss-newton", bounds=bounds,
+                                  num_starts=NUM_STARTS),
         "PF50": tg.make_estimator(model, prior, "particle-filter", bounds=bounds,
                                   num_particles=50),
     }
@@ -170,64 +175,70 @@ def table_markdown(rows, num_grasps: int) -> str:
             + "\n".join(lines) + "\n")
 
 
-def _section(points, R, t):
-    """World points of a dish drawn from the front of the rack (y-z plane)."""
-    return points @ R.T + t
+def _silhouette(ax, vertices, faces, colour, label):
+    """The dish's triangles projected on the y-z plane, filled: its silhouette."""
+    from matplotlib.collections import PolyCollection
+
+    tris = vertices[faces][:, :, 1:3] * 100
+    ax.add_collection(PolyCollection(tris, facecolors=colour, edgecolors="none", alpha=0.5,
+                                     label=label))
 
 
 def figure(picture, path):
-    """Top: each dish (its section) and its smoothed model. Bottom: the rack seen along its
-    slots, with a successful placement (Ours) and a failed one (nominal, if any)."""
+    """Top: each dish's section through its axis, with the smoothed model's outline.
+    Bottom: the rack seen along its slots, with the final dish of a successful placement
+    (Ours) and of a failed one (nominal), where there is one."""
+    import trimesh
+
     names = list(picture)
-    fig, axes = plt.subplots(2, len(names), figsize=(4.2 * len(names), 7.5))
+    fig, axes = plt.subplots(2, len(names), figsize=(4.6 * len(names), 8.2),
+                             gridspec_kw={"height_ratios": [1, 2.4]})
     axes = np.atleast_2d(axes).reshape(2, len(names))
     for col, name in enumerate(names):
         spec, rack, placed, geom = picture[name]
         ax = axes[0, col]
-        # the dish frame: the section through its axis, mesh and model
-        inv = dishes._pose_inverse(spec.dish_frame)
+        inv = dishes._pose_inverse(spec.dish_frame)  # grasp frame -> dish frame
         R, t = dishes._rotation(inv[3:]), inv[:3]
-        v = np.asarray(spec.mesh.vertices) @ R.T + t
-        sec = v[np.abs(v[:, 1]) < 1e-9]
-        ax.plot(sec[:, 0] * 100, sec[:, 2] * 100, ".", color="0.3", ms=3, label="mesh vertices")
-        ang = np.linspace(0, 2 * np.pi, 400)
+        mesh = spec.mesh.copy()
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t
+        mesh.apply_transform(T)
+        for a, b in trimesh.intersections.mesh_plane(mesh, [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]):
+            ax.plot([a[0] * 100, b[0] * 100], [a[2] * 100, b[2] * 100], "-", color="0.25", lw=2)
+        ang = np.linspace(0, 2 * np.pi, 600)
         d_dish = np.stack((np.cos(ang), np.zeros_like(ang), np.sin(ang)), -1)
-        d = torch.as_tensor(d_dish @ R)  # (dish -> grasp frame directions)
-        s = geom.support_point(d).detach().numpy() @ R.T + t
-        ax.plot(s[:, 0] * 100, s[:, 2] * 100, "-", color="tab:blue", lw=1.2,
-                label=f"model ({geom.num_vertices} vertices, p = {float(geom.p):.0f})")
-        ax.set_aspect("equal")
-        ax.set_title(f"{name}: section and smoothed hull")
+        sup = geom.support_point(torch.as_tensor(d_dish @ R)).detach().numpy() @ R.T + t
+        ax.plot(sup[:, 0] * 100, sup[:, 2] * 100, "-", color="tab:blue", lw=1.0)
+        lo, hi = geom.support_bounds
+        ax.set_title(f"{name}: section (black), model (blue)\n{geom.num_vertices} vertices, "
+                     f"p = {float(geom.p):.0f}, support within [{lo:.3f}, {hi:.3f}]", fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("r (cm)")
         ax.set_ylabel("z (cm)")
-        ax.legend(fontsize=7, loc="upper left")
         ax = axes[1, col]
         for y in rack.tine_rows():
             ax.add_patch(plt.Rectangle(((y - rack.tine_size / 2) * 100, rack.base_top * 100),
                                        rack.tine_size * 100, rack.tine_height * 100,
-                                       color="0.6"))
+                                       color="0.55"))
         half = (rack.slots + 1) * rack.pitch / 2 + 0.02
         ax.add_patch(plt.Rectangle((-half * 100, 0), 2 * half * 100, rack.base_top * 100,
                                    color="tan"))
-        shown = []
-        for key, colour in ((("Ours", "ATI"), "tab:green"), (("nominal", None), "tab:red")):
-            outcomes = placed.get(key) or placed.get((key[0], "low"))
-            if not outcomes:
-                continue
-            pick = next((o for o in outcomes if o.success == (key[0] != "nominal")), None)
+        faces = np.asarray(spec.mesh.faces)
+        for method, want, colour in (("Ours", True, "tab:green"), ("nominal", False, "tab:red")):
+            outcomes = [o for k, v in placed.items() if k[0] == method for o in v]
+            pick = next((o for o in outcomes if o.success == want), None)
             if pick is None:
                 continue
             Rw = dishes._rotation(pick.dish_pose[3:])
             w = np.asarray(spec.mesh.vertices) @ Rw.T + pick.dish_pose[:3]
-            ax.plot(w[:, 1] * 100, w[:, 2] * 100, ".", ms=1.5, color=colour,
-                    label=f"{key[0]}: {'success' if pick.success else pick.reason}")
-            shown.append(key[0])
+            _silhouette(ax, w, faces, colour,
+                        f"{method}: {'success' if pick.success else pick.reason}")
         ax.set_aspect("equal")
         ax.set_xlim(-half * 100, half * 100)
-        ax.set_ylim(-0.5, (rack.base_top + 2.2 * spec.radius) * 100)
+        ax.set_ylim(-0.5, (rack.base_top + 2.1 * spec.radius) * 100)
         ax.set_xlabel("y (cm), across the slots")
         ax.set_ylabel("z (cm)")
-        ax.set_title(f"rack, gap {rack.width * 1e3:.0f} mm: final dish poses")
+        ax.set_title(f"the rack from the front, gap {rack.width * 1e3:.0f} mm", fontsize=9)
         ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

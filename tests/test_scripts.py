@@ -61,6 +61,30 @@ def test_kernel_mechanisms_benchmark_quick(tmp_path):
     assert len(rows) == 5
 
 
+def test_dish_placing_quick(tmp_path):
+    """The dish-placing experiment's short form: 2 grasps per dish, ATI noise; the true
+    offset (the placement controller's own check) places every dish."""
+    pytest.importorskip("mujoco")
+    out = run("experiments/dish_placing.py", "--quick", "--out", str(tmp_path), timeout=600)
+    assert "nominal success" in out
+    import csv
+
+    with open(tmp_path / "dish_placing_quick.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["dish", "noise", "method", "success_rate", "pos_err_mm",
+                             "rot_err_deg", "at_ms"]
+    assert len(rows) == 12
+    assert all(float(r["success_rate"]) == 1.0 for r in rows if r["method"] == "true")
+    ours = [r for r in rows if r["method"] == "Ours"]
+    assert all(float(r["at_ms"]) > 0 for r in ours)
+    assert (tmp_path / "dish_placing_quick.png").stat().st_size > 20_000
+
+
+def test_dish_example():
+    out = run("examples/estimate_dish_grasp.py")
+    assert "estimated offset" in out and "converged" in out
+
+
 def test_force_layer_benchmark_quick(tmp_path):
     out = run("benchmarks/bench_force_layer.py", "--quick", "--out", str(tmp_path))
     assert "of MOREAU" in out

@@ -1,9 +1,14 @@
-"""Data from an independent simulator (MuJoCo) for the experiments and examples."""
+"""Data from an independent simulator (MuJoCo) for the experiments and examples.
+
+``peg_in_hole``: the Table I study (Sec. V-A). ``dishes``: dish placing (Sec. V-B).
+"""
+
+from . import dishes
 
 from .peg_in_hole import (PegDataset, PegInHoleSpec, Touch, generate_datasets, hex_peg,
                           nominal_model, offset_prior, peg_world_pose, rect_peg,
                           sample_offsets, simulate_touches)
 
-__all__ = ["PegInHoleSpec", "PegDataset", "Touch", "rect_peg", "hex_peg", "generate_datasets",
+__all__ = ["dishes", "PegInHoleSpec", "PegDataset", "Touch", "rect_peg", "hex_peg", "generate_datasets",
            "simulate_touches", "sample_offsets", "nominal_model", "offset_prior",
            "peg_world_pose"]

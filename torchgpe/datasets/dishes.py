@@ -526,29 +526,18 @@ def placement_pose(spec: DishSpec, rack: RackSpec, xi, slot: int = 1,
     estimator believes it), upright in ``slot``: its axis along world +y, centred in the
     gap, the grasp point on top and its lowest point ``lift`` above the base."""
     # the dish frame in the world: its x (towards the grasp point) up, its axis along +y
-    R = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # columns: x, y, z
     from trimesh.transformations import quaternion_from_matrix
 
     T = np.eye(4)
-    T[:3, :3] = R
-    q = quaternion_from_matrix(T)
-    low = np.array([-spec.radius, 0.0, _lip_height(spec)])  # the lowest point, dish frame
-    y = rack.slot_y(slot) - spec.depth / 2
-    pos = np.array([0.0, y, rack.base_top + lift]) - R @ low + np.array([0.0, 0.0, 0.0])
-    pos[1] = y  # the foot's plane at the gap's side, the dish spanning its depth
-    X_wd = np.concatenate((pos, q))
+    T[:3, :3] = [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]  # x->z, y->x, z->y
+    # the foot's plane at depth/2 before the gap's centre line, so the dish spans the gap's
+    # middle; its lowest point (the rim opposite the grasp) radius below the axis
+    pos = np.array([0.0, rack.slot_y(slot) - spec.depth / 2,
+                    rack.base_top + lift + spec.radius])
+    X_wd = np.concatenate((pos, quaternion_from_matrix(T)))
     grasp = spec.parameterization()(torch.as_tensor(np.asarray(xi, dtype=float))).numpy()
     X_gd = _compose(grasp, spec.dish_frame)
     return _compose(X_wd, _pose_inverse(X_gd))
-
-
-def _lip_height(spec: DishSpec) -> float:
-    """The height (along the dish axis, above the foot) of the rim's outermost point."""
-    T = _compose(_pose_inverse(spec.dish_frame), np.array([0, 0, 0, 1.0, 0, 0, 0]))
-    R = _rotation(T[3:])
-    v = np.asarray(spec.mesh.vertices) @ R.T + T[:3]  # dish frame
-    r = np.hypot(v[:, 0], v[:, 1])
-    return float(v[np.argmax(r), 2])
 
 
 @dataclass
