@@ -35,7 +35,9 @@ import torch
 
 from ..estimation.parameterization import PlanarGraspOffset
 from ..geometry.pose import axis_angle_to_quaternion, pose_compose, quaternion_to_matrix
-from .peg_in_hole import Touch, _invert, _mesh_xml, _quat_str, _rotation
+from .peg_in_hole import (Touch, _invert, _mesh_xml, _quat_str, _rotation, guarded_move,
+                          settle)
+from .peg_in_hole import sample_offsets as _planar_offsets
 
 __all__ = ["DishSpec", "RackSpec", "DishDataset", "PlacementOutcome", "dinner_plate",
            "deep_plate", "saucer", "dish_from_mesh", "revolve_profile", "simulate_touches",
@@ -223,6 +225,16 @@ def _sim_pieces(spec: DishSpec) -> list[np.ndarray]:
     return convex_decomposition(spec.mesh, threshold=0.05)
 
 
+def _dish_assets_and_geoms(spec: DishSpec, contact: str, indent: str = "\n        ") -> tuple:
+    """The MJCF assets and geoms (named dish0, dish1, ...) of the dish's convex pieces."""
+    pieces = _sim_pieces(spec)
+    assets = "".join(_mesh_xml(f"dish{k}", v) for k, v in enumerate(pieces))
+    geoms = indent.join(f'<geom name="dish{k}" type="mesh" mesh="dish{k}" '
+                        f'mass="{spec.mass / len(pieces):.6g}" {contact} '
+                        f'rgba="0.92 0.92 0.88 1"/>' for k in range(len(pieces)))
+    return assets, geoms, len(pieces)
+
+
 def _finger_geoms() -> str:
     """Two fingers and a palm, drawn only (contype 0): the grasp is the weld."""
     style = 'contype="0" conaffinity="0" rgba="0.3 0.3 0.35 1"'
@@ -233,12 +245,8 @@ def _finger_geoms() -> str:
 
 def touch_scene_xml(spec: DishSpec, grasp_offset: np.ndarray, timestep: float = 0.001) -> str:
     """MJCF of the floor touches with the dish held at ``grasp_offset`` (7,) (gripper frame)."""
-    mu = spec.friction
-    pieces = _sim_pieces(spec)
-    assets = "".join(_mesh_xml(f"dish{k}", v) for k, v in enumerate(pieces))
-    contact = f'friction="{mu} 0.005 0.0001" solref="0.004 1"'
-    geoms = "\n".join(f'<geom type="mesh" mesh="dish{k}" mass="{spec.mass / len(pieces):.6g}" '
-                      f'{contact}/>' for k in range(len(pieces)))
+    contact = f'friction="{spec.friction} 0.005 0.0001" solref="0.004 1"'
+    assets, geoms, _ = _dish_assets_and_geoms(spec, contact)
     inv = _invert(grasp_offset)
     return f"""
 <mujoco model="dish_touches">
@@ -300,23 +308,14 @@ def simulate_touches(spec: DishSpec, xi: np.ndarray, *, force_threshold: float =
         if np.linalg.norm(data.sensordata[:3]) > 0:
             raise RuntimeError(f"touch {touch} starts in contact")
         d = np.asarray(touch.direction, dtype=float)
-        travelled = 0.0
-        for speed, threshold in ((fast, 0.5), (slow, force_threshold)):
-            while np.linalg.norm(data.sensordata[:3]) < threshold:
-                if travelled > max_travel:
-                    raise RuntimeError(f"touch {touch} made no contact within {max_travel} m")
-                data.mocap_pos[0] = data.mocap_pos[0] + speed * dt * d
-                travelled += speed * dt
-                mujoco.mj_step(model, data)
-            if speed == fast:  # found the floor: back off 3 mm, let go, then come back slowly
-                data.mocap_pos[0] = data.qpos[:3] - 0.003 * d
-                for _ in range(int(0.15 / dt)):
-                    mujoco.mj_step(model, data)
-        for _ in range(int(settle_s / dt)):
+        travelled = guarded_move(model, data, d, fast, 0.5, max_travel, touch)
+        data.mocap_pos[0] = data.qpos[:3] - 0.003 * d  # found the floor: back off 3 mm,
+        for _ in range(int(0.15 / dt)):  # let go, then come back slowly
             mujoco.mj_step(model, data)
-        gammas.append(data.sensordata[:6].copy())
-        q = data.qpos[3:7] / np.linalg.norm(data.qpos[3:7])
-        poses.append(np.concatenate((data.qpos[:3], q)))
+        guarded_move(model, data, d, slow, force_threshold, max_travel, touch, travelled)
+        gamma, pose = settle(model, data, settle_s)
+        gammas.append(gamma)
+        poses.append(pose)
     return np.stack(gammas), np.stack(poses)
 
 
@@ -344,9 +343,9 @@ class DishDataset:
 
 def sample_offsets(n: int, generator: torch.Generator, *, max_shift: float = MAX_SHIFT,
                    max_angle_deg: float = MAX_ANGLE_DEG) -> torch.Tensor:
-    """(n, 3) grasp offsets uniform in ``±max_shift`` (m) and ``±max_angle_deg``."""
-    lim = torch.tensor([max_shift, max_shift, math.radians(max_angle_deg)], dtype=torch.float64)
-    return (2 * torch.rand(n, 3, generator=generator, dtype=torch.float64) - 1) * lim
+    """(n, 3) grasp offsets uniform in ``±max_shift`` (m) and ``±max_angle_deg`` (the
+    peg-in-hole sampler with the dishes' range)."""
+    return _planar_offsets(n, generator, max_shift=max_shift, max_angle_deg=max_angle_deg)
 
 
 def generate_grasps(spec: DishSpec, n: int, *, seed: int = 0,
@@ -479,12 +478,8 @@ def placement_scene_xml(spec: DishSpec, rack: RackSpec, grasp_offset: np.ndarray
     """MJCF of the placement: gravity on, the rack on the floor, the gripper welded to a
     mocap target, the dish a free body welded to the gripper at ``grasp_offset`` (the
     ``grasp`` equality, switched off at release)."""
-    pieces = _sim_pieces(spec)
-    assets = "".join(_mesh_xml(f"dish{k}", v) for k, v in enumerate(pieces))
     mu = f'friction="{spec.friction} 0.005 0.0001" solref="0.004 1"'
-    geoms = "\n        ".join(
-        f'<geom name="dish{k}" type="mesh" mesh="dish{k}" mass="{spec.mass / len(pieces):.6g}" '
-        f'{mu} rgba="0.92 0.92 0.88 1"/>' for k in range(len(pieces)))
+    assets, geoms, _ = _dish_assets_and_geoms(spec, mu)
     rel = " ".join(f"{v:.12g}" for v in grasp_offset)
     return f"""
 <mujoco model="dish_placing">
@@ -609,7 +604,7 @@ def simulate_placement(spec: DishSpec, rack: RackSpec, xi_true, xi_used, *, slot
     data.qpos[7:14] = dish0
     data.mocap_pos[0], data.mocap_quat[0] = start[:3], start[3:]
     mujoco.mj_forward(model, data)
-    dish_geoms = {model.geom(f"dish{k}").id for k in range(len(_sim_pieces(spec)))}
+    dish_geoms = {i for i in range(model.ngeom) if model.geom(i).name.startswith("dish")}
     rack_geoms = {i for i in range(model.ngeom)
                   if model.geom(i).name.startswith("tine") or model.geom(i).name == "base"}
     worst = 0.0

@@ -196,6 +196,34 @@ def _approach_pose(spec: PegInHoleSpec, touch: Touch) -> np.ndarray:
     return np.concatenate((np.asarray(touch.tip) - centre_low, q))
 
 
+def guarded_move(model, data, direction, speed: float, threshold: float, max_travel: float,
+                 touch, travelled: float = 0.0) -> float:
+    """Move the mocap target along ``direction`` at ``speed`` until the sensed force passes
+    ``threshold``; returns the distance travelled so far (``RuntimeError`` past
+    ``max_travel``)."""
+    import mujoco
+
+    dt = model.opt.timestep
+    while np.linalg.norm(data.sensordata[:3]) < threshold:
+        if travelled > max_travel:
+            raise RuntimeError(f"touch {touch} made no contact within {max_travel} m")
+        data.mocap_pos[0] = data.mocap_pos[0] + speed * dt * direction
+        travelled += speed * dt
+        mujoco.mj_step(model, data)
+    return travelled
+
+
+def settle(model, data, seconds: float):
+    """Run ``seconds`` with the target held; returns the reading (6,) and the gripper pose
+    (7,), its quaternion normalised."""
+    import mujoco
+
+    for _ in range(int(seconds / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+    q = data.qpos[3:7] / np.linalg.norm(data.qpos[3:7])
+    return data.sensordata[:6].copy(), np.concatenate((data.qpos[:3], q))
+
+
 def simulate_touches(spec: PegInHoleSpec, xi: np.ndarray, *, force_threshold: float = 20.0,
                      speed: float = 0.002, settle_s: float = 0.5, max_travel: float = 0.02):
     """Three guarded touches with the peg held at grasp offset ``xi`` (3,).
@@ -208,7 +236,6 @@ def simulate_touches(spec: PegInHoleSpec, xi: np.ndarray, *, force_threshold: fl
 
     offset = spec.parameterization()(torch.as_tensor(xi, dtype=torch.float64)).numpy()
     model = mujoco.MjModel.from_xml_string(scene_xml(spec, offset))
-    dt = model.opt.timestep
     gammas, poses, commanded, ncon = [], [], [], []
     for touch in spec.touches:
         data = mujoco.MjData(model)
@@ -217,18 +244,10 @@ def simulate_touches(spec: PegInHoleSpec, xi: np.ndarray, *, force_threshold: fl
         data.mocap_pos[0], data.mocap_quat[0] = start[:3], start[3:]
         mujoco.mj_forward(model, data)
         d = np.asarray(touch.direction, dtype=float)
-        travelled = 0.0
-        while np.linalg.norm(data.sensordata[:3]) < force_threshold:
-            if travelled > max_travel:
-                raise RuntimeError(f"touch {touch} made no contact within {max_travel} m")
-            data.mocap_pos[0] = data.mocap_pos[0] + speed * dt * d
-            travelled += speed * dt
-            mujoco.mj_step(model, data)
-        for _ in range(int(settle_s / dt)):
-            mujoco.mj_step(model, data)
-        gammas.append(data.sensordata[:6].copy())
-        q = data.qpos[3:7] / np.linalg.norm(data.qpos[3:7])
-        poses.append(np.concatenate((data.qpos[:3], q)))
+        guarded_move(model, data, d, speed, force_threshold, max_travel, touch)
+        gamma, pose = settle(model, data, settle_s)
+        gammas.append(gamma)
+        poses.append(pose)
         commanded.append(np.concatenate((data.mocap_pos[0], data.mocap_quat[0])))
         ncon.append(data.ncon)
     return np.stack(gammas), np.stack(poses), np.stack(commanded), np.array(ncon)
