@@ -147,11 +147,7 @@ def test_linearize_matches_forward_ad(gen, peg, variant):
                                 method="forward-ad")
     o, J = model_jacobian(model, xi, fp.unsqueeze(-3), gamma.unsqueeze(-3), method="lean")
     assert bool((o_ad.gaps < 0).any()) and bool((o_ad.gaps > 0).any())
-    torch.testing.assert_close(J, J_ad, rtol=1e-9, atol=1e-10 * float(J_ad.abs().max()))
-    for name in ("residual", "cost", "forces", "predicted", "gaps", "normals"):
-        a, b = getattr(o, name), getattr(o_ad, name)
-        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10 * max(float(b.abs().max()), 1.0))
-    assert torch.equal(o.converged, o_ad.converged)
+    _assert_linearizations_agree(o, J, o_ad, J_ad)
 
 
 def test_auto_takes_the_lean_path_and_cvxpy_models_the_reference(monkeypatch):
@@ -193,11 +189,16 @@ def test_compiled_model_kernel_matches_the_eager_lean_path(gen, peg, variant, mo
     monkeypatch.setattr(model_module, "_fused_linearize_applies", lambda *a: False)
     o_e, J_e = model.linearize(xi, fp3, g3, **kw)
     assert _kernels.calls["wrist_model_linearize"] == before + 1
-    torch.testing.assert_close(J, J_e, rtol=1e-9, atol=1e-10 * float(J_e.abs().max()))
+    _assert_linearizations_agree(o, J, o_e, J_e)
+
+
+def _assert_linearizations_agree(o, J, o_ref, J_ref):
+    """Model outputs and Jacobians of two paths agree to 1e-9 (relative)."""
+    torch.testing.assert_close(J, J_ref, rtol=1e-9, atol=1e-10 * float(J_ref.abs().max()))
     for name in ("residual", "cost", "forces", "predicted", "gaps", "normals"):
-        a, b = getattr(o, name), getattr(o_e, name)
+        a, b = getattr(o, name), getattr(o_ref, name)
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10 * max(float(b.abs().max()), 1.0))
-    assert torch.equal(o.converged, o_e.converged)
+    assert torch.equal(o.converged, o_ref.converged)
 
 
 def _python_paths(monkeypatch):
