@@ -425,6 +425,24 @@ def test_pairs_kernel_gradcheck_and_double_backward():
 
 
 @needs_kernel
+def test_pairs_kernel_outputs_can_be_modified_in_place():
+    """As any tensor a user gets: in place on a differentiable output, then backward."""
+    gen = make_generator(84)
+    box, body = _bodies(gen)
+    pj = random_pose((3,), gen, scale=1.5).requires_grad_()
+    r = tg.growth_distance(box, random_pose((3,), gen, scale=0.02), body, pj)
+    r.sigma.mul_(2.0)
+    r.point.add_(1.0)
+    (r.sigma.sum() + r.point.sum()).backward()
+    assert pj.grad is not None and bool(torch.isfinite(pj.grad).all())
+    with torch.no_grad():
+        q = tg.growth_distance(box, random_pose((3,), gen, scale=0.02), body, pj)
+    before = q.residual.clone()
+    q.sigma.mul_(2.0)  # (views of shared buffers under no_grad: the others stay)
+    assert torch.equal(q.residual, before)
+
+
+@needs_kernel
 def test_pairs_kernel_gradients_are_deterministic_and_thread_independent():
     """Shared gradients (vertices, p, a shared pose) are summed per range and then in range
     order: repeated runs are bitwise equal, and 1, 2 and 4 threads agree to rounding."""

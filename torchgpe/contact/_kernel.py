@@ -203,17 +203,23 @@ def _raise(rc: int):
         raise PairsCheckError(rc)
 
 
-def kernel_pairs(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j):
+def kernel_pairs(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, *, views: bool = True):
     """growth_distance on the kernel, checks included: ``X (Bo or 1, 7)``, ``Xj``, raw
     vertices ``V (m, n, 3)`` or ``(n, 3)`` and exponents ``(m,)`` or ``()``. Returns
     ``(sigma, x, point, witness_i, witness_j, iterations, residual, status)`` shaped
-    ``spec.out_shape`` (+ (3,)); raises :class:`PairsCheckError` where a check fails."""
+    ``spec.out_shape`` (+ (3,)); raises :class:`PairsCheckError` where a check fails.
+    With ``views`` the outputs are views of three buffers (cheaper; not for outputs of an
+    autograd Function, which must not be views if they are to be modified in place)."""
     args, keep = _pairs_inputs(spec, X, Xj, V_i, p_i, V_j, p_j)
     shape, dtype = spec.out_shape, keep[0].dtype
-    # three allocations, split by unbind (a third of the cost of eight)
-    x, point, wit_i, wit_j = torch.empty((4,) + shape + (3,), dtype=dtype).unbind(0)
-    sigma, res = torch.empty((2,) + shape, dtype=dtype).unbind(0)
-    iters, status = torch.empty((2,) + shape, dtype=torch.int64).unbind(0)
+    if views:  # three allocations, split by unbind (a third of the cost of eight)
+        x, point, wit_i, wit_j = torch.empty((4,) + shape + (3,), dtype=dtype).unbind(0)
+        sigma, res = torch.empty((2,) + shape, dtype=dtype).unbind(0)
+        iters, status = torch.empty((2,) + shape, dtype=torch.int64).unbind(0)
+    else:  # separate tensors: outputs of an autograd Function may then be modified in place
+        x, point, wit_i, wit_j = (torch.empty(shape + (3,), dtype=dtype) for _ in range(4))
+        sigma, res = torch.empty(shape, dtype=dtype), torch.empty(shape, dtype=dtype)
+        iters, status = (torch.empty(shape, dtype=torch.int64) for _ in range(2))
     x0 = None if spec.x0 is None else spec.x0.data_ptr()
     lib = _kernels.library()
     fn = lib.tg_gd_pairs_f64 if dtype == torch.float64 else lib.tg_gd_pairs_f32

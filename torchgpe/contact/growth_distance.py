@@ -509,17 +509,19 @@ class _KernelPairs(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, X, Xj, V_i, p_i, V_j, p_j, spec, bodies):
-        outs = kernel_pairs(spec, X, Xj, V_i, p_i, V_j, p_j)
-        sigma, x, status = outs[0], outs[1], outs[7]
+        outs = kernel_pairs(spec, X, Xj, V_i, p_i, V_j, p_j, views=False)
         ctx.spec, ctx.bodies = spec, bodies
         ctx.set_materialize_grads(False)  # unused outputs: no zero cotangents
-        ctx.save_for_backward(X, Xj, V_i, p_i, V_j, p_j, sigma, x, status)
+        ctx.save_for_backward(X, Xj, V_i, p_i, V_j, p_j)
+        # the solution, copied: a user may modify the outputs in place
+        ctx.solution = (outs[0].clone(), outs[1].clone(), outs[7].clone())
         ctx.mark_non_differentiable(*outs[5:])
         return outs
 
     @staticmethod
     def backward(ctx, g_sigma, g_x, g_point, g_wi, g_wj, *unused):
-        X, Xj, V_i, p_i, V_j, p_j, sigma, x, status = ctx.saved_tensors
+        X, Xj, V_i, p_i, V_j, p_j = ctx.saved_tensors
+        sigma, x, status = ctx.solution
         needs = ctx.needs_input_grad[:6]
         cots = (g_sigma, g_x, g_point, g_wi, g_wj)
         if torch.is_grad_enabled():  # create_graph: differentiate the general path
