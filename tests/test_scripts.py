@@ -80,6 +80,13 @@ def test_dish_placing_quick(tmp_path):
     assert (tmp_path / "dish_placing_quick.png").stat().st_size > 20_000
 
 
+def test_covariance_calibration_quick(tmp_path):
+    out = run("experiments/covariance_calibration.py", "--quick", "--out", str(tmp_path))
+    assert "inside 68%" in out and "PF50" in out
+    rows = (tmp_path / "covariance_calibration_quick.csv").read_text().splitlines()
+    assert len(rows) == 5 and rows[0].startswith("shape,noise,method,n,inside_68,inside_95")
+
+
 def test_dish_example():
     out = run("examples/estimate_dish_grasp.py")
     assert "estimated offset" in out and "converged" in out

@@ -277,3 +277,26 @@ def test_estimation_status(problem):
     pf = tg.ParticleFilterEstimator(model, prior, bounds=bounds, num_particles=8, num_rounds=2)(
         fp, gamma, generator=torch.Generator().manual_seed(3))
     assert torch.equal(pf.converged, torch.isfinite(pf.cost))
+
+
+def test_laplace_covariance_is_s2_inverse_fisher_of_the_reference_jacobian(problem):
+    """The covariance is s^2 (J^T J)^-1 with J from forward-mode AD (the reference), s^2
+    the readings' residual variance; the particle filter's is a valid covariance."""
+    from torchgpe.estimation.estimator import model_jacobian
+
+    spec, model, fp, gamma = problem
+    noisy = gamma + 0.05 * torch.randn(gamma.shape, generator=torch.Generator().manual_seed(3),
+                                       dtype=F64)
+    prior, bounds = pih.offset_prior()
+    r = tg.make_estimator(model, prior, bounds=bounds, covariance=True)(fp, noisy)
+    out, J = model_jacobian(model, r.xi.detach(), fp, noisy, method="forward-ad")
+    T, n = noisy.shape[-2], noisy.shape[-1]
+    s2 = (out.residual[..., :T * n] ** 2).sum(-1) / (T * n - 3)
+    ref = s2[..., None, None] * torch.linalg.inv(J.transpose(-1, -2) @ J)
+    torch.testing.assert_close(r.covariance, ref, rtol=1e-6, atol=0)
+    assert tg.make_estimator(model, prior, bounds=bounds)(fp, noisy).covariance is None
+    pf = tg.make_estimator(model, prior, "particle-filter", bounds=bounds,
+                           num_particles=50)(fp, noisy, generator=torch.Generator().manual_seed(0))
+    assert pf.covariance.shape == r.covariance.shape
+    assert bool((torch.linalg.eigvalsh(pf.covariance) >= -1e-18).all())
+

@@ -322,13 +322,14 @@ def peg_world_pose(spec: PegInHoleSpec, xi: torch.Tensor, gripper_pose: torch.Te
 
 # ---------------------------------------------------------------------------- estimation set-up
 def nominal_model(spec: PegInHoleSpec, *, p: float = 150.0, k1: float = 1e3, k2: float = 3e2,
-                  smoothing: float = 1e-3, dtype=torch.float64, learnable: bool = False):
+                  smoothing: float = 1e-3, dtype=torch.float64, learnable: bool = False,
+                  covariance=None):
     """The estimator's :class:`~torchgpe.estimation.ContactModel` from the *nominal* geometry.
 
     The peg and every hole piece are smooth bodies fitted to the sharp polytopes
     (:meth:`SupportGeometry.fit_polytope`, exponent ``p``), which is all the estimator
     knows of the geometry MuJoCo simulated. ``k1``, ``k2`` and ``smoothing`` are those of
-    :class:`~torchgpe.estimation.ContactModel`.
+    :class:`~torchgpe.estimation.ContactModel` (as is ``covariance``, of one reading).
     """
     from ..estimation import ContactModel, WristForceTorqueSensor
     from ..geometry import SupportCompound, SupportGeometry
@@ -339,7 +340,7 @@ def nominal_model(spec: PegInHoleSpec, *, p: float = 150.0, k1: float = 1e3, k2:
                             for v in spec.hole_pieces])
     return ContactModel(peg, hole, spec.parameterization(dtype), WristForceTorqueSensor(),
                         friction=spec.friction, k1=k1, k2=k2, smoothing=smoothing,
-                        environment_pose=hole_pose(dtype))
+                        covariance=covariance, environment_pose=hole_pose(dtype))
 
 
 def offset_prior(dtype=torch.float64, *, max_shift: float = MAX_SHIFT,

@@ -39,6 +39,16 @@ class EstimationResult:
         iterations: (...) int64 iterations of the chosen start (filter rounds for a
             particle filter).
         start_costs: (..., S) final cost of every start (or the particle costs).
+        covariance: (..., n_xi, n_xi) the estimate's covariance, or None (not computed).
+            Gauss-Newton: the Laplace approximation at ``xi*``, ``s^2 (J^T J)^-1`` from the
+            residual Jacobian of eq. 11, penalty rows included. ``s^2 = 1`` when the
+            model whitens its readings (a ``covariance``); otherwise ``s^2 = ||r_meas||^2
+            / (T n - n_xi)``, the readings' residual variance at the estimate, which also
+            absorbs model mismatch. It ignores what a local quadratic cannot see: other
+            minima, and mismatch that biases rather than spreads. Where ``J^T J`` is
+            singular (an unobservable direction) it is ``inf``. Particle filter: the
+            weighted covariance of the final particles (their spread under the last,
+            annealed likelihood, not a posterior).
     """
 
     xi: torch.Tensor
@@ -47,11 +57,35 @@ class EstimationResult:
     status: torch.Tensor
     iterations: torch.Tensor
     start_costs: torch.Tensor
+    covariance: torch.Tensor | None = None
 
     @property
     def converged(self) -> torch.Tensor:
         """(...) bool, ``status == SolverStatus.CONVERGED``."""
         return self.status == SolverStatus.CONVERGED
+
+
+def laplace_covariance(model, xi: torch.Tensor, frame_poses: torch.Tensor,
+                       gamma: torch.Tensor) -> torch.Tensor:
+    """(..., n_xi, n_xi) ``s^2 (J^T J)^-1`` at ``xi`` (see :class:`EstimationResult`)."""
+    with torch.no_grad():
+        out, J = model_jacobian(model, xi.detach(), frame_poses, gamma)
+        n = xi.shape[-1]
+        F = J.transpose(-1, -2) @ J
+        eye = torch.eye(n, dtype=F.dtype, device=F.device).expand(F.shape)
+        inv, info = torch.linalg.solve_ex(F, eye)
+        # a singular (or numerically singular) J^T J: an unobservable direction
+        cond_ok = (info == 0) & torch.isfinite(inv).all(-1).all(-1)
+        evals = torch.linalg.eigvalsh(F)
+        cond_ok = cond_ok & (evals[..., 0] > evals[..., -1] * 1e3 * torch.finfo(F.dtype).eps)
+        inv = torch.where(cond_ok[..., None, None], inv, torch.full_like(inv, float("inf")))
+        if model.whitener is not None:
+            return inv
+        T, m = gamma.shape[-2], model.num_measurements
+        r_meas = out.residual[..., :T * m]
+        dof = max(T * m - n, 1)
+        s2 = (r_meas * r_meas).sum(-1) / dof
+        return inv * s2[..., None, None]
 
 
 def estimation_status(done: torch.Tensor, features_converged: torch.Tensor) -> torch.Tensor:
@@ -192,14 +226,18 @@ class GaussNewtonEstimator(nn.Module):
             LM, kept where they do not raise the cost (beyond its rounding). LM stops at the
             resolution of the cost; the polish drives the gradient to that of the solvers,
             which is what the implicit derivative of ``xi*`` assumes (stationarity).
+        covariance: also return the estimate's Laplace covariance
+            (``EstimationResult.covariance``): one more Jacobian at ``xi*`` (measured: 1.2
+            ms on a 3.2 ms peg-in-hole estimate, so it is off by default).
     """
 
     def __init__(self, model: ContactModel, prior, *, num_starts: int = 3,
                  max_iterations: int = 100, tol: float = 1e-4, step_tol: float = 1e-8,
                  damping: float = 1e-1, include_center: bool = True, bounds=None,
                  newton_polish: int = 0, max_step=None, drop_starts: bool = True,
-                 damping_factors="auto"):
+                 damping_factors="auto", covariance: bool = False):
         super().__init__()
+        self.covariance = bool(covariance)
         check_int("num_starts", num_starts, 1)
         check_int("max_iterations", max_iterations, 1)
         if not (tol > 0 and step_tol > 0 and damping > 0):
@@ -492,10 +530,12 @@ class GaussNewtonEstimator(nn.Module):
         xi_best, cost, forces = pick(xi), pick(out.cost), pick(out.forces)
         if self.newton_polish:
             xi_best, cost, forces = self._polish(xi_best, cost, forces, frame_poses, gamma)
+        cov = laplace_covariance(model, xi_best, frame_poses, gamma) if self.covariance \
+            else None
         xi_best = implicit_estimate(model, xi_best, frame_poses, gamma)
         return EstimationResult(xi=xi_best, forces=forces, cost=cost,
                                 status=estimation_status(pick(done), pick(out.converged)),
-                                iterations=pick(iters), start_costs=out.cost)
+                                iterations=pick(iters), start_costs=out.cost, covariance=cov)
 
 
 _LAMBDA_MAX = 1e10

@@ -105,6 +105,15 @@ class ParticleFilterEstimator(nn.Module):
                 best_forces = torch.where(better[..., None, None], f_best, best_forces)
                 best_cost = torch.minimum(c_best, best_cost)
             if k == self.num_rounds - 1:
+                # the final particles' weighted covariance (their spread, not a posterior)
+                ok = torch.isfinite(cost)
+                logw = torch.where(ok, -(cost - c_best.unsqueeze(-1)) / temp,
+                                   torch.full_like(cost, float("-inf")))
+                w = torch.where(ok.any(-1, keepdim=True), torch.softmax(logw, -1),
+                                torch.full_like(cost, 1.0 / N))
+                mean = (w.unsqueeze(-1) * xi).sum(-2, keepdim=True)
+                dev = xi - mean
+                cov = (w[..., None, None] * dev.unsqueeze(-1) * dev.unsqueeze(-2)).sum(-3)
                 break
             # weights, systematic resampling, annealed roughening
             # particles whose contact features did not converge get no weight; a problem
@@ -134,4 +143,4 @@ class ParticleFilterEstimator(nn.Module):
                                     torch.ones_like(best_cost, dtype=torch.bool),
                                     torch.isfinite(best_cost)),
                                 iterations=iters,
-                                start_costs=cost)
+                                start_costs=cost, covariance=cov)
