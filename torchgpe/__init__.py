@@ -11,7 +11,7 @@ from ._status import SolverStatus
 from .contact import GrowthDistance, GrowthDistanceResult, growth_distance
 from .estimation import (ContactModel, EstimationResult, GaussNewtonEstimator,
                          JointTorqueSensor, ParticleFilterEstimator, PlanarGraspOffset,
-                         WristForceTorqueSensor, make_estimator, uniform_prior)
+                         PriorTerm, WristForceTorqueSensor, make_estimator, uniform_prior)
 from .forces import ContactForceLayer, ForceSolveError, contact_frame, wrench_map
 from .geometry import (SupportCompound, SupportGeometry, axis_angle_to_quaternion,
                        identity_pose, pose_apply, pose_compose, quaternion_to_matrix,
@@ -34,6 +34,7 @@ __all__ = [
     "wrench_map",
     "ContactModel",
     "PlanarGraspOffset",
+    "PriorTerm",
     "WristForceTorqueSensor",
     "JointTorqueSensor",
     "GaussNewtonEstimator",

@@ -12,10 +12,11 @@ from .model import ContactModel, ModelOutput
 from .parameterization import PlanarGraspOffset
 from .particle_filter import ParticleFilterEstimator
 from .sensors import JointTorqueSensor, Sensor, WristForceTorqueSensor
+from .terms import PriorTerm
 
 __all__ = ["PlanarGraspOffset", "Sensor", "WristForceTorqueSensor", "JointTorqueSensor",
            "ContactModel",
            "ModelOutput",
            "GaussNewtonEstimator", "ParticleFilterEstimator", "EstimationResult",
            "make_estimator", "uniform_prior", "model_jacobian", "cost_gradient",
-           "cost_hessian", "implicit_estimate"]
+           "cost_hessian", "implicit_estimate", "PriorTerm"]

@@ -548,7 +548,8 @@ def _compiled_lm_applies(model, xi) -> bool:
     from .parameterization import PlanarGraspOffset
 
     return (type(model.parameterization) is PlanarGraspOffset and xi.ndim >= 2
-            and model.force_layer.on_failure == "flag" and _fused_linearize_applies(model, xi))
+            and model.force_layer.on_failure == "flag" and not len(model.terms)
+            and _fused_linearize_applies(model, xi))
 _SMALL_BATCH = 16  # starts in all, up to which damping_factors="auto" tries candidates
 _SMALL_BATCH_FACTORS = (0.125, 1.0, 8.0)
 

@@ -124,8 +124,15 @@ class ContactModel(nn.Module):
                  sensor: nn.Module, *, friction: float = 0.5, k1: float = 1e3,
                  k2: float = 3e2, smoothing: float = 1e-3, covariance=None,
                  environment_pose: torch.Tensor | None = None,
-                 force_layer: ContactForceLayer | None = None, num_parameters: int | None = None):
+                 force_layer: ContactForceLayer | None = None, num_parameters: int | None = None,
+                 terms=()):
         super().__init__()
+        terms = list(terms)
+        for t in terms:
+            if not all(hasattr(t, a) for a in ("residual", "jacobian", "num_rows")):
+                raise TypeError("terms must have residual(xi), jacobian(xi) and num_rows "
+                                f"(e.g. torchgpe.estimation.PriorTerm), got {type(t).__name__}")
+        self.terms = nn.ModuleList(terms)
         self.object_geometry = _as_compound("object_geometry", object_geometry)
         self.environment_geometry = _as_compound("environment_geometry", environment_geometry)
         check_same_dtype_device("object_geometry", self.object_geometry.stacked()[0],
@@ -226,7 +233,7 @@ class ContactModel(nn.Module):
     def forward(self, xi: torch.Tensor, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
                 initial_normal: torch.Tensor | None = None,
                 initial_forces: torch.Tensor | None = None) -> ModelOutput:
-        """Evaluate the residuals.
+        """Evaluate the residuals (those of the contacts, then every term's).
 
         Args:
             xi: (..., n_xi) parameters; ``...`` broadcasts with the data's batch.
@@ -240,6 +247,24 @@ class ContactModel(nn.Module):
         """
         xi, frame_poses, gamma = as_tensor(xi), as_tensor(frame_poses), as_tensor(gamma)
         check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
+        out = self._contacts(xi, frame_poses, gamma, initial_normal, initial_forces)
+        return self._with_terms(xi, out)[0]
+
+    def _with_terms(self, xi, out: ModelOutput, J: torch.Tensor | None = None):
+        """``out`` (and ``J``) with every term's rows appended and the cost updated."""
+        if not len(self.terms):
+            return out, J
+        lead = out.residual.shape[:-1]
+        rows = [t.residual(xi).expand(lead + (t.num_rows,)) for t in self.terms]
+        residual = torch.cat([out.residual] + rows, -1)
+        out = out._replace(residual=residual,
+                           cost=scale((residual * residual).sum(-1), 0.5))
+        if J is not None:
+            J = torch.cat([J] + [t.jacobian(xi).expand(lead + (t.num_rows, J.shape[-1]))
+                                 for t in self.terms], -2)
+        return out, J
+
+    def _contacts(self, xi, frame_poses, gamma, initial_normal, initial_forces) -> ModelOutput:
         T = frame_poses.shape[-2]
         poses = self.sensor.frame_pose(frame_poses)
         X = pose_compose(poses, self.parameterization(xi).unsqueeze(-2).expand(
@@ -295,6 +320,12 @@ class ContactModel(nn.Module):
         Arguments as :meth:`forward`. Returns ``(ModelOutput, J)``.
         """
         check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
+        with torch.no_grad():
+            out, J = self._linearize_contacts(xi.detach(), frame_poses, gamma, initial_normal,
+                                              initial_forces)
+            return self._with_terms(xi.detach(), out, J)
+
+    def _linearize_contacts(self, xi, frame_poses, gamma, initial_normal, initial_forces):
         k = self.num_parameters
         with torch.no_grad():
             xi = xi.detach()

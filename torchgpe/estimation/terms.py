@@ -1,0 +1,75 @@
+"""Additional cost terms on ``xi`` (the paper: "the framework can be extended by augmenting
+it with additional cost terms on xi"), composable with any :class:`ContactModel`.
+
+A term adds residual rows ``r(xi)`` to eq. 11, so the cost gains ``1/2 ||r(xi)||^2``. Both
+estimators see it (the Gauss-Newton Jacobian gains its rows, the particle filter's cost its
+value), and so does the implicit derivative of ``xi*``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .._validation import as_tensor, check_float_tensor
+
+__all__ = ["PriorTerm"]
+
+
+class PriorTerm(nn.Module):
+    r"""A Gaussian prior on ``xi``: ``1/2 (xi - mean)^T Lambda (xi - mean)``.
+
+    Its residual rows are ``U (xi - mean)`` with ``Lambda = U^T U`` (``U`` upper
+    triangular), its Jacobian ``U``. For tracking, it is a motion prior: set ``mean`` to
+    the previous estimate (or a prediction) before each update.
+
+    Args:
+        mean: (..., n_xi) the prior's centre; leading dims broadcast with the problems'.
+        precision: (n_xi, n_xi) symmetric positive definite ``Lambda``; or ``std``:
+        std: (n_xi,) standard deviations (``Lambda = diag(1 / std^2)``).
+        learnable: make ``mean`` an ``nn.Parameter`` (its gradient flows through the
+            implicit derivative of ``xi*``).
+    """
+
+    def __init__(self, mean, precision=None, *, std=None, learnable: bool = False):
+        super().__init__()
+        mean = as_tensor(mean)
+        check_float_tensor("mean", mean, min_ndim=1)
+        n = mean.shape[-1]
+        if (precision is None) == (std is None):
+            raise ValueError("give exactly one of precision and std")
+        if std is not None:
+            std = as_tensor(std)
+            check_float_tensor("std", std, last_dims=(n,))
+            if std.ndim != 1 or not bool((std > 0).all()):
+                raise ValueError(f"std must be ({n},) positive numbers")
+            U = torch.diag(1.0 / std.to(mean.dtype))
+        else:
+            precision = as_tensor(precision)
+            check_float_tensor("precision", precision, last_dims=(n, n))
+            if precision.ndim != 2:
+                raise ValueError(f"precision must have shape ({n}, {n})")
+            P = precision.to(mean.dtype)
+            if not torch.allclose(P, P.T, rtol=1e-10, atol=0):
+                raise ValueError("precision must be symmetric")
+            L, info = torch.linalg.cholesky_ex(P)
+            if int(info) != 0:
+                raise ValueError("precision must be positive definite")
+            U = L.T  # Lambda = L L^T = U^T U
+        if learnable:
+            self.mean = nn.Parameter(mean.detach().clone())
+        else:
+            self.register_buffer("mean", mean.detach().clone())
+        self.register_buffer("sqrt_precision", U.contiguous())
+        self.num_rows = n
+
+    def residual(self, xi: torch.Tensor) -> torch.Tensor:
+        """(..., n_xi) rows ``U (xi - mean)``."""
+        d = xi - self.mean.to(xi.dtype)
+        return d @ self.sqrt_precision.to(xi.dtype).T
+
+    def jacobian(self, xi: torch.Tensor) -> torch.Tensor:
+        """(..., n_xi, n_xi) ``d rows / d xi = U``."""
+        U = self.sqrt_precision.to(xi.dtype)
+        shape = torch.broadcast_shapes(xi.shape[:-1], self.mean.shape[:-1])
+        return U.expand(shape + U.shape)
