@@ -51,9 +51,7 @@ def test_both_estimators_follow_a_strong_prior_and_ignore_a_weak_one(problem):
     mu = XI_TRUE[0] + torch.tensor([1.5e-3, -1e-3, 0.02], dtype=F64)
     base = tg.make_estimator(model, prior, bounds=bounds)(fp, gamma).xi.detach()
     weak = _with_prior(model, PriorTerm(mu, std=torch.tensor([1e3, 1e3, 1e5], dtype=F64)))
-    before = _kernels.calls["planar_wrist_lm"]
     xi_w = tg.make_estimator(weak, prior, bounds=bounds)(fp, gamma).xi.detach()
-    assert _kernels.calls["planar_wrist_lm"] == before  # the compiled loop stepped aside
     torch.testing.assert_close(xi_w, base, rtol=0, atol=1e-6)
     strong = _with_prior(model, PriorTerm(mu, std=torch.tensor([1e-6, 1e-6, 1e-5], dtype=F64)))
     for method, kw in (("gauss-newton", {}), ("particle-filter", {"num_particles": 50})):
@@ -96,6 +94,46 @@ def test_prior_term_names_bad_input():
         PriorTerm(torch.zeros(2, dtype=F64), torch.tensor([[1.0, 0.5], [0.0, 1.0]], dtype=F64))
     with pytest.raises(ValueError, match="std"):
         PriorTerm(torch.zeros(3, dtype=F64), std=torch.tensor([1.0, 0.0, 1.0], dtype=F64))
+    with pytest.raises(ValueError, match="mean"):
+        PriorTerm(torch.zeros(2, 3, dtype=F64), std=torch.ones(3, dtype=F64))
     _, model = make_model()
     with pytest.raises(TypeError, match="terms"):
         _with_prior(model, object())
+
+
+@pytest.mark.parametrize("peg", ["rect", "hexa"])
+def test_compiled_estimator_with_a_prior_takes_the_python_loops_steps(peg, monkeypatch):
+    """One PriorTerm runs inside the compiled LM (tg_planar_wrist_lm); it takes the same
+    iterations as the PyTorch loop and lands within 1e-9 of it, on MuJoCo data; a second
+    term, or another kind, makes it step aside."""
+    spec = pih.rect_peg() if peg == "rect" else pih.hex_peg()
+    data = pih.generate_datasets(spec, 3, seed=4)
+    model = pih.nominal_model(spec)
+    gamma = data.noisy_gamma(0.05, torch.Generator().manual_seed(0))
+    prior, bounds = pih.offset_prior()
+    mean = data.xi[0] + torch.tensor([1e-3, -1e-3, 0.01], dtype=F64)  # shared
+    term = PriorTerm(mean, std=torch.tensor([2e-3, 2e-3, 0.03], dtype=F64))
+    pm = _with_prior(model, term)
+
+    def run():  # (explicit damping factors: "auto" picks per path)
+        est = tg.make_estimator(pm, prior, bounds=bounds, damping_factors=(1.0,))
+        return est(data.gripper_poses, gamma, generator=torch.Generator().manual_seed(1))
+
+    before = _kernels.calls["planar_wrist_lm"]
+    r_c = run()
+    assert _kernels.calls["planar_wrist_lm"] == before + 1
+    import torchgpe.estimation.estimator as estimator_module
+
+    with monkeypatch.context() as mp:
+        mp.setattr(estimator_module, "_compiled_lm_applies", lambda *a: False)
+        r_p = run()
+    assert torch.equal(r_c.iterations, r_p.iterations) and torch.equal(r_c.status, r_p.status)
+    torch.testing.assert_close(r_c.xi, r_p.xi, rtol=0, atol=1e-9)
+    torch.testing.assert_close(r_c.cost, r_p.cost, rtol=1e-9, atol=0)
+    two = ContactModel(model.object_geometry, model.environment_geometry,
+                       model.parameterization, model.sensor, k1=model.k1, k2=model.k2,
+                       environment_pose=model.environment_pose, force_layer=model.force_layer,
+                       terms=[term, term])
+    before = _kernels.calls["planar_wrist_lm"]
+    tg.make_estimator(two, prior, bounds=bounds)(data.gripper_poses[:1], gamma[:1])
+    assert _kernels.calls["planar_wrist_lm"] == before

@@ -403,12 +403,26 @@ static int64_t evaluate(const model_t *M, int64_t Et, const double *X, const dou
                                     forces, pred, gaps, normals, gd_status, f_status);
 }
 
+/* A Gaussian prior's cost 1/2 |U (x - mu)|^2 (terms.PriorTerm), and with g, UtU (x - mu). */
+static double prior_cost(const double *U, const double *UtU, const double *mu, const double *x,
+                         double *g) {
+    double d[3] = {x[0] - mu[0], x[1] - mu[1], x[2] - mu[2]}, c = 0;
+    for (int a = 0; a < 3; ++a) {
+        double u = U[3 * a] * d[0] + U[3 * a + 1] * d[1] + U[3 * a + 2] * d[2];
+        c += u * u;
+        if (g) g[a] = UtU[3 * a] * d[0] + UtU[3 * a + 1] * d[1] + UtU[3 * a + 2] * d[2];
+    }
+    return 0.5 * c;
+}
+
 /* Levenberg-Marquardt over E = P S elements (S starts per problem), xi (E, 3) in/out.
  * Frames F, sensor poses S_ and readings G are per problem (P, T, .). The state at the end
  * (residuals, cost, forces, predictions, gaps, normals, converged) is written to the out_*
  * arrays, with the iterations and done & ~dropped per element; a failed force solve makes
- * its element's state unconverged (untrusted), as in the Python loop. Returns 0, or -1
- * where a workspace could not be allocated. */
+ * its element's state unconverged (untrusted), as in the Python loop. prior_mean (P, 3)
+ * and prior_U (3, 3), or NULL: a PriorTerm, whose cost, J^T J and J^T r join the model's
+ * (the residuals written out are the model's only). Returns 0, or -1 where a workspace
+ * could not be allocated. */
 int64_t tg_planar_wrist_lm(
     int64_t P, int64_t S, int64_t T, int64_t nthreads, const double *gd_prm,
     int64_t m_i, int64_t n_i, const double *V_i, const double *p_i, const double *c_i,
@@ -419,7 +433,7 @@ int64_t tg_planar_wrist_lm(
     const double *socp_tols, double k1, double k2, int64_t max_iterations, double tol,
     double step_tol, double damping, int64_t C, const double *factors, const double *max_step,
     const double *lower, const double *upper, int64_t drop_starts, double lambda_max,
-    double *xi, double *o_res, double *o_cost, double *o_forces, double *o_pred,
+    const double *prior_mean, const double *prior_U, double *xi, double *o_res, double *o_cost, double *o_forces, double *o_pred,
     double *o_gaps, double *o_normals, int64_t *o_conv, int64_t *o_iters, int64_t *o_done) {
     enum { n = 3 };
     const int64_t E = P * S, m = m_i * m_j, R = T * (NM + m), EC = E * C;
@@ -447,6 +461,11 @@ int64_t tg_planar_wrist_lm(
     int64_t *t_gds = iw, *t_fs = t_gds + EC * T * m, *t_idx = t_fs + EC * T;
     int64_t *t_conv = t_idx + EC, *done = t_conv + EC, *dropped = done + E;
     int64_t rc = 0;
+    double UtU[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+    if (prior_mean)
+        for (int a = 0; a < 3; ++a)
+            for (int b = 0; b < 3; ++b)
+                for (int r = 0; r < 3; ++r) UtU[3 * a + b] += prior_U[3 * r + a] * prior_U[3 * r + b];
     /* the starts' first evaluation (no warm start) */
     for (int64_t e = 0; e < E; ++e) {
         const int64_t p = e / S;
@@ -463,6 +482,7 @@ int64_t tg_planar_wrist_lm(
         double c = 0;
         for (int64_t r = 0; r < R; ++r) c += o_res[e * R + r] * o_res[e * R + r];
         o_cost[e] = 0.5 * c;
+        if (prior_mean) o_cost[e] += prior_cost(prior_U, UtU, prior_mean + 3 * (e / S), xi + n * e, 0);
         int ok = 1; /* every contact feature and every force solve (a failure: flagged) */
         for (int64_t q = 0; q < T * m; ++q) ok &= t_gds[e * T * m + q] == 0;
         for (int64_t t = 0; t < T; ++t) ok &= t_fs[e * T + t] == 1;
@@ -488,6 +508,14 @@ int64_t tg_planar_wrist_lm(
                     double q = 0;
                     for (int64_t r = 0; r < R; ++r) q += Je[r * n + a] * Je[r * n + b];
                     JtJ[a * n + b] = q;
+                }
+            }
+            if (prior_mean) { /* the prior's rows: J^T J += U^T U, J^T r += U^T U (xi - mu) */
+                double gp[n];
+                prior_cost(prior_U, UtU, prior_mean + 3 * (e / S), xi + n * e, gp);
+                for (int a = 0; a < n; ++a) {
+                    Jtr[a] += gp[a];
+                    for (int b = 0; b < n; ++b) JtJ[a * n + b] += UtU[a * n + b];
                 }
             }
             for (int a = 0; a < n; ++a) {
@@ -571,6 +599,12 @@ int64_t tg_planar_wrist_lm(
             double c = 0;
             for (int64_t r = 0; r < R; ++r) c += t_res[k * R + r] * t_res[k * R + r];
             t_cost[k] = 0.5 * c;
+            if (prior_mean) {
+                const int64_t e = t_idx[k] / C;
+                double xt[n];
+                for (int a = 0; a < n; ++a) xt[a] = xi[e * n + a] + steps[t_idx[k] * n + a];
+                t_cost[k] += prior_cost(prior_U, UtU, prior_mean + 3 * (e / S), xt, 0);
+            }
             int ok = 1;
             for (int64_t q = 0; q < T * m; ++q) ok &= t_gds[k * T * m + q] == 0;
             for (int64_t t = 0; t < T; ++t) ok &= t_fs[k * T + t] == 1;

@@ -423,6 +423,11 @@ class GaussNewtonEstimator(nn.Module):
         lower = None if self.lower is None else self.lower.to(f64).contiguous()
         upper = None if self.upper is None else self.upper.to(f64).contiguous()
         factors = factors.to(f64).contiguous()
+        prior_mean = prior_U = None
+        if len(model.terms):  # one PriorTerm (_compiled_lm_applies)
+            term = model.terms[0]
+            prior_mean = term.mean.detach().to(f64).expand(P, n).contiguous()
+            prior_U = term.sqrt_precision.to(f64).contiguous()
         _kernels.calls["planar_wrist_lm"] += 1
         rc = _kernels.library().tg_planar_wrist_lm(
             P, S, T, torch.get_num_threads(), a["gd_params"], m_i, a["V_i"].shape[1],
@@ -434,7 +439,8 @@ class GaussNewtonEstimator(nn.Module):
             a["max_newton"], a["warm_budget"], a["socp_tols"], a["k1"], a["k2"],
             self.max_iterations, self.tol, self.step_tol, self.damping, factors.numel(),
             factors.data_ptr(), _ptr(max_step), _ptr(lower), _ptr(upper),
-            int(self.drop_starts), _LAMBDA_MAX, xi.data_ptr(), res.data_ptr(),
+            int(self.drop_starts), _LAMBDA_MAX, _ptr(prior_mean), _ptr(prior_U),
+            xi.data_ptr(), res.data_ptr(),
             cost.data_ptr(), forces.data_ptr(), pred.data_ptr(), gaps.data_ptr(),
             normals.data_ptr(), conv.data_ptr(), iters.data_ptr(), done.data_ptr())
         if rc != 0:
@@ -444,7 +450,9 @@ class GaussNewtonEstimator(nn.Module):
                             pred.reshape(lead + (T, model.num_measurements)),
                             gaps.reshape(lead + (T, m)),
                             normals.reshape(lead + (T, m_i, m_j, 3)), conv.bool().reshape(lead))
-        return xi.reshape(lead + (n,)), out, iters.reshape(lead), done.bool().reshape(lead)
+        xi = xi.reshape(lead + (n,))
+        out = model._with_terms(xi, out)[0]  # the terms' rows, and the cost with them
+        return xi, out, iters.reshape(lead), done.bool().reshape(lead)
 
     @staticmethod
     def _trial(model, xi, fp, g, out, J, active):
@@ -547,8 +555,12 @@ def _compiled_lm_applies(model, xi) -> bool:
     from .model import _fused_linearize_applies
     from .parameterization import PlanarGraspOffset
 
+    from .terms import PriorTerm
+
+    terms_ok = len(model.terms) == 0 or (len(model.terms) == 1
+                                          and type(model.terms[0]) is PriorTerm)
     return (type(model.parameterization) is PlanarGraspOffset and xi.ndim >= 2
-            and model.force_layer.on_failure == "flag" and not len(model.terms)
+            and model.force_layer.on_failure == "flag" and terms_ok
             and _fused_linearize_applies(model, xi))
 _SMALL_BATCH = 16  # starts in all, up to which damping_factors="auto" tries candidates
 _SMALL_BATCH_FACTORS = (0.125, 1.0, 8.0)

@@ -24,7 +24,9 @@ class PriorTerm(nn.Module):
     the previous estimate (or a prediction) before each update.
 
     Args:
-        mean: (..., n_xi) the prior's centre; leading dims broadcast with the problems'.
+        mean: (n_xi,) the prior's centre, shared by every problem of a call (per-problem
+            means would have to follow the estimators' compaction of finished starts;
+            not supported yet).
         precision: (n_xi, n_xi) symmetric positive definite ``Lambda``; or ``std``:
         std: (n_xi,) standard deviations (``Lambda = diag(1 / std^2)``).
         learnable: make ``mean`` an ``nn.Parameter`` (its gradient flows through the
@@ -35,6 +37,8 @@ class PriorTerm(nn.Module):
         super().__init__()
         mean = as_tensor(mean)
         check_float_tensor("mean", mean, min_ndim=1)
+        if mean.ndim != 1:
+            raise ValueError(f"mean must have shape (n_xi,), got {tuple(mean.shape)}")
         n = mean.shape[-1]
         if (precision is None) == (std is None):
             raise ValueError("give exactly one of precision and std")
@@ -71,5 +75,4 @@ class PriorTerm(nn.Module):
     def jacobian(self, xi: torch.Tensor) -> torch.Tensor:
         """(..., n_xi, n_xi) ``d rows / d xi = U``."""
         U = self.sqrt_precision.to(xi.dtype)
-        shape = torch.broadcast_shapes(xi.shape[:-1], self.mean.shape[:-1])
-        return U.expand(shape + U.shape)
+        return U.expand(xi.shape[:-1] + U.shape)
