@@ -197,7 +197,7 @@ def figure(picture, path):
     for col, name in enumerate(names):
         spec, rack, placed, geom = picture[name]
         ax = axes[0, col]
-        inv = dishes._pose_inverse(spec.dish_frame)  # grasp frame -> dish frame
+        inv = dishes._invert(spec.dish_frame)  # grasp frame -> dish frame
         R, t = dishes._rotation(inv[3:]), inv[:3]
         mesh = spec.mesh.copy()
         T = np.eye(4)

@@ -35,8 +35,8 @@ import torch
 
 from ..estimation.parameterization import PlanarGraspOffset
 from ..geometry.pose import axis_angle_to_quaternion, pose_compose, quaternion_to_matrix
-from .peg_in_hole import (Touch, _invert, _mesh_xml, _quat_str, _rotation, guarded_move,
-                          settle)
+from .peg_in_hole import (NoisyReadings, Touch, _invert, _mesh_xml, _quat_str, _rotation,
+                          guarded_move, settle)
 from .peg_in_hole import sample_offsets as _planar_offsets
 
 __all__ = ["DishSpec", "RackSpec", "DishDataset", "PlacementOutcome", "dinner_plate",
@@ -225,14 +225,16 @@ def _sim_pieces(spec: DishSpec) -> list[np.ndarray]:
     return convex_decomposition(spec.mesh, threshold=0.05)
 
 
-def _dish_assets_and_geoms(spec: DishSpec, contact: str, indent: str = "\n        ") -> tuple:
-    """The MJCF assets and geoms (named dish0, dish1, ...) of the dish's convex pieces."""
+def _dish_assets_and_geoms(spec: DishSpec, indent: str = "\n        ") -> tuple:
+    """``(contact, assets, geoms)``: the contact attributes of every geom of the dish's
+    scenes, and the MJCF assets and geoms (named dish0, dish1, ...) of its convex pieces."""
+    contact = f'friction="{spec.friction} 0.005 0.0001" solref="0.004 1"'
     pieces = _sim_pieces(spec)
     assets = "".join(_mesh_xml(f"dish{k}", v) for k, v in enumerate(pieces))
     geoms = indent.join(f'<geom name="dish{k}" type="mesh" mesh="dish{k}" '
                         f'mass="{spec.mass / len(pieces):.6g}" {contact} '
                         f'rgba="0.92 0.92 0.88 1"/>' for k in range(len(pieces)))
-    return assets, geoms, len(pieces)
+    return contact, assets, geoms
 
 
 def _finger_geoms() -> str:
@@ -245,8 +247,7 @@ def _finger_geoms() -> str:
 
 def touch_scene_xml(spec: DishSpec, grasp_offset: np.ndarray, timestep: float = 0.001) -> str:
     """MJCF of the floor touches with the dish held at ``grasp_offset`` (7,) (gripper frame)."""
-    contact = f'friction="{spec.friction} 0.005 0.0001" solref="0.004 1"'
-    assets, geoms, _ = _dish_assets_and_geoms(spec, contact)
+    contact, assets, geoms = _dish_assets_and_geoms(spec)
     inv = _invert(grasp_offset)
     return f"""
 <mujoco model="dish_touches">
@@ -320,7 +321,7 @@ def simulate_touches(spec: DishSpec, xi: np.ndarray, *, force_threshold: float =
 
 
 @dataclass
-class DishDataset:
+class DishDataset(NoisyReadings):
     """``N`` grasps of one dish: truths, noise-free readings and gripper poses (float64).
 
     Attributes:
@@ -333,12 +334,6 @@ class DishDataset:
     xi: torch.Tensor
     gamma: torch.Tensor
     gripper_poses: torch.Tensor
-
-    def noisy_gamma(self, std, generator: torch.Generator) -> torch.Tensor:
-        """(N, T, 6) readings with Gaussian noise, ``std`` a float or per channel (6,)."""
-        std = torch.as_tensor(std, dtype=self.gamma.dtype)
-        noise = torch.randn(self.gamma.shape, generator=generator, dtype=self.gamma.dtype)
-        return self.gamma + std * noise
 
 
 def sample_offsets(n: int, generator: torch.Generator, *, max_shift: float = MAX_SHIFT,
@@ -478,8 +473,7 @@ def placement_scene_xml(spec: DishSpec, rack: RackSpec, grasp_offset: np.ndarray
     """MJCF of the placement: gravity on, the rack on the floor, the gripper welded to a
     mocap target, the dish a free body welded to the gripper at ``grasp_offset`` (the
     ``grasp`` equality, switched off at release)."""
-    mu = f'friction="{spec.friction} 0.005 0.0001" solref="0.004 1"'
-    assets, geoms, _ = _dish_assets_and_geoms(spec, mu)
+    mu, assets, geoms = _dish_assets_and_geoms(spec)
     rel = " ".join(f"{v:.12g}" for v in grasp_offset)
     return f"""
 <mujoco model="dish_placing">
@@ -506,10 +500,6 @@ def placement_scene_xml(spec: DishSpec, rack: RackSpec, grasp_offset: np.ndarray
 </mujoco>"""
 
 
-def _pose_inverse(pose: np.ndarray) -> np.ndarray:
-    return _invert(np.asarray(pose, dtype=float))
-
-
 def _compose(a, b) -> np.ndarray:
     return pose_compose(torch.as_tensor(np.asarray(a, dtype=float)),
                         torch.as_tensor(np.asarray(b, dtype=float))).numpy()
@@ -532,7 +522,7 @@ def placement_pose(spec: DishSpec, rack: RackSpec, xi, slot: int = 1,
     X_wd = np.concatenate((pos, quaternion_from_matrix(T)))
     grasp = spec.parameterization()(torch.as_tensor(np.asarray(xi, dtype=float))).numpy()
     X_gd = _compose(grasp, spec.dish_frame)
-    return _compose(X_wd, _pose_inverse(X_gd))
+    return _compose(X_wd, _invert(X_gd))
 
 
 @dataclass

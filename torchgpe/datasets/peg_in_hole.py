@@ -253,8 +253,18 @@ def simulate_touches(spec: PegInHoleSpec, xi: np.ndarray, *, force_threshold: fl
     return np.stack(gammas), np.stack(poses), np.stack(commanded), np.array(ncon)
 
 
+class NoisyReadings:
+    """``noisy_gamma`` for a dataset with noise-free readings ``gamma (N, T, n)``."""
+
+    def noisy_gamma(self, std, generator: torch.Generator) -> torch.Tensor:
+        """(N, T, n) readings with i.i.d. Gaussian noise, ``std`` a float or per channel."""
+        std = torch.as_tensor(std, dtype=self.gamma.dtype)
+        noise = torch.randn(self.gamma.shape, generator=generator, dtype=self.gamma.dtype)
+        return self.gamma + std * noise
+
+
 @dataclass
-class PegDataset:
+class PegDataset(NoisyReadings):
     """``N`` datasets of one peg: truths and noise-free readings (float64 tensors).
 
     Attributes:
@@ -271,11 +281,6 @@ class PegDataset:
     gripper_poses: torch.Tensor
     commanded: torch.Tensor
     num_contacts: torch.Tensor
-
-    def noisy_gamma(self, std: float, generator: torch.Generator) -> torch.Tensor:
-        """(N, T, 6) readings with i.i.d. Gaussian noise of standard deviation ``std``."""
-        noise = torch.randn(self.gamma.shape, generator=generator, dtype=self.gamma.dtype)
-        return self.gamma + std * noise
 
 
 MAX_SHIFT, MAX_ANGLE_DEG = 3e-3, 3.0  # support of the true grasp offsets
