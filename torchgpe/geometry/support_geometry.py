@@ -390,7 +390,7 @@ class SupportGeometry(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"num_vertices={self.num_vertices}, p={float(self.p):.4g}, "
-                f"learnable={isinstance(self.vertices, nn.Parameter)}")
+                f"learnable={any(q.requires_grad for q in self.parameters())}")
 
 
 class SupportCompound(nn.Module):
