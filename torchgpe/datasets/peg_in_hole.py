@@ -23,6 +23,7 @@ grasp offset. Requires ``mujoco`` (the ``experiments`` extra).
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,10 +31,12 @@ import torch
 
 from ..estimation.parameterization import PlanarGraspOffset
 from ..geometry.pose import axis_angle_to_quaternion, pose_compose, quaternion_to_matrix
+from .._validation import check_int
+from .generation import chunks, default_chunk, map_tasks
 
 __all__ = ["PegInHoleSpec", "rect_peg", "hex_peg", "Touch", "PegDataset", "generate_datasets",
            "simulate_touches", "scene_xml", "sample_offsets", "nominal_model", "offset_prior",
-           "peg_world_pose", "hole_pose"]
+           "peg_world_pose", "hole_pose", "perturbed_peg"]
 
 WRIST_TO_PEG = 0.06  # nominal peg centre below the wrist (gripper origin), metres
 
@@ -64,6 +67,9 @@ class PegInHoleSpec:
         touches: the three guarded moves.
         friction: Coulomb friction of every MuJoCo geom (also the estimator's ``mu``).
         nominal: (7,) nominal peg pose in the gripper frame.
+        planning_vertices: the vertices the robot plans its approach poses with (None: the
+            peg's own). A peg that differs from its CAD model (:func:`perturbed_peg`) is
+            approached as the nominal one would be.
     """
 
     name: str
@@ -73,6 +79,8 @@ class PegInHoleSpec:
     friction: float = 0.5
     nominal: np.ndarray = field(default_factory=lambda: np.array(
         [0.0, 0.0, -WRIST_TO_PEG, 1.0, 0.0, 0.0, 0.0]))
+    planning_vertices: np.ndarray | None = None
+    max_travel: float = 0.02
 
     def parameterization(self, dtype=torch.float64) -> PlanarGraspOffset:
         return PlanarGraspOffset(torch.tensor(self.nominal, dtype=dtype), closing_axis=1)
@@ -121,12 +129,37 @@ def rect_peg(clearance: float = 1e-3, half_extents=(0.02, 0.015, 0.05), outer: f
     return PegInHoleSpec("rect", peg, pieces, _touches(ha + 0.008, hb + 0.008, tilt_deg))
 
 
+def _offset_polygon(ring: np.ndarray, d: float) -> np.ndarray:
+    """The convex counter-clockwise polygon ``ring`` (k, 2) with every edge moved ``d``
+    outwards (its vertices: the intersections of consecutive moved edges)."""
+    edge = np.roll(ring, -1, 0) - ring
+    normal = np.stack((edge[:, 1], -edge[:, 0]), -1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    offset = (normal * ring).sum(1) + d  # edge k: normal_k . x = offset_k
+    out = []
+    for k in range(len(ring)):
+        A = np.stack((normal[k - 1], normal[k]))
+        out.append(np.linalg.solve(A, np.array([offset[k - 1], offset[k]])))
+    return np.array(out)
+
+
 def hex_peg(clearance: float = 1e-3, radius: float = 0.02, half_height: float = 0.05,
-            outer: float = 0.07, depth: float = 0.04, tilt_deg: float = 10.0) -> PegInHoleSpec:
-    """Hexagonal peg (12 vertices) and a hole of 6 trapezoidal wall pieces."""
-    peg = _extrude(_prism_ring(6, radius), -half_height, half_height)
+            outer: float = 0.07, depth: float = 0.04, tilt_deg: float = 10.0,
+            scale_xy=(1.0, 1.0)) -> PegInHoleSpec:
+    """Hexagonal peg (12 vertices) and a hole of 6 trapezoidal wall pieces.
+
+    ``scale_xy`` stretches the hexagon along x and y (an irregular hexagon); the hole's
+    opening is then the stretched hexagon grown by ``clearance`` on every side.
+    """
+    sx, sy = (float(v) for v in scale_xy)
+    ring = _prism_ring(6, radius) * np.array([sx, sy])
+    peg = _extrude(ring, -half_height, half_height)
     inradius = radius * math.cos(math.pi / 6) + clearance
-    inner = _prism_ring(6, inradius / math.cos(math.pi / 6))
+    if (sx, sy) == (1.0, 1.0):
+        inner = _prism_ring(6, inradius / math.cos(math.pi / 6))
+    else:
+        inner = _offset_polygon(ring, clearance)
+        inradius = float(inner[:, 1].max())
     outer_ring = _prism_ring(6, outer)
     pieces = []
     for k in range(6):
@@ -134,7 +167,37 @@ def hex_peg(clearance: float = 1e-3, radius: float = 0.02, half_height: float = 
         pieces.append(_extrude(quad, -depth, 0.0))
     # the peg's corner points along +x, its flat side faces +y
     return PegInHoleSpec("hex", peg, pieces,
-                         _touches(radius + clearance + 0.008, inradius + 0.008, tilt_deg))
+                         _touches(float(inner[:, 0].max()) + 0.008 if (sx, sy) != (1.0, 1.0)
+                                  else radius + clearance + 0.008, inradius + 0.008, tilt_deg))
+
+
+def perturbed_peg(spec: PegInHoleSpec, scale, clearance: float, *,
+                  raise_approach: float = 0.005) -> PegInHoleSpec:
+    """The true peg and hole of a scene whose peg differs from its nominal model ``spec``
+    (one of :func:`rect_peg`, :func:`hex_peg` with their default sizes): the peg scaled by
+    ``scale`` (3,) along its axes, the hole's opening ``clearance`` wider than it on every
+    side. The touches are the nominal ones, planned with the nominal vertices
+    (``planning_vertices``), and start ``raise_approach`` (m) higher, so that a longer
+    peg still starts clear of the walls; the guarded moves may run 3 cm (a shorter peg
+    travels further)."""
+    import dataclasses
+
+    sx, sy, sz = (float(v) for v in scale)
+    if not all(0.5 <= v <= 1.5 for v in (sx, sy, sz)):
+        raise ValueError(f"scale must be 3 numbers in [0.5, 1.5], got {list(scale)}")
+    if not (clearance > 0 and math.isfinite(clearance)):
+        raise ValueError(f"clearance must be finite and > 0, got {clearance}")
+    if spec.name == "rect":
+        true = rect_peg(clearance, half_extents=(0.02 * sx, 0.015 * sy, 0.05 * sz))
+    elif spec.name == "hex":
+        true = hex_peg(clearance, half_height=0.05 * sz, scale_xy=(sx, sy))
+    else:
+        raise ValueError(f"spec.name must be 'rect' or 'hex', got {spec.name!r}")
+    touches = [dataclasses.replace(t, tip=(t.tip[0], t.tip[1], t.tip[2] + raise_approach))
+               for t in spec.touches]
+    return dataclasses.replace(true, touches=touches, friction=spec.friction,
+                               nominal=spec.nominal.copy(), max_travel=0.03,
+                               planning_vertices=spec.peg_vertices.copy())
 
 
 # ---------------------------------------------------------------------------- MuJoCo scene
@@ -208,7 +271,8 @@ def _approach_pose(spec: PegInHoleSpec, touch: Touch) -> np.ndarray:
     q = axis_angle_to_quaternion(torch.tensor(touch.tilt, dtype=torch.float64)).numpy()
     R = _rotation(q)
     Rn = _rotation(spec.nominal[3:])
-    pts = (R @ (Rn @ spec.peg_vertices.T + spec.nominal[:3, None])).T  # gripper origin at 0
+    verts = spec.peg_vertices if spec.planning_vertices is None else spec.planning_vertices
+    pts = (R @ (Rn @ verts.T + spec.nominal[:3, None])).T  # gripper origin at 0
     centre_low = pts[np.abs(pts[:, 2] - pts[:, 2].min()) < 1e-6].mean(0)  # lowest edge/face
     return np.concatenate((np.asarray(touch.tip) - centre_low, q))
 
@@ -242,15 +306,17 @@ def settle(model, data, seconds: float):
 
 
 def simulate_touches(spec: PegInHoleSpec, xi: np.ndarray, *, force_threshold: float = 20.0,
-                     speed: float = 0.002, settle_s: float = 0.5, max_travel: float = 0.02):
+                     speed: float = 0.002, settle_s: float = 0.5,
+                     max_travel: float | None = None):
     """Three guarded touches with the peg held at grasp offset ``xi`` (3,).
 
     Returns ``(gamma (T, 6), gripper_poses (T, 7), commanded (T, 7), num_contacts (T,))``:
     the settled force/torque readings, the settled gripper poses, the commanded (held)
-    mocap poses, and MuJoCo's contact counts.
+    mocap poses, and MuJoCo's contact counts. ``max_travel`` defaults to the spec's.
     """
     import mujoco
 
+    max_travel = spec.max_travel if max_travel is None else max_travel
     offset = spec.parameterization()(torch.as_tensor(xi, dtype=torch.float64)).numpy()
     model = mujoco.MjModel.from_xml_string(scene_xml(spec, offset))
     gammas, poses, commanded, ncon = [], [], [], []
@@ -314,20 +380,43 @@ def sample_offsets(n: int, generator: torch.Generator, *, max_shift: float = MAX
     return (2 * torch.rand(n, 3, generator=generator, dtype=torch.float64) - 1) * lim
 
 
+def _simulate_chunk(spec: PegInHoleSpec, xi: np.ndarray) -> list:
+    return [simulate_touches(spec, x) for x in xi]
+
+
 def generate_datasets(spec: PegInHoleSpec, n: int = 10, *, seed: int = 0,
-                      progress: bool = False) -> PegDataset:
+                      progress: bool = False, executor=None, max_workers: int | None = None,
+                      chunk_size: int | None = None) -> PegDataset:
     """Simulate ``n`` datasets with random grasp offsets (see :func:`sample_offsets`).
 
     The offsets come from their own random stream (``seed`` offset by 7919), so that an
-    estimator seeded with the same ``seed`` never draws the truth as a start.
+    estimator seeded with the same ``seed`` never draws the truth as a start. They are
+    drawn here, before any simulation, so the datasets are bitwise the same whichever
+    ``executor`` runs them.
+
+    Args:
+        executor: ``"serial"``, ``"process"`` (a local process pool), ``"ray"`` (Ray
+            tasks) or a ``concurrent.futures.Executor``; see
+            :func:`torchgpe.datasets.generation.map_tasks`. None: ``"process"`` for 16
+            datasets or more, else ``"serial"`` (a pool's start, about 1-2 s, would
+            dominate).
+        max_workers: the process pool's size (default: every core).
+        chunk_size: datasets per task (default: about four tasks per worker, at most 64).
     """
+    check_int("n", n, 1)
     gen = torch.Generator().manual_seed(7919 + seed)
     xi = sample_offsets(n, gen)
-    it = range(n)
-    if progress:
-        from tqdm import tqdm
-        it = tqdm(it, desc=f"MuJoCo {spec.name} touches", leave=False)
-    out = [simulate_touches(spec, xi[i].numpy()) for i in it]
+    if executor is None:
+        executor = "process" if n >= 16 else "serial"
+    workers = max_workers or os.cpu_count() or 1
+    if chunk_size is None:
+        chunk_size = 1 if executor == "serial" else default_chunk(n, workers)
+    check_int("chunk_size", chunk_size, 1)
+    parts = chunks(n, chunk_size)
+    out = map_tasks(_simulate_chunk, [(spec, xi[r].numpy()) for r in parts],
+                    executor=executor, max_workers=max_workers, progress=progress,
+                    desc=f"MuJoCo {spec.name} touches", weights=[len(r) for r in parts])
+    out = [d for part in out for d in part]
     g, p, c, k = (torch.as_tensor(np.stack(a)) for a in zip(*out))
     return PegDataset(spec, xi, g, p, c, k)
 
