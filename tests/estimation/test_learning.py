@@ -48,3 +48,38 @@ def test_implicit_derivative_of_the_estimate_wrt_learned_tensors():
             prm[index] = base
         assert float(grad[index]) != 0
         assert (up - down) / (2 * h) == pytest.approx(float(grad[index]), rel=3e-3, abs=1e-8)
+
+
+@pytest.mark.parametrize("make", [pih.rect_peg, pih.hex_peg])
+def test_implicit_derivative_on_simulated_contact_data(make):
+    """On MuJoCo data the optimum has contacts within a relative gap of ~1e-5 of zero,
+    where the penalties switch on: the implicit derivative (default step) must still match
+    re-estimation there. A true peg 3% longer than the nominal model, d xi* / d (z scale)."""
+    nominal = make()
+    true = pih.perturbed_peg(nominal, (0.95, 1.05, 1.03), 1.2e-3)
+    data = pih.generate_datasets(true, 3, seed=1)
+    gamma = data.noisy_gamma(1e-3, torch.Generator().manual_seed(0))
+    model = pih.nominal_model(nominal)
+    learnable_geometry(model.object_geometry.pieces[0], p=False)
+    prior, bounds = pih.offset_prior()
+    est = tg.make_estimator(model, prior, num_starts=1, newton_polish=3, bounds=bounds,
+                            tol=1e-10, step_tol=1e-12)
+    with torch.no_grad():
+        start = tg.make_estimator(model, prior, bounds=bounds)(
+            data.gripper_poses, gamma, generator=torch.Generator().manual_seed(0)).xi
+    start = est(data.gripper_poses, gamma, initial_xi=start.unsqueeze(-2)).xi.detach()
+    xi = est(data.gripper_poses, gamma, initial_xi=start.unsqueeze(-2)).xi
+    s = model.object_geometry.pieces[0].parametrizations.vertices.original
+    implicit = torch.stack([torch.stack([torch.autograd.grad(xi[i, j], s, retain_graph=True)[0][2]
+                                         for j in range(3)]) for i in range(3)])
+    with torch.no_grad():
+        base = s[2].clone()
+        s[2] = base + 1e-4
+        up = est(data.gripper_poses, gamma, initial_xi=start.unsqueeze(-2)).xi
+        s[2] = base - 1e-4
+        down = est(data.gripper_poses, gamma, initial_xi=start.unsqueeze(-2)).xi
+        s[2] = base
+    fd = (up - down) / 2e-4
+    # dz / d(z scale) is about the peg's half-height (0.05 m): a longer peg, a higher grasp
+    assert bool((fd[:, 1] > 0.03).all())
+    torch.testing.assert_close(implicit, fd, rtol=0.03, atol=2e-4)

@@ -684,11 +684,20 @@ class _ImplicitEstimate(torch.autograd.Function):
         return (None, d_fp, d_g, None, None) + tuple(it)
 
 
-def implicit_estimate(model: ContactModel, xi_star, frame_poses, gamma, *, step: float = 1e-6):
+def implicit_estimate(model: ContactModel, xi_star, frame_poses, gamma, *, step: float = 1e-7):
     """``xi_star`` (value unchanged) carrying the implicit derivative of the optimum.
 
     Gradients flow to ``frame_poses``, ``gamma`` and the model's parameters that require
     grad, only when any of them does; otherwise ``xi_star`` is returned as is.
+
+    ``step`` (in ``xi`` units) is the finite-difference step of the Hessian and of the
+    directional derivative. Both difference *exact* first derivatives, so a small step
+    costs little accuracy (rounding about ``1e-16 / step`` relative), and it must stay
+    small: on simulated contact data the optimum often has a contact within a relative gap
+    of 1e-5 of zero, where the penalties switch on, and a step that crosses that switch
+    mixes two Hessians. Measured on 10 MuJoCo peg datasets (``d xi* / d`` geometry scale
+    against re-estimation): off by up to 10x at ``step=1e-6``, equal to 2-3 digits at
+    1e-7, 1e-8 and 1e-9.
     """
     params = [p for p in model.parameters() if p.requires_grad]
     if not torch.is_grad_enabled() or not (params or frame_poses.requires_grad
