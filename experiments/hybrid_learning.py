@@ -13,8 +13,10 @@ low noise (std 0.001), drawn from seeded streams.
    - ``cost``: Adam on the eq. 11 cost at the known offsets (one model call per step);
    - ``implicit``: Adam on the estimation error ``|xi*(theta) - xi_true|`` (mm and deg),
      through the implicit derivative of the estimate.
-   Both are then used to estimate the test split, against the nominal model and the
-   oracle (the true peg's own fitted model).
+   Every 10 steps the model estimates the validation split, and the state with the lowest
+   validation error (median mm + median deg) is kept, the start included. Both are then
+   used to estimate the test split, against the nominal model and the oracle (the true
+   peg's own fitted model).
 2. A learned initialiser: an MLP (``LearnedInitializer``) from the readings and gripper
    poses to ``xi``, trained on simulated datasets of the nominal scenes (Table I's pegs),
    then: the MLP alone, Gauss-Newton from 3 prior starts (Table I's estimator),
@@ -157,20 +159,40 @@ def learnable_model(spec):
     return model
 
 
+class Checkpoint:
+    """Keeps the model state of the evaluation with the lowest validation error (median
+    position error in mm plus median rotation error in deg); step 0, the start, included."""
+
+    def __init__(self, model, val):
+        self.model, self.val, self.curve = model, val, []
+        self.best, self.state = math.inf, None
+
+    def __call__(self, step):
+        pos, rot = val_error(self.model, self.val)
+        self.curve.append((step, pos, rot))
+        if pos + rot < self.best:
+            self.best = pos + rot
+            self.state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+
+    def restore(self):
+        self.model.load_state_dict(self.state)
+        return self.curve
+
+
 def fit_cost(model, train, val, steps, lr, eval_every):
     """Adam on the mean eq. 11 cost at the known offsets."""
     opt = torch.optim.Adam(model.parameters(), lr=lr)
-    curve = []
+    check = Checkpoint(model, val)
     for step in range(steps + 1):
         if step % eval_every == 0 or step == steps:
-            curve.append((step, *val_error(model, val)))
+            check(step)
         if step == steps:
             break
         opt.zero_grad()
         loss = model(train.xi, train.fp, train.gamma).cost.mean()
         loss.backward()
         opt.step()
-    return curve
+    return check.restore()
 
 
 def estimation_loss(est, model, train):
@@ -188,17 +210,17 @@ def fit_implicit(model, train, val, steps, lr, eval_every, params=None):
     est = gn(model, num_starts=1)
     opt = torch.optim.Adam(model.parameters() if params is None else params, lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(steps, 1), eta_min=lr / 100)
-    curve = []
+    check = Checkpoint(model, val)
     for step in range(steps + 1):
         if step % eval_every == 0 or step == steps:
-            curve.append((step, *val_error(model, val)))
+            check(step)
         if step == steps:
             break
         opt.zero_grad()
         estimation_loss(est, model, train).backward()
         opt.step()
         sched.step()
-    return curve
+    return check.restore()
 
 
 def geometry_summary(model):

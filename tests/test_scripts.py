@@ -176,3 +176,34 @@ def test_peg_in_hole_quick(tmp_path):
             assert float(r["pos_err_mm"]) < 2.0 and float(r["rot_err_deg"]) < 1.0
     assert (tmp_path / "peg_in_hole_quick.png").stat().st_size > 10_000
     assert (tmp_path / "peg_in_hole_quick.md").exists()
+
+
+def test_learn_peg_size_example():
+    pytest.importorskip("mujoco")
+    out = run("examples/learn_peg_size.py", "--steps", "50")
+    err = {ln.split()[0]: float(ln.split("error")[1].split()[0])
+           for ln in out.splitlines() if "median position error" in ln}
+    assert err["learned"] < 0.5 * err["nominal"]
+
+
+def test_hybrid_learning_quick(tmp_path):
+    pytest.importorskip("mujoco")
+    import csv
+    out = run("experiments/hybrid_learning.py", "--quick", "--out", str(tmp_path), timeout=600)
+    assert "Learned geometry: test median position error against K" in out
+    with open(tmp_path / "hybrid_learning_quick.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["experiment", "variant", "shape", "pos_err_mm", "rot_err_deg",
+                             "fail_rate", "lm_iters", "at_ms"]
+    assert {r["experiment"] for r in rows} == {"geometry", "initialiser", "end-to-end"}
+    by = {(r["shape"], r["variant"]): r for r in rows}
+    for shape in ("rect", "hex"):
+        nominal = float(by[shape, "nominal model"]["pos_err_mm"])
+        # even K = 3 datasets and 10 steps of the cost variant help
+        assert float(by[shape, "cost K=3"]["pos_err_mm"]) < nominal
+        gn = by[shape, "GN, 3 prior starts"]
+        assert float(gn["pos_err_mm"]) < 2.0 and 0 <= float(gn["fail_rate"]) <= 1
+    with open(tmp_path / "hybrid_learning_quick_geometry.csv") as fh:
+        geo = list(csv.DictReader(fh))
+    assert {r["variant"] for r in geo} >= {"truth", "cost", "implicit"}
+    assert (tmp_path / "hybrid_learning_quick.png").stat().st_size > 10_000
