@@ -12,7 +12,7 @@ low noise (std 0.001), drawn from seeded streams.
    learned (``torchgpe.geometry.learnable_geometry``) in two ways:
    - ``cost``: Adam on the eq. 11 cost at the known offsets (one model call per step);
    - ``implicit``: Adam on the estimation error ``|xi*(theta) - xi_true|`` (mm and deg),
-     through the implicit derivative of the estimate.
+     through the implicit derivative of the estimate, with adaptive gradient clipping.
    Every 10 steps the model estimates the validation split, and the state with the lowest
    validation error (median mm + median deg) is kept, the start included. Both are then
    used to estimate the test split, against the nominal model and the oracle (the true
@@ -206,11 +206,19 @@ def estimation_loss(est, model, train):
 
 
 def fit_implicit(model, train, val, steps, lr, eval_every, params=None):
-    """Adam (cosine decay) on the estimation error, through the implicit derivative."""
+    """Adam (cosine decay) on the estimation error, through the implicit derivative.
+
+    A gradient longer than 3x the median of the last 10 is clipped to that: near a
+    geometry where one problem's optimum switches contacts, its ``d xi*/d theta`` is
+    briefly thousands of times the others' (measured: 3000x the median of 30 problems),
+    and one such step inflated Adam's second moments until it stalled (rect, K = 30).
+    """
     est = gn(model, num_starts=1)
     opt = torch.optim.Adam(model.parameters() if params is None else params, lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(steps, 1), eta_min=lr / 100)
     check = Checkpoint(model, val)
+    learned = [q for q in model.parameters() if q.requires_grad]
+    norms = []
     for step in range(steps + 1):
         if step % eval_every == 0 or step == steps:
             check(step)
@@ -218,6 +226,10 @@ def fit_implicit(model, train, val, steps, lr, eval_every, params=None):
             break
         opt.zero_grad()
         estimation_loss(est, model, train).backward()
+        norms.append(float(torch.cat([q.grad.flatten() for q in learned]).norm()))
+        limit = 3.0 * float(np.median(norms[-10:]))
+        if norms[-1] > limit:
+            torch.nn.utils.clip_grad_norm_(learned, limit)
         opt.step()
         sched.step()
     return check.restore()
