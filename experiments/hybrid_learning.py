@@ -249,6 +249,7 @@ def run_geometry(shape, cfg, rows, geo_rows, curves, models):
     nominal = nominal_spec(shape)
 
     def test_row(variant, model, **extra):
+        estimate_each(gn(model), test.take(1), seed=900)  # warm-up, not timed
         xi, its, ms = estimate_each(gn(model), test)
         rows.append(row("geometry", variant, shape, xi, test.xi, its, ms, **extra))
 
@@ -286,6 +287,7 @@ def run_initializer(shape, cfg, rows, histories, shifted):
     val = Split(spec, cfg["init_val"], seed=4)
     test = Split(spec, cfg["init_test"], seed=5)
     prior, bounds = pih.offset_prior()
+    torch.manual_seed(3)  # the MLP's initial weights (nn.Linear draws from the global stream)
     init = LearnedInitializer(3, 6, 3, low=prior.low, high=prior.high)
     t0 = time.perf_counter()
     hist = train_initializer(init, train.gripper_poses, train.gamma, train.xi,

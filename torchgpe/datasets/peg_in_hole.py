@@ -174,7 +174,7 @@ def hex_peg(clearance: float = 1e-3, radius: float = 0.02, half_height: float = 
 def perturbed_peg(spec: PegInHoleSpec, scale, clearance: float, *,
                   raise_approach: float = 0.005) -> PegInHoleSpec:
     """The true peg and hole of a scene whose peg differs from its nominal model ``spec``
-    (one of :func:`rect_peg`, :func:`hex_peg` with their default sizes): the peg scaled by
+    (built by :func:`rect_peg` or :func:`hex_peg`): the peg scaled by
     ``scale`` (3,) along its axes, the hole's opening ``clearance`` wider than it on every
     side. The touches are the nominal ones, planned with the nominal vertices
     (``planning_vertices``), and start ``raise_approach`` (m) higher, so that a longer
@@ -187,10 +187,13 @@ def perturbed_peg(spec: PegInHoleSpec, scale, clearance: float, *,
         raise ValueError(f"scale must be 3 numbers in [0.5, 1.5], got {list(scale)}")
     if not (clearance > 0 and math.isfinite(clearance)):
         raise ValueError(f"clearance must be finite and > 0, got {clearance}")
+    extent = np.abs(spec.peg_vertices).max(0)  # half-extents; the hexagon's circumradius
     if spec.name == "rect":
-        true = rect_peg(clearance, half_extents=(0.02 * sx, 0.015 * sy, 0.05 * sz))
+        true = rect_peg(clearance, half_extents=(extent[0] * sx, extent[1] * sy,
+                                                 extent[2] * sz))
     elif spec.name == "hex":
-        true = hex_peg(clearance, half_height=0.05 * sz, scale_xy=(sx, sy))
+        true = hex_peg(clearance, radius=float(extent[0]), half_height=extent[2] * sz,
+                       scale_xy=(sx, sy))
     else:
         raise ValueError(f"spec.name must be 'rect' or 'hex', got {spec.name!r}")
     touches = [dataclasses.replace(t, tip=(t.tip[0], t.tip[1], t.tip[2] + raise_approach))
