@@ -174,6 +174,15 @@ class Checkpoint:
             self.best = pos + rot
             self.state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
 
+    def steps(self, steps: int, every: int):
+        """Yield the training steps ``0 .. steps - 1``, evaluating before every
+        ``every``-th and after the last."""
+        for step in range(steps):
+            if step % every == 0:
+                self(step)
+            yield step
+        self(steps)
+
     def restore(self):
         self.model.load_state_dict(self.state)
         return self.curve
@@ -183,11 +192,7 @@ def fit_cost(model, train, val, steps, lr, eval_every):
     """Adam on the mean eq. 11 cost at the known offsets."""
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     check = Checkpoint(model, val)
-    for step in range(steps + 1):
-        if step % eval_every == 0 or step == steps:
-            check(step)
-        if step == steps:
-            break
+    for _ in check.steps(steps, eval_every):
         opt.zero_grad()
         loss = model(train.xi, train.fp, train.gamma).cost.mean()
         loss.backward()
@@ -219,11 +224,7 @@ def fit_implicit(model, train, val, steps, lr, eval_every, params=None):
     check = Checkpoint(model, val)
     learned = [q for q in model.parameters() if q.requires_grad]
     norms = []
-    for step in range(steps + 1):
-        if step % eval_every == 0 or step == steps:
-            check(step)
-        if step == steps:
-            break
+    for _ in check.steps(steps, eval_every):
         opt.zero_grad()
         estimation_loss(est, model, train).backward()
         norms.append(float(torch.cat([q.grad.flatten() for q in learned]).norm()))

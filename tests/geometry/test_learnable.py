@@ -1,7 +1,6 @@
 """Learnable geometry: valid under any step, and exact gradients of its parametrizations
 (the implicit derivative of the estimate in them: tests/estimation/test_learning.py)."""
 
-
 import pytest
 import torch
 
@@ -69,7 +68,7 @@ def test_the_support_function_gradient_reaches_the_unconstrained_tensors():
         with torch.no_grad():
             s.copy_(s_)
             raw.copy_(raw_)
-        return body.support(x).sum()
+            return body.support(x).sum()
 
     gs, graw = torch.autograd.grad(body.support(x).sum(), [s, raw])
     s0, raw0 = s.detach().clone(), raw.detach().clone()
