@@ -107,3 +107,28 @@ def test_perturbed_peg(make):
         pih.perturbed_peg(nominal, (2.0, 1.0, 1.0), clearance)
     with pytest.raises(ValueError, match="clearance"):
         pih.perturbed_peg(nominal, scale, -1e-3)
+
+
+def test_a_failed_simulation_is_named_or_skipped_without_losing_the_batch():
+    """A touch that finds no contact (guarded moves capped at 8 mm here) fails its own
+    dataset only: "raise" names it after the batch ran, "skip" keeps the others, each
+    bitwise what it would be alone, and says which offsets they are."""
+    import dataclasses
+
+    short = dataclasses.replace(pih.rect_peg(), max_travel=0.008)
+    with pytest.raises(RuntimeError, match=r"3 of 6 simulated datasets failed; the first, "
+                                           r"dataset 0 .*made no contact"):
+        pih.generate_datasets(short, 6, seed=0)
+    with pytest.warns(RuntimeWarning, match="skipped 3 of 6"):
+        kept = pih.generate_datasets(short, 6, seed=0, on_failure="skip", executor="process",
+                                     max_workers=2, chunk_size=2)
+    assert kept.index.tolist() == [1, 3, 4]
+    full = pih.generate_datasets(pih.rect_peg(), 6, seed=0, executor="serial")
+    assert torch.equal(kept.xi, full.xi[kept.index])
+    alone = pih.simulate_touches(short, kept.xi[1].numpy())
+    assert torch.equal(kept.gamma[1], torch.as_tensor(alone[0]))
+    with pytest.raises(ValueError, match="on_failure"):
+        pih.generate_datasets(short, 2, on_failure="ignore")
+    with pytest.raises(RuntimeError, match="2 of 2"):  # all failed: nothing to keep
+        pih.generate_datasets(dataclasses.replace(short, max_travel=0.004), 2, seed=0,
+                              on_failure="skip")

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -359,6 +360,8 @@ class PegDataset(NoisyReadings):
         gripper_poses: (N, T, 7) settled gripper poses.
         commanded: (N, T, 7) commanded (mocap) poses.
         num_contacts: (N, T) MuJoCo contact counts.
+        index: (N,) which of the drawn offsets each dataset is (``generate_datasets``'
+            ``on_failure="skip"`` may drop some); None where unknown.
     """
 
     spec: PegInHoleSpec
@@ -367,6 +370,7 @@ class PegDataset(NoisyReadings):
     gripper_poses: torch.Tensor
     commanded: torch.Tensor
     num_contacts: torch.Tensor
+    index: torch.Tensor | None = None
 
 
 MAX_SHIFT, MAX_ANGLE_DEG = 3e-3, 3.0  # support of the true grasp offsets
@@ -383,13 +387,24 @@ def sample_offsets(n: int, generator: torch.Generator, *, max_shift: float = MAX
     return (2 * torch.rand(n, 3, generator=generator, dtype=torch.float64) - 1) * lim
 
 
+def _simulate_one(spec: PegInHoleSpec, xi: np.ndarray):
+    """``simulate_touches``' output, or the reason it failed (a string)."""
+    try:
+        out = simulate_touches(spec, xi)
+    except RuntimeError as err:  # a guarded move that found no contact
+        return str(err)
+    if not all(np.isfinite(a).all() for a in out):
+        return "the simulation returned non-finite readings or poses"
+    return out
+
+
 def _simulate_chunk(spec: PegInHoleSpec, xi: np.ndarray) -> list:
-    return [simulate_touches(spec, x) for x in xi]
+    return [_simulate_one(spec, x) for x in xi]
 
 
 def generate_datasets(spec: PegInHoleSpec, n: int = 10, *, seed: int = 0,
                       progress: bool = False, executor=None, max_workers: int | None = None,
-                      chunk_size: int | None = None) -> PegDataset:
+                      chunk_size: int | None = None, on_failure: str = "raise") -> PegDataset:
     """Simulate ``n`` datasets with random grasp offsets (see :func:`sample_offsets`).
 
     The offsets come from their own random stream (``seed`` offset by 7919), so that an
@@ -405,8 +420,15 @@ def generate_datasets(spec: PegInHoleSpec, n: int = 10, *, seed: int = 0,
             dominate).
         max_workers: the process pool's size (default: every core).
         chunk_size: datasets per task (default: about four tasks per worker, at most 64).
+        on_failure: what a dataset whose simulation fails (a touch that finds no contact,
+            non-finite readings) does. ``"raise"``: a ``RuntimeError`` that names the
+            first failed dataset and its offset, after every task has run. ``"skip"``:
+            the others are kept, with a warning; ``PegDataset.index`` says which of the
+            ``n`` drawn offsets they are.
     """
     check_int("n", n, 1)
+    if on_failure not in ("raise", "skip"):
+        raise ValueError(f"on_failure must be 'raise' or 'skip', got {on_failure!r}")
     gen = torch.Generator().manual_seed(7919 + seed)
     xi = sample_offsets(n, gen)
     if executor is None:
@@ -420,8 +442,20 @@ def generate_datasets(spec: PegInHoleSpec, n: int = 10, *, seed: int = 0,
                     executor=executor, max_workers=max_workers, progress=progress,
                     desc=f"MuJoCo {spec.name} touches", weights=[len(r) for r in parts])
     out = [d for part in out for d in part]
-    g, p, c, k = (torch.as_tensor(np.stack(a)) for a in zip(*out))
-    return PegDataset(spec, xi, g, p, c, k)
+    failed = [i for i, d in enumerate(out) if isinstance(d, str)]
+    if failed and (on_failure == "raise" or len(failed) == n):
+        i = failed[0]
+        raise RuntimeError(
+            f"{len(failed)} of {n} simulated datasets failed; the first, dataset {i} (grasp "
+            f"offset {xi[i].tolist()}): {out[i]}"
+            + ("" if len(failed) == n else "; on_failure='skip' keeps the others"))
+    if failed:
+        warnings.warn(f"generate_datasets: skipped {len(failed)} of {n} datasets whose "
+                      f"simulation failed (indices {failed[:10]}{'...' if len(failed) > 10 else ''})",
+                      RuntimeWarning, stacklevel=2)
+    index = torch.tensor([i for i in range(n) if i not in set(failed)], dtype=torch.int64)
+    g, p, c, k = (torch.as_tensor(np.stack(a)) for a in zip(*[out[i] for i in index.tolist()]))
+    return PegDataset(spec, xi[index], g, p, c, k, index)
 
 
 def hole_pose(dtype=torch.float64) -> torch.Tensor:

@@ -10,6 +10,7 @@ from .contact_particle_filter import (ContactParticleFilter, ContactPointEstimat
                                       fit_planar_pose_to_points)
 from .estimator import (EstimationResult, GaussNewtonEstimator, cost_gradient, cost_hessian,
                         implicit_estimate, make_estimator, model_jacobian, uniform_prior)
+from .learning import DiagonalWhitener, LearnedInitializer, learnable_noise, train_initializer
 from .model import ContactModel, ModelOutput
 from .parameterization import PlanarGraspOffset
 from .particle_filter import ParticleFilterEstimator
@@ -28,4 +29,5 @@ __all__ = ["PlanarGraspOffset", "Sensor", "WristForceTorqueSensor", "JointTorque
            "cost_hessian", "implicit_estimate", "PriorTerm", "CovarianceCalibration",
            "calibrate_covariance", "coverage", "mahalanobis2", "chi2_quantile",
            "ContactParticleFilter", "ContactPointEstimate", "fit_planar_pose_to_points",
-           "GaussNewtonTracker", "ParticleFilterTracker", "whitened_model"]
+           "GaussNewtonTracker", "ParticleFilterTracker", "whitened_model",
+           "LearnedInitializer", "train_initializer", "learnable_noise", "DiagonalWhitener"]
