@@ -14,7 +14,8 @@ low noise (std 0.001), drawn from seeded streams.
    - ``implicit``: Adam on the estimation error ``|xi*(theta) - xi_true|`` (mm and deg),
      through the implicit derivative of the estimate, with adaptive gradient clipping.
    Every 10 steps the model estimates the validation split, and the state with the lowest
-   validation error (median mm + median deg) is kept, the start included. Both are then
+   validation error (median mm + median deg) is kept, the start included. Each variant's
+   learning rate is chosen per shape from three, by the same validation error at K = 10. Both are then
    used to estimate the test split, against the nominal model and the oracle (the true
    peg's own fitted model).
 2. A learned initialiser: an MLP (``LearnedInitializer``) from the readings and gripper
@@ -24,7 +25,8 @@ low noise (std 0.001), drawn from seeded streams.
    start) on experiment 1's perturbed peg, out of its training distribution.
 3. End to end: starting from experiment 1's best non-end-to-end model (``cost``, K = 10),
    the geometry and the six reading weights (``learnable_noise``, 10x the learning rate)
-   are trained through the estimator on the same K = 10 calibration datasets.
+   are trained through the estimator on the same K = 10 calibration datasets (the
+   learning rate chosen from three on the validation split).
 
 CSV columns: experiment, variant, shape, pos_err_mm, rot_err_deg (test medians),
 fail_rate (worse than 2 mm or 1 deg), lm_iters (mean iterations of the returned start),
@@ -68,13 +70,14 @@ NOISE = 1e-3  # Table I's low noise
 TRUE_SEEDS = {"rect": 11, "hex": 12}
 W_ERR = torch.tensor([1e3, 1e3, 180.0 / math.pi], dtype=torch.float64)  # m, m, rad -> mm, deg
 FAIL_MM, FAIL_DEG = 2.0, 1.0
+# the learning rates are chosen per shape on the validation split, at K = k_e2e, from these
 FULL = dict(k_values=(1, 3, 10, 30), k_e2e=10, val=10, test=30, cost_steps=150,
-            cost_lr=0.02, implicit_steps=100, implicit_lr=3e-3, eval_every=10,
-            init_train=1500, init_val=100, init_test=50, epochs=300, e2e_steps=100,
-            e2e_lr=1e-3)
-QUICK = dict(k_values=(1, 3), k_e2e=3, val=2, test=3, cost_steps=10, cost_lr=0.02,
-             implicit_steps=4, implicit_lr=3e-3, eval_every=2, init_train=32, init_val=4,
-             init_test=3, epochs=5, e2e_steps=3, e2e_lr=1e-3)
+            cost_lrs=(5e-3, 0.02, 0.05), implicit_steps=100, implicit_lrs=(1e-3, 3e-3, 1e-2),
+            eval_every=10, init_train=1500, init_val=100, init_test=50, epochs=300,
+            e2e_steps=100, e2e_lrs=(3e-4, 1e-3, 3e-3))
+QUICK = dict(k_values=(1, 3), k_e2e=3, val=2, test=3, cost_steps=10, cost_lrs=(0.02,),
+             implicit_steps=4, implicit_lrs=(3e-3,), eval_every=2, init_train=32, init_val=4,
+             init_test=3, epochs=5, e2e_steps=3, e2e_lrs=(1e-3,))
 
 
 def nominal_spec(shape):
@@ -184,8 +187,9 @@ class Checkpoint:
         self(steps)
 
     def restore(self):
+        """Load the best state; returns this checkpoint (``curve``, ``best``)."""
         self.model.load_state_dict(self.state)
-        return self.curve
+        return self
 
 
 def fit_cost(model, train, val, steps, lr, eval_every):
@@ -241,7 +245,7 @@ def geometry_summary(model):
     return learned_scale(peg).tolist(), float(peg.p.detach())
 
 
-def run_geometry(shape, cfg, rows, geo_rows, curves, models):
+def run_geometry(shape, cfg, rows, geo_rows, lr_rows, curves, models):
     spec, scale, clearance = true_spec(shape)
     kmax = max(cfg["k_values"])
     train = Split(spec, kmax, seed=1)
@@ -256,27 +260,42 @@ def run_geometry(shape, cfg, rows, geo_rows, curves, models):
 
     test_row("nominal model", pih.nominal_model(nominal))
     test_row("oracle (true peg's model)", pih.nominal_model(spec))
-    geo_rows.append(dict(shape=shape, variant="truth", K=0, scale_x=scale[0],
+    geo_rows.append(dict(shape=shape, variant="truth", K=0, lr=float("nan"), scale_x=scale[0],
                          scale_y=scale[1], scale_z=scale[2], p=float("nan"),
                          clearance_mm=1e3 * clearance, fit_s=0.0))
-    for k in cfg["k_values"]:
-        for variant in ("cost", "implicit"):
-            model = learnable_model(nominal)
-            t0 = time.perf_counter()
-            if variant == "cost":
-                curve = fit_cost(model, train.take(k), val, cfg["cost_steps"], cfg["cost_lr"],
+    def fit(variant, k, lr):
+        model = learnable_model(nominal)
+        t0 = time.perf_counter()
+        if variant == "cost":
+            check = fit_cost(model, train.take(k), val, cfg["cost_steps"], lr,
+                             cfg["eval_every"])
+        else:
+            check = fit_implicit(model, train.take(k), val, cfg["implicit_steps"], lr,
                                  cfg["eval_every"])
-            else:
-                curve = fit_implicit(model, train.take(k), val, cfg["implicit_steps"],
-                                     cfg["implicit_lr"], cfg["eval_every"])
-            fit_s = time.perf_counter() - t0
+        return model, check, time.perf_counter() - t0
+
+    k_sel = cfg["k_e2e"]
+    for variant in ("cost", "implicit"):
+        tried = {lr: fit(variant, k_sel, lr) for lr in cfg[f"{variant}_lrs"]}
+        lr = select_lr(shape, variant, k_sel, tried, lr_rows)
+        for k in cfg["k_values"]:
+            model, check, fit_s = tried[lr] if k == k_sel else fit(variant, k, lr)
             (sx, sy, sz), p = geometry_summary(model)
-            geo_rows.append(dict(shape=shape, variant=variant, K=k, scale_x=sx, scale_y=sy,
-                                 scale_z=sz, p=p, clearance_mm=float("nan"), fit_s=fit_s))
-            curves[(shape, variant, k)] = curve
+            geo_rows.append(dict(shape=shape, variant=variant, K=k, lr=lr, scale_x=sx,
+                                 scale_y=sy, scale_z=sz, p=p, clearance_mm=float("nan"),
+                                 fit_s=fit_s))
+            curves[(shape, variant, k)] = check.curve
             models[(shape, variant, k)] = model
             test_row(f"{variant} K={k}", model)
     return train, val, test
+
+
+def select_lr(shape, variant, k, tried, lr_rows):
+    """The learning rate whose fit has the lowest validation error (never the test's)."""
+    for lr, (_, check, _) in tried.items():
+        lr_rows.append(dict(shape=shape, variant=variant, K=k, lr=lr,
+                            val_mm_plus_deg=check.best))
+    return min(tried, key=lambda lr: tried[lr][1].best)
 
 
 # ---------------------------------------------------------------- experiment 2: initialiser
@@ -328,22 +347,27 @@ def run_initializer(shape, cfg, rows, histories, shifted):
 
 
 # ---------------------------------------------------------------- experiment 3: end to end
-def run_end_to_end(shape, cfg, rows, geo_rows, curves, models, splits):
+def run_end_to_end(shape, cfg, rows, geo_rows, lr_rows, curves, models, splits):
     train, val, test = splits
     k = cfg["k_e2e"]
-    model = copy.deepcopy(models[(shape, "cost", k)])  # the best non-end-to-end model
-    learnable_noise(model)
-    geometry = list(model.object_geometry.parameters())
-    groups = [{"params": geometry, "lr": cfg["e2e_lr"]},
-              {"params": [model.parametrizations.whitener.original], "lr": 10 * cfg["e2e_lr"]}]
-    t0 = time.perf_counter()
-    curve = fit_implicit(model, train.take(k), val, cfg["e2e_steps"], cfg["e2e_lr"],
-                         cfg["eval_every"], params=groups)
-    fit_s = time.perf_counter() - t0
-    curves[(shape, "e2e", k)] = curve
+
+    def fit(lr):
+        model = copy.deepcopy(models[(shape, "cost", k)])  # the best non-end-to-end model
+        learnable_noise(model)
+        groups = [{"params": list(model.object_geometry.parameters()), "lr": lr},
+                  {"params": [model.parametrizations.whitener.original], "lr": 10 * lr}]
+        t0 = time.perf_counter()
+        check = fit_implicit(model, train.take(k), val, cfg["e2e_steps"], lr,
+                             cfg["eval_every"], params=groups)
+        return model, check, time.perf_counter() - t0
+
+    tried = {lr: fit(lr) for lr in cfg["e2e_lrs"]}
+    lr = select_lr(shape, "end to end", k, tried, lr_rows)
+    model, check, fit_s = tried[lr]
+    curves[(shape, "e2e", k)] = check.curve
     (sx, sy, sz), p = geometry_summary(model)
     std = torch.exp(model.parametrizations.whitener.original.detach())
-    geo_rows.append(dict(shape=shape, variant="end-to-end (geometry + noise)", K=k,
+    geo_rows.append(dict(shape=shape, variant="end-to-end (geometry + noise)", K=k, lr=lr,
                          scale_x=sx, scale_y=sy, scale_z=sz, p=p, clearance_mm=float("nan"),
                          fit_s=fit_s))
     xi, its, ms = estimate_each(gn(model), test)
@@ -408,14 +432,15 @@ def main():
     out, name = args.out, "hybrid_learning" + ("_quick" if args.quick else "")
     torch.set_num_threads(1)
     cfg = QUICK if args.quick else FULL
-    rows, geo_rows = [], []
+    rows, geo_rows, lr_rows = [], [], []
     curves, models, histories, stds = {}, {}, {}, {}
     t_start = time.perf_counter()
     bar = tqdm(total=3 * len(args.shapes), desc="hybrid learning", unit="part")
     for shape in args.shapes:
-        splits = run_geometry(shape, cfg, rows, geo_rows, curves, models)
+        splits = run_geometry(shape, cfg, rows, geo_rows, lr_rows, curves, models)
         bar.update(1)
-        stds[shape] = run_end_to_end(shape, cfg, rows, geo_rows, curves, models, splits)
+        stds[shape] = run_end_to_end(shape, cfg, rows, geo_rows, lr_rows, curves, models,
+                                     splits)
         bar.update(1)
         run_initializer(shape, cfg, rows, histories, splits[2])
         bar.update(1)
@@ -434,12 +459,19 @@ def main():
     write_results(out, name, rows, cols, preamble)
     write_results(out, name + "_geometry", geo_rows,
                   [(c, c, f) for c, f in (("shape", "s"), ("variant", "s"), ("K", "d"),
-                                          ("scale_x", ".4f"), ("scale_y", ".4f"),
+                                          ("lr", "g"), ("scale_x", ".4f"), ("scale_y", ".4f"),
                                           ("scale_z", ".4f"), ("p", ".1f"),
                                           ("clearance_mm", ".3f"), ("fit_s", ".1f"))],
                   "Learned per-axis scales of the peg against the truth (scale about the "
                   "nominal fitted body).")
     with open(os.path.join(out, name + ".md"), "a") as fh:
+        fh.write("\n**Learning rates tried, at K = %d** (validation error, median mm + median "
+                 "deg, of each fit's best checkpoint; the lowest is used)\n\n"
+                 % cfg["k_e2e"])
+        fh.write("| shape | variant | lr | validation mm + deg |\n|---|---|---|---|\n")
+        for r in lr_rows:
+            fh.write(f"| {r['shape']} | {r['variant']} | {r['lr']:g} | "
+                     f"{r['val_mm_plus_deg']:.4f} |\n")
         fh.write("\n**Learned geometry: test median position error against K**\n\n")
         fh.write(k_table(rows, cfg) + "\n")
         fh.write("\n**End to end: learned reading standard deviations** (relative; "
