@@ -389,7 +389,7 @@ class SupportGeometry(nn.Module):
         return self.support_point(d, pose)
 
     def extra_repr(self) -> str:
-        return (f"num_vertices={self.num_vertices}, p={float(self.p):.4g}, "
+        return (f"num_vertices={self.num_vertices}, p={float(self.p.detach()):.4g}, "
                 f"learnable={any(q.requires_grad for q in self.parameters())}")
 
 
