@@ -145,8 +145,8 @@ def estimate_each(est, split, starts=None, init=None, seed=0):
                 r = est(split.fp[i], split.gamma[i],
                         generator=torch.Generator().manual_seed(seed + i))
             times.append(time.perf_counter() - t0)
-            xs.append(r.xi if hasattr(r, "xi") else r)
-            its.append(getattr(r, "iterations", torch.tensor(0)))
+            xs.append(r.xi)
+            its.append(r.iterations)
     return torch.stack(xs), torch.stack(its), 1e3 * float(np.mean(times))
 
 

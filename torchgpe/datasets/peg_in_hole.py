@@ -158,9 +158,11 @@ def hex_peg(clearance: float = 1e-3, radius: float = 0.02, half_height: float = 
     inradius = radius * math.cos(math.pi / 6) + clearance
     if (sx, sy) == (1.0, 1.0):
         inner = _prism_ring(6, inradius / math.cos(math.pi / 6))
+        reach_x = radius + clearance
     else:
         inner = _offset_polygon(ring, clearance)
         inradius = float(inner[:, 1].max())
+        reach_x = float(inner[:, 0].max())
     outer_ring = _prism_ring(6, outer)
     pieces = []
     for k in range(6):
@@ -168,8 +170,7 @@ def hex_peg(clearance: float = 1e-3, radius: float = 0.02, half_height: float = 
         pieces.append(_extrude(quad, -depth, 0.0))
     # the peg's corner points along +x, its flat side faces +y
     return PegInHoleSpec("hex", peg, pieces,
-                         _touches(float(inner[:, 0].max()) + 0.008 if (sx, sy) != (1.0, 1.0)
-                                  else radius + clearance + 0.008, inradius + 0.008, tilt_deg))
+                         _touches(reach_x + 0.008, inradius + 0.008, tilt_deg))
 
 
 def perturbed_peg(spec: PegInHoleSpec, scale, clearance: float, *,
@@ -453,7 +454,8 @@ def generate_datasets(spec: PegInHoleSpec, n: int = 10, *, seed: int = 0,
         warnings.warn(f"generate_datasets: skipped {len(failed)} of {n} datasets whose "
                       f"simulation failed (indices {failed[:10]}{'...' if len(failed) > 10 else ''})",
                       RuntimeWarning, stacklevel=2)
-    index = torch.tensor([i for i in range(n) if i not in set(failed)], dtype=torch.int64)
+    dropped = set(failed)
+    index = torch.tensor([i for i in range(n) if i not in dropped], dtype=torch.int64)
     g, p, c, k = (torch.as_tensor(np.stack(a)) for a in zip(*[out[i] for i in index.tolist()]))
     return PegDataset(spec, xi[index], g, p, c, k, index)
 
