@@ -131,7 +131,7 @@ def main(argv=None):
     quick = args.quick
     copies = args.copies or (2 if quick else 10)
     pegs = (pih.rect_peg(),) if quick else (pih.rect_peg(), pih.hex_peg())
-    rows, d2s = run(pegs, 6 if quick else 30, copies, 8 if quick else 30, 2 if quick else 5)
+    rows, d2s = run(pegs, 6 if quick else 30, copies, 12 if quick else 30, 2 if quick else 5)
     name = "covariance_calibration" + ("_quick" if quick else "")
     write_results(args.out, name, rows,
                   [("shape", "shape", "s"), ("noise", "noise", "s"), ("method", "method", "s"),

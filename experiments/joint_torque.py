@@ -103,7 +103,10 @@ def run(pegs, num_datasets, copies):
         cal = panda.generate_panda_datasets(spec, num_datasets, seed=1, progress=True)
         for std in NOISES:
             for sensor in SENSORS:
-                cal_data = readings(cal, sensor, std, copies, 5000)
+                # (at least 20 calibration estimates: the conformal step's rank needs 19
+                # at level 0.95)
+                cal_copies = max(copies, -(-20 // num_datasets))
+                cal_data = readings(cal, sensor, std, cal_copies, 5000)
                 test_data = readings(test, sensor, std, copies, 1000)
                 jt = sensor == "joint torque"
                 if jt:  # the reading scale, chosen on calibration

@@ -236,7 +236,7 @@ def main(argv=None):
     ap.add_argument("--out", default=OUT)
     args = ap.parse_args(argv)
     n = args.datasets or (2 if args.quick else 10)
-    rows, figure_data = run(n, args.seed, *((8, 2) if args.quick else (30, 5)))
+    rows, figure_data = run(n, args.seed, *((12, 2) if args.quick else (30, 5)))
     name = "peg_in_hole_quick" if args.quick else "peg_in_hole"
     columns = [("shape", "shape", "s"), ("noise", "noise", "s"), ("method", "method", "s"),
                ("at_ms", "at_ms", ".1f"), ("at_batched_ms", "at_batched_ms", ".1f"),

@@ -184,7 +184,7 @@ def test_force_solutions_are_certified_and_batch_independent(problem, smoothing)
     if smoothing == 0:
         assert bool((f[~data].abs() <= 1e-100).all())
     else:  # smoothed: strictly inside the cones
-        g = f.reshape(5, m, 3) * layer._cone_scale.reshape(m, 3)
+        g = f.reshape(5, m, 3) * layer.cone_scale().reshape(m, 3)
         assert bool((g[..., 0] > g[..., 1:].norm(dim=-1)).all())
     one = layer(P[2:3], gamma[2:3], w[2:3])
     torch.testing.assert_close(one, f[2:3], rtol=0, atol=0)

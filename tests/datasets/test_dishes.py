@@ -52,7 +52,7 @@ def test_from_mesh_reads_a_user_file_and_names_bad_input(tmp_path):
         tg.SupportGeometry.from_mesh(str(tmp_path / "missing.stl"), 50.0)
     with pytest.raises(ValueError, match="max_vertices"):
         tg.SupportGeometry.from_mesh(mesh, 50.0, max_vertices=3)
-    with pytest.raises(ValueError, match="mesh"):
+    with pytest.raises(TypeError, match="mesh"):
         tg.SupportGeometry.from_mesh(np.zeros((4, 3)), 50.0)
 
 
@@ -60,7 +60,9 @@ def test_fit_polytope_carries_its_bound():
     box = np.array([[x, y, z] for x in (-1, 1) for y in (-2, 2) for z in (-3, 3)], float)
     g = tg.SupportGeometry.fit_polytope(torch.as_tensor(box), 40.0)
     lo, hi = g.support_bounds
-    assert hi == pytest.approx(4 ** (1 / 80)) and lo == pytest.approx(1 / hi)
+    # a box has at most 4 vertices near any direction: the facet count's bound is nearly it
+    assert lo == pytest.approx(4 ** (-1 / 80))
+    assert 4 ** (1 / 80) - 1e-9 <= hi <= 4 ** (1 / 80) * 1.011
     d = fibonacci_sphere(2000, dtype=F64)
     ratio = g.support(d).numpy() / _hull_support(box, np.zeros(3), d.numpy())
     assert ratio.min() >= lo - 1e-6 and ratio.max() <= hi + 1e-6

@@ -174,6 +174,49 @@ def test_implicit_derivative_matches_finite_differences_of_the_estimate():
     assert fd(peg.p, (), 1e-3) == pytest.approx(float(d_p), rel=1e-3, abs=1e-9)
 
 
+def test_implicit_derivative_in_every_direction_of_readings_frames_and_vertices():
+    """d xi* / d (gamma, frame poses, peg vertices) along random directions that touch
+    every reading, every frame-pose entry and every vertex, against central differences
+    of re-estimation (directional derivatives: <grad, u> = d/dh xi*(theta + h u))."""
+    spec, model = make_model(learnable=True)
+    fp, gamma = synthetic_problem(model, spec, XI_TRUE[0])
+    gamma = gamma + 0.05 * torch.randn(gamma.shape, generator=torch.Generator().manual_seed(4),
+                                       dtype=F64)
+    with torch.no_grad():
+        xi_star = _estimate(model, fp, gamma, XI_TRUE[0]).xi
+    g, f = gamma.clone().requires_grad_(), fp.clone().requires_grad_()
+    peg = model.object_geometry.pieces[0]
+    w = torch.tensor([1.0, -2.0, 30.0], dtype=F64)
+    loss = (_estimate(model, f, g, xi_star).xi * w).sum()
+    d_gamma, d_fp, d_vert = torch.autograd.grad(loss, [g, f, peg.vertices])
+    assert float(d_fp.abs().max()) > 0
+    gen = torch.Generator().manual_seed(7)
+    data_g, data_f = gamma.clone(), fp.clone()
+
+    def weighted():
+        with torch.no_grad():
+            return float((_estimate(model, data_f, data_g, xi_star).xi * w).sum())
+
+    def directional(t, u, h):
+        with torch.no_grad():
+            base = t.clone()
+            t.copy_(base + h * u)
+            up = weighted()
+            t.copy_(base - h * u)
+            down = weighted()
+            t.copy_(base)
+        return (up - down) / (2 * h)
+
+    for t, grad, scale_u, h in ((data_g, d_gamma, 1.0, 1e-4), (data_f, d_fp, 1.0, 1e-6),
+                                (peg.vertices, d_vert, 1.0, 1e-6)):
+        for _ in range(2):
+            u = scale_u * torch.randn(t.shape, generator=gen, dtype=F64)
+            if t is data_f:
+                u[..., 3:] *= 0.1  # (quaternion entries: a small rotation)
+            expect = float((grad * u).sum())
+            assert directional(t, u, h) == pytest.approx(expect, rel=2e-3, abs=1e-8)
+
+
 def test_bad_input_is_named(problem):
     spec, model, fp, gamma = problem
     prior, bounds = pih.offset_prior()

@@ -76,6 +76,18 @@ def test_cpf_finds_a_known_contact_point(chain):
     torch.testing.assert_close(est.force, f_world, rtol=0, atol=0.5)
     with pytest.raises(ValueError, match="tau"):
         cpf(q, tau[:, :6])
+    assert (est.status == tg.SolverStatus.CONVERGED).all()
+    # each problem draws from its own stream: alone, or anywhere in a batch, the same answer
+    three = cpf(q[[1, 0, 1]], tau[[1, 0, 1]], generator=torch.Generator().manual_seed(0))
+    alone = cpf(q[1], tau[1], generator=torch.Generator().manual_seed(0))
+    for field in ("point", "normal", "force", "residual"):
+        torch.testing.assert_close(getattr(three, field)[0], getattr(alone, field),
+                                   rtol=0, atol=0)
+        torch.testing.assert_close(getattr(three, field)[2], getattr(alone, field),
+                                   rtol=0, atol=0)
+    # no torques: no contact to localise, whatever particle explains them
+    quiet = cpf(q, torch.zeros_like(tau), generator=torch.Generator().manual_seed(0))
+    assert (quiet.status == tg.SolverStatus.DEGENERATE).all()
 
 
 def test_fit_planar_pose_to_surface_points():

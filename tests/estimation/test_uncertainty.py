@@ -147,7 +147,7 @@ def test_mahalanobis_and_errors():
         chi2_quantile(1.5, 3)
     with pytest.raises(ValueError, match="dof"):
         chi2_quantile(0.5, 0)
-    with pytest.raises(ValueError, match="at least 3"):
+    with pytest.raises(ValueError, match="at least 19"):
         calibrate_covariance(e, torch.eye(2, dtype=F64).expand(2, 2, 2))
     with pytest.raises(ValueError, match=r"\(N, n\)"):
         calibrate_covariance(e.expand(2, 2, 2), torch.eye(2, dtype=F64).expand(2, 2, 2, 2))

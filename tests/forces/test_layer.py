@@ -482,3 +482,40 @@ def test_cvxpylayers_backends_scale_the_data_and_never_return_a_wrong_answer(sol
         assert bool((err[ok] < 2e-2).all()), err[ok].max()
         assert bool((f[~ok] == 0).all())
     assert flagged < 16  # most are solved
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 1e-3])
+def test_native_derivatives_at_sliding_and_near_boundary_contacts_match_finite_differences(
+        smoothing):
+    """Directional derivatives in P, gamma and w, where the cone's boundary decides the
+    answer: a contact pushed to slide, one a hair inside its cone, one at the apex. The
+    finite differences are of the native solve itself (converged to ~1e-12, so a step of
+    1e-6 resolves a relative derivative error of 1e-5; a 0.1% error in the sensitivity
+    system fails here)."""
+    gen = make_generator(50)
+    P = torch.randn(3, 12, 9, generator=gen, dtype=F64)
+    f = torch.tensor([3.0, 0.0, 0.0, 2.0, MU * 2.0 * 0.999, 0.0, 1.0, 0.1, 0.1], dtype=F64)
+    push = P[:, :, 0:3] @ torch.tensor([0.0, 3.0, 0.0], dtype=F64)  # drives contact 0 out
+    gamma = (P @ f.reshape(-1, 1)).squeeze(-1) + push
+    w = torch.tensor([[0.01, 0.01, 50.0]], dtype=F64).expand(3, 3).clone()
+    layer = ContactForceLayer(3, 12, MU, smoothing=smoothing)
+    weights = torch.linspace(-1.0, 2.0, 9, dtype=F64)
+    with torch.no_grad():
+        g0 = layer(P, gamma, w).reshape(3, 3, 3)
+    if smoothing == 0:
+        assert float((g0[:, 0, 1:].norm(dim=-1) - MU * g0[:, 0, 0]).abs().max()) < 1e-8
+    args = [t.clone().requires_grad_() for t in (P, gamma, w)]
+    grads = torch.autograd.grad((layer(*args) * weights).sum(), args)
+    h = 1e-6
+    for i, grad in enumerate(grads):
+        u = torch.randn(args[i].shape, generator=gen, dtype=F64)
+        if i == 2:
+            u = u.abs() + 1.0  # (weights stay >= 0)
+        vals = []
+        for s in (1.0, -1.0):
+            moved = [t.detach().clone() for t in (P, gamma, w)]
+            moved[i] = moved[i] + s * h * u
+            with torch.no_grad():
+                vals.append(float((layer(*moved) * weights).sum()))
+        fd = (vals[0] - vals[1]) / (2 * h)
+        assert fd == pytest.approx(float((grad * u).sum()), rel=1e-5, abs=1e-8)

@@ -91,7 +91,7 @@ def test_right_inverse_recovers_assigned_scales():
 def test_bad_arguments_are_named():
     with pytest.raises(TypeError, match="body"):
         learnable_geometry(torch.zeros(3))
-    with pytest.raises(ValueError, match="mode"):
+    with pytest.raises(ValueError, match="vertices"):
         learnable_geometry(_box(), vertices="free")
     with pytest.raises(ValueError, match="max_change"):
         learnable_geometry(_box(), max_change=0.0)

@@ -225,7 +225,7 @@ def test_constructor_argument_errors():
         tg.SupportGeometry.prism(2, 1.0, 1.0)
     with pytest.raises(ValueError, match="radius"):
         tg.SupportGeometry.prism(5, 0.0, 1.0)
-    with pytest.raises(ValueError, match="mesh"):
+    with pytest.raises(TypeError, match="mesh"):
         tg.SupportGeometry.from_mesh(np.zeros((4, 3)))
     with pytest.raises(ValueError, match="points"):
         tg.SupportGeometry.from_points(torch.zeros(5, 3, dtype=torch.float64))

@@ -49,6 +49,30 @@ MAX_SHIFT, MAX_ANGLE_DEG = 0.015, 10.0  # support of the true grasp offsets
 
 
 # ---------------------------------------------------------------------------- geometry
+def _check_simple_polygon(prof: np.ndarray) -> None:
+    """``ValueError`` for a closed polygon that has no area (collinear points) or whose
+    edges cross (a bow tie): its revolution would not be a solid."""
+    r, z = prof[:, 0], prof[:, 1]
+    area = 0.5 * float(np.dot(r, np.roll(z, -1)) - np.dot(z, np.roll(r, -1)))
+    size = float(np.ptp(prof, axis=0).max())
+    if not abs(area) > 1e-12 * size * size:
+        raise ValueError("profile encloses no area (its points are collinear)")
+    k = len(prof)
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    for i in range(k):
+        a, b = prof[i], prof[(i + 1) % k]
+        for j in range(i + 2, k):
+            if (j + 1) % k == i:
+                continue  # adjacent edges share a point
+            c, d = prof[j], prof[(j + 1) % k]
+            if (cross(a, b, c) * cross(a, b, d) < 0) and (cross(c, d, a) * cross(c, d, b) < 0):
+                raise ValueError(f"profile edges {i} and {j} cross (a self-intersecting "
+                                 "polygon)")
+
+
 def revolve_profile(profile, sections: int = 32):
     """A watertight ``trimesh.Trimesh`` of the closed (r, z) profile revolved about z.
 
@@ -57,9 +81,21 @@ def revolve_profile(profile, sections: int = 32):
     """
     import trimesh
 
-    prof = np.asarray(profile, dtype=float)
-    if prof.ndim != 2 or prof.shape[1] != 2 or len(prof) < 3 or (prof[:, 0] < 0).any():
-        raise ValueError("profile must be a (k >= 3, 2) array of (r >= 0, z) points")
+    from .._validation import check_int
+
+    sections = check_int("sections", sections, 3)
+    try:
+        prof = np.asarray(profile, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError("profile must be a (k, 2) array of (r, z) points") from None
+    if prof.ndim != 2 or prof.shape[1] != 2 or len(prof) < 3:
+        raise ValueError(f"profile must be a (k >= 3, 2) array of (r, z) points, got shape "
+                         f"{prof.shape}")
+    if not np.isfinite(prof).all() or (prof[:, 0] < 0).any():
+        raise ValueError("profile points must be finite, with r >= 0")
+    if not (prof[:, 0] > 0).any():
+        raise ValueError("profile: every point is on the axis (r = 0); nothing to revolve")
+    _check_simple_polygon(prof)
     ang = np.arange(sections) * 2 * np.pi / sections
     verts, index = [], {}
     for i, (r, z) in enumerate(prof):
@@ -180,13 +216,33 @@ def dish_from_mesh(mesh, name: str = "dish", *, grasp_inset: float = 0.012,
 
     The grasp point is on the rim, ``grasp_inset`` inside its outer radius on +x.
     """
+    import os
+
     import trimesh
 
     if not hasattr(mesh, "vertices"):
-        mesh = trimesh.load(mesh, force="mesh")
+        if not isinstance(mesh, (str, bytes, os.PathLike)):
+            raise TypeError(f"mesh must be a trimesh.Trimesh or a file path, got "
+                            f"{type(mesh).__name__}")
+        path = mesh
+        try:
+            mesh = trimesh.load(path, force="mesh")
+        except Exception as err:  # noqa: BLE001 - trimesh raises many types
+            raise ValueError(f"mesh: trimesh could not read {path!r} ({err})") from None
+        if not hasattr(mesh, "vertices") or len(mesh.vertices) == 0:
+            raise ValueError(f"mesh: {path!r} holds no mesh")
+    for arg, v, low in (("friction", friction, 0.0), ("mass", mass, 0.0)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > low):
+            raise ValueError(f"{arg} must be a finite number > 0, got {v!r}")
+    if not (isinstance(tilt_deg, (int, float)) and 0 < tilt_deg < 90):
+        raise ValueError(f"tilt_deg must be a number in (0, 90), got {tilt_deg!r}")
     v = np.asarray(mesh.vertices)
     radius = float(np.hypot(v[:, 0], v[:, 1]).max())
     depth = float(v[:, 2].max() - v[:, 2].min())
+    if not (isinstance(grasp_inset, (int, float)) and 0 <= grasp_inset
+            and radius - grasp_inset > 1e-6 * radius):
+        raise ValueError(f"grasp_inset must be in [0, {radius:g}) (the rim's radius), got "
+                         f"{grasp_inset!r}")
     grasped, axis, centre, frame = _as_grasp_frame(mesh, radius - grasp_inset)
     return DishSpec(name, grasped, radius, depth, axis, centre, _floor_touches(tilt_deg),
                     frame, friction, mass)

@@ -66,10 +66,20 @@ def map_tasks(fn: Callable, args: Sequence[tuple], *, executor="process",
     Returns the results in the order of ``args``.
     """
     _check_executor(executor)
-    if max_workers is not None and not (isinstance(max_workers, int) and max_workers >= 1):
+    if not callable(fn):
+        raise TypeError(f"fn must be callable, got {type(fn).__name__}")
+    if max_workers is not None and not (isinstance(max_workers, int)
+                                        and not isinstance(max_workers, bool)
+                                        and max_workers >= 1):
         raise ValueError(f"max_workers must be a positive integer, got {max_workers!r}")
     args = list(args)
     weights = [1] * len(args) if weights is None else list(weights)
+    if len(weights) != len(args):
+        raise ValueError(f"weights must have one entry per task ({len(args)}), got "
+                         f"{len(weights)}")
+    if not all(isinstance(w, (int, float)) and not isinstance(w, bool) and w >= 0
+               for w in weights):
+        raise ValueError("weights must be numbers >= 0")
     bar = _progress(sum(weights), desc, progress)
     results: list[Any] = [None] * len(args)
     try:

@@ -41,12 +41,34 @@ class ContactPointEstimate(NamedTuple):
         normal: (..., 3) the link's outward surface normal there (world).
         force: (..., 3) the contact force on the link (world).
         residual: (...) ``||tau - J_c^T f||^2`` of the best particle.
+        status: (...) int64 :class:`~torchgpe.SolverStatus`: ``CONVERGED``, or
+            ``DEGENERATE`` where the torques are within their noise (``||tau||^2 <= N
+            noise_std^2``: no contact to localise; point and normal are then meaningless),
+            or ``NUMERICAL_FAILURE`` where no particle's force solve converged.
     """
 
     point: torch.Tensor
     normal: torch.Tensor
     force: torch.Tensor
     residual: torch.Tensor
+    status: torch.Tensor
+
+
+def _problem_streams(generator, *data: torch.Tensor) -> list[torch.Generator]:
+    """One generator per problem (rows of ``data (B, ...)``), seeded by one draw of
+    ``generator`` and the problem's own values: a problem gets the same draws wherever it
+    sits in a batch, and alone."""
+    import hashlib
+
+    base = int(torch.randint(0, 2 ** 62, (), generator=generator))
+    rows = [torch.cat([t[b].detach().reshape(-1).to(torch.float64).cpu() for t in data])
+            for b in range(data[0].shape[0])]
+    streams = []
+    for row in rows:
+        digest = hashlib.blake2b(row.numpy().tobytes() + base.to_bytes(8, "little"),
+                                 digest_size=8).digest()
+        streams.append(torch.Generator().manual_seed(int.from_bytes(digest, "little") >> 1))
+    return streams
 
 
 class ContactParticleFilter(nn.Module):
@@ -111,14 +133,22 @@ class ContactParticleFilter(nn.Module):
     @torch.no_grad()
     def forward(self, q: torch.Tensor, tau: torch.Tensor,
                 generator: torch.Generator | None = None) -> ContactPointEstimate:
-        """Localise one contact per problem from ``q (..., N)`` and ``tau (..., N)``."""
+        """Localise one contact per problem from ``q (..., N)`` and ``tau (..., N)``.
+
+        Each problem draws from its own stream (seeded by ``generator`` and its data), so
+        its estimate does not depend on the rest of the batch."""
+        from .._status import SolverStatus
+        from .._validation import broadcast_batch, check_same_dtype_device
+
         N = self.torques.frame_dim
         check_float_tensor("q", q, last_dims=(N,))
         check_float_tensor("tau", tau, last_dims=(N,))
-        batch = torch.broadcast_shapes(q.shape[:-1], tau.shape[:-1])
+        check_same_dtype_device("q", q, tau=tau)
+        batch = broadcast_batch(q=q.shape[:-1], tau=tau.shape[:-1])
         qf = q.expand(batch + (N,)).reshape(-1, N)
         tf = tau.expand(batch + (N,)).reshape(-1, N)
         B, M, dtype = qf.shape[0], self.num_particles, qf.dtype
+        streams = _problem_streams(generator, qf, tf)
         d = fibonacci_sphere(M, dtype=dtype).expand(B, M, 3).clone()
         best = None
         step = self.step
@@ -138,16 +168,22 @@ class ContactParticleFilter(nn.Module):
             # importance resampling, then a Gaussian step on the directions
             logw = -(r - r.amin(-1, keepdim=True)) / (2 * self.noise_std ** 2)
             w = torch.exp(torch.where(torch.isfinite(logw), logw, torch.full_like(logw, -1e30)))
-            idx = torch.multinomial(w / w.sum(-1, keepdim=True), M, replacement=True,
-                                    generator=generator)
+            idx = torch.stack([torch.multinomial(w[b] / w[b].sum(), M, replacement=True,
+                                                 generator=streams[b]) for b in range(B)])
             d = torch.gather(d, 1, idx.unsqueeze(-1).expand(B, M, 3))
-            noise = torch.randn(d.shape, generator=generator, dtype=dtype)
+            noise = torch.stack([torch.randn((M, 3), generator=streams[b], dtype=dtype)
+                                 for b in range(B)]) if B else torch.zeros_like(d)
             d = torch.nn.functional.normalize(d + step * noise, dim=-1)
             step *= 0.5
         res, point, normal, force = best
+        quiet = tf.pow(2).sum(-1) <= N * self.noise_std ** 2
+        status = torch.where(~torch.isfinite(res), int(SolverStatus.NUMERICAL_FAILURE),
+                             torch.where(quiet, int(SolverStatus.DEGENERATE),
+                                         int(SolverStatus.CONVERGED)))
         shape = batch + (3,)
         return ContactPointEstimate(point.reshape(shape), normal.reshape(shape),
-                                    force.reshape(shape), res.reshape(batch))
+                                    force.reshape(shape), res.reshape(batch),
+                                    status.reshape(batch))
 
 
 def fit_planar_pose_to_points(points: torch.Tensor, geometry, parameterization,

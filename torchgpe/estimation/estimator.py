@@ -79,22 +79,30 @@ def covariance_from_jacobian(model, J: torch.Tensor, residual: torch.Tensor,
     rows included) and the residuals ``(..., R)`` at the estimate, e.g. the estimator's
     own at its last iterate."""
     with torch.no_grad():
-        n = J.shape[-1]
-        F = J.transpose(-1, -2) @ J
+        n, dtype = J.shape[-1], J.dtype
+        # the normal matrix in float64, scaled to a unit diagonal (D F D): its condition
+        # then measures the directions' observability, not the units of xi
+        J64 = J.to(torch.float64)
+        F = J64.transpose(-1, -2) @ J64
+        d = F.diagonal(dim1=-2, dim2=-1)
+        s = torch.where(d > 0, d.clamp_min(1e-300).rsqrt(), torch.zeros_like(d))
+        Fs = s.unsqueeze(-1) * F * s.unsqueeze(-2)
         eye = torch.eye(n, dtype=F.dtype, device=F.device).expand(F.shape)
-        inv, info = torch.linalg.solve_ex(F, eye)
-        # a singular (or numerically singular) J^T J: an unobservable direction
-        cond_ok = (info == 0) & torch.isfinite(inv).all(-1).all(-1)
-        evals = torch.linalg.eigvalsh(F)
-        cond_ok = cond_ok & (evals[..., 0] > evals[..., -1] * 1e3 * torch.finfo(F.dtype).eps)
+        inv_s, info = torch.linalg.solve_ex(Fs, eye)
+        inv = s.unsqueeze(-1) * inv_s * s.unsqueeze(-2)
+        # a singular (or numerically singular) J^T J: an unobservable direction. J has
+        # the relative accuracy of its dtype, so J^T J's condition may reach eps(J)^-2
+        evals = torch.linalg.eigvalsh(Fs)
+        floor = max(1e3 * torch.finfo(torch.float64).eps, (10 * torch.finfo(dtype).eps) ** 2)
+        cond_ok = ((info == 0) & torch.isfinite(inv).all(-1).all(-1) & (d > 0).all(-1)
+                   & (evals[..., 0] > evals[..., -1] * floor))
         inv = torch.where(cond_ok[..., None, None], inv, torch.full_like(inv, float("inf")))
-        if model.whitener is not None:
-            return inv
-        T, m = num_steps, model.num_measurements
-        r_meas = residual[..., :T * m]
-        dof = max(T * m - n, 1)
-        s2 = (r_meas * r_meas).sum(-1) / dof
-        return inv * s2[..., None, None]
+        if model.whitener is None:
+            T, m = num_steps, model.num_measurements
+            r_meas = residual[..., :T * m].to(torch.float64)
+            dof = max(T * m - n, 1)
+            inv = inv * ((r_meas * r_meas).sum(-1) / dof)[..., None, None]
+        return inv.to(dtype)
 
 
 def estimation_status(done: torch.Tensor, features_converged: torch.Tensor) -> torch.Tensor:
@@ -104,10 +112,34 @@ def estimation_status(done: torch.Tensor, features_converged: torch.Tensor) -> t
                                    int(SolverStatus.MAX_ITERATIONS)))
 
 
+def _as_box(name: str, value, dtype=torch.float64) -> torch.Tensor:
+    """A tensor, numpy array or list of finite numbers as a float tensor, or an error
+    naming ``name``."""
+    value = as_tensor(value)
+    try:
+        t = torch.as_tensor(value, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"{name} must be a tensor, array or list of numbers, got "
+                        f"{type(value).__name__}") from None
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} must be finite, got {t.tolist()}")
+    return t
+
+
+def check_prior(prior, num_parameters: int):
+    """``prior``, a sampler ``(shape, generator, dtype) -> (..., n_xi)``, or a
+    ``TypeError`` (a ``(low, high)`` pair is not one: use ``uniform_prior(low, high)``)."""
+    if not callable(prior):
+        hint = (" (for a box, pass uniform_prior(low, high))"
+                if isinstance(prior, (tuple, list)) else "")
+        raise TypeError(f"prior must be a callable sampler (shape, generator, dtype) -> "
+                        f"(..., {num_parameters}), got {type(prior).__name__}{hint}")
+    return prior
+
+
 def uniform_prior(low, high):
     """A sampler ``(shape, generator, dtype) -> (..., n_xi)`` uniform in the box [low, high]."""
-    low = torch.as_tensor(low, dtype=torch.float64)
-    high = torch.as_tensor(high, dtype=torch.float64)
+    low, high = _as_box("low", low), _as_box("high", high)
     if low.shape != high.shape or low.ndim != 1 or not bool((high > low).all()):
         raise ValueError("low and high must be 1-D of equal length with high > low")
 
@@ -124,7 +156,9 @@ def register_bounds(module: nn.Module, bounds, num_parameters: int, dtype) -> No
     if bounds is None:
         module.lower = module.upper = None
         return
-    lo, hi = (torch.as_tensor(b, dtype=dtype) for b in bounds)
+    if not isinstance(bounds, (tuple, list)) or len(bounds) != 2:
+        raise TypeError(f"bounds must be a (low, high) pair, got {type(bounds).__name__}")
+    lo, hi = _as_box("bounds low", bounds[0], dtype), _as_box("bounds high", bounds[1], dtype)
     if lo.shape != (num_parameters,) or hi.shape != lo.shape or not bool((hi > lo).all()):
         raise ValueError(f"bounds must be two ({num_parameters},) tensors with high > low")
     module.register_buffer("lower", lo)
@@ -268,7 +302,7 @@ class GaussNewtonEstimator(nn.Module):
         check_int("max_iterations", max_iterations, 1)
         if not (tol > 0 and step_tol > 0 and damping > 0):
             raise ValueError("tol, step_tol and damping must be positive")
-        self.model, self.prior = model, prior
+        self.model, self.prior = model, check_prior(prior, model.num_parameters)
         self.num_starts, self.max_iterations = int(num_starts), int(max_iterations)
         self.tol, self.step_tol, self.damping = float(tol), float(step_tol), float(damping)
         self.include_center = bool(include_center)
@@ -459,6 +493,10 @@ class GaussNewtonEstimator(nn.Module):
         prior_mean = prior_U = None
         if len(model.terms):  # one PriorTerm (_compiled_lm_applies)
             term = model.terms[0]
+            if term.mean.shape != (n,) or term.sqrt_precision.shape != (n, n):
+                raise ValueError(f"the model's PriorTerm must have mean ({n},) and precision "
+                                 f"({n}, {n}), got {tuple(term.mean.shape)} and "
+                                 f"{tuple(term.sqrt_precision.shape)}")
             prior_mean = term.mean.detach().to(f64).expand(P, n).contiguous()
             prior_U = term.sqrt_precision.to(f64).contiguous()
         _kernels.calls["planar_wrist_lm"] += 1

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 from torch.nn.utils import parametrize
 
-from .._validation import check_float_tensor, check_int
+from .._validation import as_tensor, check_float_tensor, check_int
 
 __all__ = ["LearnedInitializer", "train_initializer", "learnable_noise", "DiagonalWhitener"]
 
@@ -96,7 +96,8 @@ class LearnedInitializer(nn.Module):
         is added to theirs, so that a channel that is constant in the noise-free data (a
         force that symmetry keeps at zero) is not scaled up by 1/0."""
         x = self.features(frame_poses, gamma).reshape(-1, self.in_mean.numel())
-        noise = torch.as_tensor(noise_std, dtype=x.dtype).expand(self.num_measurements)
+        noise = _channel_std("noise_std", noise_std, self.num_measurements, x.dtype,
+                             minimum=0.0)
         noise = torch.cat((noise, torch.zeros(self.frame_dim, dtype=x.dtype)))
         var = x.var(0) + noise.repeat(self.num_steps) ** 2
         self.in_mean.copy_(x.mean(0))
@@ -110,6 +111,45 @@ class LearnedInitializer(nn.Module):
         """(..., 1, n_xi) the prediction as the estimator's ``initial_xi`` (detached)."""
         with torch.no_grad():
             return self(frame_poses, gamma).unsqueeze(-2)
+
+
+def _channel_std(name: str, std, n: int, dtype, *, minimum: float) -> torch.Tensor:
+    """``std`` (a number, or ``n`` of them) as an (n,) tensor, each finite and above
+    ``minimum`` (or equal to it where ``minimum`` is 0)."""
+    std = as_tensor(std)
+    try:
+        t = torch.as_tensor(std, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"{name} must be a number or {n} numbers, got "
+                        f"{type(std).__name__}") from None
+    if t.numel() not in (1, n) or t.ndim > 1:
+        raise ValueError(f"{name} must be a number or {n} numbers (one per reading channel), "
+                         f"got shape {tuple(t.shape)}")
+    t = t.reshape(-1).expand(n)
+    ok = torch.isfinite(t) & ((t >= minimum) if minimum == 0 else (t > minimum))
+    if not bool(ok.all()):
+        word = ">= 0" if minimum == 0 else f"> {minimum}"
+        raise ValueError(f"{name} must be finite and {word}, got {t.tolist()}")
+    return t
+
+
+def _check_training_set(prefix: str, init, frame_poses, gamma, xi):
+    """(N, T, d), (N, T, n), (N, n_xi) tensors for ``init``, or an error naming them."""
+    frame_poses, gamma, xi = as_tensor(frame_poses), as_tensor(gamma), as_tensor(xi)
+    check_float_tensor(prefix + "xi", xi, last_dims=(init.num_parameters,))
+    check_float_tensor(prefix + "frame_poses", frame_poses,
+                       last_dims=(init.num_steps, init.frame_dim))
+    check_float_tensor(prefix + "gamma", gamma,
+                       last_dims=(init.num_steps, init.num_measurements))
+    if xi.ndim != 2 or frame_poses.ndim != 3 or gamma.ndim != 3:
+        raise ValueError(f"{prefix}frame_poses, gamma and xi must have shapes (N, T, d), "
+                         f"(N, T, n) and (N, n_xi), got {tuple(frame_poses.shape)}, "
+                         f"{tuple(gamma.shape)} and {tuple(xi.shape)}")
+    n = xi.shape[0]
+    if frame_poses.shape[0] != n or gamma.shape[0] != n:
+        raise ValueError(f"{prefix}frame_poses, gamma and xi must hold the same number of "
+                         f"problems, got {frame_poses.shape[0]}, {gamma.shape[0]}, {n}")
+    return frame_poses, gamma, xi
 
 
 def train_initializer(init: LearnedInitializer, frame_poses: torch.Tensor, gamma: torch.Tensor,
@@ -132,15 +172,21 @@ def train_initializer(init: LearnedInitializer, frame_poses: torch.Tensor, gamma
     check_int("batch_size", batch_size, 1)
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"lr must be finite and > 0, got {lr}")
+    frame_poses, gamma, xi = _check_training_set("", init, frame_poses, gamma, xi)
     n = xi.shape[0]
-    if frame_poses.shape[0] != n or gamma.shape[0] != n:
-        raise ValueError(f"frame_poses, gamma and xi must hold the same number of problems, "
-                         f"got {frame_poses.shape[0]}, {gamma.shape[0]}, {n}")
+    if n < 2:
+        raise ValueError(f"xi: train_initializer needs at least 2 problems, got {n}")
+    if validation is not None:
+        if not isinstance(validation, (tuple, list)) or len(validation) != 3:
+            raise ValueError("validation must be a tuple (frame_poses, gamma, xi)")
+        validation = _check_training_set("validation ", init, *validation)
+    noise_std = _channel_std("noise_std", noise_std, init.num_measurements, gamma.dtype,
+                             minimum=0.0)
     init.fit_normalization(frame_poses, gamma, noise_std)
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
     opt = torch.optim.AdamW(init.parameters(), lr=lr, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs, eta_min=lr * 1e-2)
-    std = torch.as_tensor(noise_std, dtype=gamma.dtype)
+    std = noise_std.repeat(1)  # (n,), broadcast over (N, T, n)
     history = {"train": [], "validation": []}
     best, best_state = math.inf, None
     it = range(epochs)
@@ -205,8 +251,8 @@ def learnable_noise(model: nn.Module, std=None) -> nn.Module:
     W = model.whitener
     dtype = model.dtype
     if std is not None:
-        std = torch.as_tensor(std, dtype=dtype).expand(n)
-        if not bool((std > 0).all() & torch.isfinite(std).all()):
+        std = _channel_std("std", std, n, dtype, minimum=0.0)
+        if not bool((std > 0).all()):
             raise ValueError(f"std must be finite and > 0, got {std.tolist()}")
         W = torch.diag_embed(1.0 / std)
     elif W is None:

@@ -15,6 +15,7 @@ so the high-level cost (eq. 11) is ``1/2 ||r||^2`` with ``Sigma = L L^T``.
 
 from __future__ import annotations
 
+import weakref
 from typing import Callable, NamedTuple
 
 import torch
@@ -83,14 +84,27 @@ def _forward_ad_tangents(fn, args, tangents, k: int):
     return value, tangent
 
 
-def _check_terms(terms) -> nn.ModuleList:
+def _check_terms(terms, num_parameters: int, dtype: torch.dtype) -> nn.ModuleList:
     """The cost terms on ``xi`` as a ``ModuleList``, each with ``residual``, ``jacobian``
-    and ``num_rows``."""
+    and ``num_rows``, and sized for ``num_parameters``: probed at ``xi = 0``, a term's
+    rows must be ``(num_rows,)`` and its Jacobian ``(num_rows, num_parameters)``."""
     terms = list(terms)
-    for t in terms:
+    for i, t in enumerate(terms):
         if not all(hasattr(t, a) for a in ("residual", "jacobian", "num_rows")):
             raise TypeError("terms must have residual(xi), jacobian(xi) and num_rows "
                             f"(e.g. torchgpe.estimation.PriorTerm), got {type(t).__name__}")
+        xi = torch.zeros(num_parameters, dtype=dtype)
+        try:
+            with torch.no_grad():
+                shapes = (tuple(t.residual(xi).shape), tuple(t.jacobian(xi).shape))
+        except RuntimeError as err:
+            raise ValueError(f"terms[{i}] ({type(t).__name__}) does not apply to "
+                             f"{num_parameters} parameters: {err}") from None
+        want = ((int(t.num_rows),), (int(t.num_rows), num_parameters))
+        if shapes != want:
+            raise ValueError(f"terms[{i}] ({type(t).__name__}) must give residual rows "
+                             f"{want[0]} and a Jacobian {want[1]} for {num_parameters} "
+                             f"parameters, got {shapes[0]} and {shapes[1]}")
     return nn.ModuleList(terms)
 
 
@@ -138,7 +152,6 @@ class ContactModel(nn.Module):
                  force_layer: ContactForceLayer | None = None, num_parameters: int | None = None,
                  terms=()):
         super().__init__()
-        self.terms = _check_terms(terms)
         self.object_geometry = _as_compound("object_geometry", object_geometry)
         self.environment_geometry = _as_compound("environment_geometry", environment_geometry)
         check_same_dtype_device("object_geometry", self.object_geometry.stacked()[0],
@@ -150,6 +163,7 @@ class ContactModel(nn.Module):
             raise ValueError("num_parameters must be a positive integer (the parameterization "
                              "has no num_parameters attribute)")
         self.num_parameters = int(n_xi)
+        self.terms = _check_terms(terms, self.num_parameters, self.object_geometry.dtype)
         from .sensors import Sensor
 
         if not isinstance(sensor, Sensor):
@@ -225,7 +239,7 @@ class ContactModel(nn.Module):
         new._modules = dict(self._modules)
         new._buffers = dict(self._buffers)
         new._parameters = dict(self._parameters)
-        new.terms = _check_terms(terms)
+        new.terms = _check_terms(terms, self.num_parameters, self.dtype)
         return new
 
     def check_data(self, frame_poses: torch.Tensor, gamma: torch.Tensor) -> None:
@@ -265,6 +279,7 @@ class ContactModel(nn.Module):
         """
         xi, frame_poses, gamma = as_tensor(xi), as_tensor(frame_poses), as_tensor(gamma)
         check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
+        self.check_data(frame_poses, gamma)
         out = self._contacts(xi, frame_poses, gamma, initial_normal, initial_forces)
         return self._with_terms(xi, out)[0]
 
@@ -423,37 +438,50 @@ def _fused_linearize_applies(model: ContactModel, X: torch.Tensor) -> bool:
             and model.num_parameters <= 64 and _kernels.available())
 
 
-def _state(model: ContactModel):
-    """What :func:`kernel_model_args` reads: its tensors (the objects themselves, which
-    the cache keeps alive, so that a new tensor cannot take a freed one's storage and
-    pass for it) with their versions, and the numbers."""
-    tensors = [model.environment_pose, model.force_layer._cone_inv]
+def _sources(model: ContactModel) -> list[torch.Tensor]:
+    """The tensors :func:`kernel_model_args` reads."""
+    tensors = [model.environment_pose, model.force_layer.friction]
     if model.whitener is not None:
         tensors.append(model.whitener)
     for compound in (model.object_geometry, model.environment_geometry):
         for pc in compound.pieces:
             tensors += [pc.vertices, pc.p, pc.center]
+    return tensors
+
+
+def _state(model: ContactModel):
+    """The key of :func:`kernel_model_args`: the contents of every tensor it reads (one
+    flat copy, with their shapes), and the numbers. A key on the tensors' identity and
+    version counters is fooled by edits that bypass the counter (``.data``, a numpy view,
+    ``vector_to_parameters``) and by a deep copy, so the values themselves are compared."""
+    tensors = _sources(model)
+    with torch.no_grad():
+        flat = torch.cat([t.detach().reshape(-1).to(torch.float64) for t in tensors])
     layer = model.force_layer
-    return ([(t, t._version) for t in tensors],
+    return (tuple(tuple(t.shape) for t in tensors), flat,
             (model.k1, model.k2, layer.regularization, layer.smoothing, layer.max_iterations))
 
 
 def _same_state(a, b) -> bool:
-    return a[1] == b[1] and len(a[0]) == len(b[0]) and all(
-        ta is tb and va == vb for (ta, va), (tb, vb) in zip(a[0], b[0]))
+    return a[0] == b[0] and a[2] == b[2] and torch.equal(a[1], b[1])
+
+
+#: model -> (key, kernel arguments); weakly keyed, so that the ctypes objects in the
+#: arguments never reach a model's pickle or deep copy, and a copy starts without them
+_KERNEL_ARGS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def kernel_model_args(model: ContactModel) -> dict:
     """The model's bodies, force layer and penalties as the compiled model kernel takes them
-    (contiguous float64 tensors and numbers; ``_model_kernel.c``), remembered while none
-    of the tensors they come from is replaced or changed in place, and none of the numbers
-    (an estimator calls the kernel once per estimate; a tracker, once per sample)."""
+    (contiguous float64 tensors and numbers; ``_model_kernel.c``), remembered while the
+    values they come from are unchanged (an estimator calls the kernel once per estimate;
+    a tracker, once per sample). A NaN never compares equal, so it is never remembered."""
     state = _state(model)
-    cached = getattr(model, "_kernel_args", None)
+    cached = _KERNEL_ARGS.get(model)
     if cached is not None and _same_state(cached[0], state):
         return cached[1]
     args = _kernel_model_args(model)
-    model._kernel_args = (state, args)
+    _KERNEL_ARGS[model] = (state, args)
     return args
 
 
@@ -481,7 +509,7 @@ def _kernel_model_args(model: ContactModel) -> dict:
         pose_j=model.environment_pose.to(f64).contiguous(), V_j=V_j, p_j=p_j, c_j=c_j,
         deg2=(tolerance(f64, "degenerate") * scale) ** 2,
         W=None if model.whitener is None else model.whitener.to(f64).contiguous(),
-        D_inv=layer._cone_inv.to(f64).contiguous(), reg=layer.regularization,
+        D_inv=layer.cone_inverse().to(f64).contiguous(), reg=layer.regularization,
         smoothing=layer.smoothing, tau_rel=0.0 if layer.smoothing > 0 else _EXACT_TAU,
         max_newton=layer.max_iterations, warm_budget=_WARM_BUDGET, socp_tols=_SOCP_TOLS,
         k1=model.k1, k2=model.k2)

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from .._validation import as_tensor, check_float_tensor, check_int
-from .estimator import EstimationResult, estimation_status, register_bounds
+from .estimator import EstimationResult, check_prior, estimation_status, register_bounds
 from .model import ContactModel
 
 __all__ = ["ParticleFilterEstimator"]
@@ -36,12 +36,22 @@ class ParticleFilterEstimator(nn.Module):
             first round.
         final_fraction: bandwidth of the last round relative to the first.
         bounds: optional ``(low, high)`` box; particles are clipped to it.
+        covariance: return the final particles' weighted covariance (``True``, the
+            default), None (``False``), or that covariance calibrated by a
+            :class:`~torchgpe.estimation.CovarianceCalibration`.
     """
 
     def __init__(self, model: ContactModel, prior, *, num_particles: int = 50,
                  num_rounds: int = 12, temperature: float = 1.0, final_fraction: float = 0.02,
-                 bounds=None):
+                 bounds=None, covariance=True):
         super().__init__()
+        from .uncertainty import CovarianceCalibration
+
+        if not isinstance(covariance, (bool, CovarianceCalibration)):
+            raise TypeError(f"covariance must be a bool or a CovarianceCalibration, got "
+                            f"{type(covariance).__name__}")
+        self.covariance = covariance
+        check_prior(prior, model.num_parameters)
         check_int("num_particles", num_particles, 2)
         check_int("num_rounds", num_rounds, 1)
         if not (temperature > 0 and 0 < final_fraction <= 1):
@@ -138,6 +148,10 @@ class ParticleFilterEstimator(nn.Module):
                 xi = xi.clamp(self.lower, self.upper)
             temp = temp * decay  # sharpen the likelihood as the particles concentrate
         iters = torch.full(batch, self.num_rounds, dtype=torch.int64, device=xi.device)
+        if self.covariance is False:
+            cov = None
+        elif self.covariance is not True:
+            cov = self.covariance.apply(cov)
         return EstimationResult(xi=best_xi, forces=best_forces, cost=best_cost,
                                 status=estimation_status(
                                     torch.ones_like(best_cost, dtype=torch.bool),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -127,26 +128,40 @@ class JointTorqueSensor(nn.Module):
             raise ValueError(f"link {link!r} is not in the chain (links: {chain.get_link_names()})")
         self.chain, self.link = chain, link
         self.num_measurements = self.frame_dim = len(names)
-        self._memo = {}
+        self._memo, self._memo_lock = [], threading.Lock()
 
     def _values(self, q: torch.Tensor):
         """``(pose (..., 7), A (..., N, 6))`` for values-only use (no autograd through
         ``q``): computed once per distinct row of an expanded ``q`` and remembered for the
-        last few ``q`` tensors (by storage, shape, strides and version), since an
-        estimator's every iteration reads the same joint angles."""
-        key = (q.data_ptr(), tuple(q.shape), q.stride(), q._version, q.dtype, q.device)
-        hit = self._memo.get(key)
-        if hit is None:
-            # one row per distinct value: broadcast (stride-0) dimensions computed once
-            index = tuple(slice(0, 1) if (st == 0 and sz > 1) else slice(None)
-                          for sz, st in zip(q.shape[:-1], q.stride()[:-1]))
-            pose, A = self._wrench_to_torque(q[index])
-            hit = (pose.expand(q.shape[:-1] + (7,)),
-                   A.expand(q.shape[:-1] + (self.frame_dim, 6)))
-            if len(self._memo) >= 8:
-                self._memo.pop(next(iter(self._memo)))
-            self._memo[key] = hit
+        last few joint-angle tensors, since an estimator's every iteration reads the same
+        ones. The memo holds a copy of each ``q`` and compares values (with shape, dtype
+        and device), so a new tensor that reuses a freed one's storage, or an edit that
+        bypasses the version counter, is never taken for another configuration."""
+        q = q.detach()
+        with self._memo_lock:
+            for saved, hit in self._memo:
+                if (saved.shape == q.shape and saved.dtype == q.dtype
+                        and saved.device == q.device and torch.equal(saved, q)):
+                    return hit
+        # one row per distinct value: broadcast (stride-0) dimensions computed once
+        index = tuple(slice(0, 1) if (st == 0 and sz > 1) else slice(None)
+                      for sz, st in zip(q.shape[:-1], q.stride()[:-1]))
+        pose, A = self._wrench_to_torque(q[index])
+        hit = (pose.expand(q.shape[:-1] + (7,)),
+               A.expand(q.shape[:-1] + (self.frame_dim, 6)))
+        with self._memo_lock:
+            self._memo.append((q.clone(), hit))
+            del self._memo[:-8]
         return hit
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_memo"], state["_memo_lock"] = [], None
+        return state
+
+    def __setstate__(self, state):
+        super().__setstate__(state)
+        self._memo, self._memo_lock = [], threading.Lock()
 
     def frame_pose(self, q: torch.Tensor) -> torch.Tensor:
         """(..., 7) world pose of ``link`` at joint angles ``q (..., N)``."""

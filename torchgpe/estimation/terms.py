@@ -30,9 +30,12 @@ def _sqrt_precision(n: int, dtype, precision, std) -> torch.Tensor:
     check_float_tensor("precision", precision, last_dims=(n, n))
     if precision.ndim != 2:
         raise ValueError(f"precision must have shape ({n}, {n})")
-    P = precision.to(dtype)
-    if not torch.allclose(P, P.T, rtol=1e-10, atol=0):
+    P = precision.detach().to(dtype)
+    # symmetric to rounding: an inverse computed in this dtype is asymmetric at its eps
+    rtol = 1e3 * torch.finfo(dtype).eps
+    if not torch.allclose(P, P.T, rtol=0, atol=rtol * float(P.abs().max())):
         raise ValueError("precision must be symmetric")
+    P = 0.5 * (P + P.T)
     L, info = torch.linalg.cholesky_ex(P)
     if int(info) != 0:
         raise ValueError("precision must be positive definite")

@@ -103,7 +103,8 @@ class GaussNewtonTracker(nn.Module):
 
     def _precision(self):
         P = self.covariance + self.process_noise
-        return torch.linalg.inv(0.5 * (P + P.T))
+        Lam = torch.linalg.inv(0.5 * (P + P.T))
+        return 0.5 * (Lam + Lam.T)
 
     def reset(self, xi0, covariance0) -> None:
         self.xi, self.covariance = _belief(xi0, covariance0, self.model.num_parameters,
@@ -119,6 +120,8 @@ class GaussNewtonTracker(nn.Module):
     def forward(self, frame_poses: torch.Tensor, gamma: torch.Tensor) -> EstimationResult:
         """One update from the new step(s) ``frame_poses (T, d)``, ``gamma (T, n)``;
         returns the estimate (its ``covariance`` the new belief's)."""
+        frame_poses, gamma = as_tensor(frame_poses), as_tensor(gamma)
+        self.model.check_data(frame_poses, gamma)
         self.motion.update(self.xi, self._precision())
         # a trust region from the belief: at most max_sigmas predicted standard deviations
         sd = (self.covariance + self.process_noise).diagonal().sqrt()
@@ -184,9 +187,21 @@ class ParticleFilterTracker(nn.Module):
 
     @torch.no_grad()
     def forward(self, frame_poses: torch.Tensor, gamma: torch.Tensor) -> EstimationResult:
+        """One update from the new step(s) ``frame_poses (T, d)``, ``gamma (T, n)``
+        (checked before the belief moves). Its status is ``NUMERICAL_FAILURE`` where no
+        particle has a trusted cost; the belief then only diffuses."""
+        from .._status import SolverStatus
+
+        frame_poses, gamma = as_tensor(frame_poses), as_tensor(gamma)
+        self.model.check_data(frame_poses, gamma)
         self._diffuse()
         out = self.model(self.particles, frame_poses, gamma)
         cost = out.trusted_cost
+        if not bool(torch.isfinite(cost).any()):
+            return EstimationResult(xi=self.xi, forces=out.forces[0], cost=cost[0],
+                                    status=torch.tensor(int(SolverStatus.NUMERICAL_FAILURE)),
+                                    iterations=torch.tensor(1), start_costs=cost,
+                                    covariance=None)
         self.log_w = self.log_w - torch.where(torch.isfinite(cost), cost,
                                               torch.full_like(cost, 1e30))
         self.log_w = self.log_w - torch.logsumexp(self.log_w, 0)
@@ -211,8 +226,6 @@ class ParticleFilterTracker(nn.Module):
             self.log_w = torch.full_like(self.log_w, -float(torch.log(torch.tensor(
                 float(self.num_particles)))))
         best = int(cost.argmin())
-        from .._status import SolverStatus
-
         return EstimationResult(xi=xi, forces=out.forces[best], cost=cost[best],
                                 status=torch.tensor(int(SolverStatus.CONVERGED)),
                                 iterations=torch.tensor(1), start_costs=cost, covariance=cov)

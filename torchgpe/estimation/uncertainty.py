@@ -13,7 +13,9 @@ at measured grasp offsets), at the noise of the sensor that will be used:
   not explain, ``mean(e e^T) - mean(Sigma)``, clipped to be positive semi-definite (in
   coordinates normalised by the errors' own spread, so that metres and radians mix well);
 * ``scale`` then puts the chosen ``level`` of the calibration errors inside its
-  chi-square ellipsoid (a split-conformal step, which also absorbs heavy tails).
+  chi-square ellipsoid (a split-conformal step, which also absorbs heavy tails): the
+  ``ceil((N + 1) level)``-th smallest squared distance of the ``N`` calibration errors, so
+  that at least ``level`` of them, and of new errors like them, are covered.
 
 It holds for data like the calibration's (the same protocol, sensor and noise); it cannot
 make a local quadratic see another minimum.
@@ -21,6 +23,7 @@ make a local quadratic see another minimum.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -39,20 +42,36 @@ def _check_pair(error: torch.Tensor, covariance: torch.Tensor) -> int:
     if covariance.shape[:-2] != error.shape[:-1]:
         raise ValueError(f"covariance must have shape {tuple(error.shape[:-1]) + (n, n)} "
                          f"(one per error), got {tuple(covariance.shape)}")
+    if covariance.dtype != error.dtype:
+        raise TypeError(f"covariance has dtype {covariance.dtype}, error {error.dtype}: "
+                        "give both in one dtype")
     return n
+
+
+def _check_level(level) -> float:
+    try:
+        ok = 0 < level < 1
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"level must be a number in (0, 1), got {level!r}")
+    return float(level)
 
 
 def mahalanobis2(error: torch.Tensor, covariance: torch.Tensor) -> torch.Tensor:
     """(...) squared Mahalanobis distances ``e^T Sigma^-1 e`` of ``error (..., n)`` under
-    ``covariance (..., n, n)``; ``inf`` where ``Sigma`` is singular or not finite."""
+    ``covariance (..., n, n)``; ``inf`` where ``Sigma`` is not finite or not positive
+    definite (a singular or indefinite matrix is no covariance)."""
     _check_pair(error, covariance)
     e = error.unsqueeze(-1)
     finite = torch.isfinite(covariance).all(-1).all(-1)
-    safe = torch.where(finite[..., None, None], covariance,
-                       torch.eye(error.shape[-1], dtype=covariance.dtype,
-                                 device=covariance.device).expand(covariance.shape))
-    sol, info = torch.linalg.solve_ex(safe, e)
-    d2 = (e * sol).sum((-1, -2))
+    eye = torch.eye(error.shape[-1], dtype=covariance.dtype, device=covariance.device)
+    safe = torch.where(finite[..., None, None], 0.5 * (covariance + covariance.mT),
+                       eye.expand(covariance.shape))
+    L, info = torch.linalg.cholesky_ex(safe)
+    L = torch.where((info == 0)[..., None, None], L, eye.expand(L.shape))
+    z = torch.linalg.solve_triangular(L, e, upper=False)
+    d2 = (z * z).sum((-1, -2))
     bad = ~finite | (info != 0) | ~torch.isfinite(d2)
     return torch.where(bad, torch.full_like(d2, float("inf")), d2)
 
@@ -61,10 +80,13 @@ def chi2_quantile(level: float, dof: int) -> float:
     """The chi-square quantile ``P(d^2 <= q) = level`` with ``dof`` degrees of freedom."""
     from scipy.stats import chi2
 
-    if not 0 < level < 1:
-        raise ValueError(f"level must be in (0, 1), got {level}")
-    if int(dof) != dof or dof < 1:
-        raise ValueError(f"dof must be a positive integer, got {dof}")
+    level = _check_level(level)
+    try:
+        ok = int(dof) == dof and dof >= 1
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise ValueError(f"dof must be a positive integer, got {dof!r}")
     return float(chi2.ppf(level, int(dof)))
 
 
@@ -112,13 +134,23 @@ def calibrate_covariance(error: torch.Tensor, covariance: torch.Tensor, *,
     the estimator); at least ``n + 1`` must remain.
     """
     n = _check_pair(error, covariance)
+    level = _check_level(level)
     if error.ndim != 2:
         raise ValueError(f"error must have shape (N, n), got {tuple(error.shape)}")
     ok = torch.isfinite(covariance).all(-1).all(-1) & torch.isfinite(error).all(-1)
     error, covariance = error[ok].detach(), covariance[ok].detach()
-    if error.shape[0] < n + 1:
-        raise ValueError(f"calibrate_covariance needs at least {n + 1} estimates with a "
-                         f"finite covariance, got {error.shape[0]}")
+    N = error.shape[0]
+    # the split-conformal rank: the k-th smallest of N scores bounds a new one with
+    # probability >= level when k = ceil((N + 1) level), which needs k <= N
+    rank = math.ceil((N + 1) * level - 1e-9)
+    need = max(n + 1, math.ceil(level / (1 - level) - 1e-9))
+    if N < need or rank > N:
+        raise ValueError(f"calibrate_covariance at level {level} needs at least {need} "
+                         f"estimates with a finite covariance (error), got {N}")
+    zero = (error == 0).all(0)
+    if bool(zero.any()):
+        raise ValueError(f"error column(s) {zero.nonzero().reshape(-1).tolist()} are all zero: "
+                         "nothing to calibrate along them")
     # normalise by the errors' spread, so that the PSD clip treats every axis alike
     unit = error.pow(2).mean(0).sqrt().clamp_min(torch.finfo(error.dtype).tiny)
     es = error / unit
@@ -128,7 +160,12 @@ def calibrate_covariance(error: torch.Tensor, covariance: torch.Tensor, *,
     w, V = torch.linalg.eigh(excess)
     model_error = (V * w.clamp_min(0)) @ V.T * (unit[:, None] * unit[None, :])
     d2 = mahalanobis2(error, covariance + model_error)
-    scale = float(torch.quantile(d2[torch.isfinite(d2)], level)) / chi2_quantile(level, n)
+    if not bool(torch.isfinite(d2).all()):
+        raise ValueError("covariance: some calibration covariances are not positive "
+                         "definite")
+    # (a few ulps up, so that the rank-th error stays inside after the rounding of
+    # the scaled covariance's solve)
+    scale = float(torch.sort(d2).values[rank - 1]) / chi2_quantile(level, n) * (1 + 1e-12)
     if not scale > 0:
-        raise ValueError("calibrate_covariance: the calibration errors are all zero")
+        raise ValueError("error: the calibration errors are all zero")
     return CovarianceCalibration(model_error, scale, float(level), int(error.shape[0]))

@@ -125,15 +125,38 @@ class ContactForceLayer(nn.Module):
         check_int("max_iterations", max_iterations, 1)
         self.max_iterations = int(max_iterations)
         self.register_buffer("friction", mu)
-        scale = torch.ones(self.m, 3, dtype=torch.float64)
-        scale[:, 0] = mu
-        self.register_buffer("_cone_scale", scale.reshape(-1))  # g = D f
-        self.register_buffer("_cone_inv", 1.0 / scale.reshape(-1), persistent=False)
         self.register_buffer("whitener", covariance_whitener(covariance, self.n, torch.float64))
-        self._layer = self._build_cvxpy_layer() if solver != "native" else None
+        self._layer, self._layer_friction = None, None
+        if solver != "native":
+            self._cvxpy_layer()
+        # state dicts saved before the cone scales were derived from `friction` hold them
+        self._register_load_state_dict_pre_hook(_drop_cone_scale)
+
+    # ------------------------------------------------------------------ friction cones
+    def cone_scale(self) -> torch.Tensor:
+        """(3m,) float64 ``D`` with ``g = D f`` in the unit cones: ``(mu_k, 1, 1)`` per
+        contact, read from :attr:`friction` at every call (so that a friction changed in
+        place or by ``load_state_dict`` is the one solved for)."""
+        mu = self.friction.detach().to(torch.float64).reshape(-1)
+        if mu.numel() != self.m or not all_true(torch.isfinite(mu) & (mu > 0)):
+            raise ValueError(f"friction must be {self.m} finite numbers > 0, got "
+                             f"{mu.tolist()}")
+        return torch.stack((mu, torch.ones_like(mu), torch.ones_like(mu)), -1).reshape(-1)
+
+    def cone_inverse(self) -> torch.Tensor:
+        """(3m,) ``1 / D`` (:meth:`cone_scale`)."""
+        return 1.0 / self.cone_scale()
 
     # ------------------------------------------------------------------ cvxpylayers
-    def _build_cvxpy_layer(self):
+    def _cvxpy_layer(self):
+        """The cvxpylayers layer for the current friction (built again when it changed)."""
+        mu = self.friction.detach().to(torch.float64).cpu()
+        if self._layer is None or not torch.equal(mu, self._layer_friction):
+            self.cone_scale()  # (validates the friction)
+            self._layer, self._layer_friction = self._build_cvxpy_layer(mu.numpy()), mu.clone()
+        return self._layer
+
+    def _build_cvxpy_layer(self, mu):
         # imported here, not at module level: cvxpy costs about 3 s to import, and the
         # default (native) backend does not need it
         import cvxpy as cp
@@ -142,7 +165,6 @@ class ContactForceLayer(nn.Module):
         # A fresh Problem for every layer: two MOREAU layers built from one cp.Problem
         # silently return wrong answers (regression-tested).
         m, n = self.m, self.n
-        mu = self.friction.numpy()
         f = cp.Variable(3 * m)
         P = cp.Parameter((n, 3 * m))
         gamma = cp.Parameter(n)
@@ -266,16 +288,16 @@ class ContactForceLayer(nn.Module):
                 B, k, m3)
             g0 = None
             if initial_forces is not None:
-                g0 = initial_forces.to(f64).reshape(B, m3) * self._cone_scale
+                g0 = initial_forces.to(f64).reshape(B, m3) * self.cone_scale()
+            D = self.cone_inverse()
             f, status, _, Q, z, tau = NativeForces.forward(
-                P64, g64, w_rep, self._cone_inv, self.smoothing, self.max_iterations, g0)
+                P64, g64, w_rep, D, self.smoothing, self.max_iterations, g0)
             self._check_status(status)
             conv = status == SolverStatus.CONVERGED
             # NativeForces.jvp for every direction: rhs = dP^T (gamma - P f) - P^T dP f - dw f
             res = g64 - (P64 @ f.unsqueeze(-1)).squeeze(-1)
             rhs = ((res[:, None, None, :] @ dP64).squeeze(-2)
                    - (dP64 @ f[:, None, :, None]).squeeze(-1) @ P64 - dw_rep * f.unsqueeze(1))
-            D = self._cone_inv
 
             def rep(t):  # (B, ...) -> (B k, ...)
                 return t.unsqueeze(1).expand((B, k) + t.shape[1:]).reshape((B * k,) + t.shape[1:])
@@ -286,9 +308,9 @@ class ContactForceLayer(nn.Module):
                 status.reshape(batch))
 
     def _solve_native(self, P, gamma, w_rep, f0=None):
-        g0 = None if f0 is None else f0 * self._cone_scale
+        g0 = None if f0 is None else f0 * self.cone_scale()
         # (a warm start that does not centre quickly restarts cold inside the solver)
-        f, status, iters, *_ = NativeForces.apply(P, gamma, w_rep, self._cone_inv,
+        f, status, iters, *_ = NativeForces.apply(P, gamma, w_rep, self.cone_inverse(),
                                                   self.smoothing, self.max_iterations, g0)
         return f, status, iters
 
@@ -318,7 +340,7 @@ class ContactForceLayer(nn.Module):
                 s_g = torch.ones_like(s_g)
         Ps = P * c3.unsqueeze(-2)
         try:
-            (fs,) = self._layer(Ps, gamma / s_g.unsqueeze(-1), torch.sqrt(w_rep) * c3,
+            (fs,) = self._cvxpy_layer()(Ps, gamma / s_g.unsqueeze(-1), torch.sqrt(w_rep) * c3,
                                 solver_args=args)
         except Exception as err:  # cvxpy.SolverError, diffcp failures, ...
             raise ForceSolveError(f"the {self.solver} force solve failed: {err}") from err
@@ -348,7 +370,7 @@ class ContactForceLayer(nn.Module):
             f_scale = torch.maximum(f.abs().amax(-1), gamma.abs().amax(-1) / p_max).clamp_min(
                 1e-300)
             scale = p_max * f.abs().amax(-1) + gamma.abs().amax(-1)
-            D = self._cone_scale
+            D = self.cone_scale()
             g = (f * D).reshape(B, self.m, 3)
             feasible = (g[..., 1:].norm(dim=-1) - g[..., 0]).amax(-1) <= tol * f_scale
             if self.smoothing > 0:
@@ -365,3 +387,7 @@ class ContactForceLayer(nn.Module):
     def extra_repr(self) -> str:
         return (f"num_contacts={self.m}, num_measurements={self.n}, solver={self.solver!r}, "
                 f"smoothing={self.smoothing}")
+
+
+def _drop_cone_scale(state_dict, prefix, *args):
+    state_dict.pop(prefix + "_cone_scale", None)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["PANDA_DH", "PANDA_GRIPPER", "dh_to_urdf", "panda_urdf", "serial_chain_from_urdf"]
+__all__ = ["PANDA_DH", "PANDA_GRASPTARGET", "PANDA_GRIPPER", "dh_to_urdf", "panda_urdf", "serial_chain_from_urdf"]
 
 #: Franka Emika Panda, modified (Craig) DH parameters: (a_{i-1}, d_i, alpha_{i-1}) for the
 #: seven revolute joints, then the flange (fixed), as published by Franka Emika.
@@ -50,10 +50,21 @@ def dh_to_urdf(name: str, dh, num_revolute: int, tool=None) -> str:
 
 
 #: A parallel gripper's frame on the Panda's flange (link8), as ``(xyz, rpy)``: 0.1034 m
-#: out (the Franka Hand's fingertip centre), the hand's -45 deg about the flange axis, and
-#: turned over (rpy roll pi) so that its z axis points back along the arm: a peg held
-#: along the gripper's -z sticks out of the hand, as in the peg-in-hole datasets.
+#: out (the Franka Hand's fingertip centre, its ``panda_hand_tcp``), the hand's -45 deg
+#: about the flange axis, and turned over (rpy roll pi) so that its z axis points back
+#: along the arm: a peg held along the gripper's -z sticks out of the hand, as in the
+#: peg-in-hole datasets.
+#:
+#: It is not the common Panda URDF's ``panda_grasptarget`` (:data:`PANDA_GRASPTARGET`):
+#: that frame lies 0.105 m past the flange and is not turned over, so the two differ by
+#: 1.6 mm along the flange axis and by pi about x. Grasp offsets estimated in one frame
+#: are biased by that much if read in the other; build the chain with the frame the rest
+#: of the pipeline uses.
 PANDA_GRIPPER = ((0.0, 0.0, 0.1034), (math.pi, 0.0, -math.pi / 4))
+
+#: The common Panda URDF's ``panda_grasptarget`` frame in the flange (link8), as
+#: ``(xyz, rpy)``: 0.105 m out, the hand's -45 deg about the flange axis.
+PANDA_GRASPTARGET = ((0.0, 0.0, 0.105), (0.0, 0.0, -math.pi / 4))
 
 
 def panda_urdf(tool=None) -> str:
@@ -72,10 +83,31 @@ def _rpy_matrix(rpy) -> list[list[float]]:
             [-sp, cp * sr, cp * cr]]
 
 
-def serial_chain_from_urdf(urdf: str, end_link: str, dtype=None):
+def _urdf_text(urdf) -> str:
+    """The URDF text of ``urdf``: the text itself, or a path to a file holding it."""
+    import os
+
+    if isinstance(urdf, bytes):
+        urdf = urdf.decode()
+    if isinstance(urdf, os.PathLike) or (isinstance(urdf, str) and not urdf.lstrip()
+                                         .startswith("<")):
+        path = os.fspath(urdf)
+        try:
+            with open(path, encoding="utf-8") as fh:
+                return fh.read()
+        except OSError as err:
+            raise ValueError(f"urdf: cannot read the file {path!r} ({err.strerror})") from None
+    if not isinstance(urdf, str):
+        raise TypeError(f"urdf must be URDF text or a path to a URDF file, got "
+                        f"{type(urdf).__name__}")
+    return urdf
+
+
+def serial_chain_from_urdf(urdf, end_link: str, dtype=None):
     """``pytorch_kinematics.SerialChain`` of ``urdf`` to ``end_link``, exact in ``dtype``.
 
-    pytorch-kinematics parses a joint's ``rpy`` in float32, so a float64 chain built by
+    ``urdf`` is the URDF text or a path to a URDF file. pytorch-kinematics parses a joint's
+    ``rpy`` in float32, so a float64 chain built by
     ``build_serial_chain_from_urdf(...).to(float64)`` has rotations off orthonormal by
     about 3e-8. Here every joint origin is set again from the URDF text in float64.
     """
@@ -85,9 +117,17 @@ def serial_chain_from_urdf(urdf: str, end_link: str, dtype=None):
     import torch
 
     dtype = torch.float64 if dtype is None else dtype
+    urdf = _urdf_text(urdf)
+    try:
+        root = ET.fromstring(urdf)
+    except ET.ParseError as err:
+        raise ValueError(f"urdf is not valid XML ({err})") from None
+    links = [link.get("name") for link in root.iter("link")]
+    if end_link not in links:
+        raise ValueError(f"end_link {end_link!r} is not a link of the URDF (links: {links})")
     chain = pk.build_chain_from_urdf(urdf)
     origins = {}
-    for joint in ET.fromstring(urdf).iter("joint"):
+    for joint in root.iter("joint"):
         o = joint.find("origin")
         xyz = [float(v) for v in (o.get("xyz", "0 0 0") if o is not None else "0 0 0").split()]
         rpy = [float(v) for v in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()]

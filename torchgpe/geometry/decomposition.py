@@ -35,6 +35,23 @@ def _key(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> str:
     return h.hexdigest()[:32]
 
 
+def _check_faces(faces: np.ndarray, num_vertices: int) -> np.ndarray:
+    """``faces`` as int32 indices, or a ``ValueError`` for what CoACD would crash on (an
+    index out of range or negative, non-integral indices, too few faces)."""
+    if faces.size and not np.issubdtype(faces.dtype, np.integer):
+        if not (np.issubdtype(faces.dtype, np.floating) and np.isfinite(faces).all()
+                and (faces == np.round(faces)).all()):
+            raise ValueError(f"mesh faces must be integer vertex indices, got {faces.dtype}")
+    if num_vertices < 4 or len(faces) < 4:
+        raise ValueError(f"mesh must have at least 4 vertices and 4 faces, got "
+                         f"{num_vertices} and {len(faces)}")
+    faces = faces.astype(np.int64)
+    if faces.min() < 0 or faces.max() >= num_vertices:
+        raise ValueError(f"mesh faces index vertices {int(faces.min())}..{int(faces.max())}, "
+                         f"outside 0..{num_vertices - 1}")
+    return faces.astype(np.int32)
+
+
 def convex_decomposition(mesh, *, threshold: float = 0.05, max_convex_hull: int = -1,
                          seed: int = 0, cache_dir: str | bool | None = None,
                          **coacd_settings) -> list[np.ndarray]:
@@ -61,8 +78,18 @@ def convex_decomposition(mesh, *, threshold: float = 0.05, max_convex_hull: int 
                          f"{vertices.shape} and {faces.shape}")
     if not np.isfinite(vertices).all():
         raise ValueError("mesh vertices must be finite")
+    faces = _check_faces(faces, len(vertices))
     if not threshold > 0:
         raise ValueError(f"threshold must be positive, got {threshold}")
+    if coacd_settings.get("preprocess_mode", "auto") != "off":
+        import trimesh
+
+        if not trimesh.Trimesh(vertices, faces, process=False).is_watertight:
+            raise ValueError(
+                "mesh is not watertight (open edges or non-manifold): CoACD's preprocessing "
+                "does not terminate on such meshes. Close it first (e.g. "
+                "trimesh.repair.fill_holes), or pass preprocess_mode='off' to decompose "
+                "the surface as it is.")
     settings = dict(threshold=float(threshold), max_convex_hull=int(max_convex_hull),
                     seed=int(seed), **coacd_settings)
     path = None

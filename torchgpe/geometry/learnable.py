@@ -131,16 +131,25 @@ def learnable_geometry(body: SupportGeometry, *, vertices: str | None = "axis",
         raise ValueError("body already has parametrizations")
     if vertices is None and not p:
         raise ValueError("nothing to learn: vertices is None and p is False")
+    if vertices not in (None, "axis", "radial"):
+        raise ValueError(f"vertices must be 'axis', 'radial' or None, got {vertices!r}")
+    # every argument is checked (by building the parametrizations and mapping the body's
+    # current values through them) before the body is changed, so that a refused call
+    # leaves it as it was
+    scaled = None if vertices is None else ScaledAboutCenter(
+        body.vertices.detach(), body.center, vertices, max_change)
+    exponent = ExponentAbove(p_min, p_max) if p else None
+    if exponent is not None:
+        exponent.right_inverse(body.p.detach())
     for name, learn in (("vertices", vertices is not None), ("p", p)):
         if learn:
             _as_parameter(body, name)
         elif isinstance(getattr(body, name), nn.Parameter):
             getattr(body, name).requires_grad_(False)
-    if vertices is not None:
-        parametrize.register_parametrization(
-            body, "vertices", ScaledAboutCenter(body.vertices, body.center, vertices, max_change))
-    if p:
-        parametrize.register_parametrization(body, "p", ExponentAbove(p_min, p_max))
+    if scaled is not None:
+        parametrize.register_parametrization(body, "vertices", scaled)
+    if exponent is not None:
+        parametrize.register_parametrization(body, "p", exponent)
     return body
 
 

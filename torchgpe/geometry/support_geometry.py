@@ -73,6 +73,104 @@ def _gauge(kept: np.ndarray, c: np.ndarray, points: np.ndarray) -> float:
     return max(1.0, float(ratio.max()))
 
 
+def _eq4(V: np.ndarray, D: np.ndarray, p: float) -> np.ndarray:
+    """Eq. 4 of vertices ``V (n, 3)`` along unit directions ``D (k, 3)``, stably."""
+    a = np.maximum(D @ V.T, 0.0)  # (k, n)
+    top = a.max(1, keepdims=True)
+    safe = np.where(top > 0, top, 1.0)
+    return top[:, 0] * ((a / safe) ** p).sum(1) ** (1.0 / p)
+
+
+def _cube_cells(level: int) -> np.ndarray:
+    """(6 4^level... ) cells of the cube's faces as rows (face, u0, u1, v0, v1)."""
+    k = 2 ** level
+    edges = np.linspace(-1.0, 1.0, k + 1)
+    u0, v0 = np.meshgrid(edges[:-1], edges[:-1], indexing="ij")
+    u1, v1 = np.meshgrid(edges[1:], edges[1:], indexing="ij")
+    one = np.stack((u0.ravel(), u1.ravel(), v0.ravel(), v1.ravel()), 1)
+    return np.concatenate([np.concatenate((np.full((len(one), 1), f), one), 1)
+                           for f in range(6)])
+
+
+def _cell_corners(cells: np.ndarray) -> np.ndarray:
+    """(k, 4, 3) corner points of each cell on its cube face (not normalised)."""
+    face = cells[:, 0].astype(int)
+    axis, sign = face // 2, np.where(face % 2 == 0, 1.0, -1.0)
+    out = np.empty((len(cells), 4, 3))
+    rows = np.arange(len(cells))
+    for j, (cu, cv) in enumerate(((1, 3), (1, 4), (2, 3), (2, 4))):
+        out[rows, j, axis] = sign
+        out[rows, j, (axis + 1) % 3] = cells[:, cu]
+        out[rows, j, (axis + 2) % 3] = cells[:, cv]
+    return out
+
+
+def _bulge_bound(V: np.ndarray, p: float, rtol: float, max_cells: int) -> float:
+    """A certified upper bound of ``sup_d ||(V d)^+||_p / max(V d)`` (eq. 4 over the
+    vertices' own sharp support), by branch and bound over cells of the cube's faces.
+
+    A cell is a quadrilateral of directions (scale does not matter), and on it each
+    ``t_i(d) = v_i.d / v_k.d`` is linear-fractional, so its maximum is at a corner whenever
+    ``v_k.d > 0`` on the corners; with ``v_k`` the vertex that is maximal at the cell's
+    centre, ``t_i <= max_corners t_i`` and ``max(V d) >= v_k.d`` give the cell's bound
+    ``(sum_i max(0, max_corners t_i)^p)^(1/p)``. Cells whose bound exceeds the largest
+    value found by more than ``rtol`` are split."""
+    def evaluate(cells):  # (the value at each cell's centre, the cell's bound)
+        X = _cell_corners(cells)  # (k, 4, 3)
+        c = X.mean(1)
+        c = c / np.linalg.norm(c, axis=1, keepdims=True)
+        Ac = c @ V.T
+        value = _eq4(V, c, p) / Ac.max(1)
+        A = X @ V.T  # (k, 4, n)
+        ak = np.take_along_axis(A, Ac.argmax(1)[:, None, None].repeat(4, 1), 2)  # (k, 4, 1)
+        ok = (ak[:, :, 0] > 0).all(1)
+        t = np.maximum((A / np.where(ak > 0, ak, 1.0)).max(1), 0.0)  # (k, n)
+        top = t.max(1, keepdims=True)
+        upper = top[:, 0] * ((t / top) ** p).sum(1) ** (1.0 / p)
+        return value, np.where(ok, upper, np.inf)
+
+    chunk = max(1, 2 ** 22 // (4 * len(V)))  # about 32 MB of corner products at a time
+    cells = _cube_cells(2)
+    best, bound = 1.0, 1.0
+    while len(cells):
+        parts = [evaluate(cells[i:i + chunk]) for i in range(0, len(cells), chunk)]
+        value = np.concatenate([a for a, _ in parts])
+        upper = np.concatenate([b for _, b in parts])
+        best = max(best, float(value.max()))
+        split = upper > best * (1.0 + rtol)
+        if (~split).any():
+            bound = max(bound, float(upper[~split].max()))
+        if 4 * int(split.sum()) > max_cells:  # the budget is spent: bound what is left
+            bound = max(bound, float(upper[split].max()))
+            break
+        cells = cells[split]
+        um, vm = 0.5 * (cells[:, 1] + cells[:, 2]), 0.5 * (cells[:, 3] + cells[:, 4])
+        cells = np.concatenate([
+            np.stack((cells[:, 0], a0, a1, b0, b1), 1)
+            for a0, a1 in ((cells[:, 1], um), (um, cells[:, 2]))
+            for b0, b1 in ((cells[:, 3], vm), (vm, cells[:, 4]))])
+    return float(bound)
+
+
+def support_ratio_bound(vertices: np.ndarray, source: np.ndarray, p: float, *,
+                        rtol: float = 5e-3, max_cells: int = 100_000) -> float:
+    """A certified upper bound of ``sup_d h(d) / h_source(d)`` over all directions, with
+    ``h`` eq. 4 of ``vertices (n, 3)`` and ``h_source`` the sharp support of the points
+    ``source (k, 3)``, both about the origin (which must be inside both hulls).
+
+    ``h(d) = max(V d) * bulge(d)``: the containment factor ``sup max(V d) / h_source(d)``
+    is exact (the largest gauge of a vertex in the source's hull), and the bulge's
+    supremum is bounded by :func:`_bulge_bound`, within about ``rtol`` of it unless
+    ``max_cells`` stopped the search. The bound counts every near-maximal vertex, which
+    the most vertices of one facet (``k^(1/p)``) do not."""
+    from scipy.spatial import ConvexHull
+
+    V, S = np.asarray(vertices, float), np.asarray(source, float)
+    eq = ConvexHull(S).equations
+    containment = float((V @ eq[:, :3].T / -eq[:, 3]).max())
+    return containment * _bulge_bound(V, float(p), rtol, max_cells)
+
+
 def _select_vertices(hull: np.ndarray, c: np.ndarray, budget: int) -> np.ndarray:
     """At most ``budget`` of the hull vertices: the extremes along +-x, +-y, +-z, then
     repeatedly the vertex farthest outside the hull of those kept (gauge about ``c``)."""
@@ -181,9 +279,31 @@ class SupportGeometry(nn.Module):
             self.register_buffer("vertices", vertices)
             self.register_buffer("p", p_t.detach().clone())
         self.register_buffer("center", c.clone())
-        #: ``(lo, hi)`` bounds of ``h_model / h_source`` over all directions, where a
-        #: constructor approximated a source shape (fit_polytope, from_mesh), else None
-        self.support_bounds: tuple[float, float] | None = None
+        self._bounds_source = None  # (lo, source hull about the centre): see support_bounds
+
+    @property
+    def support_bounds(self) -> tuple[float, float] | None:
+        """``(lo, hi)``: ``lo <= h_model(d) / h_source(d) <= hi`` in every direction ``d``,
+        about the growth centre, where a constructor approximated a source shape
+        (:meth:`fit_polytope`, :meth:`from_mesh`); else None.
+
+        ``lo`` is exact for the construction (the kept vertices' hull, scaled as
+        fitted). ``hi`` is a certified bound of the supremum, within about 0.5% of it
+        (:func:`support_ratio_bound`, a branch and bound over directions; computed on
+        first use and remembered, from the vertices at that time: milliseconds for tens
+        of vertices, seconds for thousands)."""
+        if self._bounds_source is None:
+            return None
+        lo, source, hi = self._bounds_source
+        if hi is None:
+            V = self.centered_vertices.detach().cpu().double().numpy()
+            hi = support_ratio_bound(V, source, float(self.p.detach()))
+            self._bounds_source = (lo, source, hi)
+        return lo, hi
+
+    def _set_source(self, lo: float, source: np.ndarray) -> None:
+        """Record the source shape (points about the growth centre) and ``lo``."""
+        self._bounds_source = (float(lo), np.asarray(source, dtype=float), None)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -232,12 +352,14 @@ class SupportGeometry(nn.Module):
         r"""Body that best matches a sharp polytope's support function at this ``p``.
 
         Eq. 4 over a polytope's vertices overshoots the polytope's support by a factor
-        between about 1 (vertex directions) and ``k^(1/p)`` (the normal of a facet with
-        ``k`` vertices). Scaling the vertices about the growth centre by
-        ``k_max^(-1/(2p))`` splits that error evenly: the smooth body's support is within a
-        relative ``k_max^(1/(2p)) - 1`` of the polytope's in every direction (faces slightly
-        outside, corners slightly rounded inside). This is the nominal model the
-        estimation experiments use.
+        of about 1 in vertex directions and ``k^(1/p)`` along the normal of a facet with
+        ``k`` vertices; every other near-maximal vertex adds to it too. Scaling the
+        vertices about the growth centre by ``k_max^(-1/(2p))`` splits the facets' error
+        between inside and outside (faces slightly outside, corners slightly rounded
+        inside). For a polytope with few vertices per direction (boxes, prisms) the
+        result is then within about ``k_max^(1/(2p)) - 1`` of the polytope; for a finely
+        tessellated round one it is not. ``support_bounds`` holds the certified bounds.
+        This is the nominal model the estimation experiments use.
 
         Args:
             points: (k x 3) points whose hull is the polytope; only hull vertices are kept.
@@ -255,7 +377,7 @@ class SupportGeometry(nn.Module):
         fitted = (body.vertices.detach() - c) * scale + c
         kwargs["center"] = c
         out = cls(fitted, p, **kwargs)
-        out.support_bounds = (scale, 1.0 / scale)  # k_max^(-+1/(2p))
+        out._set_source(scale, v - c.detach().cpu().double().numpy())
         return out
 
     @classmethod
@@ -267,7 +389,7 @@ class SupportGeometry(nn.Module):
         Args:
             mesh: the mesh or its path.
             p: the exponent.
-            max_vertices: keep at most this many hull vertices (at least 4). They are chosen
+            max_vertices: keep at most this many hull vertices (at least 6). They are chosen
                 greedily: each added vertex is the hull vertex farthest outside the hull of
                 those kept so far (in the gauge about the growth centre), starting from the
                 extremes along the axes. None keeps every hull vertex.
@@ -278,8 +400,9 @@ class SupportGeometry(nn.Module):
         The result's ``support_bounds = (lo, hi)`` bound its support function against the
         mesh hull's about the growth centre: ``lo <= h_model(d) / h_hull(d) <= hi``. ``lo``
         is exact for the vertex selection (the kept hull scaled by ``1 / lo`` contains the
-        mesh); the smoothing factors are :meth:`fit_polytope`'s ``k^(+-1/(2p))`` (fitted)
-        or ``1`` and ``k^(1/p)`` (not), ``k`` the most vertices on one facet.
+        mesh); ``hi`` is certified by a search over directions. Every near-maximal vertex
+        adds to eq. 4, so on a finely tessellated round mesh (a sphere, a capsule) ``hi``
+        is far above the facet count's ``k^(1/p)``: 1.6 for an icosphere at ``p = 10``.
         """
         if isinstance(mesh, (str, bytes)) or hasattr(mesh, "__fspath__"):
             import trimesh
@@ -290,11 +413,14 @@ class SupportGeometry(nn.Module):
             except Exception as err:  # noqa: BLE001 - trimesh raises many types
                 raise ValueError(f"mesh: trimesh could not read {path!r} ({err})") from None
         if not hasattr(mesh, "vertices"):
-            raise ValueError(f"mesh must be a trimesh.Trimesh or a path, got "
-                             f"{type(mesh).__name__}")
+            raise TypeError(f"mesh must be a trimesh.Trimesh or a path, got "
+                            f"{type(mesh).__name__}")
         pts = np.asarray(mesh.vertices, dtype=float)
-        if max_vertices is not None:
-            check_int("max_vertices", max_vertices, 4)
+        if pts.ndim != 2 or pts.shape[0] < 4:
+            raise ValueError(f"mesh has {pts.shape[0] if pts.ndim == 2 else 0} vertices; a "
+                             "body needs at least 4 (an empty or unreadable file?)")
+        if max_vertices is not None:  # the six extremes along the axes come first
+            check_int("max_vertices", max_vertices, 6)
         body = cls.from_points(torch.as_tensor(pts, dtype=dtype), p, **kwargs)
         hull = body.vertices.detach().cpu().double().numpy()
         c = body.center.detach().cpu().double().numpy()
@@ -304,14 +430,12 @@ class SupportGeometry(nn.Module):
         k_max = _max_facet_vertices(kept)
         pf = float(p)
         verts = torch.as_tensor(kept, dtype=dtype)
+        scale = 1.0
         if fit:
             scale = k_max ** (-1.0 / (2.0 * pf))
             verts = (verts - body.center) * scale + body.center
-            bounds = (scale / gauge, 1.0 / scale)
-        else:
-            bounds = (1.0 / gauge, k_max ** (1.0 / pf))
         out = cls(verts, p, **kwargs)
-        out.support_bounds = bounds
+        out._set_source(scale / gauge, hull - c)
         return out
 
     # ------------------------------------------------------------------ evaluation
