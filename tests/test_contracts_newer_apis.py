@@ -72,6 +72,12 @@ def test_a_deep_copy_edited_once_is_estimated_on_its_own_geometry():
     peg. The estimate must equal a fresh model's."""
     spec, model, fp, gamma = reference_problem()
     prior = tg.uniform_prior(-torch.tensor([3e-3, 3e-3, 0.05]), torch.tensor([3e-3, 3e-3, 0.05]))
+    # the original's tensors at version 1, the peg's at 2; a deep copy's tensors are at
+    # version 1, and one edit brings its peg to 2
+    with torch.no_grad():
+        for t in model.buffers():
+            t.add_(0)
+        model.object_geometry.pieces[0].vertices.mul_(1.0)
     gen = torch.Generator().manual_seed(0)
     tg.make_estimator(model, prior)(fp, gamma, generator=gen)  # fills the cache
     twin = copy.deepcopy(model)

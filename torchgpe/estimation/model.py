@@ -449,25 +449,21 @@ def _sources(model: ContactModel) -> list[torch.Tensor]:
     return tensors
 
 
-def _state(model: ContactModel):
-    """The key of :func:`kernel_model_args`: the contents of every tensor it reads (one
-    flat copy, with their shapes), and the numbers. A key on the tensors' identity and
-    version counters is fooled by edits that bypass the counter (``.data``, a numpy view,
-    ``vector_to_parameters``) and by a deep copy, so the values themselves are compared."""
-    tensors = _sources(model)
-    with torch.no_grad():
-        flat = torch.cat([t.detach().reshape(-1).to(torch.float64) for t in tensors])
+def _numbers(model: ContactModel) -> tuple:
     layer = model.force_layer
-    return (tuple(tuple(t.shape) for t in tensors), flat,
-            (model.k1, model.k2, layer.regularization, layer.smoothing, layer.max_iterations))
+    return (model.k1, model.k2, layer.regularization, layer.smoothing, layer.max_iterations)
 
 
-def _same_state(a, b) -> bool:
-    return a[0] == b[0] and a[2] == b[2] and torch.equal(a[1], b[1])
+def _same_values(saved: list[torch.Tensor], tensors: list[torch.Tensor]) -> bool:
+    """Whether ``tensors`` hold exactly the values of the copies ``saved`` (a NaN never
+    compares equal, so it is never taken for a hit)."""
+    return len(saved) == len(tensors) and all(
+        torch.equal(a, b) for a, b in zip(saved, tensors))  # (False on another shape)
 
 
-#: model -> (key, kernel arguments); weakly keyed, so that the ctypes objects in the
-#: arguments never reach a model's pickle or deep copy, and a copy starts without them
+#: model -> (copies of the source tensors, numbers, kernel arguments); weakly keyed, so
+#: that the ctypes objects in the arguments never reach a model's pickle or deep copy,
+#: and a copy starts without them
 _KERNEL_ARGS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
@@ -475,13 +471,18 @@ def kernel_model_args(model: ContactModel) -> dict:
     """The model's bodies, force layer and penalties as the compiled model kernel takes them
     (contiguous float64 tensors and numbers; ``_model_kernel.c``), remembered while the
     values they come from are unchanged (an estimator calls the kernel once per estimate;
-    a tracker, once per sample). A NaN never compares equal, so it is never remembered."""
-    state = _state(model)
+    a tracker, once per sample).
+
+    The key is the values themselves (copies of every source tensor, compared at each
+    call), not the tensors' identity and version counters, which edits through ``.data``,
+    a numpy view or ``vector_to_parameters`` bypass, and which a deep copy can match."""
+    tensors, numbers = _sources(model), _numbers(model)
     cached = _KERNEL_ARGS.get(model)
-    if cached is not None and _same_state(cached[0], state):
-        return cached[1]
-    args = _kernel_model_args(model)
-    _KERNEL_ARGS[model] = (state, args)
+    with torch.no_grad():
+        if cached is not None and cached[1] == numbers and _same_values(cached[0], tensors):
+            return cached[2]
+        args = _kernel_model_args(model)
+        _KERNEL_ARGS[model] = ([t.detach().clone() for t in tensors], numbers, args)
     return args
 
 
