@@ -519,3 +519,27 @@ def test_native_derivatives_at_sliding_and_near_boundary_contacts_match_finite_d
                 vals.append(float((layer(*moved) * weights).sum()))
         fd = (vals[0] - vals[1]) / (2 * h)
         assert fd == pytest.approx(float((grad * u).sum()), rel=1e-5, abs=1e-8)
+
+
+@pytest.mark.parametrize("solver", ["MOREAU"])
+def test_cvxpylayers_backends_are_accurate_with_heavily_weighted_contacts(solver):
+    """40 problems (m = 4, n = 6, mu = 0.4), two contacts held at the apex by weights of
+    1e2-1e4: the cone solvers' forces within 5e-5 of the largest force of the native
+    solve's (readings scaled to a largest entry of 1, they were 1.4e-4 off)."""
+    gen = make_generator(1)
+    B, m, n, mu = 40, 4, 6, 0.4
+    P = torch.randn(B, n, 3 * m, generator=gen, dtype=F64)
+    f = torch.zeros(B, m, 3, dtype=F64)
+    f[..., 0] = 1 + 4 * torch.rand(B, m, generator=gen, dtype=F64)
+    ang = 6.28 * torch.rand(B, m, generator=gen, dtype=F64)
+    ratio = 1.5 * mu * torch.rand(B, m, generator=gen, dtype=F64)
+    f[..., 1], f[..., 2] = f[..., 0] * ratio * ang.cos(), f[..., 0] * ratio * ang.sin()
+    w = torch.zeros(B, m, dtype=F64)
+    w[:, 2:] = 10 ** (2 + 2 * torch.rand(B, 2, generator=gen, dtype=F64))
+    f[:, 2:] = 0
+    gamma = (P @ f.reshape(B, -1, 1)).squeeze(-1) + 0.05 * torch.randn(B, n, generator=gen,
+                                                                         dtype=F64)
+    native = ContactForceLayer(m, n, mu)(P, gamma, w)
+    out = ContactForceLayer(m, n, mu, solver=solver)(P, gamma, w)
+    rel = (out - native).abs().amax(-1) / native.abs().amax(-1)
+    assert float(rel.max()) < 5e-5

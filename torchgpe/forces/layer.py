@@ -326,8 +326,12 @@ class ContactForceLayer(nn.Module):
         # Scale the data as the native solver does, so that the cone solvers' absolute
         # tolerances become relative: f = s C f' with c_k per contact (the norm of P's block)
         # and s the readings' scale, which maps the friction cones onto themselves and the
-        # problem onto one in (P C, gamma / s, w c^2). The barrier of the smoothed cone is
-        # invariant under C but not under s, so s = 1 there. The scales are constants of
+        # problem onto one in (P C, gamma / s, w c^2), with s the readings' largest entry
+        # over _READING_SCALE (scaled readings of 1 left MOREAU 10-70x less accurate than
+        # readings of 10: 1e-4 against 2e-6 of the forces, measured against the native
+        # solve on problems with heavily weighted contacts; DIFFCP with tight Clarabel
+        # settings is more accurate at 1). The barrier of the
+        # smoothed cone is invariant under C but not under s, so s = 1 there. The scales are constants of
         # the reparametrisation (detached): the optimum does not depend on them.
         B, m3 = P.shape[0], 3 * self.m
         with torch.no_grad():
@@ -335,7 +339,7 @@ class ContactForceLayer(nn.Module):
             c = 1.0 / blocks.clamp_min(1e-300)  # (B, m)
             c = torch.where(torch.isfinite(c) & (blocks > 0), c, torch.ones_like(c))
             c3 = c.repeat_interleave(3, -1)  # (B, 3m)
-            s_g = gamma.detach().abs().amax(-1).clamp_min(1e-300)
+            s_g = gamma.detach().abs().amax(-1).clamp_min(1e-300) / _READING_SCALE[self.solver]
             if self.smoothing > 0:
                 s_g = torch.ones_like(s_g)
         Ps = P * c3.unsqueeze(-2)
@@ -387,6 +391,10 @@ class ContactForceLayer(nn.Module):
     def extra_repr(self) -> str:
         return (f"num_contacts={self.m}, num_measurements={self.n}, solver={self.solver!r}, "
                 f"smoothing={self.smoothing}")
+
+
+#: the largest scaled reading each cvxpylayers backend sees (see _solve_cvxpy)
+_READING_SCALE = {"MOREAU": 10.0, "DIFFCP": 1.0}
 
 
 def _drop_cone_scale(state_dict, prefix, *args):
