@@ -156,6 +156,32 @@ def test_hard_cases_converge_or_say_so(name, dtype):
         torch.testing.assert_close(r.sigma, torch.full_like(r.sigma, sigma_expected))
 
 
+@pytest.mark.parametrize("name", ["touching", "deep", "far", "plates", "high_p",
+                                  "near_coincident"])
+def test_hard_cases_match_the_independent_reference(name):
+    """The float64 hard cases against the cvxpy dual program (tests/_reference.py), which
+    never calls the Newton solver: sigma and the normal on 8 of the 64 poses each. sigma
+    is positively homogeneous in the centre offset, so the reference solves the unit
+    offset and is scaled (Clarabel's absolute tolerances cannot resolve 1e-9 or 500)."""
+    import numpy as np
+
+    from _reference import reference_growth_distance
+
+    gi, gj, pj, _ = _hard_case(name, F64)
+    r = tg.growth_distance(gi, pose_at(), gj, pj)
+    Vi, Vj = gi.centered_vertices.detach().numpy(), gj.centered_vertices.detach().numpy()
+    p_i, p_j = float(gi.p), float(gj.p)
+    for k in range(0, 64, 8):
+        offset = pj[k, :3].numpy()
+        dist = float(np.linalg.norm(offset))
+        Rj = tg.quaternion_to_matrix(pj[k, 3:]).numpy()
+        ref = reference_growth_distance(Vi, p_i, np.eye(3), np.zeros(3), Vj, p_j, Rj,
+                                        offset / dist)
+        assert bool(r.converged[k])
+        assert float(r.sigma[k]) == pytest.approx(dist * ref["sigma"], rel=1e-7)
+        np.testing.assert_allclose(r.normal[k].numpy(), ref["normal"], rtol=0, atol=1e-5)
+
+
 def test_flat_plates_ten_to_one_face_contact():
     plate = tg.SupportGeometry.box([1.0, 1.0, 0.1], p=20.0)
     off = tg.growth_distance(plate, pose_at(), plate, pose_at(0.3, -0.2, 0.25))

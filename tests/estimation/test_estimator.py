@@ -324,7 +324,9 @@ def test_estimation_status(problem):
 
 def test_laplace_covariance_is_s2_inverse_fisher_of_the_reference_jacobian(problem):
     """The covariance is s^2 (J^T J)^-1 with J from forward-mode AD (the reference), s^2
-    the readings' residual variance; the particle filter's is a valid covariance."""
+    the readings' residual variance over T n - n_xi - force_dof, the force fits' degrees of
+    freedom from central differences of the predicted readings in the readings
+    (sum_i d pred_i / d gamma_i at xi*); the particle filter's is a valid covariance."""
     from torchgpe.estimation.estimator import model_jacobian
 
     spec, model, fp, gamma = problem
@@ -332,9 +334,19 @@ def test_laplace_covariance_is_s2_inverse_fisher_of_the_reference_jacobian(probl
                                        dtype=F64)
     prior, bounds = pih.offset_prior()
     r = tg.make_estimator(model, prior, bounds=bounds, covariance=True)(fp, noisy)
-    out, J = model_jacobian(model, r.xi.detach(), fp, noisy, method="forward-ad")
+    xi = r.xi.detach()
+    out, J = model_jacobian(model, xi, fp, noisy, method="forward-ad")
     T, n = noisy.shape[-2], noisy.shape[-1]
-    s2 = (out.residual[..., :T * n] ** 2).sum(-1) / (T * n - 3)
+    h, force_dof = 1e-6, 0.0
+    with torch.no_grad():
+        for t in range(T):
+            for i in range(n):
+                e = torch.zeros_like(noisy)
+                e[..., t, i] = h
+                force_dof = force_dof + (model(xi, fp, noisy + e).predicted[..., t, i]
+                                         - model(xi, fp, noisy - e).predicted[..., t, i]) / (2 * h)
+    torch.testing.assert_close(model.force_dof(xi, fp, noisy), force_dof, rtol=1e-5, atol=1e-7)
+    s2 = (out.residual[..., :T * n] ** 2).sum(-1) / (T * n - 3 - force_dof)
     ref = s2[..., None, None] * torch.linalg.inv(J.transpose(-1, -2) @ J)
     torch.testing.assert_close(r.covariance, ref, rtol=1e-6, atol=0)
     assert tg.make_estimator(model, prior, bounds=bounds)(fp, noisy).covariance is None

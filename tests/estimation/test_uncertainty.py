@@ -64,11 +64,8 @@ def test_covariance_is_the_inverse_finite_difference_hessian(exact_problem):
     torch.testing.assert_close(cov, torch.linalg.inv(H), rtol=2e-3, atol=0)
 
 
-def test_coverage_is_nominal_where_the_model_is_exact(exact_problem):
-    """200 draws of Gaussian reading noise: the truth lies inside the 68% and 95% ellipsoids
-    of the estimate's covariance within 5 points of 68% and 95%."""
-    model, fp, gamma = exact_problem
-    draws = 200
+def _draws(exact_problem, model, draws):
+    _, fp, gamma = exact_problem
     noisy = gamma + STD * torch.randn((draws,) + gamma.shape,
                                       generator=torch.Generator().manual_seed(21), dtype=F64)
     lim = torch.tensor([5e-3, 5e-3, 0.1], dtype=F64)
@@ -76,12 +73,48 @@ def test_coverage_is_nominal_where_the_model_is_exact(exact_problem):
                                   covariance=True, num_starts=1)
     r = est(fp.expand((draws,) + fp.shape), noisy)
     assert bool(r.converged.all())
-    err = r.xi.detach() - XI_TRUE
+    return r.xi.detach() - XI_TRUE, r.covariance
+
+
+DRAWS = 2000
+
+
+def _band(level):  # three binomial standard deviations of a coverage over DRAWS draws
+    return 3 * math.sqrt(level * (1 - level) / DRAWS)
+
+
+def test_coverage_is_nominal_where_the_model_is_exact(exact_problem):
+    """2000 draws of Gaussian reading noise: the truth lies inside the 68% and 95% ellipsoids
+    of the estimate's covariance to three binomial standard deviations (3.1 and 1.5
+    points), and the predicted spread is the empirical one to 5% (three standard
+    deviations of a standard deviation over 2000 draws)."""
+    model = exact_problem[0]
+    err, cov = _draws(exact_problem, model, DRAWS)
     for level in (0.68, 0.95):
-        assert abs(coverage(err, r.covariance, level) - level) <= 0.05, level
-    # and the predicted spread is the empirical one, coordinate by coordinate
-    predicted = r.covariance.median(0).values.diagonal().sqrt()
-    torch.testing.assert_close(err.std(0), predicted, rtol=0.15, atol=0)
+        assert abs(coverage(err, cov, level) - level) <= _band(level), level
+    predicted = cov.median(0).values.diagonal().sqrt()
+    torch.testing.assert_close(err.std(0), predicted, rtol=0.05, atol=0)
+
+
+def test_coverage_with_the_estimated_noise_scale_follows_its_dof(exact_problem):
+    """Without a reading covariance the estimator scales (J^T J)^-1 by s^2 = ||r||^2 / dof
+    of each draw, dof = T n - n_xi - (the force fits' 3 per free contact and step); d^2 /
+    n_xi then follows F(n_xi, dof) (a linear model's exact law), so its quantiles cover at
+    the nominal rate. Leaving the forces' 9 out (dof 15 for 6) covered 30% at 68%."""
+    from scipy.stats import f as f_dist
+
+    model = exact_problem[0]
+    plain = tg.ContactModel(model.object_geometry, model.environment_geometry,
+                            model.parameterization, model.sensor, k1=0.0, k2=0.0,
+                            smoothing=1e-9, environment_pose=model.environment_pose)
+    err, cov = _draws(exact_problem, plain, DRAWS)
+    _, fp, gamma = exact_problem
+    n, dof = 3, 3 * 6 - 3 - 3 * 3
+    assert float(plain.force_dof(XI_TRUE, fp, gamma)) == pytest.approx(9.0, abs=1e-6)
+    d2 = mahalanobis2(err, cov)
+    for level in (0.68, 0.95):
+        covered = float((d2 / n <= f_dist.ppf(level, n, dof)).double().mean())
+        assert abs(covered - level) <= _band(level), (level, covered)
 
 
 def _spd(gen, n, scale):

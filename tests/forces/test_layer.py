@@ -543,3 +543,34 @@ def test_cvxpylayers_backends_are_accurate_with_heavily_weighted_contacts(solver
     out = ContactForceLayer(m, n, mu, solver=solver)(P, gamma, w)
     rel = (out - native).abs().amax(-1) / native.abs().amax(-1)
     assert float(rel.max()) < 5e-5
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 1e-2])
+def test_influence_trace_counts_the_force_fit_dof(smoothing):
+    """trace(d (P f*) / d gamma) against central differences of the solve; without
+    smoothing, 3 for a free contact and 0 at the apex, and under 2 for a sliding one (the
+    cone's curvature takes some)."""
+    gen = make_generator(52)
+    P = torch.randn(1, 12, 9, generator=gen, dtype=F64)
+    f = torch.tensor([3.0, 0.2, 0.1, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=F64)
+    push = P[:, :, 3:6] @ torch.tensor([0.0, 3.0, 0.0], dtype=F64)  # contact 1 slides
+    gamma = (P @ f.reshape(-1, 1)).squeeze(-1) + push
+    gamma = gamma - P[:, :, 6:9] @ torch.tensor([2.0, 0.0, 0.0], dtype=F64)  # 2 at the apex
+    w = torch.zeros(1, 3, dtype=F64)
+    layer = ContactForceLayer(3, 12, MU, smoothing=smoothing)
+    trace = layer.influence_trace(P, gamma, w)
+    h, fd = 1e-6, 0.0
+    for i in range(12):
+        e = torch.zeros_like(gamma)
+        e[:, i] = h
+        up, down = ((P @ layer(P, g, w).unsqueeze(-1)).squeeze(-1)[:, i]
+                    for g in (gamma + e, gamma - e))
+        fd = fd + (up - down) / (2 * h)
+    torch.testing.assert_close(trace, fd, rtol=1e-5, atol=1e-7)
+    if smoothing == 0:
+        assert 4.0 < float(trace) < 5.0
+        free = (P @ torch.tensor([3.0, 0.2, 0.1, 0, 0, 0, 0, 0, 0], dtype=F64).reshape(-1, 1)
+                ).squeeze(-1) - (P[:, :, 3:6] + P[:, :, 6:9]) @ torch.tensor([2.0, 0.0, 0.0],
+                                                                              dtype=F64)
+        torch.testing.assert_close(layer.influence_trace(P, free, w),
+                                   torch.tensor([3.0], dtype=F64), rtol=0, atol=1e-6)

@@ -43,8 +43,9 @@ class EstimationResult:
             Gauss-Newton: the Laplace approximation at ``xi*``, ``s^2 (J^T J)^-1`` from the
             residual Jacobian of eq. 11, penalty rows included. ``s^2 = 1`` when the
             model whitens its readings (a ``covariance``); otherwise ``s^2 = ||r_meas||^2
-            / (T n - n_xi)``, the readings' residual variance at the estimate, which also
-            absorbs model mismatch. It ignores what a local quadratic cannot see: other
+            / (T n - n_xi - force_dof)``, the readings' residual variance at the estimate
+            (``force_dof``: the readings' degrees of freedom the force fits take,
+            :meth:`ContactModel.force_dof`), which also absorbs model mismatch. It ignores what a local quadratic cannot see: other
             minima, and mismatch that biases rather than spreads. Where ``J^T J`` is
             singular (an unobservable direction) it is ``inf``. Particle filter: the
             weighted covariance of the final particles (their spread under the last,
@@ -70,14 +71,18 @@ def laplace_covariance(model, xi: torch.Tensor, frame_poses: torch.Tensor,
     """(..., n_xi, n_xi) ``s^2 (J^T J)^-1`` at ``xi`` (see :class:`EstimationResult`)."""
     with torch.no_grad():
         out, J = model_jacobian(model, xi.detach(), frame_poses, gamma)
-        return covariance_from_jacobian(model, J, out.residual, gamma.shape[-2])
+        dof = None if model.whitener is not None else model.force_dof(xi.detach(), frame_poses,
+                                                                      gamma)
+        return covariance_from_jacobian(model, J, out.residual, gamma.shape[-2], dof)
 
 
 def covariance_from_jacobian(model, J: torch.Tensor, residual: torch.Tensor,
-                             num_steps: int) -> torch.Tensor:
+                             num_steps: int, force_dof=None) -> torch.Tensor:
     """:func:`laplace_covariance` from the residual Jacobian ``J (..., R, n_xi)`` (terms'
     rows included) and the residuals ``(..., R)`` at the estimate, e.g. the estimator's
-    own at its last iterate."""
+    own at its last iterate. Without a reading covariance, ``s^2 = ||r_meas||^2 / (T n -
+    n_xi - force_dof)``, ``force_dof (...)`` the readings' degrees of freedom the force
+    fits take (:meth:`ContactModel.force_dof`; None counts none)."""
     with torch.no_grad():
         n, dtype = J.shape[-1], J.dtype
         # the normal matrix in float64, scaled to a unit diagonal (D F D): its condition
@@ -100,8 +105,10 @@ def covariance_from_jacobian(model, J: torch.Tensor, residual: torch.Tensor,
         if model.whitener is None:
             T, m = num_steps, model.num_measurements
             r_meas = residual[..., :T * m].to(torch.float64)
-            dof = max(T * m - n, 1)
-            inv = inv * ((r_meas * r_meas).sum(-1) / dof)[..., None, None]
+            dof = torch.as_tensor(float(T * m - n), dtype=torch.float64)
+            if force_dof is not None:
+                dof = dof - torch.as_tensor(force_dof, dtype=torch.float64)
+            inv = inv * ((r_meas * r_meas).sum(-1) / dof.clamp_min(1.0))[..., None, None]
         return inv.to(dtype)
 
 
@@ -271,7 +278,9 @@ class GaussNewtonEstimator(nn.Module):
             which is what the implicit derivative of ``xi*`` assumes (stationarity).
         covariance: also return the estimate's Laplace covariance
             (``EstimationResult.covariance``): one more Jacobian at ``xi*`` (measured: 1.2
-            ms on a 3.2 ms peg-in-hole estimate, so it is off by default). A
+            ms on a 3.2 ms peg-in-hole estimate, so it is off by default), and for a model
+            that does not whiten its readings the force fits' degrees of freedom
+            (:meth:`ContactModel.force_dof`, about 3 ms more per call). A
             :class:`~torchgpe.estimation.CovarianceCalibration` (from
             :func:`~torchgpe.estimation.calibrate_covariance` on a calibration run with
             known truths) returns the calibrated covariance instead.
@@ -617,8 +626,13 @@ class GaussNewtonEstimator(nn.Module):
             xi_best, cost, forces = self._polish(xi_best, cost, forces, frame_poses, gamma)
         cov = None
         if self.covariance:
-            cov = laplace_covariance(model, xi_best, frame_poses, gamma) if J is None else \
-                covariance_from_jacobian(model, pick(J), pick(out.residual), gamma.shape[-2])
+            if J is None:
+                cov = laplace_covariance(model, xi_best, frame_poses, gamma)
+            else:
+                dof = None if model.whitener is not None else model.force_dof(
+                    xi_best.detach(), frame_poses, gamma)
+                cov = covariance_from_jacobian(model, pick(J), pick(out.residual),
+                                               gamma.shape[-2], dof)
         if cov is not None and self.calibration is not None:
             cov = self.calibration.apply(cov)
         xi_best = implicit_estimate(model, xi_best, frame_poses, gamma)

@@ -307,20 +307,9 @@ class ContactModel(nn.Module):
             # values only (inference, the particle filter): one call of the compiled model
             return _fused_linearize(self, X, X.new_empty(X.shape[:-1] + (0, 7)), frame_poses,
                                     gamma, initial_normal, initial_forces)[0]
-        feats = growth_distance(self.object_geometry, X, self.environment_geometry,
-                                self.environment_pose, initial_normal=initial_normal)
-        lead = feats.sigma.shape[:-2]  # (..., T)
-        m = self.num_contacts
+        feats, P, g, w = self._force_problem(X, frame_poses, gamma, initial_normal)
+        lead, m = feats.sigma.shape[:-2], self.num_contacts  # (..., T)
         gap = feats.gap.reshape(lead + (m,))
-        normal = feats.normal.reshape(lead + (m, 3))
-        point = feats.point.reshape(lead + (m, 3))
-        # the environment pushes the object along -normal
-        P = self.sensor(point, -normal, frame_poses.expand(lead + frame_poses.shape[-1:]))
-        g = gamma.expand(lead + (self.num_measurements,))
-        if self.whitener is not None:
-            P = self.whitener @ P
-            g = (self.whitener @ g.unsqueeze(-1)).squeeze(-1)
-        w = scale(torch.relu(gap).square(), self.k2)
         if initial_forces is not None and self.force_layer.solver == "native":
             f, info = self.force_layer(P, g, w, initial_forces=initial_forces, return_info=True)
         else:
@@ -336,6 +325,49 @@ class ContactModel(nn.Module):
         conv = conv.all(-1)
         return ModelOutput(residual, scale((residual * residual).sum(-1), 0.5), f, pred, gap,
                            feats.normal.reshape(lead + feats.normal.shape[-3:]), conv)
+
+    def _force_problem(self, X, frame_poses, gamma, initial_normal=None):
+        """The contact features at object poses ``X (..., T, 7)`` and the low-level problem
+        they make: ``(features, P (..., T, n, 3m), gamma (..., T, n), w (..., T, m))``,
+        whitened where the model whitens."""
+        feats = growth_distance(self.object_geometry, X, self.environment_geometry,
+                                self.environment_pose, initial_normal=initial_normal)
+        lead = feats.sigma.shape[:-2]  # (..., T)
+        m = self.num_contacts
+        gap = feats.gap.reshape(lead + (m,))
+        normal = feats.normal.reshape(lead + (m, 3))
+        point = feats.point.reshape(lead + (m, 3))
+        # the environment pushes the object along -normal
+        P = self.sensor(point, -normal, frame_poses.expand(lead + frame_poses.shape[-1:]))
+        g = gamma.expand(lead + (self.num_measurements,))
+        if self.whitener is not None:
+            P = self.whitener @ P
+            g = (self.whitener @ g.unsqueeze(-1)).squeeze(-1)
+        return feats, P, g, scale(torch.relu(gap).square(), self.k2)
+
+    @torch.no_grad()
+    def force_dof(self, xi: torch.Tensor, frame_poses: torch.Tensor,
+                  gamma: torch.Tensor) -> torch.Tensor:
+        """(...) the degrees of freedom the force fits take from the readings at ``xi``,
+        summed over the steps: ``sum_t trace(d (P_t f_t*) / d gamma_t)`` (3 per free
+        contact, none at the apex, under 2 per sliding one;
+        :meth:`ContactForceLayer.influence_trace`). The readings' residual variance at an estimate is
+        ``||r_meas||^2 / (T n - n_xi - force_dof)``."""
+        xi, frame_poses, gamma = as_tensor(xi), as_tensor(frame_poses), as_tensor(gamma)
+        check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
+        self.check_data(frame_poses, gamma)
+        T = frame_poses.shape[-2]
+        X = pose_compose(self.sensor.frame_pose(frame_poses), self.parameterization(
+            xi).unsqueeze(-2).expand(torch.broadcast_shapes(
+                xi.shape[:-1], frame_poses.shape[:-2]) + (T, 7)))
+        _, P, g, w = self._force_problem(X, frame_poses, gamma)
+        layer = self.force_layer
+        if layer.solver != "native":  # the same problem, differentiated natively
+            layer = ContactForceLayer(layer.m, layer.n, layer.friction.tolist(),
+                                      smoothing=layer.smoothing, covariance=None,
+                                      regularization=layer.regularization, on_failure="flag")
+            layer.whitener = self.force_layer.whitener
+        return layer.influence_trace(P, g, w).sum(-1)
 
     def linearize(self, xi: torch.Tensor, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
                   initial_normal: torch.Tensor | None = None,

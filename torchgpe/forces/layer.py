@@ -242,7 +242,8 @@ class ContactForceLayer(nn.Module):
 
     def linearize(self, P: torch.Tensor, gamma: torch.Tensor, w: torch.Tensor,
                   dP: torch.Tensor, dw: torch.Tensor, *,
-                  initial_forces: torch.Tensor | None = None):
+                  initial_forces: torch.Tensor | None = None,
+                  dgamma: torch.Tensor | None = None):
         """The forces and their directional derivatives along ``k`` tangents of ``(P, w)``
         in one pass (values only; native backend). ``gamma`` is held fixed.
 
@@ -255,6 +256,7 @@ class ContactForceLayer(nn.Module):
                 (B..., n)`` and ``w (B..., m)`` share the batch ``B...``).
             dP: (B..., k, n, 3m) tangents of ``P``.
             dw: (B..., k, m) tangents of ``w``.
+            dgamma: optional (B..., k, n) tangents of ``gamma`` (default zero).
 
         Returns:
             ``(f (B..., 3m), df (B..., k, 3m), status (B...))``, the forces in the input
@@ -267,7 +269,8 @@ class ContactForceLayer(nn.Module):
         batch = P.shape[:-2]
         k = dP.shape[-3]
         if (dP.shape != batch + (k, n, m3) or gamma.shape != batch + (n,)
-                or w.shape != batch + (self.m,) or dw.shape != batch + (k, self.m)):
+                or w.shape != batch + (self.m,) or dw.shape != batch + (k, self.m)
+                or (dgamma is not None and dgamma.shape != batch + (k, n))):
             raise ValueError(f"linearize takes P {tuple(batch)} + ({n}, {m3}), gamma (n,), w (m,) "
                              f"and tangents dP (k, n, 3m), dw (k, m) on one batch; got P "
                              f"{tuple(P.shape)}, gamma {tuple(gamma.shape)}, w {tuple(w.shape)}, "
@@ -298,6 +301,11 @@ class ContactForceLayer(nn.Module):
             res = g64 - (P64 @ f.unsqueeze(-1)).squeeze(-1)
             rhs = ((res[:, None, None, :] @ dP64).squeeze(-2)
                    - (dP64 @ f[:, None, :, None]).squeeze(-1) @ P64 - dw_rep * f.unsqueeze(1))
+            if dgamma is not None:  # ... + P^T dgamma
+                dg64 = dgamma.to(f64).reshape(B, k, n)
+                if self.whitener is not None:
+                    dg64 = dg64 @ self.whitener.to(f64).T
+                rhs = rhs + dg64 @ P64
 
             def rep(t):  # (B, ...) -> (B k, ...)
                 return t.unsqueeze(1).expand((B, k) + t.shape[1:]).reshape((B * k,) + t.shape[1:])
@@ -306,6 +314,21 @@ class ContactForceLayer(nn.Module):
                              (rhs * D).reshape(B * k, m3))
         return (f.reshape(batch + (m3,)).to(dtype), df.reshape(batch + (k, m3)).to(dtype),
                 status.reshape(batch))
+
+    def influence_trace(self, P: torch.Tensor, gamma: torch.Tensor,
+                        w: torch.Tensor) -> torch.Tensor:
+        """(B...) ``trace(d (P f*) / d gamma)``: the degrees of freedom the force fit takes
+        from the readings, as in ridge regression (3 per free contact, none at the apex,
+        under 2 for a sliding one, whose cone's curvature takes some, and between those
+        under penalties or the cone's smoothing; a trace, so the same whitened or not). Values only; native backend. Arguments as
+        :meth:`linearize`; zero where the solve failed."""
+        m3, n = 3 * self.m, self.n
+        batch = P.shape[:-2]
+        eye = torch.eye(n, dtype=P.dtype, device=P.device).expand(batch + (n, n))
+        zero_P = P.new_zeros(batch + (n, n, m3))
+        zero_w = w.new_zeros(batch + (n, self.m))
+        _, df, _ = self.linearize(P, gamma, w, zero_P, zero_w, dgamma=eye)  # (B..., n, 3m)
+        return (P * df.to(P.dtype)).sum((-1, -2))  # sum_i (P df_i)_i
 
     def _solve_native(self, P, gamma, w_rep, f0=None):
         g0 = None if f0 is None else f0 * self.cone_scale()
