@@ -592,3 +592,21 @@ def test_non_finite_calibration_data_are_left_out_or_named(value, which):
     (err if which == "error" else cov)[0, 0] = value
     cal = calibrate_covariance(err, cov)  # the bad estimate is left out, as documented
     assert cal.num_samples == 39 and math.isfinite(cal.scale)
+
+
+def test_constructors_take_lists_arrays_and_tensors_and_name_a_wrong_type():
+    pose = [0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0]
+    for value in (pose, np.array(pose), torch.tensor(pose, dtype=F64)):
+        tg.PlanarGraspOffset(value)
+        tg.WristForceTorqueSensor(offset=value)
+        tg.PriorTerm(value[:3], std=[1.0, 2.0, 3.0])
+    _, model = make_model()
+    again = tg.ContactModel(model.object_geometry, model.environment_geometry,
+                            model.parameterization, model.sensor,
+                            environment_pose=list(model.environment_pose.tolist()))
+    torch.testing.assert_close(again.environment_pose, model.environment_pose)
+    for bad in ("abc", {"x": 1}, [object()]):
+        with pytest.raises(ValueError, match="nominal"):
+            tg.PlanarGraspOffset(bad)
+        with pytest.raises(ValueError, match="mean"):
+            tg.PriorTerm(bad, std=[1.0])

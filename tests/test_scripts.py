@@ -17,8 +17,24 @@ def run(*args, timeout=300):
 
 
 def test_demo_prints_distances_and_gradients():
+    """The demo's three growth distances are those of a direct call, and ordered as its
+    poses are (separated, near, penetrating)."""
+    import torch
+
+    import torchgpe as tg
+
     out = run("examples/demo_growth_distance.py")
-    assert "sigma =" in out and "d sigma / d position_j" in out and "converged = True" in out
+    assert "d sigma / d position_j" in out and "converged = True" in out
+    printed = [float(ln.split("sigma =")[1].split()[0]) for ln in out.splitlines()
+               if ln.startswith("pose") and "sigma =" in ln]
+    box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=10.0)
+    hexa = tg.SupportGeometry.prism(6, 0.03, 0.04, p=10.0)
+    q = tg.axis_angle_to_quaternion(torch.tensor([0.2, -0.1, 0.3], dtype=torch.float64))
+    poses = torch.stack([torch.cat((torch.tensor([x, 0.01, 0.0], dtype=torch.float64), q))
+                         for x in (0.15, 0.075, 0.04)])
+    sigma = tg.growth_distance(box, tg.identity_pose(), hexa, poses).sigma
+    assert printed == pytest.approx(sigma.tolist(), abs=1e-5)
+    assert printed[0] > 1 > printed[2]
 
 
 def test_fit_geometry_learns(tmp_path):
@@ -36,16 +52,31 @@ def test_figures(tmp_path):
 
 def test_benchmark_quick(tmp_path):
     pytest.importorskip("coal")
+    import csv
+
     out = run("benchmarks/bench_growth_distance.py", "--quick", "--out", str(tmp_path))
     assert "ratio vs coal" in out and "PyTorch path" in out
-    assert (tmp_path / "bench_growth_distance_quick.csv").exists()
+    with open(tmp_path / "bench_growth_distance_quick.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows and all(float(r["converged"]) == 1.0 for r in rows)
+    # the compiled path is faster than the PyTorch reference at every size it timed
+    assert all(float(r["speedup_over_reference"]) > 1.0 for r in rows
+               if r["speedup_over_reference"])
 
 
 def test_estimation_benchmark_quick(tmp_path):
+    import csv
+
     out = run("benchmarks/bench_estimation.py", "--quick", "--out", str(tmp_path))
     assert "PF50/Ours" in out
-    for ext in ("csv", "md", "png"):
+    for ext in ("md", "png"):
         assert (tmp_path / f"bench_estimation_quick.{ext}").exists()
+    with open(tmp_path / "bench_estimation_quick.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows and all(float(r["pf50_over_ours"]) > 1.0 for r in rows)  # Ours is faster
+    for r in rows:
+        assert float(r["ours_estimates_per_s"]) == pytest.approx(
+            1e3 / float(r["ours_ms_per_estimate"]), rel=1e-6)
 
 
 def test_kernel_mechanisms_benchmark_quick(tmp_path):
@@ -81,10 +112,21 @@ def test_dish_placing_quick(tmp_path):
 
 
 def test_covariance_calibration_quick(tmp_path):
+    import csv
+
     out = run("experiments/covariance_calibration.py", "--quick", "--out", str(tmp_path))
     assert "inside 68%" in out and "PF50" in out and "calibrated" in out
-    rows = (tmp_path / "covariance_calibration_quick.csv").read_text().splitlines()
-    assert len(rows) == 9 and rows[0].startswith("shape,noise,method,variant,n,inside_68")
+    text = (tmp_path / "covariance_calibration_quick.csv").read_text()
+    assert text.startswith("shape,noise,method,variant,n,inside_68")
+    rows = list(csv.DictReader(text.splitlines()))
+    assert len(rows) == 8
+    by = {(r["noise"], r["method"], r["variant"]): r for r in rows}
+    assert all(float(r["scale"]) > 0 for r in rows)
+    # at low noise the Laplace covariance is overconfident (model error dominates): the
+    # calibration widens it and moves its coverage up
+    raw, cal = by["low", "Ours", "as estimated"], by["low", "Ours", "calibrated"]
+    assert float(cal["median_d2"]) < float(raw["median_d2"])
+    assert float(cal["inside_95"]) > float(raw["inside_95"])
 
 
 def test_joint_torque_quick(tmp_path):
@@ -129,18 +171,37 @@ def test_tracking_quick(tmp_path):
     assert list(rows[0])[:6] == ["scenario", "method", "rate_hz", "pos_err_mm", "rot_err_deg",
                                  "update_ms"]
     assert len(rows) == 3 and all(float(r["update_ms"]) > 0 for r in rows)
+    by = {r["method"]: r for r in rows}
+    # a tracker follows the slipping grasp better than estimating each sample afresh
+    assert float(by["Ours (tracker)"]["pos_err_mm"]) < float(by["Ours (from scratch)"]["pos_err_mm"])
     assert (tmp_path / "tracking_quick.png").stat().st_size > 10_000
 
 
 def test_dish_example():
     out = run("examples/estimate_dish_grasp.py")
-    assert "estimated offset" in out and "converged" in out
+    assert "converged" in out
+
+    def offsets(label):
+        words = out.split(label)[1].split()
+        return float(words[1]), float(words[4]), float(words[7])  # dx mm, dz mm, theta deg
+
+    truth, est = offsets("true offset"), offsets("estimated offset")
+    assert abs(est[0] - truth[0]) < 1.0 and abs(est[1] - truth[1]) < 1.0  # mm
+    assert abs(est[2] - truth[2]) < 1.0  # degrees
 
 
 def test_force_layer_benchmark_quick(tmp_path):
+    import csv
+
     out = run("benchmarks/bench_force_layer.py", "--quick", "--out", str(tmp_path))
     assert "of MOREAU" in out
-    assert (tmp_path / "bench_force_layer_quick.csv").exists()
+    with open(tmp_path / "bench_force_layer_quick.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    # every backend answers the native solve's problem: MOREAU to its accuracy, the
+    # PyTorch twin to rounding
+    for r in rows:
+        limit = {"native": 0.0, "native-pytorch": 1e-9}.get(r["solver"], 1e-4)
+        assert float(r["max_abs_diff_to_native"]) <= limit, r
 
 
 def test_contact_force_demo():

@@ -124,8 +124,14 @@ def check_quaternions(name: str, poses: torch.Tensor) -> None:
 
 
 def as_tensor(x):
-    """A numpy array as a tensor of its own dtype (anything else unchanged), so that the
-    checks that follow treat numpy and torch inputs alike."""
+    """A numpy array as a tensor of its own dtype, and a (nested) list or tuple of numbers
+    as a float64 tensor (anything else unchanged), so that the checks that follow treat
+    numpy, list and torch inputs alike and name a wrong type."""
     if type(x).__module__ == "numpy" and hasattr(x, "__array__"):
         return torch.as_tensor(x)
+    if isinstance(x, (list, tuple)):
+        try:
+            return torch.tensor(x, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError):
+            return x
     return x

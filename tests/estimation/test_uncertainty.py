@@ -219,3 +219,20 @@ def test_covariance_comes_from_the_last_lm_jacobian(path, with_prior, monkeypatc
     torch.testing.assert_close(r.covariance, ref, rtol=2e-5, atol=0)
     if path == "compiled":
         assert n_calls == 0  # no Jacobian beyond the compiled LM's own
+
+
+def test_calibration_is_not_inflated_by_a_few_overconfident_estimates(gen):
+    """90% of the estimates have honest covariances; 10% report a covariance 1e4 times
+    too small. Covering them by the unexplained moment and a scale widens every
+    covariance (median std 1.9 for errors of spread 1); a model-error floor covers them at
+    the errors' own size instead."""
+    n, N = 3, 4000
+    honest = torch.eye(n, dtype=F64).expand(N, n, n).clone()
+    err = torch.randn(N, n, generator=gen, dtype=F64)
+    tiny = torch.rand(N, generator=gen) < 0.1
+    sig = torch.where(tiny[:, None, None], 1e-4 * honest, honest)
+    cal = calibrate_covariance(err[:2000], sig[:2000], level=0.95)
+    out = cal.apply(sig[2000:])
+    assert coverage(err[2000:], out, 0.95) >= 0.93
+    median_std = float(out.diagonal(dim1=-2, dim2=-1).sqrt().median())
+    assert median_std < 1.2  # the errors' spread is 1

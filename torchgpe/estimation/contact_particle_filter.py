@@ -24,7 +24,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from .._validation import check_float_tensor, check_int
+from .._validation import as_tensor, check_float_tensor, check_int
 from ..forces.layer import ContactForceLayer
 from ..geometry.pose import pose_apply, quaternion_to_matrix
 from ..geometry.support_geometry import fibonacci_sphere
@@ -96,6 +96,7 @@ class ContactParticleFilter(nn.Module):
         dtype = surface.vertices.dtype
         if surface_pose is None:
             surface_pose = torch.tensor([0, 0, 0, 1, 0, 0, 0], dtype=dtype)
+        surface_pose = as_tensor(surface_pose)
         check_float_tensor("surface_pose", surface_pose, last_dims=(7,))
         self.register_buffer("surface_pose", surface_pose.detach().clone())
         if not (noise_std > 0 and step > 0 and friction > 0):

@@ -45,8 +45,9 @@ class EstimationResult:
             model whitens its readings (a ``covariance``); otherwise ``s^2 = ||r_meas||^2
             / (T n - n_xi - force_dof)``, the readings' residual variance at the estimate
             (``force_dof``: the readings' degrees of freedom the force fits take,
-            :meth:`ContactModel.force_dof`), which also absorbs model mismatch. It ignores what a local quadratic cannot see: other
-            minima, and mismatch that biases rather than spreads. Where ``J^T J`` is
+            :meth:`ContactModel.force_dof`), which also absorbs model mismatch. It ignores
+            what a local quadratic cannot see: other minima, and mismatch that biases
+            rather than spreads. Where ``J^T J`` is
             singular (an unobservable direction) it is ``inf``. Particle filter: the
             weighted covariance of the final particles (their spread under the last,
             annealed likelihood, not a posterior).

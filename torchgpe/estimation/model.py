@@ -189,6 +189,7 @@ class ContactModel(nn.Module):
         dtype = self.object_geometry.dtype
         if environment_pose is None:
             environment_pose = torch.tensor([0, 0, 0, 1, 0, 0, 0], dtype=dtype)
+        environment_pose = as_tensor(environment_pose)
         check_float_tensor("environment_pose", environment_pose, last_dims=(7,))
         self.register_buffer("environment_pose", environment_pose.detach().to(dtype).clone())
         self.register_buffer("whitener",
@@ -297,11 +298,15 @@ class ContactModel(nn.Module):
                                  for t in self.terms], -2)
         return out, J
 
-    def _contacts(self, xi, frame_poses, gamma, initial_normal, initial_forces) -> ModelOutput:
+    def _object_poses(self, xi, frame_poses) -> torch.Tensor:
+        """(..., T, 7) the object's poses, ``frame_pose[t] o parameterization(xi)``."""
         T = frame_poses.shape[-2]
-        poses = self.sensor.frame_pose(frame_poses)
-        X = pose_compose(poses, self.parameterization(xi).unsqueeze(-2).expand(
-            torch.broadcast_shapes(xi.shape[:-1], frame_poses.shape[:-2]) + (T, 7)))
+        return pose_compose(self.sensor.frame_pose(frame_poses), self.parameterization(
+            xi).unsqueeze(-2).expand(torch.broadcast_shapes(
+                xi.shape[:-1], frame_poses.shape[:-2]) + (T, 7)))
+
+    def _contacts(self, xi, frame_poses, gamma, initial_normal, initial_forces) -> ModelOutput:
+        X = self._object_poses(xi, frame_poses)
         if _fused_linearize_applies(self, X) and not _differentiable(
                 [X, gamma] + list(self.parameters()) + list(self.buffers())):
             # values only (inference, the particle filter): one call of the compiled model
@@ -326,10 +331,11 @@ class ContactModel(nn.Module):
         return ModelOutput(residual, scale((residual * residual).sum(-1), 0.5), f, pred, gap,
                            feats.normal.reshape(lead + feats.normal.shape[-3:]), conv)
 
-    def _force_problem(self, X, frame_poses, gamma, initial_normal=None):
+    def _force_problem(self, X, frame_poses, gamma, initial_normal=None, values_only=False):
         """The contact features at object poses ``X (..., T, 7)`` and the low-level problem
         they make: ``(features, P (..., T, n, 3m), gamma (..., T, n), w (..., T, m))``,
-        whitened where the model whitens."""
+        whitened where the model whitens. ``values_only``: ``P`` from the sensor's
+        closed-form ``linearize`` (no tangents) where it has one."""
         feats = growth_distance(self.object_geometry, X, self.environment_geometry,
                                 self.environment_pose, initial_normal=initial_normal)
         lead = feats.sigma.shape[:-2]  # (..., T)
@@ -337,8 +343,13 @@ class ContactModel(nn.Module):
         gap = feats.gap.reshape(lead + (m,))
         normal = feats.normal.reshape(lead + (m, 3))
         point = feats.point.reshape(lead + (m, 3))
+        frames = frame_poses.expand(lead + frame_poses.shape[-1:])
         # the environment pushes the object along -normal
-        P = self.sensor(point, -normal, frame_poses.expand(lead + frame_poses.shape[-1:]))
+        if values_only and hasattr(self.sensor, "linearize"):
+            none = point.new_zeros(lead + (0, m, 3))
+            P = self.sensor.linearize(point, -normal, frames, none, none)[0]
+        else:
+            P = self.sensor(point, -normal, frames)
         g = gamma.expand(lead + (self.num_measurements,))
         if self.whitener is not None:
             P = self.whitener @ P
@@ -351,16 +362,13 @@ class ContactModel(nn.Module):
         """(...) the degrees of freedom the force fits take from the readings at ``xi``,
         summed over the steps: ``sum_t trace(d (P_t f_t*) / d gamma_t)`` (3 per free
         contact, none at the apex, under 2 per sliding one;
-        :meth:`ContactForceLayer.influence_trace`). The readings' residual variance at an estimate is
-        ``||r_meas||^2 / (T n - n_xi - force_dof)``."""
+        :meth:`ContactForceLayer.influence_trace`). The readings' residual variance at an
+        estimate is ``||r_meas||^2 / (T n - n_xi - force_dof)``."""
         xi, frame_poses, gamma = as_tensor(xi), as_tensor(frame_poses), as_tensor(gamma)
         check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
         self.check_data(frame_poses, gamma)
-        T = frame_poses.shape[-2]
-        X = pose_compose(self.sensor.frame_pose(frame_poses), self.parameterization(
-            xi).unsqueeze(-2).expand(torch.broadcast_shapes(
-                xi.shape[:-1], frame_poses.shape[:-2]) + (T, 7)))
-        _, P, g, w = self._force_problem(X, frame_poses, gamma)
+        _, P, g, w = self._force_problem(self._object_poses(xi, frame_poses), frame_poses,
+                                         gamma, values_only=True)
         layer = self.force_layer
         if layer.solver != "native":  # the same problem, differentiated natively
             layer = ContactForceLayer(layer.m, layer.n, layer.friction.tolist(),

@@ -8,7 +8,7 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import nn
 
-from .._validation import check_float_tensor
+from .._validation import as_tensor, check_float_tensor
 from ..forces.maps import joint_torque_map, wrench_map, wrench_map_tangent
 from ..geometry.pose import pose_compose, pose_inverse, quaternion_to_matrix
 
@@ -63,6 +63,7 @@ class WristForceTorqueSensor(nn.Module):
     def __init__(self, offset: torch.Tensor | None = None):
         super().__init__()
         if offset is not None:
+            offset = as_tensor(offset)
             check_float_tensor("offset", offset, last_dims=(7,))
             if offset.ndim != 1:
                 raise ValueError(f"offset must have shape (7,), got {tuple(offset.shape)}")

@@ -9,9 +9,13 @@ at measured grasp offsets), at the noise of the sensor that will be used:
 
     Sigma' = scale * (Sigma + model_error)
 
-* ``model_error (n, n)`` is the part of the errors' second moment that the covariances do
-  not explain, ``mean(e e^T) - mean(Sigma)``, clipped to be positive semi-definite (in
-  coordinates normalised by the errors' own spread, so that metres and radians mix well);
+* ``model_error (n, n)`` is positive semi-definite: the part of the errors' second moment
+  that the covariances do not explain, ``mean(e e^T) - mean(Sigma)`` clipped (in
+  coordinates normalised by the errors' own spread, so that metres and radians mix
+  well), or a floor ``lam mean(e e^T)`` where one makes the calibrated covariances
+  clearly smaller (the smallest median determinant over a grid of ``lam``, if 10% or
+  more below). A floor keeps a few estimates with a tiny ``Sigma`` and a large error from
+  inflating every covariance;
 * ``scale`` then puts the chosen ``level`` of the calibration errors inside its
   chi-square ellipsoid (a split-conformal step, which also absorbs heavy tails): the
   ``ceil((N + 1) level)``-th smallest squared distance of the ``N`` calibration errors, so
@@ -121,6 +125,14 @@ class CovarianceCalibration:
         return self.scale * (covariance + self.model_error.to(covariance))
 
 
+#: model-error floors tried by calibrate_covariance (log-spaced from 1e-4 to 10 times the
+#: errors' second moment)
+_FLOOR_GRID = 31
+#: the least gain in median log-determinant for which a floor replaces the unexplained
+#: second moment (about 10% in determinant)
+_FLOOR_GAIN = 0.1
+
+
 def calibrate_covariance(error: torch.Tensor, covariance: torch.Tensor, *,
                          level: float = 0.95) -> CovarianceCalibration:
     """Fit :class:`CovarianceCalibration` on estimates with known truths.
@@ -153,19 +165,37 @@ def calibrate_covariance(error: torch.Tensor, covariance: torch.Tensor, *,
                          "nothing to calibrate along them")
     # normalise by the errors' spread, so that the PSD clip treats every axis alike
     unit = error.pow(2).mean(0).sqrt().clamp_min(torch.finfo(error.dtype).tiny)
-    es = error / unit
-    cs = covariance / (unit[:, None] * unit[None, :])
-    excess = (es.unsqueeze(-1) * es.unsqueeze(-2)).mean(0) - cs.mean(0)
-    excess = 0.5 * (excess + excess.T)
+    U = unit[:, None] * unit[None, :]
+    es, cs = error / unit, covariance / U
+    second = (es.unsqueeze(-1) * es.unsqueeze(-2)).mean(0)
+    excess = 0.5 * (second - cs.mean(0) + (second - cs.mean(0)).T)
     w, V = torch.linalg.eigh(excess)
-    model_error = (V * w.clamp_min(0)) @ V.T * (unit[:, None] * unit[None, :])
-    d2 = mahalanobis2(error, covariance + model_error)
-    if not bool(torch.isfinite(d2).all()):
+    # candidates for model_error: the unexplained second moment, and a floor lam *
+    # mean(e e^T) for lam on a log grid; each gets its conformal scale, and the one whose
+    # calibrated covariances are smallest (median log-determinant) is kept
+    candidates = [(V * w.clamp_min(0)) @ V.T, torch.zeros_like(second)] + [
+        lam * second for lam in torch.logspace(-4, 1, _FLOOR_GRID, dtype=torch.float64).tolist()]
+    fits = []  # (median log-determinant, model_error, scale), None where it fails
+    for cand in candidates:
+        model_error = cand * U
+        d2 = mahalanobis2(error, covariance + model_error)
+        fits.append(None)
+        if not bool(torch.isfinite(d2).all()):
+            continue
+        # (a few ulps up, so that the rank-th error stays inside after the rounding of
+        # the scaled covariance's solve)
+        scale = float(torch.sort(d2).values[rank - 1]) / chi2_quantile(level, n) * (1 + 1e-12)
+        if scale > 0:
+            fits[-1] = (float(torch.logdet(scale * (covariance + model_error)).median()),
+                        model_error, scale)
+    valid = [f for f in fits if f is not None]
+    if not valid:
         raise ValueError("covariance: some calibration covariances are not positive "
-                         "definite")
-    # (a few ulps up, so that the rank-th error stays inside after the rounding of
-    # the scaled covariance's solve)
-    scale = float(torch.sort(d2).values[rank - 1]) / chi2_quantile(level, n) * (1 + 1e-12)
-    if not scale > 0:
-        raise ValueError("error: the calibration errors are all zero")
+                         "definite, and no model error makes them so")
+    best = min(valid, key=lambda f: f[0])
+    # the unexplained moment unless a floor shrinks the covariances' median determinant by
+    # 10% (near ties, e.g. a constant Sigma, calibrate to about the same covariances)
+    if fits[0] is not None and not best[0] < fits[0][0] - _FLOOR_GAIN:
+        best = fits[0]
+    _, model_error, scale = best
     return CovarianceCalibration(model_error, scale, float(level), int(error.shape[0]))

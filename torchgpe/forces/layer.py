@@ -245,7 +245,8 @@ class ContactForceLayer(nn.Module):
                   initial_forces: torch.Tensor | None = None,
                   dgamma: torch.Tensor | None = None):
         """The forces and their directional derivatives along ``k`` tangents of ``(P, w)``
-        in one pass (values only; native backend). ``gamma`` is held fixed.
+        (and of ``gamma`` if ``dgamma`` is given) in one pass (values only; native
+        backend).
 
         Forward mode with ``k`` directions at once and no dual numbers: one solve, then the
         implicit rule of :class:`~torchgpe.forces._native.NativeForces` (``jvp``) for every
@@ -320,8 +321,9 @@ class ContactForceLayer(nn.Module):
         """(B...) ``trace(d (P f*) / d gamma)``: the degrees of freedom the force fit takes
         from the readings, as in ridge regression (3 per free contact, none at the apex,
         under 2 for a sliding one, whose cone's curvature takes some, and between those
-        under penalties or the cone's smoothing; a trace, so the same whitened or not). Values only; native backend. Arguments as
-        :meth:`linearize`; zero where the solve failed."""
+        under penalties or the cone's smoothing; a trace, so the same whitened or not).
+        Values only; native backend. Arguments as :meth:`linearize`; zero where the solve
+        failed."""
         m3, n = 3 * self.m, self.n
         batch = P.shape[:-2]
         eye = torch.eye(n, dtype=P.dtype, device=P.device).expand(batch + (n, n))
@@ -353,9 +355,9 @@ class ContactForceLayer(nn.Module):
         # over _READING_SCALE (scaled readings of 1 left MOREAU 10-70x less accurate than
         # readings of 10: 1e-4 against 2e-6 of the forces, measured against the native
         # solve on problems with heavily weighted contacts; DIFFCP with tight Clarabel
-        # settings is more accurate at 1). The barrier of the
-        # smoothed cone is invariant under C but not under s, so s = 1 there. The scales are constants of
-        # the reparametrisation (detached): the optimum does not depend on them.
+        # settings is more accurate at 1). The barrier of the smoothed cone is invariant
+        # under C but not under s, so s = 1 there. The scales are constants of the
+        # reparametrisation (detached): the optimum does not depend on them.
         B, m3 = P.shape[0], 3 * self.m
         with torch.no_grad():
             blocks = P.detach().reshape(B, self.n, self.m, 3).square().sum((1, 3)).sqrt()
@@ -367,8 +369,8 @@ class ContactForceLayer(nn.Module):
                 s_g = torch.ones_like(s_g)
         Ps = P * c3.unsqueeze(-2)
         try:
-            (fs,) = self._cvxpy_layer()(Ps, gamma / s_g.unsqueeze(-1), torch.sqrt(w_rep) * c3,
-                                solver_args=args)
+            (fs,) = self._cvxpy_layer()(Ps, gamma / s_g.unsqueeze(-1),
+                                        torch.sqrt(w_rep) * c3, solver_args=args)
         except Exception as err:  # cvxpy.SolverError, diffcp failures, ...
             raise ForceSolveError(f"the {self.solver} force solve failed: {err}") from err
         f = fs * c3 * s_g.unsqueeze(-1)

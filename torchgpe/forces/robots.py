@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["PANDA_DH", "PANDA_GRASPTARGET", "PANDA_GRIPPER", "dh_to_urdf", "panda_urdf", "serial_chain_from_urdf"]
+__all__ = ["PANDA_DH", "PANDA_GRASPTARGET", "PANDA_GRIPPER", "dh_to_urdf", "panda_urdf",
+           "serial_chain_from_urdf"]
 
 #: Franka Emika Panda, modified (Craig) DH parameters: (a_{i-1}, d_i, alpha_{i-1}) for the
 #: seven revolute joints, then the flange (fixed), as published by Franka Emika.

@@ -82,7 +82,7 @@ def _eq4(V: np.ndarray, D: np.ndarray, p: float) -> np.ndarray:
 
 
 def _cube_cells(level: int) -> np.ndarray:
-    """(6 4^level... ) cells of the cube's faces as rows (face, u0, u1, v0, v1)."""
+    """(6 4^level, 5) cells of the cube's faces, as rows (face, u0, u1, v0, v1)."""
     k = 2 ** level
     edges = np.linspace(-1.0, 1.0, k + 1)
     u0, v0 = np.meshgrid(edges[:-1], edges[:-1], indexing="ij")
