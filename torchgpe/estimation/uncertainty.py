@@ -3,7 +3,7 @@
 The Laplace covariance of :class:`~torchgpe.estimation.GaussNewtonEstimator` sees the
 reading noise only. Where the model is wrong (smoothed edges, a soft simulator, penalty
 gains) the estimate is biased by more than that noise explains, and the covariance is
-overconfident: on the peg-in-hole data at low noise, by 40-1700x in ``d^2``. The remedy
+overconfident: on the peg-in-hole data at low noise, by 8-310x in median ``d^2``. The remedy
 here needs a calibration run, estimates whose truths are known (for example touches made
 at measured grasp offsets), at the noise of the sensor that will be used:
 
