@@ -135,3 +135,14 @@ def as_tensor(x):
         except (TypeError, ValueError, RuntimeError):
             return x
     return x
+
+
+def numbers_tensor(name: str, value, dtype=torch.float64) -> torch.Tensor:
+    """A tensor, numpy array, list or number as a ``dtype`` tensor, or a ``TypeError``
+    naming ``name``."""
+    value = as_tensor(value)
+    try:
+        return torch.as_tensor(value, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError):
+        raise TypeError(f"{name} must be a tensor, array, list or number, got "
+                        f"{type(value).__name__}") from None

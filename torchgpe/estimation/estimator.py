@@ -14,7 +14,7 @@ import torch.autograd.forward_ad as fwAD
 from torch import nn
 
 from .._status import SolverStatus
-from .._validation import as_tensor, check_float_tensor, check_int
+from .._validation import as_tensor, check_float_tensor, check_int, numbers_tensor
 from .model import ContactModel, ModelOutput
 
 __all__ = ["EstimationResult", "GaussNewtonEstimator", "model_jacobian", "cost_gradient",
@@ -121,14 +121,9 @@ def estimation_status(done: torch.Tensor, features_converged: torch.Tensor) -> t
 
 
 def _as_box(name: str, value, dtype=torch.float64) -> torch.Tensor:
-    """A tensor, numpy array or list of finite numbers as a float tensor, or an error
-    naming ``name``."""
-    value = as_tensor(value)
-    try:
-        t = torch.as_tensor(value, dtype=dtype)
-    except (TypeError, ValueError, RuntimeError):
-        raise TypeError(f"{name} must be a tensor, array or list of numbers, got "
-                        f"{type(value).__name__}") from None
+    """Finite numbers (a tensor, array or list) as a float tensor, or an error naming
+    ``name``."""
+    t = numbers_tensor(name, value, dtype)
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name} must be finite, got {t.tolist()}")
     return t

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 from torch.nn.utils import parametrize
 
-from .._validation import as_tensor, check_float_tensor, check_int
+from .._validation import as_tensor, check_float_tensor, check_int, numbers_tensor
 
 __all__ = ["LearnedInitializer", "train_initializer", "learnable_noise", "DiagonalWhitener"]
 
@@ -96,8 +96,7 @@ class LearnedInitializer(nn.Module):
         is added to theirs, so that a channel that is constant in the noise-free data (a
         force that symmetry keeps at zero) is not scaled up by 1/0."""
         x = self.features(frame_poses, gamma).reshape(-1, self.in_mean.numel())
-        noise = _channel_std("noise_std", noise_std, self.num_measurements, x.dtype,
-                             minimum=0.0)
+        noise = _channel_std("noise_std", noise_std, self.num_measurements, x.dtype)
         noise = torch.cat((noise, torch.zeros(self.frame_dim, dtype=x.dtype)))
         var = x.var(0) + noise.repeat(self.num_steps) ** 2
         self.in_mean.copy_(x.mean(0))
@@ -113,23 +112,15 @@ class LearnedInitializer(nn.Module):
             return self(frame_poses, gamma).unsqueeze(-2)
 
 
-def _channel_std(name: str, std, n: int, dtype, *, minimum: float) -> torch.Tensor:
-    """``std`` (a number, or ``n`` of them) as an (n,) tensor, each finite and above
-    ``minimum`` (or equal to it where ``minimum`` is 0)."""
-    std = as_tensor(std)
-    try:
-        t = torch.as_tensor(std, dtype=dtype)
-    except (TypeError, ValueError, RuntimeError):
-        raise TypeError(f"{name} must be a number or {n} numbers, got "
-                        f"{type(std).__name__}") from None
+def _channel_std(name: str, std, n: int, dtype) -> torch.Tensor:
+    """``std`` (a number, or ``n`` of them) as an (n,) tensor of finite numbers >= 0."""
+    t = numbers_tensor(name, std, dtype)
     if t.numel() not in (1, n) or t.ndim > 1:
         raise ValueError(f"{name} must be a number or {n} numbers (one per reading channel), "
                          f"got shape {tuple(t.shape)}")
     t = t.reshape(-1).expand(n)
-    ok = torch.isfinite(t) & ((t >= minimum) if minimum == 0 else (t > minimum))
-    if not bool(ok.all()):
-        word = ">= 0" if minimum == 0 else f"> {minimum}"
-        raise ValueError(f"{name} must be finite and {word}, got {t.tolist()}")
+    if not bool((torch.isfinite(t) & (t >= 0)).all()):
+        raise ValueError(f"{name} must be finite and >= 0, got {t.tolist()}")
     return t
 
 
@@ -180,8 +171,7 @@ def train_initializer(init: LearnedInitializer, frame_poses: torch.Tensor, gamma
         if not isinstance(validation, (tuple, list)) or len(validation) != 3:
             raise ValueError("validation must be a tuple (frame_poses, gamma, xi)")
         validation = _check_training_set("validation ", init, *validation)
-    noise_std = _channel_std("noise_std", noise_std, init.num_measurements, gamma.dtype,
-                             minimum=0.0)
+    noise_std = _channel_std("noise_std", noise_std, init.num_measurements, gamma.dtype)
     init.fit_normalization(frame_poses, gamma, noise_std)
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
     opt = torch.optim.AdamW(init.parameters(), lr=lr, weight_decay=weight_decay)
@@ -251,7 +241,7 @@ def learnable_noise(model: nn.Module, std=None) -> nn.Module:
     W = model.whitener
     dtype = model.dtype
     if std is not None:
-        std = _channel_std("std", std, n, dtype, minimum=0.0)
+        std = _channel_std("std", std, n, dtype)
         if not bool((std > 0).all()):
             raise ValueError(f"std must be finite and > 0, got {std.tolist()}")
         W = torch.diag_embed(1.0 / std)
