@@ -129,6 +129,17 @@ def _as_box(name: str, value, dtype=torch.float64) -> torch.Tensor:
     return t
 
 
+def check_covariance_option(covariance):
+    """The estimators' ``covariance`` argument, a bool or a ``CovarianceCalibration``:
+    returns the calibration (or None), or raises a ``TypeError``."""
+    from .uncertainty import CovarianceCalibration
+
+    if not isinstance(covariance, (bool, CovarianceCalibration)):
+        raise TypeError(f"covariance must be a bool or a CovarianceCalibration, got "
+                        f"{type(covariance).__name__}")
+    return covariance if isinstance(covariance, CovarianceCalibration) else None
+
+
 def check_prior(prior, num_parameters: int):
     """``prior``, a sampler ``(shape, generator, dtype) -> (..., n_xi)``, or a
     ``TypeError`` (a ``(low, high)`` pair is not one: use ``uniform_prior(low, high)``)."""
@@ -294,13 +305,7 @@ class GaussNewtonEstimator(nn.Module):
                  damping_factors="auto", covariance: bool = False,
                  covariance_from_last_step: bool = False):
         super().__init__()
-        from .uncertainty import CovarianceCalibration
-
-        if not isinstance(covariance, (bool, CovarianceCalibration)):
-            raise TypeError(f"covariance must be a bool or a CovarianceCalibration, got "
-                            f"{type(covariance).__name__}")
-        self.calibration = covariance if isinstance(covariance, CovarianceCalibration) \
-            else None
+        self.calibration = None if check_covariance_option(covariance) is None else covariance
         self.covariance = covariance is not False
         self.covariance_from_last_step = bool(covariance_from_last_step)
         check_int("num_starts", num_starts, 1)

@@ -12,7 +12,8 @@ import torch
 from torch import nn
 
 from .._validation import as_tensor, check_float_tensor, check_int
-from .estimator import EstimationResult, check_prior, estimation_status, register_bounds
+from .estimator import (EstimationResult, check_covariance_option, check_prior,
+                        estimation_status, register_bounds)
 from .model import ContactModel
 
 __all__ = ["ParticleFilterEstimator"]
@@ -45,11 +46,7 @@ class ParticleFilterEstimator(nn.Module):
                  num_rounds: int = 12, temperature: float = 1.0, final_fraction: float = 0.02,
                  bounds=None, covariance=True):
         super().__init__()
-        from .uncertainty import CovarianceCalibration
-
-        if not isinstance(covariance, (bool, CovarianceCalibration)):
-            raise TypeError(f"covariance must be a bool or a CovarianceCalibration, got "
-                            f"{type(covariance).__name__}")
+        check_covariance_option(covariance)
         self.covariance = covariance
         check_prior(prior, model.num_parameters)
         check_int("num_particles", num_particles, 2)
