@@ -88,6 +88,8 @@ def test_cpf_finds_a_known_contact_point(chain):
     # no torques: no contact to localise, whatever particle explains them
     quiet = cpf(q, torch.zeros_like(tau), generator=torch.Generator().manual_seed(0))
     assert (quiet.status == tg.SolverStatus.DEGENERATE).all()
+    empty = cpf(q[:0], tau[:0])
+    assert empty.point.shape == (0, 3) and empty.status.shape == (0,)
 
 
 def test_fit_planar_pose_to_surface_points():

@@ -149,6 +149,10 @@ class ContactParticleFilter(nn.Module):
         qf = q.expand(batch + (N,)).reshape(-1, N)
         tf = tau.expand(batch + (N,)).reshape(-1, N)
         B, M, dtype = qf.shape[0], self.num_particles, qf.dtype
+        if B == 0:  # an empty batch: empty results
+            empty = qf.new_zeros(batch + (3,))
+            return ContactPointEstimate(empty, empty, empty, qf.new_zeros(batch),
+                                        torch.zeros(batch, dtype=torch.int64))
         streams = _problem_streams(generator, qf, tf)
         d = fibonacci_sphere(M, dtype=dtype).expand(B, M, 3).clone()
         best = None
@@ -173,7 +177,7 @@ class ContactParticleFilter(nn.Module):
                                                  generator=streams[b]) for b in range(B)])
             d = torch.gather(d, 1, idx.unsqueeze(-1).expand(B, M, 3))
             noise = torch.stack([torch.randn((M, 3), generator=streams[b], dtype=dtype)
-                                 for b in range(B)]) if B else torch.zeros_like(d)
+                                 for b in range(B)])
             d = torch.nn.functional.normalize(d + step * noise, dim=-1)
             step *= 0.5
         res, point, normal, force = best
