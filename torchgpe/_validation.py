@@ -129,12 +129,19 @@ def as_tensor(x):
     numpy, list and torch inputs alike and name a wrong type."""
     if type(x).__module__ == "numpy" and hasattr(x, "__array__"):
         return torch.as_tensor(x)
-    if isinstance(x, (list, tuple)):
+    if isinstance(x, (list, tuple)) and _numbers_only(x):
         try:
             return torch.tensor(x, dtype=torch.float64)
-        except (TypeError, ValueError, RuntimeError):
+        except (TypeError, ValueError, RuntimeError):  # (ragged)
             return x
     return x
+
+
+def _numbers_only(x) -> bool:
+    """Whether a (nested) list or tuple holds Python numbers only."""
+    if isinstance(x, (list, tuple)):
+        return all(_numbers_only(v) for v in x)
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 def numbers_tensor(name: str, value, dtype=torch.float64) -> torch.Tensor:
