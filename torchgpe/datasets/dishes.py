@@ -216,23 +216,11 @@ def dish_from_mesh(mesh, name: str = "dish", *, grasp_inset: float = 0.012,
 
     The grasp point is on the rim, ``grasp_inset`` inside its outer radius on +x.
     """
-    import os
+    from ..geometry.support_geometry import load_mesh
 
-    import trimesh
-
-    if not hasattr(mesh, "vertices"):
-        if not isinstance(mesh, (str, bytes, os.PathLike)):
-            raise TypeError(f"mesh must be a trimesh.Trimesh or a file path, got "
-                            f"{type(mesh).__name__}")
-        path = mesh
-        try:
-            mesh = trimesh.load(path, force="mesh")
-        except Exception as err:  # noqa: BLE001 - trimesh raises many types
-            raise ValueError(f"mesh: trimesh could not read {path!r} ({err})") from None
-        if not hasattr(mesh, "vertices") or len(mesh.vertices) == 0:
-            raise ValueError(f"mesh: {path!r} holds no mesh")
-    for arg, v, low in (("friction", friction, 0.0), ("mass", mass, 0.0)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > low):
+    mesh = load_mesh(mesh)
+    for arg, v in (("friction", friction), ("mass", mass)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"{arg} must be a finite number > 0, got {v!r}")
     if not (isinstance(tilt_deg, (int, float)) and 0 < tilt_deg < 90):
         raise ValueError(f"tilt_deg must be a number in (0, 90), got {tilt_deg!r}")

@@ -203,6 +203,30 @@ def _select_vertices(hull: np.ndarray, c: np.ndarray, budget: int) -> np.ndarray
     return hull[sorted(keep)]
 
 
+def load_mesh(mesh, name: str = "mesh"):
+    """``mesh`` as a ``trimesh.Trimesh``: the mesh itself, or a file that ``trimesh.load``
+    reads (STL, OBJ, PLY, ...). A ``TypeError`` names a wrong type and a ``ValueError`` a
+    file that cannot be read or holds fewer than 4 vertices."""
+    import os
+
+    if isinstance(mesh, (str, bytes, os.PathLike)):
+        import trimesh
+
+        path = mesh
+        try:
+            mesh = trimesh.load(path, force="mesh")
+        except Exception as err:  # noqa: BLE001 - trimesh raises many types
+            raise ValueError(f"{name}: trimesh could not read {path!r} ({err})") from None
+    if not hasattr(mesh, "vertices"):
+        raise TypeError(f"{name} must be a trimesh.Trimesh or a file path, got "
+                        f"{type(mesh).__name__}")
+    pts = np.asarray(mesh.vertices)
+    if pts.ndim != 2 or pts.shape[0] < 4:
+        raise ValueError(f"{name} has {pts.shape[0] if pts.ndim == 2 else 0} vertices; a "
+                         "body needs at least 4 (an empty or unreadable file?)")
+    return mesh
+
+
 def fibonacci_sphere(n: int, *, dtype: torch.dtype = torch.float64) -> torch.Tensor:
     """``n`` nearly uniform unit directions (n x 3)."""
     i = torch.arange(n, dtype=dtype) + 0.5
@@ -404,21 +428,7 @@ class SupportGeometry(nn.Module):
         adds to eq. 4, so on a finely tessellated round mesh (a sphere, a capsule) ``hi``
         is far above the facet count's ``k^(1/p)``: 1.6 for an icosphere at ``p = 10``.
         """
-        if isinstance(mesh, (str, bytes)) or hasattr(mesh, "__fspath__"):
-            import trimesh
-
-            path = mesh
-            try:
-                mesh = trimesh.load(path, force="mesh")
-            except Exception as err:  # noqa: BLE001 - trimesh raises many types
-                raise ValueError(f"mesh: trimesh could not read {path!r} ({err})") from None
-        if not hasattr(mesh, "vertices"):
-            raise TypeError(f"mesh must be a trimesh.Trimesh or a path, got "
-                            f"{type(mesh).__name__}")
-        pts = np.asarray(mesh.vertices, dtype=float)
-        if pts.ndim != 2 or pts.shape[0] < 4:
-            raise ValueError(f"mesh has {pts.shape[0] if pts.ndim == 2 else 0} vertices; a "
-                             "body needs at least 4 (an empty or unreadable file?)")
+        pts = np.asarray(load_mesh(mesh).vertices, dtype=float)
         if max_vertices is not None:  # the six extremes along the axes come first
             check_int("max_vertices", max_vertices, 6)
         body = cls.from_points(torch.as_tensor(pts, dtype=dtype), p, **kwargs)
