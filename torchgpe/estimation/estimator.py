@@ -72,9 +72,15 @@ def laplace_covariance(model, xi: torch.Tensor, frame_poses: torch.Tensor,
     """(..., n_xi, n_xi) ``s^2 (J^T J)^-1`` at ``xi`` (see :class:`EstimationResult`)."""
     with torch.no_grad():
         out, J = model_jacobian(model, xi.detach(), frame_poses, gamma)
-        dof = None if model.whitener is not None else model.force_dof(xi.detach(), frame_poses,
-                                                                      gamma)
-        return covariance_from_jacobian(model, J, out.residual, gamma.shape[-2], dof)
+        return covariance_from_jacobian(model, J, out.residual, gamma.shape[-2],
+                                        _force_dof(model, xi, frame_poses, gamma))
+
+
+def _force_dof(model, xi, frame_poses, gamma):
+    """:meth:`ContactModel.force_dof` where the covariance needs it (a model that does not
+    whiten its readings), else None."""
+    return None if model.whitener is not None else model.force_dof(xi.detach(), frame_poses,
+                                                                   gamma)
 
 
 def covariance_from_jacobian(model, J: torch.Tensor, residual: torch.Tensor,
@@ -305,7 +311,7 @@ class GaussNewtonEstimator(nn.Module):
                  damping_factors="auto", covariance: bool = False,
                  covariance_from_last_step: bool = False):
         super().__init__()
-        self.calibration = None if check_covariance_option(covariance) is None else covariance
+        self.calibration = check_covariance_option(covariance)
         self.covariance = covariance is not False
         self.covariance_from_last_step = bool(covariance_from_last_step)
         check_int("num_starts", num_starts, 1)
@@ -630,10 +636,9 @@ class GaussNewtonEstimator(nn.Module):
             if J is None:
                 cov = laplace_covariance(model, xi_best, frame_poses, gamma)
             else:
-                dof = None if model.whitener is not None else model.force_dof(
-                    xi_best.detach(), frame_poses, gamma)
                 cov = covariance_from_jacobian(model, pick(J), pick(out.residual),
-                                               gamma.shape[-2], dof)
+                                               gamma.shape[-2],
+                                               _force_dof(model, xi_best, frame_poses, gamma))
         if cov is not None and self.calibration is not None:
             cov = self.calibration.apply(cov)
         xi_best = implicit_estimate(model, xi_best, frame_poses, gamma)

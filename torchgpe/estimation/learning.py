@@ -176,7 +176,7 @@ def train_initializer(init: LearnedInitializer, frame_poses: torch.Tensor, gamma
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
     opt = torch.optim.AdamW(init.parameters(), lr=lr, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs, eta_min=lr * 1e-2)
-    std = noise_std.repeat(1)  # (n,), broadcast over (N, T, n)
+    std = noise_std  # (n,), broadcast over (N, T, n)
     history = {"train": [], "validation": []}
     best, best_state = math.inf, None
     it = range(epochs)

@@ -168,7 +168,8 @@ def calibrate_covariance(error: torch.Tensor, covariance: torch.Tensor, *,
     U = unit[:, None] * unit[None, :]
     es, cs = error / unit, covariance / U
     second = (es.unsqueeze(-1) * es.unsqueeze(-2)).mean(0)
-    excess = 0.5 * (second - cs.mean(0) + (second - cs.mean(0)).T)
+    excess = second - cs.mean(0)
+    excess = 0.5 * (excess + excess.T)
     w, V = torch.linalg.eigh(excess)
     # candidates for model_error: the unexplained second moment, and a floor lam *
     # mean(e e^T) for lam on a log grid; each gets its conformal scale, and the one whose
