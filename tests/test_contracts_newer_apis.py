@@ -207,25 +207,33 @@ def _ratio(g, mesh, d):
 
 
 @pytest.mark.parametrize("name", ["box", "cylinder", "icosphere", "capsule"])
-@pytest.mark.parametrize("p", [10.0, 20.0, 50.0, 150.0])
+@pytest.mark.parametrize("p", [10.0, 20.0, 50.0, 150.0, None])
 def test_support_bounds_hold_on_round_and_flat_meshes(name, p):
     """Every near-maximal vertex adds to eq. 4: a round mesh bulges far beyond the facet
-    count's bound (an icosphere at p = 10 by 1.6). The reported bounds must hold."""
+    count's bound (an icosphere at p = 10 by 1.17). The reported bounds must hold, be
+    tight, and (p chosen by the tolerance) be within the default 0.5%."""
+    import warnings
+
     import trimesh
 
-    from torchgpe.geometry.support_geometry import fibonacci_sphere
+    from torchgpe.geometry.support_geometry import MESH_TOLERANCE, fibonacci_sphere
 
     mesh = {"box": lambda: trimesh.creation.box([0.1, 0.06, 0.04]),
             "cylinder": lambda: trimesh.creation.cylinder(0.03, 0.1, sections=32),
             "icosphere": lambda: trimesh.creation.icosphere(3, 0.05),
             "capsule": lambda: trimesh.creation.capsule(0.1, 0.03)}[name]()
     d = fibonacci_sphere(4000, dtype=F64)
-    for fit in (False, True):
-        g = tg.SupportGeometry.from_mesh(mesh, p, fit=fit, center="centroid")
-        lo, hi = g.support_bounds
-        ratio = _ratio(g, mesh, d)
-        assert ratio.min() >= lo - 1e-9 and ratio.max() <= hi + 1e-9
-        assert hi <= ratio.max() * 1.02  # and it is tight (4000 directions miss the peak)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        g = tg.SupportGeometry.from_mesh(mesh, p)
+    lo, hi = g.support_bounds
+    ratio = _ratio(g, mesh, d)
+    assert ratio.min() >= lo - 1e-9 and ratio.max() <= hi + 1e-9
+    assert hi <= ratio.max() * 1.02  # and it is tight (4000 directions miss the peak)
+    within = max(1 - lo, hi - 1) <= MESH_TOLERANCE * (1 + 1e-9)
+    assert within == (not caught)  # a fixed p that breaks the tolerance says so
+    if p is None:
+        assert within and g.p > 10
 
 
 # ------------------------------------------------------------------- non-finite readings

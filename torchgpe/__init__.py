@@ -11,7 +11,8 @@ from ._status import SolverStatus
 from .contact import GrowthDistance, GrowthDistanceResult, growth_distance
 from .estimation import (ContactModel, EstimationResult, GaussNewtonEstimator,
                          JointTorqueSensor, ParticleFilterEstimator, PlanarGraspOffset,
-                         PriorTerm, WristForceTorqueSensor, make_estimator, uniform_prior)
+                         PriorTerm, WristForceTorqueSensor, make_estimator, offset_prior,
+                         simulate_readings, uniform_prior)
 from .forces import ContactForceLayer, ForceSolveError, contact_frame, wrench_map
 from .geometry import (SupportCompound, SupportGeometry, axis_angle_to_quaternion,
                        identity_pose, pose_apply, pose_compose, quaternion_to_matrix,
@@ -42,6 +43,8 @@ __all__ = [
     "EstimationResult",
     "make_estimator",
     "uniform_prior",
+    "offset_prior",
+    "simulate_readings",
     "quaternion_to_matrix",
     "axis_angle_to_quaternion",
     "pose_apply",

@@ -48,21 +48,23 @@ _SIGNATURES = {
     "tg_source_digest": (ctypes.c_char_p, []),
     # tg_wrist_model_linearize(E, T, k, nthreads, gd_params, X, dX, m_i, n_i, V_i, p_i, c_i,
     #   X_j, m_j, n_j, V_j, p_j, c_j, deg2, x0, S, gamma, W, D_inv, reg, smoothing, tau_rel,
-    #   max_newton, warm_budget, socp_tols, f0, k1, k2, residual, J, forces, pred, gaps,
-    #   normals, gd_status, force_status)
+    #   max_newton, warm_budget, socp_tols, f0, k1, k2, horizon, piece_j, residual, J,
+    #   forces, pred, gaps, normals, gd_status, force_status)
     "tg_wrist_model_linearize": (_i64, [_i64] * 4 + [_ptr] * 3 + [_i64, _i64] + [_ptr] * 4
                                  + [_i64, _i64] + [_ptr] * 3 + [_f64] + [_ptr] * 5
-                                 + [_f64] * 3 + [_i64, _i64, _ptr, _ptr, _f64, _f64]
-                                 + [_ptr] * 8),
+                                 + [_f64] * 3 + [_i64, _i64, _ptr, _ptr, _f64, _f64, _f64]
+                                 + [_ptr] * 9),
     # tg_planar_wrist_lm(P, S, T, nthreads, gd_params, m_i, n_i, V_i, p_i, c_i, X_j, m_j, n_j,
     #   V_j, p_j, c_j, deg2, nominal, axis, F, S, G, W, D_inv, reg, smoothing, tau_rel,
-    #   max_newton, warm_budget, socp_tols, k1, k2, max_iterations, tol, step_tol, damping,
+    #   max_newton, warm_budget, socp_tols, k1, k2, horizon, piece_j, max_iterations, tol,
+    #   step_tol, damping,
     #   C, factors, max_step, lower, upper, drop_starts, lambda_max, prior_mean, prior_U,
     #   xi, res, cost, forces,
     #   pred, gaps, normals, conv, iters, done, J or NULL)
     "tg_planar_wrist_lm": (_i64, [_i64] * 4 + [_ptr] + [_i64] * 2 + [_ptr] * 4 + [_i64] * 2
                            + [_ptr] * 3 + [_f64, _ptr, _i64] + [_ptr] * 5 + [_f64] * 3
-                           + [_i64] * 2 + [_ptr] + [_f64] * 2 + [_i64] + [_f64] * 3 + [_i64]
+                           + [_i64] * 2 + [_ptr] + [_f64] * 3 + [_ptr, _i64] + [_f64] * 3
+                           + [_i64]
                            + [_ptr] * 4 + [_i64, _f64] + [_ptr] * 13),
 }
 # tg_gd_solve_{f64,f32}(B, nthreads, params, dhat, R_i, V_i, n_i, V_i_stride, p_i,

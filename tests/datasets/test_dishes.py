@@ -4,6 +4,7 @@ the success test."""
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -22,14 +23,15 @@ def _hull_support(points: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarra
     return ((points - c) @ d.T).max(0)
 
 
-@pytest.mark.parametrize("budget, fit", [(None, False), (64, True), (32, True), (16, False)])
-def test_from_mesh_vertex_budget_and_support_bounds(budget, fit):
+@pytest.mark.parametrize("budget", [None, 64, 32, 16])
+def test_from_mesh_vertex_budget_and_support_bounds(budget):
     """A 64-section cylinder (128 hull vertices): the kept vertices respect the budget, and
     the model's support stays within its reported bounds of the mesh hull's support, in
     4000 directions about the growth centre; the lower bound is tight for the selection."""
     mesh = trimesh.creation.cylinder(radius=0.13, height=0.02, sections=64)
-    g = tg.SupportGeometry.from_mesh(mesh, 300.0, max_vertices=budget, fit=fit,
-                                     center="centroid")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        g = tg.SupportGeometry.from_mesh(mesh, 300.0, max_vertices=budget)
     assert g.num_vertices <= (budget or 128)
     lo, hi = g.support_bounds
     assert 0 < lo <= 1 <= hi
@@ -40,6 +42,8 @@ def test_from_mesh_vertex_budget_and_support_bounds(budget, fit):
     assert ratio.min() >= lo - 1e-9 and ratio.max() <= hi + 1e-9
     if budget is not None and budget < 128:
         assert ratio.min() < lo + 0.5 * (1 - lo) + 1e-3  # the bound is not loose
+    # a budget that breaks the default tolerance says so, with the bound it reached
+    assert bool(caught) == (max(1 - lo, hi - 1) > 5e-3)
 
 
 def test_from_mesh_reads_a_user_file_and_names_bad_input(tmp_path):

@@ -39,7 +39,7 @@ def test_hole_block_decomposes_into_convex_pieces(shape, tmp_path):
     probe = lo + (hi - lo) * rng.random((2000, 3))
     probe = probe[_inside(spec.hole_pieces, probe)]  # inside the block's material
     assert len(probe) > 500 and _inside(pieces, probe).mean() > 0.95
-    comp = tg.SupportCompound.from_mesh_decomposition(mesh, 40.0, threshold=0.05,
+    comp = tg.SupportCompound.from_mesh_decomposition(mesh, threshold=0.05,
                                                       cache_dir=tmp_path)
     assert len(comp) == len(pieces)
 

@@ -163,10 +163,13 @@ def test_constructors():
     body = tg.SupportGeometry.from_points(torch.cat((inner, cube)), p=6.0)
     assert body.num_vertices == 8
     mesh = trimesh.creation.box(extents=(2.0, 1.0, 0.5))
-    mbody = tg.SupportGeometry.from_mesh(mesh, p=6.0)
-    assert mbody.num_vertices == 8
-    torch.testing.assert_close(mbody.support(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)),
-                               torch.tensor(0.25 * 4 ** (1 / 6), dtype=torch.float64))
+    mbody = tg.SupportGeometry.from_mesh(mesh)  # within 0.5% of the box, p chosen for it
+    assert mbody.num_vertices == 8 and 100 < float(mbody.p) < 200
+    lo, hi = mbody.support_bounds
+    top = float(mbody.support(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)))
+    assert 0.25 * lo - 1e-12 <= top <= 0.25 * hi + 1e-12 and hi <= 1.005 + 1e-9
+    with pytest.warns(UserWarning, match=r"outside the tolerance 0.005, with p=6.0"):
+        tg.SupportGeometry.from_mesh(mesh, p=6.0)
 
 
 def test_learnable_parameters_and_buffers():
@@ -185,8 +188,8 @@ def test_centroid_recentering():
     pts = torch.tensor([[x, y, z] for x in (1, 2) for y in (1, 2) for z in (1, 2)],
                        dtype=torch.float64)
     with pytest.raises(ValueError, match="center"):
-        tg.SupportGeometry(pts, 5.0)
-    body = tg.SupportGeometry(pts, 5.0, center="centroid")
+        tg.SupportGeometry(pts, 5.0, center=None)  # the body-frame origin is outside
+    body = tg.SupportGeometry(pts, 5.0)  # the centroid is the default
     torch.testing.assert_close(body.center, torch.full((3,), 1.5, dtype=torch.float64))
     body2 = tg.SupportGeometry(pts, 5.0, center=torch.tensor([1.2, 1.5, 1.5],
                                                              dtype=torch.float64))
@@ -194,8 +197,8 @@ def test_centroid_recentering():
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(vertices=torch.ones(8, 3) + torch.randn(8, 3, generator=make_generator(0))),
-     "inside"),
+    (dict(vertices=torch.ones(8, 3) + torch.randn(8, 3, generator=make_generator(0)),
+          center=None), "inside"),
     (dict(p=2.0), "p must"),
     (dict(p=1.5), "p must"),
     (dict(p=float("nan")), "p must"),
@@ -271,7 +274,7 @@ def test_compound_padding_is_exact():
 def test_compound_from_meshes():
     meshes = [trimesh.creation.box(extents=(1, 1, 1)).apply_translation((k * 2.0, 0, 0))
               for k in range(3)]
-    comp = tg.SupportCompound.from_meshes(meshes, p=6.0)
+    comp = tg.SupportCompound.from_meshes(meshes)
     assert comp.num_pieces == 3
     torch.testing.assert_close(comp.pieces[2].center,
                                torch.tensor([4.0, 0.0, 0.0], dtype=torch.float64))

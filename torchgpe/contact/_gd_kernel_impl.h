@@ -617,6 +617,9 @@ typedef struct {
     REAL deg2;
     REAL *sigma, *x, *point, *wit_i, *wit_j, *res, *d_sigma, *d_x, *d_point;
     int64_t *iters, *status;
+    /* NULL: slot c is environment piece c; else piece_j[(o % map_rows) m_j + c] */
+    const int64_t *piece_j;
+    int64_t map_rows;
 } FN(posed_t);
 
 /* R of the quaternion q (w, x, y, z; any nonzero norm) and, with dq, its tangent dR */
@@ -680,7 +683,8 @@ static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) 
     REAL Rj[9];
     FN(quat_matrix)(J->Xj + 3, 0, Rj, 0);
     for (int64_t b = lo; b < hi; ++b) {
-        const int64_t o = b / per, a = (b / J->m_j) % J->m_i, c = b % J->m_j;
+        const int64_t o = b / per, a = (b / J->m_j) % J->m_i, slot = b % J->m_j;
+        const int64_t c = J->piece_j ? J->piece_j[(o % J->map_rows) * J->m_j + slot] : slot;
         const REAL *X = J->X + J->X_stride * o, *Xj = J->Xj + J->Xj_stride * o;
         REAL Ri[9], cw_i[3], cw_j[3], dh[3], dist;
         if (J->Xj_stride) FN(quat_matrix)(Xj + 3, 0, Rj, 0);
@@ -746,6 +750,16 @@ static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) 
     free(scratch);
 }
 
+int64_t FN(tg_gd_posed_mapped)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
+                               int64_t k, const REAL *dX, int64_t m_i, int64_t n_i,
+                               const REAL *V_i, const REAL *p_i, const REAL *c_i,
+                               const REAL *Xj, int64_t m_j, int64_t n_j, const REAL *V_j,
+                               const REAL *p_j, const REAL *c_j, double deg2, const REAL *x0,
+                               REAL *sigma, REAL *x, REAL *point, REAL *wit_i, REAL *wit_j,
+                               int64_t *iters, REAL *res, int64_t *status, REAL *d_sigma,
+                               REAL *d_x, REAL *d_point, const int64_t *piece_j,
+                               int64_t map_rows);
+
 /* Bo object poses X (Bo, 7) against the environment pose Xj (7): every object piece (m_i,
  * centred vertices V_i (m_i, n_i, 3), exponents p_i, centres c_i (m_i, 3)) against every
  * environment piece, B = Bo m_i m_j pairs (environment piece fastest). Pairs whose centre
@@ -759,9 +773,27 @@ int64_t FN(tg_gd_posed)(int64_t Bo, int64_t nthreads, const double *prm, const R
                         double deg2, const REAL *x0, REAL *sigma, REAL *x, REAL *point,
                         REAL *wit_i, REAL *wit_j, int64_t *iters, REAL *res, int64_t *status,
                         REAL *d_sigma, REAL *d_x, REAL *d_point) {
+    return FN(tg_gd_posed_mapped)(Bo, nthreads, prm, X, k, dX, m_i, n_i, V_i, p_i, c_i, Xj,
+                                  m_j, n_j, V_j, p_j, c_j, deg2, x0, sigma, x, point, wit_i,
+                                  wit_j, iters, res, status, d_sigma, d_x, d_point, 0, 1);
+}
+
+/* tg_gd_posed over m_j slots per object pose, slot c of pose o being the environment piece
+ * piece_j[(o % map_rows) m_j + c] (V_j, p_j, c_j hold every piece): the pairs the broad
+ * phase kept at each step. piece_j NULL: slot c is piece c. */
+int64_t FN(tg_gd_posed_mapped)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
+                               int64_t k, const REAL *dX, int64_t m_i, int64_t n_i,
+                               const REAL *V_i, const REAL *p_i, const REAL *c_i,
+                               const REAL *Xj, int64_t m_j, int64_t n_j, const REAL *V_j,
+                               const REAL *p_j, const REAL *c_j, double deg2, const REAL *x0,
+                               REAL *sigma, REAL *x, REAL *point, REAL *wit_i, REAL *wit_j,
+                               int64_t *iters, REAL *res, int64_t *status, REAL *d_sigma,
+                               REAL *d_x, REAL *d_point, const int64_t *piece_j,
+                               int64_t map_rows) {
     FN(posed_t) job = {n_i > n_j ? n_i : n_j, k, m_i, n_i, m_j, n_j, prm, X, dX, V_i, p_i,
                        c_i, Xj, V_j, p_j, c_j, x0, 7, 0, (REAL)deg2, sigma, x, point, wit_i,
-                       wit_j, res, d_sigma, d_x, d_point, iters, status};
+                       wit_j, res, d_sigma, d_x, d_point, iters, status, piece_j,
+                       map_rows > 0 ? map_rows : 1};
     return FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
 }
 

@@ -44,6 +44,8 @@ __all__ = ["DishSpec", "RackSpec", "DishDataset", "PlacementOutcome", "dinner_pl
            "generate_grasps", "nominal_model", "offset_prior", "placement_pose",
            "simulate_placement", "placement_success", "rack_for"]
 
+#: the support error the dishes' 64-vertex hulls at p = 300 are held to (they reach 0.6%)
+DISH_TOLERANCE = 0.01
 FINGER_LENGTH = 0.05  # grasp point below the wrist (gripper origin), metres
 MAX_SHIFT, MAX_ANGLE_DEG = 0.015, 10.0  # support of the true grasp offsets
 
@@ -411,8 +413,9 @@ def dish_geometry(spec: DishSpec, p: float = 300.0, max_vertices: int = 64,
     ``p`` (:meth:`SupportGeometry.from_mesh`; ``support_bounds`` says how close)."""
     from ..geometry import SupportGeometry
 
-    return SupportGeometry.from_mesh(spec.mesh, p, max_vertices=max_vertices, fit=True,
-                                     center="centroid", dtype=dtype, learnable=learnable)
+    return SupportGeometry.from_mesh(spec.mesh, p, max_vertices=max_vertices,
+                                     tolerance=DISH_TOLERANCE, dtype=dtype,
+                                     learnable=learnable)
 
 
 def nominal_model(spec: DishSpec, *, p: float = 300.0, max_vertices: int = 64,

@@ -501,17 +501,15 @@ def offset_prior(dtype=torch.float64, *, max_shift: float = MAX_SHIFT,
     datasets' support, 3 mm and 3 deg); the bounds, for the estimators' ``bounds``, are
     ``bounds_factor`` times wider (default 3, the experiments' value).
     """
-    from ..estimation import uniform_prior
+    from ..estimation import offset_prior as prior_and_bounds
 
     for name, v in (("max_shift", max_shift), ("max_angle_deg", max_angle_deg),
                     ("bounds_factor", bounds_factor)):
         if not (v > 0 and math.isfinite(v)):
             raise ValueError(f"{name} must be finite and > 0, got {v}")
-    if bounds_factor < 1:
-        raise ValueError(f"bounds_factor must be >= 1 (the bounds contain the prior), got "
-                         f"{bounds_factor}")
-    lim = _offset_limits(max_shift, max_angle_deg, dtype)
-    return uniform_prior(-lim, lim), (-bounds_factor * lim, bounds_factor * lim)
+    prior, (low, high) = prior_and_bounds(_offset_limits(max_shift, max_angle_deg),
+                                          bounds_factor=bounds_factor)
+    return prior, (low.to(dtype), high.to(dtype))
 
 
 def hole_mesh(spec: PegInHoleSpec):

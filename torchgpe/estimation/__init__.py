@@ -9,11 +9,13 @@ Data flow: a parameterization ``xi -> object pose`` and a measurement model
 from .contact_particle_filter import (ContactParticleFilter, ContactPointEstimate,
                                       fit_planar_pose_to_points)
 from .estimator import (EstimationResult, GaussNewtonEstimator, cost_gradient, cost_hessian,
-                        implicit_estimate, make_estimator, model_jacobian, uniform_prior)
+                        implicit_estimate, make_estimator, model_jacobian, offset_prior,
+                        uniform_prior)
 from .learning import DiagonalWhitener, LearnedInitializer, learnable_noise, train_initializer
-from .model import ContactModel, ModelOutput
+from .model import ContactModel, ModelOutput, contact_activity
 from .parameterization import PlanarGraspOffset
 from .particle_filter import ParticleFilterEstimator
+from .readings import SimulatedReadings, simulate_readings
 from .sensors import (JointTorqueSensor, LinkContactJointTorqueSensor, Sensor,
                       WristForceTorqueSensor)
 from .terms import PriorTerm
@@ -23,7 +25,8 @@ from .uncertainty import (CovarianceCalibration, calibrate_covariance, chi2_quan
 
 __all__ = ["PlanarGraspOffset", "Sensor", "WristForceTorqueSensor", "JointTorqueSensor",
            "LinkContactJointTorqueSensor", "ContactModel",
-           "ModelOutput",
+           "ModelOutput", "contact_activity", "simulate_readings", "SimulatedReadings",
+           "offset_prior",
            "GaussNewtonEstimator", "ParticleFilterEstimator", "EstimationResult",
            "make_estimator", "uniform_prior", "model_jacobian", "cost_gradient",
            "cost_hessian", "implicit_estimate", "PriorTerm", "CovarianceCalibration",

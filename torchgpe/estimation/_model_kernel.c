@@ -12,14 +12,15 @@
 #include <stdlib.h>
 #include <string.h>
 
-int64_t tg_gd_posed_f64(int64_t Bo, int64_t nthreads, const double *prm, const double *X,
-                        int64_t k, const double *dX, int64_t m_i, int64_t n_i,
-                        const double *V_i, const double *p_i, const double *c_i,
-                        const double *Xj, int64_t m_j, int64_t n_j, const double *V_j,
-                        const double *p_j, const double *c_j, double deg2, const double *x0,
-                        double *sigma, double *x, double *point, double *wit_i, double *wit_j,
-                        int64_t *iters, double *res, int64_t *status, double *d_sigma,
-                        double *d_x, double *d_point);
+int64_t tg_gd_posed_mapped_f64(int64_t Bo, int64_t nthreads, const double *prm,
+                               const double *X, int64_t k, const double *dX, int64_t m_i,
+                               int64_t n_i, const double *V_i, const double *p_i,
+                               const double *c_i, const double *Xj, int64_t m_j, int64_t n_j,
+                               const double *V_j, const double *p_j, const double *c_j,
+                               double deg2, const double *x0, double *sigma, double *x,
+                               double *point, double *wit_i, double *wit_j, int64_t *iters,
+                               double *res, int64_t *status, double *d_sigma, double *d_x,
+                               double *d_point, const int64_t *piece_j, int64_t map_rows);
 int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c_all,
                       const double *tau_all, double tau_rel, const double *init_all,
                       int64_t max_iter, int64_t warm_budget, const double *tols,
@@ -109,7 +110,9 @@ static void whiten(const double *W, double *P, int64_t cols, double *tmp) {
  * as tg_gd_posed takes them; x0 (E T m, 3) initial normals or NULL; sensor poses S (E T,
  * 7); readings gamma (E T, 6); the whitener W (6, 6) or NULL; the force layer's D_inv (3m),
  * ridge, smoothing, tau_rel, iteration cap, warm budget and tolerances; f0 (E T, 3m) warm
- * start or NULL; k1, k2. Outputs: residual (E, R), J (E, R, k), forces (E T, 3m), the
+ * start or NULL; k1, k2, the horizon of the contacts' activity (inf: none); piece_j
+ * (T, m_j) the environment piece of each slot at each step, or NULL (m_j pieces, slot c
+ * = piece c). Outputs: residual (E, R), J (E, R, k), forces (E T, 3m), the
  * whitened predictions (E T, 6), gaps (E T, m), normals (E T m, 3), the growth distances'
  * status (E T m) and the force solves' (E T: 1 converged; a problem whose solve failed, or
  * whose sensitivity system is singular, is not 1 and has zero forces and tangents).
@@ -121,8 +124,10 @@ int64_t tg_wrist_model_linearize(
     const double *p_j, const double *c_j, double deg2, const double *x0, const double *S,
     const double *gamma, const double *W, const double *D_inv, double reg, double smoothing,
     double tau_rel, int64_t max_newton, int64_t warm_budget, const double *socp_tols,
-    const double *f0, double k1, double k2, double *residual, double *J, double *forces,
-    double *pred, double *gaps, double *normals, int64_t *gd_status, int64_t *force_status) {
+    const double *f0, double k1, double k2, double horizon, const int64_t *piece_j,
+    double *residual, double *J,
+    double *forces, double *pred, double *gaps, double *normals, int64_t *gd_status,
+    int64_t *force_status) {
     const int64_t m = m_i * m_j, n3 = 3 * m, N = E * T, Bp = N * m, R = T * (NM + m);
     const size_t nn = (size_t)n3 * n3;
     /* workspace */
@@ -152,13 +157,15 @@ int64_t tg_wrist_model_linearize(
     }
     double *gd_res = (double *)malloc(sizeof(double) * (size_t)(Bp + 1));
     double *u = (double *)malloc(sizeof(double) * (size_t)(k * n3 + 1));
-    if (!gd_res || !u) {
-        free(work); free(iwork); free(gd_res); free(u);
+    double *act = (double *)malloc(sizeof(double) * (size_t)(Bp + 1)); /* contact activity */
+    if (!gd_res || !u || !act) {
+        free(work); free(iwork); free(gd_res); free(u); free(act);
         return -1;
     }
-    int64_t rc = tg_gd_posed_f64(N, nthreads, gd_prm, X, k, dX, m_i, n_i, V_i, p_i, c_i, Xj,
-                                 m_j, n_j, V_j, p_j, c_j, deg2, x0, sigma, normals, point, wi,
-                                 wj, gd_iters, gd_res, gd_status, dsig, dx, dpt);
+    int64_t rc = tg_gd_posed_mapped_f64(N, nthreads, gd_prm, X, k, dX, m_i, n_i, V_i, p_i, c_i,
+                                        Xj, m_j, n_j, V_j, p_j, c_j, deg2, x0, sigma, normals,
+                                        point, wi, wj, gd_iters, gd_res, gd_status, dsig, dx,
+                                        dpt, piece_j, T);
     if (rc != 0) goto done;
     /* the sensor map and its tangents (WristForceTorqueSensor.linearize), the penalty
      * weights, then the force problem (NativeForces.forward) per step */
@@ -193,6 +200,26 @@ int64_t tg_wrist_model_linearize(
                             -(Rs[a] * w[0] + Rs[3 + a] * w[1] + Rs[6 + a] * w[2]);
                     }
                 }
+            }
+            /* the contact's activity (model.contact_activity): P A, dP A + P dA */
+            double ac = 1.0, dac = 0.0;
+            if (isfinite(horizon)) {
+                double uu = (horizon - gaps[b]) / (0.5 * horizon);
+                uu = uu < 0 ? 0 : (uu > 1 ? 1 : uu);
+                ac = uu * uu * uu * (10.0 + uu * (-15.0 + 6.0 * uu));
+                dac = (-2.0 / horizon) * 30.0 * (uu * (1.0 - uu)) * (uu * (1.0 - uu));
+            }
+            act[b] = ac;
+            if (ac != 1.0 || dac != 0.0) {
+                for (int64_t t = 0; t < k; ++t) {
+                    double *dPt = dPe + (size_t)t * NM * n3 + 3 * q;
+                    const double da = dac * dsig[b * k + t];
+                    for (int a = 0; a < NM; ++a)
+                        for (int col = 0; col < 3; ++col)
+                            dPt[a * n3 + col] = ac * dPt[a * n3 + col] + da * Pe[a * n3 + 3 * q + col];
+                }
+                for (int a = 0; a < NM; ++a)
+                    for (int col = 0; col < 3; ++col) Pe[a * n3 + 3 * q + col] *= ac;
             }
         }
         whiten(W, Pe, n3, tmp);
@@ -292,6 +319,7 @@ int64_t tg_wrist_model_linearize(
             r_el[row] = gap < 0 ? -sk1 * gap : 0;
             for (int64_t t = 0; t < k; ++t) J_el[row * k + t] = gap < 0 ? -sk1 * dsig[b * k + t] : 0;
         }
+        for (int64_t i = 0; i < n3; ++i) f[i] *= act[e * m + i / 3]; /* the forces seen */
     }
     rc = 0;
 done:
@@ -299,6 +327,7 @@ done:
     free(iwork);
     free(gd_res);
     free(u);
+    free(act);
     return rc;
 }
 
@@ -388,7 +417,8 @@ static void small_solve(const double *A_in, const double *b, int n, double *x) {
 typedef struct {
     int64_t T, m_i, n_i, m_j, n_j, nthreads, max_newton, warm_budget;
     const double *gd_prm, *V_i, *p_i, *c_i, *Xj, *V_j, *p_j, *c_j, *W, *D_inv, *socp_tols;
-    double deg2, reg, smoothing, tau_rel, k1, k2;
+    double deg2, reg, smoothing, tau_rel, k1, k2, horizon;
+    const int64_t *piece_j;
 } model_t;
 
 static int64_t evaluate(const model_t *M, int64_t Et, const double *X, const double *dX,
@@ -399,7 +429,8 @@ static int64_t evaluate(const model_t *M, int64_t Et, const double *X, const dou
                                     M->V_i, M->p_i, M->c_i, M->Xj, M->m_j, M->n_j, M->V_j,
                                     M->p_j, M->c_j, M->deg2, x0, S, gamma, M->W, M->D_inv,
                                     M->reg, M->smoothing, M->tau_rel, M->max_newton,
-                                    M->warm_budget, M->socp_tols, f0, M->k1, M->k2, res, J,
+                                    M->warm_budget, M->socp_tols, f0, M->k1, M->k2,
+                                    M->horizon, M->piece_j, res, J,
                                     forces, pred, gaps, normals, gd_status, f_status);
 }
 
@@ -430,7 +461,9 @@ int64_t tg_planar_wrist_lm(
     const double *c_j, double deg2, const double *nominal, int64_t axis, const double *F,
     const double *S_, const double *G, const double *W, const double *D_inv, double reg,
     double smoothing, double tau_rel, int64_t max_newton, int64_t warm_budget,
-    const double *socp_tols, double k1, double k2, int64_t max_iterations, double tol,
+    const double *socp_tols, double k1, double k2, double horizon, const int64_t *piece_j,
+    int64_t max_iterations,
+    double tol,
     double step_tol, double damping, int64_t C, const double *factors, const double *max_step,
     const double *lower, const double *upper, int64_t drop_starts, double lambda_max,
     const double *prior_mean, const double *prior_U, double *xi, double *o_res, double *o_cost, double *o_forces, double *o_pred,
@@ -440,7 +473,7 @@ int64_t tg_planar_wrist_lm(
     const int64_t E = P * S, m = m_i * m_j, R = T * (NM + m), EC = E * C;
     model_t M = {T, m_i, n_i, m_j, n_j, nthreads, max_newton, warm_budget, gd_prm, V_i, p_i,
                  c_i, Xj, V_j, p_j, c_j, W, D_inv, socp_tols, deg2, reg, smoothing, tau_rel,
-                 k1, k2};
+                 k1, k2, horizon, piece_j};
     const int64_t per_x = T * 7, per_dx = T * 21, per_f = T * 3 * m, per_nrm = T * m * 3;
     /* per-element state and per-trial scratch */
     size_t sz = (size_t)E * (R * n + 4 + n + n * n) + (size_t)EC * (per_x + per_dx + per_nrm + per_f +

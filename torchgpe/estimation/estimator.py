@@ -18,7 +18,8 @@ from .._validation import as_tensor, check_float_tensor, check_int, numbers_tens
 from .model import ContactModel, ModelOutput
 
 __all__ = ["EstimationResult", "GaussNewtonEstimator", "model_jacobian", "cost_gradient",
-           "cost_hessian", "implicit_estimate", "make_estimator", "uniform_prior"]
+           "cost_hessian", "implicit_estimate", "make_estimator", "uniform_prior",
+           "offset_prior"]
 
 
 @dataclass
@@ -51,6 +52,9 @@ class EstimationResult:
             singular (an unobservable direction) it is ``inf``. Particle filter: the
             weighted covariance of the final particles (their spread under the last,
             annealed likelihood, not a posterior).
+        contact_pairs: the object/environment piece pairs the estimator evaluated: those
+            the broad phase kept (:meth:`ContactModel.broad_phase`), or all of them.
+            ``forces`` always has every pair, zero for those dropped.
     """
 
     xi: torch.Tensor
@@ -60,6 +64,7 @@ class EstimationResult:
     iterations: torch.Tensor
     start_costs: torch.Tensor
     covariance: torch.Tensor | None = None
+    contact_pairs: int | None = None
 
     @property
     def converged(self) -> torch.Tensor:
@@ -119,6 +124,35 @@ def covariance_from_jacobian(model, J: torch.Tensor, residual: torch.Tensor,
         return inv.to(dtype)
 
 
+def broad_phase_model(model: ContactModel, lower, upper, frame_poses, points):
+    """The model an estimator solves: ``model`` culled to the environment pieces that can
+    come within its horizon (:meth:`ContactModel.broad_phase`) anywhere in the box that
+    holds the bounds ``[lower, upper]`` and the points ``points (..., n_xi)`` it evaluates
+    outside them (its starts or initial particles). Without bounds, or with an infinite
+    horizon, ``model`` itself."""
+    if lower is None or model.horizon == float("inf") or not hasattr(
+            model.parameterization, "reach"):
+        return model
+    flat = points.detach().reshape(-1, points.shape[-1]).to(lower.dtype)
+    low = torch.minimum(lower, flat.amin(0)).cpu()
+    high = torch.maximum(upper, flat.amax(0)).cpu()
+    return model.culled(model.broad_phase(frame_poses, low, high))
+
+
+def full_forces(model: ContactModel, culled: ContactModel, forces: torch.Tensor):
+    """``forces (..., 3m')`` of the culled model's pairs in the full model's layout (zero
+    for the pairs dropped, which take none)."""
+    if culled is model:
+        return forces
+    piece_map = culled.piece_map.to(forces.device)  # (T, m')
+    T, slots = piece_map.shape
+    m_i, m_env = len(model.object_geometry), len(model.environment_geometry)
+    f = forces.reshape(forces.shape[:-1] + (m_i, slots, 3))  # (..., T, m_i, m', 3)
+    out = f.new_zeros(f.shape[:-2] + (m_env, 3))
+    idx = piece_map.reshape(T, 1, slots, 1).expand(f.shape)
+    return out.scatter(-2, idx, f).flatten(-3)
+
+
 def estimation_status(done: torch.Tensor, features_converged: torch.Tensor) -> torch.Tensor:
     """The per-problem :class:`~torchgpe.SolverStatus` of an estimate."""
     return torch.where(~features_converged, int(SolverStatus.NUMERICAL_FAILURE),
@@ -169,6 +203,21 @@ def uniform_prior(low, high):
 
     sample.low, sample.high = low, high
     return sample
+
+
+def offset_prior(limits, *, bounds_factor: float = 3.0):
+    """``(prior, bounds)`` for an offset known to within ``±limits (n_xi,)``: the prior
+    uniform over the box (:func:`uniform_prior`), and the estimators' ``bounds``
+    ``bounds_factor`` (>= 1) times wider. For a planar grasp offset known to 3 mm and
+    3 deg: ``offset_prior([0.003, 0.003, math.radians(3)])``."""
+    lim = _as_box("limits", limits)
+    if lim.ndim != 1 or not lim.numel() or not bool((lim > 0).all()):
+        raise ValueError(f"limits must be positive numbers, one per parameter, got "
+                         f"{lim.tolist()}")
+    if not (isinstance(bounds_factor, (int, float)) and 1 <= bounds_factor < float("inf")):
+        raise ValueError(f"bounds_factor must be a finite number >= 1 (the bounds contain "
+                         f"the prior), got {bounds_factor!r}")
+    return uniform_prior(-lim, lim), (-bounds_factor * lim, bounds_factor * lim)
 
 
 def register_bounds(module: nn.Module, bounds, num_parameters: int, dtype) -> None:
@@ -297,6 +346,10 @@ class GaussNewtonEstimator(nn.Module):
             :class:`~torchgpe.estimation.CovarianceCalibration` (from
             :func:`~torchgpe.estimation.calibrate_covariance` on a calibration run with
             known truths) returns the calibrated covariance instead.
+        broad_phase: where the model has a finite ``horizon`` and the estimator has
+            ``bounds``, solve on the pairs that can come within the horizon inside them
+            (:func:`broad_phase_model`): the same estimate, in time that follows the
+            pieces near the touches. ``False`` solves on every pair.
         covariance_from_last_step: build it from the LM's own last Jacobian instead (the
             compiled estimator returns it): 0.1-0.15 ms instead of 1.2 ms, for a tracker's
             updates. That Jacobian comes from warm-started solves, so the covariance
@@ -309,8 +362,9 @@ class GaussNewtonEstimator(nn.Module):
                  damping: float = 1e-1, include_center: bool = True, bounds=None,
                  newton_polish: int = 0, max_step=None, drop_starts: bool = True,
                  damping_factors="auto", covariance: bool = False,
-                 covariance_from_last_step: bool = False):
+                 covariance_from_last_step: bool = False, broad_phase: bool = True):
         super().__init__()
+        self.broad_phase = bool(broad_phase)
         self.calibration = check_covariance_option(covariance)
         self.covariance = covariance is not False
         self.covariance_from_last_step = bool(covariance_from_last_step)
@@ -356,16 +410,17 @@ class GaussNewtonEstimator(nn.Module):
         return xi0
 
     @torch.no_grad()
-    def solve(self, frame_poses, gamma, xi0, *, return_jacobian: bool = False):
+    def solve(self, frame_poses, gamma, xi0, *, return_jacobian: bool = False, model=None):
         """Run LM from ``xi0 (..., S, n_xi)``; returns per-start xi, output, iterations and
         done, and with ``return_jacobian`` the residual Jacobian at each start's last
-        iterate (..., S, R, n_xi), terms' rows included."""
-        model = self.model
+        iterate (..., S, R, n_xi), terms' rows included. ``model``: the estimator's own
+        (default) or its culled form (:func:`broad_phase_model`)."""
+        model = self.model if model is None else model
         fp, g = frame_poses.unsqueeze(-3), gamma.unsqueeze(-3)
         xi = xi0.clone()
         if _compiled_lm_applies(model, xi):
             res = self._solve_compiled(frame_poses, gamma, xi, self._factors(xi),
-                                       return_jacobian)
+                                       return_jacobian, model)
             return res if return_jacobian else res[:4]
         out, J = model_jacobian(model, xi, fp, g)
         lam = torch.full(xi.shape[:-1], self.damping, dtype=xi.dtype, device=xi.device)
@@ -472,7 +527,8 @@ class GaussNewtonEstimator(nn.Module):
                 self.model, xi) else (1.0,)
         return torch.as_tensor(factors, dtype=torch.float64, device=xi.device).reshape(-1)
 
-    def _solve_compiled(self, frame_poses, gamma, xi, factors, return_jacobian=False):
+    def _solve_compiled(self, frame_poses, gamma, xi, factors, return_jacobian=False,
+                        model=None):
         """:meth:`solve` as one call of the compiled estimator (``_model_kernel.c``,
         ``tg_planar_wrist_lm``): the same iteration, step for step, for a float64 CPU model
         with a :class:`PlanarGraspOffset` and a wrist force/torque sensor (tested against
@@ -480,7 +536,7 @@ class GaussNewtonEstimator(nn.Module):
         from .. import _kernels
         from .model import _ptr, kernel_model_args, kernel_output
 
-        model, f64 = self.model, torch.float64
+        model, f64 = self.model if model is None else model, torch.float64
         batch, S, n = xi.shape[:-2], xi.shape[-2], xi.shape[-1]
         T = frame_poses.shape[-2]
         P = 1
@@ -491,7 +547,8 @@ class GaussNewtonEstimator(nn.Module):
         G = gamma.to(f64).expand(batch + (T, model.num_measurements)).reshape(
             P, T, model.num_measurements).contiguous()
         a = kernel_model_args(model)
-        m_i, m_j = a["V_i"].shape[0], a["V_j"].shape[0]
+        m_i = a["V_i"].shape[0]
+        m_j = a["V_j"].shape[0] if model.piece_map is None else model.piece_map.shape[1]
         m, E = m_i * m_j, P * S
         R = T * (model.num_measurements + m)
         param = model.parameterization
@@ -523,8 +580,8 @@ class GaussNewtonEstimator(nn.Module):
             a["p_j"].data_ptr(), a["c_j"].data_ptr(), a["deg2"], nominal.data_ptr(),
             param.closing_axis, F.data_ptr(), sensor_poses.data_ptr(), G.data_ptr(),
             _ptr(a["W"]), a["D_inv"].data_ptr(), a["reg"], a["smoothing"], a["tau_rel"],
-            a["max_newton"], a["warm_budget"], a["socp_tols"], a["k1"], a["k2"],
-            self.max_iterations, self.tol, self.step_tol, self.damping, factors.numel(),
+            a["max_newton"], a["warm_budget"], a["socp_tols"], a["k1"], a["k2"], a["horizon"],
+            _ptr(model.piece_map), self.max_iterations, self.tol, self.step_tol, self.damping, factors.numel(),
             factors.data_ptr(), _ptr(max_step), _ptr(lower), _ptr(upper),
             int(self.drop_starts), _LAMBDA_MAX, _ptr(prior_mean), _ptr(prior_U),
             xi.data_ptr(), res.data_ptr(),
@@ -574,12 +631,12 @@ class GaussNewtonEstimator(nn.Module):
         return (ModelOutput(*(scatter(a, b) for a, b in zip(out, t_act))), scatter(J, J_act))
 
     @torch.no_grad()
-    def _polish(self, xi, cost, forces, frame_poses, gamma):
+    def _polish(self, model, xi, cost, forces, frame_poses, gamma):
         for _ in range(self.newton_polish):
-            g, _, _ = cost_gradient(self.model, xi, frame_poses, gamma)
-            H = cost_hessian(self.model, xi, frame_poses, gamma)
+            g, _, _ = cost_gradient(model, xi, frame_poses, gamma)
+            H = cost_hessian(model, xi, frame_poses, gamma)
             step = -torch.linalg.solve(H, g.unsqueeze(-1)).squeeze(-1)
-            trial = self.model(xi + step, frame_poses, gamma)
+            trial = model(xi + step, frame_poses, gamma)
             # at the optimum the cost changes below its rounding: allow that much
             ok = (trial.cost <= cost * (1 + 1e-10)) & torch.isfinite(trial.cost)
             xi = torch.where(ok.unsqueeze(-1), xi + step, xi)
@@ -614,11 +671,15 @@ class GaussNewtonEstimator(nn.Module):
                 raise ValueError(f"initial_xi of shape {tuple(initial_xi.shape)} does not "
                                  f"broadcast to the batch {tuple(batch)} + (S, "
                                  f"{model.num_parameters})") from None
+        full = model
+        if self.broad_phase:
+            model = broad_phase_model(model, self.lower, self.upper, frame_poses, xi0)
         J = None
         if self.covariance and self.covariance_from_last_step and not self.newton_polish:
-            xi, out, iters, done, J = self.solve(frame_poses, gamma, xi0, return_jacobian=True)
+            xi, out, iters, done, J = self.solve(frame_poses, gamma, xi0, return_jacobian=True,
+                                                 model=model)
         else:
-            xi, out, iters, done = self.solve(frame_poses, gamma, xi0)
+            xi, out, iters, done = self.solve(frame_poses, gamma, xi0, model=model)
         trusted = out.trusted_cost
         best = torch.where(torch.isfinite(trusted.amin(-1)), trusted.argmin(-1),
                            out.cost.argmin(-1))  # (...)
@@ -630,7 +691,8 @@ class GaussNewtonEstimator(nn.Module):
 
         xi_best, cost, forces = pick(xi), pick(out.cost), pick(out.forces)
         if self.newton_polish:
-            xi_best, cost, forces = self._polish(xi_best, cost, forces, frame_poses, gamma)
+            xi_best, cost, forces = self._polish(model, xi_best, cost, forces, frame_poses,
+                                                 gamma)
         cov = None
         if self.covariance:
             if J is None:
@@ -642,9 +704,10 @@ class GaussNewtonEstimator(nn.Module):
         if cov is not None and self.calibration is not None:
             cov = self.calibration.apply(cov)
         xi_best = implicit_estimate(model, xi_best, frame_poses, gamma)
-        return EstimationResult(xi=xi_best, forces=forces, cost=cost,
+        return EstimationResult(xi=xi_best, forces=full_forces(full, model, forces), cost=cost,
                                 status=estimation_status(pick(done), pick(out.converged)),
-                                iterations=pick(iters), start_costs=out.cost, covariance=cov)
+                                iterations=pick(iters), start_costs=out.cost, covariance=cov,
+                                contact_pairs=model.num_contacts)
 
 
 _LAMBDA_MAX = 1e10

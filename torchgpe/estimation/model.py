@@ -6,11 +6,15 @@ readings ``gamma[t]``::
     object pose   X_t = frame_pose[t] ∘ parameterization(xi)
     features      growth distance of every object piece against every environment piece
                   (m = m_obj * m_env contacts): gaps g_k = sigma_k - 1, points, normals
-    low level     f_t = argmin 1/2 ||gamma_t - P_t f||^2 + 1/2 sum_k w_k ||f_k||^2 (eq. 10),
+    low level     f_t = argmin 1/2 ||gamma_t - P_t A_t f||^2 + 1/2 sum_k w_k ||f_k||^2 (eq. 10),
                   w_k = k2 * relu(g_k)^2, in the friction cones
-    residuals     r = [ L^{-1} (gamma_t - P_t f_t) ]_t  ++  [ sqrt(k1) relu(-g_k) ]_{t,k}
+    residuals     r = [ L^{-1} (gamma_t - P_t A_t f_t) ]_t  ++  [ sqrt(k1) relu(-g_k) ]_{t,k}
 
-so the high-level cost (eq. 11) is ``1/2 ||r||^2`` with ``Sigma = L L^T``.
+so the high-level cost (eq. 11) is ``1/2 ||r||^2`` with ``Sigma = L L^T``. ``A_t`` is the
+contacts' activity (:func:`contact_activity`): 1 everywhere unless the model has a finite
+``horizon``, beyond which a contact takes no force at all, so that a broad phase
+(:meth:`ContactModel.broad_phase`) can drop the pairs that cannot come that close and give
+the same estimate.
 """
 
 from __future__ import annotations
@@ -29,7 +33,19 @@ from ..forces.layer import ContactForceLayer, covariance_whitener
 from ..geometry.pose import pose_compose, pose_compose_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
 
-__all__ = ["ContactModel", "ModelOutput"]
+__all__ = ["ContactModel", "ModelOutput", "contact_activity"]
+
+
+def contact_activity(gap: torch.Tensor, horizon: float):
+    """``(a, da/dgap)``: the weight with which a contact of gap ``g = sigma - 1`` enters
+    the readings, 1 up to ``horizon / 2``, falling as a quintic smoothstep (C^2) to 0 at
+    ``horizon`` and 0 beyond it; 1 everywhere for ``horizon = inf``."""
+    if horizon == float("inf"):
+        return torch.ones_like(gap), torch.zeros_like(gap)
+    u = ((horizon - gap) / (0.5 * horizon)).clamp(0.0, 1.0)
+    a = u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+    da = (-2.0 / horizon) * 30.0 * (u * (1.0 - u)) ** 2
+    return a, da
 
 
 class ModelOutput(NamedTuple):
@@ -134,6 +150,14 @@ class ContactModel(nn.Module):
         k2: complementarity penalty, ``w_k = k2 * relu(g_k)^2`` (Sec. IV-B.2).
         smoothing: barrier weight of the smoothed friction cone, in ``N^2`` units of the
             force problem (0: exact cones).
+        horizon: the gap ``sigma - 1`` beyond which a contact takes no force
+            (:func:`contact_activity`; its weight falls from 1 at ``horizon / 2``). With a
+            finite horizon the estimators drop, before they solve, every pair that cannot
+            come within it inside their bounds (:meth:`broad_phase`): the same estimate,
+            in time that follows the pieces near the touches rather than the whole
+            environment. ``inf`` (the default): every pair counts at every gap, as in
+            eq. 10, and nothing is dropped. 0.5 suits a mesh environment of many pieces
+            (:meth:`from_meshes`).
 
         The defaults of ``friction``, ``k1``, ``k2`` and ``smoothing`` are the values of
         the peg-in-hole experiments (:func:`torchgpe.datasets.peg_in_hole.nominal_model`,
@@ -147,8 +171,8 @@ class ContactModel(nn.Module):
 
     def __init__(self, object_geometry, environment_geometry, parameterization: Callable,
                  sensor: nn.Module, *, friction: float = 0.5, k1: float = 1e3,
-                 k2: float = 3e2, smoothing: float = 1e-3, covariance=None,
-                 environment_pose: torch.Tensor | None = None,
+                 k2: float = 3e2, smoothing: float = 1e-3, horizon: float = float("inf"),
+                 covariance=None, environment_pose: torch.Tensor | None = None,
                  force_layer: ContactForceLayer | None = None, num_parameters: int | None = None,
                  terms=()):
         super().__init__()
@@ -176,7 +200,12 @@ class ContactModel(nn.Module):
             if not (v >= 0 and v < float("inf")):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
         self.k1, self.k2 = float(k1), float(k2)
+        if not (isinstance(horizon, (int, float)) and horizon > 0):
+            raise ValueError(f"horizon must be a number > 0 (inf: none), got {horizon!r}")
+        self.horizon = float(horizon)
         self.num_contacts = len(self.object_geometry) * len(self.environment_geometry)
+        # (T, m') environment piece per slot and step: a culled model's (see culled)
+        self.piece_map: torch.Tensor | None = None
         if force_layer is None:  # a failed force solve flags its own problem (converged)
             force_layer = ContactForceLayer(self.num_contacts, self.num_measurements, friction,
                                             solver="native", smoothing=smoothing,
@@ -243,6 +272,115 @@ class ContactModel(nn.Module):
         new.terms = _check_terms(terms, self.num_parameters, self.dtype)
         return new
 
+    @torch.no_grad()
+    def broad_phase(self, frame_poses: torch.Tensor, low, high) -> torch.Tensor:
+        """(T, m_env) bool: the environment pieces that some object piece can come within
+        the ``horizon`` of at each step of ``frame_poses (..., T, d)`` (any problem of the
+        batch), for any ``xi`` in the box ``[low, high]``: the pieces :meth:`culled`
+        keeps. Every piece where the horizon is infinite or the parameterization cannot
+        bound its reach (it has no ``reach(low, high, points)``, as
+        :class:`PlanarGraspOffset` has).
+
+        Conservative: a smoothed piece's support about its centre is at most
+        ``beta = n^(1/p)`` times its vertices' (eq. 4), so object piece ``i`` grown by
+        ``s = 1 + horizon`` lies in the hull of the points ``c_i + s beta_i (v - c_i)``,
+        and the parameterization's reach bounds where those can be over the box (balls
+        about their places at the box's middle). A pair is dropped where it and the
+        environment piece, grown likewise, are separated along one of 7 directions (the
+        line between the centres and the 6 axes of the environment frame). Its gap then
+        exceeds the horizon in the whole box, so it takes no force and no penalty."""
+        frame_poses = as_tensor(frame_poses)
+        check_float_tensor("frame_poses", frame_poses, last_dims=(self.sensor.frame_dim,),
+                           min_ndim=2)
+        T, n_env = frame_poses.shape[-2], len(self.environment_geometry)
+        every = torch.ones(T, n_env, dtype=torch.bool)
+        if self.horizon == float("inf") or not hasattr(self.parameterization, "reach"):
+            return every
+        low, high = _as_box_pair(low, high, self.num_parameters, self.dtype)
+        from ..geometry.pose import pose_apply, quaternion_to_matrix
+
+        s = 1.0 + self.horizon
+        F = self.sensor.frame_pose(frame_poses.detach().to(self.dtype))
+        F = F.reshape(-1, T, 1, 7)  # (problems, T, 1, 7)
+        E = self.environment_pose.detach()
+        R_env = quaternion_to_matrix(E[3:])
+        axes = torch.cat((R_env.T, -R_env.T))  # (6, 3) the environment frame's axes
+        obj = []  # per object piece: its grown hull's points' balls in the world, per step
+        for pc in self.object_geometry.pieces:
+            grow = s * float(pc.num_vertices) ** (1.0 / float(pc.p.detach()))
+            c = pc.center.detach()
+            mid, r = self.parameterization.reach(low, high,
+                                                 c + grow * pc.centered_vertices.detach())
+            obj.append((pose_apply(F, mid), r, pose_apply(F, c.unsqueeze(0))[..., 0, :]))
+        near = torch.zeros(T, n_env, dtype=torch.bool)
+        for j, pc in enumerate(self.environment_geometry.pieces):
+            c_j = E[:3] + R_env @ pc.center.detach()
+            W = pc.centered_vertices.detach() @ R_env.T  # (n, 3) world-frame arms
+            beta_j = float(pc.num_vertices) ** (1.0 / float(pc.p.detach()))
+            for Q, r, c_i in obj:  # Q (problems, T, n_i, 3), c_i (problems, T, 3)
+                d = c_j - c_i
+                u_c = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+                U = torch.cat((u_c.unsqueeze(-2), axes.expand(d.shape[:-1] + (6, 3))), -2)
+                sup_i = ((U @ Q.transpose(-1, -2)) + r).amax(-1)  # (problems, T, 7)
+                inf_j = (U @ c_j) - s * beta_j * (-(U @ W.T)).amax(-1).clamp_min(0)
+                near[:, j] |= ~(sup_i < inf_j).any(-1).all(0)
+        return near
+
+    def culled(self, near) -> "ContactModel":
+        """This model on the pairs ``near (T, m_env)`` (bool, per step, e.g. from
+        :meth:`broad_phase`) says can touch: each step's pieces in ``m'`` slots
+        (``m'`` the most at any step, the others filled with pieces that step drops, which
+        take no force). It shares the bodies, the sensor, the parameterization and the
+        terms, and takes data of exactly ``T`` steps. With friction that differs between
+        pairs every step keeps the union of the steps' pieces. Remembered while the
+        model's settings are unchanged, so that repeated estimates reuse it (and its
+        compiled arguments)."""
+        near = torch.as_tensor(near)
+        n_env = len(self.environment_geometry)
+        if near.dtype != torch.bool or near.ndim != 2 or near.shape[1] != n_env:
+            raise ValueError(f"near must be a (T, {n_env}) bool tensor, got "
+                             f"{tuple(near.shape)} {near.dtype}")
+        if self.piece_map is not None:
+            raise ValueError("this model is culled already: cull the model it came from")
+        layer = self.force_layer
+        mu = layer.friction
+        if not bool((mu == mu[0]).all()):
+            near = near.any(0, keepdim=True).expand(near.shape)
+        near = near | ~near.any(-1, keepdim=True)  # a step that keeps nothing keeps all
+        slots = int(near.sum(-1).max())
+        if slots == n_env:
+            return self
+        # each step: its kept pieces, then the first pieces it drops
+        order = torch.argsort((~near).to(torch.int8), dim=-1, stable=True)
+        piece_map = order[:, :slots].contiguous()
+        key = (tuple(piece_map.flatten().tolist()), piece_map.shape, _numbers(self), id(layer),
+               layer.on_failure, layer.solver, tuple(mu.tolist()), id(self.terms),
+               id(self.environment_geometry))
+        cache = _CULLED.setdefault(self, {})
+        if key in cache:
+            return cache[key]
+        import copy
+
+        m_i = len(self.object_geometry)
+        new = copy.copy(self)
+        new._modules = dict(self._modules)
+        new._buffers = dict(self._buffers)
+        new._parameters = dict(self._parameters)
+        new.num_contacts = m_i * slots
+        sub = ContactForceLayer(
+            new.num_contacts, layer.n, float(mu[0]) if bool((mu == mu[0]).all())
+            else mu.reshape(m_i, n_env)[:, piece_map[0]].flatten().tolist(),
+            solver=layer.solver, smoothing=layer.smoothing,
+            regularization=layer.regularization, cone_solver=layer.cone_solver,
+            cone_solver_args=layer.cone_solver_args or None,
+            max_iterations=layer.max_iterations, on_failure=layer.on_failure)
+        sub.whitener = layer.whitener
+        new.force_layer = sub
+        new.piece_map = piece_map
+        cache.clear()  # one culled model per model at a time
+        cache[key] = new
+        return new
+
     def check_data(self, frame_poses: torch.Tensor, gamma: torch.Tensor) -> None:
         """Validate ``frame_poses (..., T, d)`` and ``gamma (..., T, n)``.
 
@@ -259,6 +397,7 @@ class ContactModel(nn.Module):
         if frame_poses.shape[-2] != gamma.shape[-2]:
             raise ValueError(f"frame_poses has {frame_poses.shape[-2]} steps, gamma "
                              f"{gamma.shape[-2]}")
+        self._check_steps(frame_poses)
         broadcast_batch(frame_poses=frame_poses.shape[:-2], gamma=gamma.shape[:-2])
         if d == 7:
             check_quaternions("frame_poses", frame_poses)
@@ -283,6 +422,62 @@ class ContactModel(nn.Module):
         self.check_data(frame_poses, gamma)
         out = self._contacts(xi, frame_poses, gamma, initial_normal, initial_forces)
         return self._with_terms(xi, out)[0]
+
+    def _check_steps(self, frame_poses) -> None:
+        if self.piece_map is not None and frame_poses.shape[-2] != self.piece_map.shape[0]:
+            raise ValueError(f"this culled model is for {self.piece_map.shape[0]} steps "
+                             f"(its broad phase's), got frame_poses with "
+                             f"{frame_poses.shape[-2]}")
+
+    def _features(self, X, initial_normal=None):
+        """The growth distances at object poses ``X (..., T, 7)``, ``(..., T, m_obj,
+        m_env)``: of every pair, or of each step's slots in a culled model."""
+        if self.piece_map is None:
+            return growth_distance(self.object_geometry, X, self.environment_geometry,
+                                   self.environment_pose, initial_normal=initial_normal)
+        # the PyTorch path of a culled model: every pair, then each step's slots
+        return _select_slots(growth_distance(self.object_geometry, X,
+                                             self.environment_geometry,
+                                             self.environment_pose), self.piece_map)
+
+    def _features_tangent(self, X, dX, initial_normal=None):
+        if self.piece_map is None:
+            return growth_distance_tangent(self.object_geometry, X, dX,
+                                           self.environment_geometry, self.environment_pose,
+                                           initial_normal=initial_normal)
+        feats, d_sigma, d_normal, d_point = growth_distance_tangent(
+            self.object_geometry, X, dX, self.environment_geometry, self.environment_pose)
+        idx = self.piece_map
+        return (_select_slots(feats, idx), _gather_slots(d_sigma, idx, 1),
+                _gather_slots(d_normal, idx, 2), _gather_slots(d_point, idx, 2))
+
+    def contacts(self, xi: torch.Tensor, frame_poses: torch.Tensor):
+        """The contact features at ``xi``, no readings needed: a
+        :class:`~torchgpe.GrowthDistanceResult` shaped ``(..., T, m_obj, m_env)``
+        (differentiable, as :func:`~torchgpe.growth_distance`).
+
+        Args:
+            xi: (..., n_xi) parameters.
+            frame_poses: (..., T, d) per-step data of the holding frame (as :meth:`forward`).
+        """
+        xi, frame_poses = as_tensor(xi), as_tensor(frame_poses)
+        check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
+        check_float_tensor("frame_poses", frame_poses, last_dims=(self.sensor.frame_dim,),
+                           min_ndim=2)
+        if frame_poses.dtype != self.dtype or xi.dtype != self.dtype:
+            raise TypeError(f"xi and frame_poses must have the geometry's dtype {self.dtype}, "
+                            f"got {xi.dtype} and {frame_poses.dtype}")
+        if self.sensor.frame_dim == 7:
+            check_quaternions("frame_poses", frame_poses)
+        self._check_steps(frame_poses)
+        return self._features(self._object_poses(xi, frame_poses))
+
+    def gaps(self, xi: torch.Tensor, frame_poses: torch.Tensor) -> torch.Tensor:
+        """(..., T, m) the gaps ``sigma - 1`` of every object/environment piece pair at
+        ``xi`` (negative: penetrating), no readings needed; differentiable. Arguments as
+        :meth:`contacts`."""
+        feats = self.contacts(xi, frame_poses)
+        return feats.gap.flatten(-2)
 
     def _with_terms(self, xi, out: ModelOutput, J: torch.Tensor | None = None):
         """``out`` (and ``J``) with every term's rows appended and the cost updated."""
@@ -312,7 +507,7 @@ class ContactModel(nn.Module):
             # values only (inference, the particle filter): one call of the compiled model
             return _fused_linearize(self, X, X.new_empty(X.shape[:-1] + (0, 7)), frame_poses,
                                     gamma, initial_normal, initial_forces)[0]
-        feats, P, g, w = self._force_problem(X, frame_poses, gamma, initial_normal)
+        feats, P, g, w, a3 = self._force_problem(X, frame_poses, gamma, initial_normal)
         lead, m = feats.sigma.shape[:-2], self.num_contacts  # (..., T)
         gap = feats.gap.reshape(lead + (m,))
         if initial_forces is not None and self.force_layer.solver == "native":
@@ -320,6 +515,8 @@ class ContactModel(nn.Module):
         else:
             f, info = self.force_layer(P, g, w, return_info=True)
         pred = (P @ f.unsqueeze(-1)).squeeze(-1)
+        if a3 is not None:  # the forces the readings see (none beyond the horizon)
+            f = f * a3
         r_meas = (g - pred).flatten(-2)
         r_pen = scale(torch.relu(-gap).flatten(-2), self.k1 ** 0.5)
         residual = torch.cat((r_meas, r_pen), -1)
@@ -333,11 +530,11 @@ class ContactModel(nn.Module):
 
     def _force_problem(self, X, frame_poses, gamma, initial_normal=None, values_only=False):
         """The contact features at object poses ``X (..., T, 7)`` and the low-level problem
-        they make: ``(features, P (..., T, n, 3m), gamma (..., T, n), w (..., T, m))``,
-        whitened where the model whitens. ``values_only``: ``P`` from the sensor's
-        closed-form ``linearize`` (no tangents) where it has one."""
-        feats = growth_distance(self.object_geometry, X, self.environment_geometry,
-                                self.environment_pose, initial_normal=initial_normal)
+        they make: ``(features, P (..., T, n, 3m), gamma (..., T, n), w (..., T, m), a3)``,
+        whitened where the model whitens, with ``P``'s columns weighted by the contacts'
+        activity ``a3 (..., T, 3m)`` (None without a horizon). ``values_only``: ``P`` from
+        the sensor's closed-form ``linearize`` (no tangents) where it has one."""
+        feats = self._features(X, initial_normal)
         lead = feats.sigma.shape[:-2]  # (..., T)
         m = self.num_contacts
         gap = feats.gap.reshape(lead + (m,))
@@ -351,10 +548,14 @@ class ContactModel(nn.Module):
         else:
             P = self.sensor(point, -normal, frames)
         g = gamma.expand(lead + (self.num_measurements,))
+        a3 = None
+        if self.horizon < float("inf"):
+            a3 = contact_activity(gap, self.horizon)[0].repeat_interleave(3, -1)
+            P = P * a3.unsqueeze(-2)
         if self.whitener is not None:
             P = self.whitener @ P
             g = (self.whitener @ g.unsqueeze(-1)).squeeze(-1)
-        return feats, P, g, scale(torch.relu(gap).square(), self.k2)
+        return feats, P, g, scale(torch.relu(gap).square(), self.k2), a3
 
     @torch.no_grad()
     def force_dof(self, xi: torch.Tensor, frame_poses: torch.Tensor,
@@ -367,8 +568,8 @@ class ContactModel(nn.Module):
         xi, frame_poses, gamma = as_tensor(xi), as_tensor(frame_poses), as_tensor(gamma)
         check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
         self.check_data(frame_poses, gamma)
-        _, P, g, w = self._force_problem(self._object_poses(xi, frame_poses), frame_poses,
-                                         gamma, values_only=True)
+        _, P, g, w, _ = self._force_problem(self._object_poses(xi, frame_poses), frame_poses,
+                                            gamma, values_only=True)
         layer = self.force_layer
         if layer.solver != "native":  # the same problem, differentiated natively
             layer = ContactForceLayer(layer.m, layer.n, layer.friction.tolist(),
@@ -418,9 +619,7 @@ class ContactModel(nn.Module):
             if _fused_linearize_applies(self, X):
                 return _fused_linearize(self, X, dX, frame_poses, gamma, initial_normal,
                                         initial_forces)
-            feats, d_sigma, d_normal, d_point = growth_distance_tangent(
-                self.object_geometry, X, dX, self.environment_geometry, self.environment_pose,
-                initial_normal=initial_normal)
+            feats, d_sigma, d_normal, d_point = self._features_tangent(X, dX, initial_normal)
             m = self.num_contacts
             lt = lead + (T,)
             gap = feats.gap.reshape(lt + (m,))
@@ -436,6 +635,13 @@ class ContactModel(nn.Module):
                 P, dP = _forward_ad_tangents(self.sensor, [(point, 2), (-normal, 2), (frames, 1)],
                                              [d_point, -d_normal, None], k)
             g = gamma.expand(lt + (self.num_measurements,))
+            a3 = None
+            if self.horizon < float("inf"):  # P A and its tangent dP A + P dA
+                a, da = contact_activity(gap, self.horizon)
+                a3 = a.repeat_interleave(3, -1)
+                da3 = (da.unsqueeze(-2) * d_gap).repeat_interleave(3, -1)  # (..., T, k, 3m)
+                dP = dP * a3[..., None, None, :] + P.unsqueeze(-3) * da3.unsqueeze(-2)
+                P = P * a3.unsqueeze(-2)
             if self.whitener is not None:
                 P, dP = self.whitener @ P, self.whitener @ dP
                 g = (self.whitener @ g.unsqueeze(-1)).squeeze(-1)
@@ -459,9 +665,46 @@ class ContactModel(nn.Module):
                                                      upper=False).squeeze(-1)
             conv = (feats.converged.reshape(lt + (m,)).all(-1)
                     & (f_status == SolverStatus.CONVERGED)).all(-1)
+            if a3 is not None:
+                f = f * a3
             out = ModelOutput(residual, 0.5 * (residual * residual).sum(-1), f, pred, gap,
                               feats.normal.reshape(lt + feats.normal.shape[-3:]), conv)
         return out, J
+
+
+def _gather_slots(t: torch.Tensor, piece_map: torch.Tensor, tail: int) -> torch.Tensor:
+    """``t (..., T, m_obj, m_env, *tail)`` at each step's slots ``piece_map (T, m')``."""
+    T, slots = piece_map.shape
+    env_dim = t.ndim - 1 - tail
+    shape = (T, 1, slots) + (1,) * tail
+    idx = piece_map.to(t.device).reshape(shape).expand(
+        t.shape[:env_dim] + (slots,) + t.shape[env_dim + 1:])
+    return t.gather(env_dim, idx)
+
+
+def _select_slots(feats, piece_map: torch.Tensor):
+    """A growth-distance result of every pair at each step's slots (:meth:`culled`)."""
+    from dataclasses import fields, replace
+
+    return replace(feats, **{f.name: _gather_slots(getattr(feats, f.name), piece_map,
+                                                   getattr(feats, f.name).ndim
+                                                   - feats.sigma.ndim)
+                             for f in fields(feats)})
+
+
+def _as_box_pair(low, high, n: int, dtype):
+    low, high = as_tensor(low), as_tensor(high)
+    for name, t in (("low", low), ("high", high)):
+        if not torch.is_tensor(t) or t.shape != (n,) or not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} must be {n} finite numbers (a box on xi), got "
+                             f"{t if not torch.is_tensor(t) else tuple(t.shape)}")
+    if not bool((high >= low).all()):
+        raise ValueError("the box must have high >= low")
+    return low.detach().to(dtype), high.detach().to(dtype)
+
+
+#: model -> {settings: its culled model}; weakly keyed
+_CULLED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def _fused_linearize_applies(model: ContactModel, X: torch.Tensor) -> bool:
@@ -491,7 +734,8 @@ def _sources(model: ContactModel) -> list[torch.Tensor]:
 
 def _numbers(model: ContactModel) -> tuple:
     layer = model.force_layer
-    return (model.k1, model.k2, layer.regularization, layer.smoothing, layer.max_iterations)
+    return (model.k1, model.k2, model.horizon, layer.regularization, layer.smoothing,
+            layer.max_iterations)
 
 
 def _same_values(saved: list[torch.Tensor], tensors: list[torch.Tensor]) -> bool:
@@ -553,7 +797,7 @@ def _kernel_model_args(model: ContactModel) -> dict:
         D_inv=layer.cone_inverse().to(f64).contiguous(), reg=layer.regularization,
         smoothing=layer.smoothing, tau_rel=0.0 if layer.smoothing > 0 else _EXACT_TAU,
         max_newton=layer.max_iterations, warm_budget=_WARM_BUDGET, socp_tols=_SOCP_TOLS,
-        k1=model.k1, k2=model.k2)
+        k1=model.k1, k2=model.k2, horizon=model.horizon)
 
 
 def _ptr(t):
@@ -576,7 +820,9 @@ def _fused_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_nor
         E *= d
     N = E * T
     a = kernel_model_args(model)
-    m_i, m_j = a["V_i"].shape[0], a["V_j"].shape[0]
+    piece_map = model.piece_map
+    m_i = a["V_i"].shape[0]
+    m_j = a["V_j"].shape[0] if piece_map is None else piece_map.shape[1]
     m, n = m_i * m_j, model.num_measurements
     x0 = None
     if initial_normal is not None:
@@ -602,7 +848,7 @@ def _fused_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_nor
         a["p_j"].data_ptr(), a["c_j"].data_ptr(), a["deg2"], _ptr(x0), S.data_ptr(),
         g.data_ptr(), _ptr(a["W"]), a["D_inv"].data_ptr(), a["reg"], a["smoothing"],
         a["tau_rel"], a["max_newton"], a["warm_budget"], a["socp_tols"], _ptr(f0), a["k1"],
-        a["k2"], residual.data_ptr(), J.data_ptr(), forces.data_ptr(), pred.data_ptr(),
+        a["k2"], a["horizon"], _ptr(piece_map), residual.data_ptr(), J.data_ptr(), forces.data_ptr(), pred.data_ptr(),
         gaps.data_ptr(), normals.data_ptr(), gd_status.data_ptr(), f_status.data_ptr())
     if rc < 0:
         raise MemoryError("the model kernel could not allocate its workspace")

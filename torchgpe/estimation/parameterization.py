@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from .._validation import as_tensor, check_float_tensor, scale
-from ..geometry.pose import pose_compose, pose_compose_tangent
+from ..geometry.pose import pose_apply, pose_compose, pose_compose_tangent
 
 __all__ = ["PlanarGraspOffset"]
 
@@ -79,6 +79,24 @@ class PlanarGraspOffset(nn.Module):
         d_offset[..., 2, 4 + self.closing_axis] = 0.5 * c
         return pose_compose_tangent(self.nominal.to(xi.dtype).expand(offset.shape), offset,
                                     d_offset)
+
+    @torch.no_grad()
+    def reach(self, low: torch.Tensor, high: torch.Tensor, points: torch.Tensor):
+        """Balls that hold every object point ``points (k, 3)`` for all ``xi`` in the box
+        ``[low, high]``: ``(centres (k, 3), radii (k,))`` in the holding frame. The
+        broad phase (:meth:`ContactModel.broad_phase`) reads these.
+
+        A point at distance ``rho`` from the closing axis (through the object origin)
+        sweeps an arc of ``rho |theta_hi - theta_lo|``, whose chord from the middle is at
+        most half of it; the translation adds half the box's diagonal in the plane."""
+        low, high = as_tensor(low).to(points.dtype), as_tensor(high).to(points.dtype)
+        mid = 0.5 * (low + high)
+        centre = pose_apply(self.forward(mid).unsqueeze(-2), points)
+        half = 0.5 * (high - low)
+        a = self.closing_axis
+        rho = (points.square().sum(-1) - points[:, a].square()).clamp_min(0).sqrt()
+        arc = torch.minimum(rho * half[2], 2 * rho)
+        return centre, half[:2].norm() + arc
 
     def extra_repr(self) -> str:
         return f"closing_axis={self.closing_axis}"

@@ -12,8 +12,8 @@ import torch
 from torch import nn
 
 from .._validation import as_tensor, check_float_tensor, check_int
-from .estimator import (EstimationResult, check_covariance_option, check_prior,
-                        estimation_status, register_bounds)
+from .estimator import (EstimationResult, broad_phase_model, check_covariance_option,
+                        check_prior, estimation_status, full_forces, register_bounds)
 from .model import ContactModel
 
 __all__ = ["ParticleFilterEstimator"]
@@ -40,12 +40,16 @@ class ParticleFilterEstimator(nn.Module):
         covariance: return the final particles' weighted covariance (``True``, the
             default), None (``False``), or that covariance calibrated by a
             :class:`~torchgpe.estimation.CovarianceCalibration`.
+        broad_phase: with ``bounds`` and a model with a finite ``horizon``, weigh the
+            particles on the pairs that can come within it (as
+            :class:`~torchgpe.estimation.GaussNewtonEstimator`).
     """
 
     def __init__(self, model: ContactModel, prior, *, num_particles: int = 50,
                  num_rounds: int = 12, temperature: float = 1.0, final_fraction: float = 0.02,
-                 bounds=None, covariance=True):
+                 bounds=None, covariance=True, broad_phase: bool = True):
         super().__init__()
+        self.broad_phase = bool(broad_phase)
         check_covariance_option(covariance)
         self.covariance = covariance
         check_prior(prior, model.num_parameters)
@@ -85,6 +89,9 @@ class ParticleFilterEstimator(nn.Module):
                                  f"broadcast to the batch {tuple(batch)} + (N, "
                                  f"{model.num_parameters})") from None
             N = xi.shape[-2]
+        full = model
+        if self.broad_phase:
+            model = broad_phase_model(model, self.lower, self.upper, frame_poses, xi)
         spread = (self.prior.high - self.prior.low).to(dtype=dtype, device=xi.device) / 12 ** 0.5
         decay = self.final_fraction ** (1.0 / max(self.num_rounds - 1, 1))
         fp, g = frame_poses.unsqueeze(-3), gamma.unsqueeze(-3)
@@ -149,7 +156,8 @@ class ParticleFilterEstimator(nn.Module):
             cov = None
         elif self.covariance is not True:
             cov = self.covariance.apply(cov)
-        return EstimationResult(xi=best_xi, forces=best_forces, cost=best_cost,
+        return EstimationResult(xi=best_xi, forces=full_forces(full, model, best_forces),
+                                cost=best_cost, contact_pairs=model.num_contacts,
                                 status=estimation_status(
                                     torch.ones_like(best_cost, dtype=torch.bool),
                                     torch.isfinite(best_cost)),

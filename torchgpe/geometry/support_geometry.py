@@ -171,12 +171,15 @@ def support_ratio_bound(vertices: np.ndarray, source: np.ndarray, p: float, *,
     return containment * _bulge_bound(V, float(p), rtol, max_cells)
 
 
-def _select_vertices(hull: np.ndarray, c: np.ndarray, budget: int) -> np.ndarray:
+def _select_vertices(hull: np.ndarray, c: np.ndarray, budget: int,
+                     slack: float = 1e-12) -> np.ndarray:
     """At most ``budget`` of the hull vertices: the extremes along +-x, +-y, +-z, then
-    repeatedly the vertex farthest outside the hull of those kept (gauge about ``c``)."""
+    the vertices farthest outside the hull of those kept (gauge about ``c``; in rounds of
+    the farthest beyond each facet), until every hull vertex is within ``1 + slack`` of the
+    kept hull in that gauge."""
     from scipy.spatial import ConvexHull, QhullError
 
-    if len(hull) <= budget:
+    if len(hull) <= 6 or (len(hull) <= budget and slack <= 1e-12):
         return hull
     keep = []
     for axis in range(3):
@@ -194,13 +197,63 @@ def _select_vertices(hull: np.ndarray, c: np.ndarray, budget: int) -> np.ndarray
             keep.append(int(np.argmax(d)))
             continue
         depth = -(eq[:, :3] @ c + eq[:, 3])
-        ratio = (((hull - c) @ eq[:, :3].T) / depth).max(1)
+        if depth.min() <= 1e-12 * np.abs(hull - c).max():  # c is not inside them yet
+            outside = hull @ eq[int(np.argmin(depth)), :3]
+            outside[keep] = -np.inf
+            keep.append(int(np.argmax(outside)))
+            continue
+        ratio = ((hull - c) @ eq[:, :3].T) / depth  # (points, facets)
         ratio[keep] = -np.inf
-        k = int(np.argmax(ratio))
-        if ratio[k] <= 1.0 + 1e-12:
+        # the farthest vertex beyond each facet, the farthest first (a batch per round)
+        best = np.unique(ratio.argmax(0))
+        best = best[ratio[best].max(1) > 1.0 + slack]
+        if not len(best):
             break
-        keep.append(k)
+        best = best[np.argsort(-ratio[best].max(1))]
+        keep.extend(int(k) for k in best[:budget - len(keep)])
     return hull[sorted(keep)]
+
+
+#: default relative support error of a body that approximates a mesh or a point set
+#: (:meth:`SupportGeometry.approximate`): 0.5% of the support in every direction
+MESH_TOLERANCE = 5e-3
+_MAX_AUTO_P = 2000.0  # the largest exponent the automatic choice goes to
+
+
+def _balanced(gauge: float, bulge: float) -> tuple[float, float, float]:
+    """``(scale, lo, hi)``: the scale about the centre that centres the support ratio's
+    range ``[scale / gauge, scale * bulge]`` on 1, and that range."""
+    s = 2.0 / (bulge + 1.0 / gauge)
+    return s, s / gauge, s * bulge
+
+
+def _approximation(hull: np.ndarray, c: np.ndarray, p, tolerance, max_vertices):
+    """``(kept vertices, p, scale, lo, hi)`` of the body :meth:`SupportGeometry.approximate`
+    builds: vertices about ``c`` chosen until the kept hull is within half the tolerance of
+    ``hull`` (or ``max_vertices`` of them), then the smallest exponent on a 1.25x ladder
+    whose certified support range, balanced by the scale, is within the tolerance."""
+    d = hull - c
+    if max_vertices is None:
+        kept = _select_vertices(d, np.zeros(3), len(d), slack=0.5 * tolerance)
+    else:
+        kept = _select_vertices(d, np.zeros(3), int(max_vertices))
+    gauge = _gauge(kept, np.zeros(3), d)
+
+    def attempt(pv):
+        bulge = _bulge_bound(kept, pv, 0.1 * tolerance, 200_000)
+        return (pv,) + _balanced(gauge, bulge)
+
+    if p is not None:
+        out = attempt(float(p))
+    else:
+        k_max = _max_facet_vertices(kept)
+        pv = max(10.0, math.log(max(k_max, 2)) / (2.0 * tolerance))
+        while True:
+            out = attempt(min(pv, _MAX_AUTO_P))
+            if max(1.0 - out[2], out[3] - 1.0) <= tolerance or pv >= _MAX_AUTO_P:
+                break
+            pv *= 1.25
+    return (kept,) + out
 
 
 def load_mesh(mesh, name: str = "mesh"):
@@ -250,9 +303,10 @@ class SupportGeometry(nn.Module):
         vertices: (n x 3) vertices in the body frame, float32 or float64.
         p: the exponent, ``p > 2``. Stable for ``p`` up to several hundred.
         learnable: if True, ``vertices`` and ``p`` are ``nn.Parameter``\ s, else buffers.
-        center: growth centre in the body frame: ``None`` for the body-frame origin, the
-            string ``"centroid"`` for the mean of the vertices (always inside a 3-D hull), or
-            a (3,) tensor. Raises ``ValueError`` if it is not strictly inside the hull.
+        center: growth centre in the body frame: the string ``"centroid"`` (the default)
+            for the mean of the vertices (always inside a 3-D hull), ``None`` for the
+            body-frame origin, or a (3,) tensor. Raises ``ValueError`` if it is not
+            strictly inside the hull.
 
     Attributes:
         vertices: (n x 3) tensor.
@@ -260,7 +314,7 @@ class SupportGeometry(nn.Module):
         center: (3,) buffer.
     """
 
-    def __init__(self, vertices, p=10.0, *, learnable: bool = False, center=None):
+    def __init__(self, vertices, p=10.0, *, learnable: bool = False, center="centroid"):
         super().__init__()
         vertices = _as_float_tensor("vertices", vertices)
         check_float_tensor("vertices", vertices, last_dims=(3,))
@@ -325,9 +379,11 @@ class SupportGeometry(nn.Module):
             self._bounds_source = (lo, source, hi)
         return lo, hi
 
-    def _set_source(self, lo: float, source: np.ndarray) -> None:
-        """Record the source shape (points about the growth centre) and ``lo``."""
-        self._bounds_source = (float(lo), np.asarray(source, dtype=float), None)
+    def _set_source(self, lo: float, source: np.ndarray, hi: float | None = None) -> None:
+        """Record the source shape (points about the growth centre), ``lo`` and, where the
+        constructor certified it already, ``hi``."""
+        self._bounds_source = (float(lo), np.asarray(source, dtype=float),
+                               None if hi is None else float(hi))
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -338,6 +394,7 @@ class SupportGeometry(nn.Module):
             raise ValueError(f"half_extents must be 3 finite positive numbers, got {he.tolist()}")
         signs = torch.tensor([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
                              dtype=he.dtype)
+        kwargs.setdefault("center", None)  # the centroid, exactly
         return cls(signs * he, p, **kwargs)
 
     @classmethod
@@ -354,6 +411,7 @@ class SupportGeometry(nn.Module):
         ring = torch.stack((radius * torch.cos(ang), radius * torch.sin(ang)), dim=-1)
         top = torch.cat((ring, torch.full((int(sides), 1), half_height, dtype=dtype)), -1)
         bottom = torch.cat((ring, torch.full((int(sides), 1), -half_height, dtype=dtype)), -1)
+        kwargs.setdefault("center", None)  # the centroid, without the ring's rounding
         return cls(torch.cat((top, bottom)), p, **kwargs)
 
     @classmethod
@@ -405,48 +463,70 @@ class SupportGeometry(nn.Module):
         return out
 
     @classmethod
-    def from_mesh(cls, mesh, p=10.0, *, max_vertices: int | None = None, fit: bool = False,
-                  dtype: torch.dtype = torch.float64, **kwargs) -> "SupportGeometry":
-        """Body from the convex hull of a mesh: a ``trimesh.Trimesh``, or a file path that
-        ``trimesh.load`` reads (STL, OBJ, PLY, ...).
+    def approximate(cls, points, p: float | None = None, *,
+                    tolerance: float = MESH_TOLERANCE, max_vertices: int | None = None,
+                    center="centroid", learnable: bool = False,
+                    dtype: torch.dtype = torch.float64) -> "SupportGeometry":
+        """The body whose support is within ``tolerance`` of the convex hull of ``points``
+        in every direction: ``1 - tolerance <= h_model(d) / h_hull(d) <= 1 + tolerance``
+        about the growth centre, certified (``support_bounds`` holds the bounds achieved).
+
+        Hull vertices are kept greedily (each the one farthest outside the hull of those
+        kept, from the extremes along the axes) until the kept hull is within half the
+        tolerance of the whole; ``p``, when not given, is the smallest on a 1.25x ladder
+        (up to 2000) whose certified bulge fits the tolerance; the vertices are then scaled
+        about the centre so that the error is split between inside and outside. A box
+        takes its 8 corners at about ``p = 140``, a 32-sided cylinder its 64 at about 350.
 
         Args:
-            mesh: the mesh or its path.
-            p: the exponent.
-            max_vertices: keep at most this many hull vertices (at least 6). They are chosen
-                greedily: each added vertex is the hull vertex farthest outside the hull of
-                those kept so far (in the gauge about the growth centre), starting from the
-                extremes along the axes. None keeps every hull vertex.
-            fit: scale the kept vertices as :meth:`fit_polytope` does, which splits the
-                smoothing error between inside and outside.
-            **kwargs: as for the constructor (``center``, ``learnable``).
+            points: (k x 3) points (or a mesh's vertices); only hull vertices are used.
+            p: the exponent, or None to choose it from the tolerance.
+            tolerance: the relative support error allowed, in (0, 0.5).
+            max_vertices: at most this many vertices (at least 6), or None to follow the
+                tolerance.
+            center, learnable, dtype: as for the constructor; ``center`` defaults to
+                ``"centroid"``, the mean of the hull's vertices.
 
-        The result's ``support_bounds = (lo, hi)`` bound its support function against the
-        mesh hull's about the growth centre: ``lo <= h_model(d) / h_hull(d) <= hi``. ``lo``
-        is exact for the vertex selection (the kept hull scaled by ``1 / lo`` contains the
-        mesh); ``hi`` is certified by a search over directions. Every near-maximal vertex
-        adds to eq. 4, so on a finely tessellated round mesh (a sphere, a capsule) ``hi``
-        is far above the facet count's ``k^(1/p)``: 1.6 for an icosphere at ``p = 10``.
+        A ``UserWarning`` gives the achieved bound where a ``p`` or ``max_vertices`` the
+        caller fixed (or the largest automatic ``p``) does not reach the tolerance.
         """
-        pts = np.asarray(load_mesh(mesh).vertices, dtype=float)
+        if not (isinstance(tolerance, (int, float)) and 0 < tolerance < 0.5):
+            raise ValueError(f"tolerance must be a number in (0, 0.5), got {tolerance!r}")
         if max_vertices is not None:  # the six extremes along the axes come first
             check_int("max_vertices", max_vertices, 6)
-        body = cls.from_points(torch.as_tensor(pts, dtype=dtype), p, **kwargs)
+        if p is not None:
+            _as_float_tensor("p", p)  # (its range is checked by the constructor)
+        body = cls.from_points(_as_float_tensor("points", points, dtype=dtype).to(dtype), 10.0,
+                               center=center)
         hull = body.vertices.detach().cpu().double().numpy()
         c = body.center.detach().cpu().double().numpy()
-        kept = hull if max_vertices is None else _select_vertices(hull, c, int(max_vertices))
-        gauge = _gauge(kept, c, hull) if max_vertices is not None else 1.0
-        kwargs["center"] = body.center
-        k_max = _max_facet_vertices(kept)
-        pf = float(p)
-        verts = torch.as_tensor(kept, dtype=dtype)
-        scale = 1.0
-        if fit:
-            scale = k_max ** (-1.0 / (2.0 * pf))
-            verts = (verts - body.center) * scale + body.center
-        out = cls(verts, p, **kwargs)
-        out._set_source(scale / gauge, hull - c)
+        kept, pv, scale, lo, hi = _approximation(hull, c, p, float(tolerance), max_vertices)
+        err = max(1.0 - lo, hi - 1.0)
+        if err > tolerance * (1 + 1e-9):
+            import warnings
+
+            fixed = [f"{k}={v!r}" for k, v in (("p", p), ("max_vertices", max_vertices))
+                     if v is not None] or [f"p={pv:g} (the largest automatic p)"]
+            warnings.warn(f"the body's support is within [{lo:.4f}, {hi:.4f}] of the hull's, "
+                          f"outside the tolerance {tolerance:g}, with {', '.join(fixed)}",
+                          UserWarning, stacklevel=3)
+        verts = torch.as_tensor(kept * scale + c, dtype=dtype)
+        out = cls(verts, pv, center=body.center, learnable=learnable)
+        out._set_source(lo, hull - c, hi)
         return out
+
+    @classmethod
+    def from_mesh(cls, mesh, p: float | None = None, *, tolerance: float = MESH_TOLERANCE,
+                  max_vertices: int | None = None, center="centroid",
+                  learnable: bool = False, dtype: torch.dtype = torch.float64
+                  ) -> "SupportGeometry":
+        """Body from the convex hull of a mesh, a ``trimesh.Trimesh`` or a file path that
+        ``trimesh.load`` reads (STL, OBJ, PLY, ...), within ``tolerance`` of the hull's
+        support (:meth:`approximate`, whose arguments it takes)."""
+        pts = np.asarray(load_mesh(mesh).vertices, dtype=float)
+        return cls.approximate(torch.as_tensor(pts, dtype=dtype), p, tolerance=tolerance,
+                               max_vertices=max_vertices, center=center,
+                               learnable=learnable, dtype=dtype)
 
     # ------------------------------------------------------------------ evaluation
     @property
@@ -558,32 +638,37 @@ class SupportCompound(nn.Module):
                     for pts in point_sets])
 
     @classmethod
-    def from_meshes(cls, meshes, p=10.0, *, center="centroid", learnable: bool = False,
+    def from_meshes(cls, meshes, p: float | None = None, *,
+                    tolerance: float = MESH_TOLERANCE, center="centroid",
+                    learnable: bool = False,
                     dtype: torch.dtype = torch.float64) -> "SupportCompound":
-        """One piece per convex ``trimesh.Trimesh`` (e.g. a convex decomposition)."""
-        return cls([SupportGeometry.from_mesh(m, p, center=center, learnable=learnable,
-                                              dtype=dtype) for m in meshes])
+        """One piece per convex ``trimesh.Trimesh`` (e.g. a convex decomposition), each
+        within ``tolerance`` of its hull (:meth:`SupportGeometry.from_mesh`)."""
+        return cls([SupportGeometry.from_mesh(m, p, tolerance=tolerance, center=center,
+                                              learnable=learnable, dtype=dtype)
+                    for m in meshes])
 
     @classmethod
-    def from_mesh_decomposition(cls, mesh, p=10.0, *, fit: bool = True,
-                                learnable: bool = False, dtype: torch.dtype = torch.float64,
+    def from_mesh_decomposition(cls, mesh, p: float | None = None, *,
+                                tolerance: float = MESH_TOLERANCE, learnable: bool = False,
+                                dtype: torch.dtype = torch.float64,
                                 **decomposition) -> "SupportCompound":
-        """Pieces of a CoACD convex decomposition of ``mesh``, cached on disk.
+        """Pieces of a CoACD convex decomposition of ``mesh``, cached on disk, each within
+        ``tolerance`` of its piece's hull (:meth:`SupportGeometry.approximate`).
 
         Args:
             mesh: a ``trimesh.Trimesh`` or ``(vertices, faces)``.
-            p: exponent of every piece.
-            fit: fit each piece to its polytope (:meth:`SupportGeometry.fit_polytope`)
-                rather than smoothing the raw hull (which inflates it).
+            p: exponent of every piece, or None to choose each from the tolerance.
+            tolerance: the relative support error allowed per piece.
             **decomposition: arguments of :func:`torchgpe.geometry.convex_decomposition`
                 (``threshold``, ``max_convex_hull``, ``seed``, ``cache_dir``, ...).
         """
         from .decomposition import convex_decomposition
 
-        make = SupportGeometry.fit_polytope if fit else SupportGeometry.from_points
         pieces = convex_decomposition(mesh, **decomposition)
-        return cls([make(torch.as_tensor(v, dtype=dtype), p, center="centroid",
-                         learnable=learnable) for v in pieces])
+        return cls([SupportGeometry.approximate(torch.as_tensor(v, dtype=dtype), p,
+                                                tolerance=tolerance, learnable=learnable,
+                                                dtype=dtype) for v in pieces])
 
     def __len__(self) -> int:
         return len(self.pieces)

@@ -1,0 +1,188 @@
+"""Readings made by the model itself: touches placed at contact, forces, sensor readings.
+
+:func:`simulate_readings` is the forward problem of the estimators: for a known ``xi`` and
+the holding frame's poses it finds the contacts, puts forces in their friction cones and
+returns what the sensor reads. It is how a user checks a model of their own (estimate
+noise-free readings back to ``xi``) before any hardware or simulator is involved.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from .._validation import as_tensor, check_float_tensor, check_quaternions
+
+__all__ = ["SimulatedReadings", "simulate_readings"]
+
+
+class SimulatedReadings(NamedTuple):
+    """Readings of a model at a known ``xi``, shaped ``batch (..., T, ...)``.
+
+    Attributes:
+        gamma: (..., T, n) readings ``P f`` (plus the noise asked for), zero at a step
+            without contact.
+        frame_poses: (..., T, d) the holding frame's data: as given, or moved along the
+            approach to the first contact.
+        forces: (..., T, 3m) the contact forces ``[f_n, f_t1, f_t2]`` per pair.
+        contacts: (..., T, m) bool, the pairs in contact (gap at most ``contact_gap``).
+        gaps: (..., T, m) every pair's gap ``sigma - 1``.
+    """
+
+    gamma: torch.Tensor
+    frame_poses: torch.Tensor
+    forces: torch.Tensor
+    contacts: torch.Tensor
+    gaps: torch.Tensor
+
+
+def _moved(frame_poses, direction, s):
+    out = frame_poses.clone()
+    out[..., :3] = frame_poses[..., :3] + s.unsqueeze(-1) * direction
+    return out
+
+
+@torch.no_grad()
+def _guarded_move(model, xi, frame_poses, direction, travel: float):
+    """Each step moved along ``direction`` to where its smallest gap is 0 (a guarded
+    move), by a scan of 64 points over ``[0, travel]`` and bisection of the first
+    crossing; ``hit (..., T)`` says where one was found."""
+    lead = frame_poses.shape[:-1]
+    start = model.gaps(xi, frame_poses).amin(-1)
+    if bool((start <= 0).any()):
+        raise ValueError("frame_poses already penetrate the environment at some step: "
+                         "start the approach outside it")
+    grid = torch.linspace(0.0, travel, 65, dtype=frame_poses.dtype)[1:]
+    lo = torch.zeros(lead, dtype=frame_poses.dtype)
+    hi = torch.full(lead, float("nan"), dtype=frame_poses.dtype)
+    for s in grid:  # the first grid point in contact brackets the touch
+        g = model.gaps(xi, _moved(frame_poses, direction, torch.full(lead, float(s),
+                                                                     dtype=lo.dtype))).amin(-1)
+        found = torch.isnan(hi) & (g <= 0)
+        hi = torch.where(found, torch.full_like(hi, float(s)), hi)
+        lo = torch.where(torch.isnan(hi), torch.full_like(lo, float(s)), lo)
+        if not bool(torch.isnan(hi).any()):
+            break
+    hit = ~torch.isnan(hi)
+    hi = torch.where(hit, hi, lo)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        g = model.gaps(xi, _moved(frame_poses, direction, mid)).amin(-1)
+        inside = g <= 0
+        hi = torch.where(hit & inside, mid, hi)
+        lo = torch.where(hit & ~inside, mid, lo)
+    # the last point outside: the touch at a gap of at most the bisection's resolution
+    return _moved(frame_poses, direction, torch.where(hit, lo, torch.zeros_like(lo))), hit
+
+
+def simulate_readings(model, xi, frame_poses, forces=None, noise_std=0.0, generator=None, *,
+                      approach=None, travel: float = 0.05, contact_gap: float = 1e-6,
+                      force_range=(1.0, 5.0), friction_fraction: float = 0.8
+                      ) -> SimulatedReadings:
+    """Readings of ``model`` at ``xi``: the contacts at each step, forces on them and the
+    sensor's reading of those forces.
+
+    Args:
+        model: a :class:`~torchgpe.estimation.ContactModel`.
+        xi: (..., n_xi) the true parameters.
+        frame_poses: (..., T, d) the holding frame's data per step (poses for d = 7).
+        forces: optional (..., T, 3m) forces ``[f_n, f_t1, f_t2]`` per pair, used as given.
+            Default: on every pair in contact, a normal force uniform in ``force_range``
+            (N) and a tangential one uniform in the disc of ``friction_fraction`` times
+            the friction cone; none elsewhere.
+        noise_std: the readings' noise, a number or (n,) standard deviations (Gaussian).
+        generator: a ``torch.Generator`` for the forces and the noise.
+        approach: optional (3,) or (..., T, 3) world direction: each step is first moved
+            along it, up to ``travel`` (m), to its first contact (a guarded move), so that
+            the touch sits at gap 0 as a real one does; the moved poses are returned.
+            A step that meets nothing within ``travel`` stays where it was and reads zero.
+            Needs poses (d = 7).
+        contact_gap: the gap at or below which a pair counts as in contact.
+
+    Returns:
+        :class:`SimulatedReadings`.
+    """
+    from .model import ContactModel
+
+    if not isinstance(model, ContactModel):
+        raise TypeError(f"model must be a ContactModel, got {type(model).__name__}")
+    xi, frame_poses = as_tensor(xi), as_tensor(frame_poses)
+    check_float_tensor("xi", xi, last_dims=(model.num_parameters,))
+    check_float_tensor("frame_poses", frame_poses, last_dims=(model.sensor.frame_dim,),
+                       min_ndim=2)
+    if xi.dtype != model.dtype or frame_poses.dtype != model.dtype:
+        raise TypeError(f"xi and frame_poses must have the model's dtype {model.dtype}, got "
+                        f"{xi.dtype} and {frame_poses.dtype}")
+    for name, v in (("travel", travel), ("contact_gap", contact_gap)):
+        if not (isinstance(v, (int, float)) and 0 < v < float("inf")):
+            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+    if not (isinstance(friction_fraction, (int, float)) and 0 <= friction_fraction < 1):
+        raise ValueError(f"friction_fraction must be in [0, 1), got {friction_fraction!r}")
+    try:
+        f_lo, f_hi = (float(v) for v in force_range)
+    except (TypeError, ValueError):
+        raise ValueError(f"force_range must be a (low, high) pair of numbers, got "
+                         f"{force_range!r}") from None
+    if not (0 < f_lo <= f_hi < float("inf")):
+        raise ValueError(f"force_range must have 0 < low <= high, got {force_range!r}")
+    std = as_tensor(noise_std)
+    std = torch.as_tensor(std, dtype=model.dtype)
+    if std.ndim > 1 or (std.ndim == 1 and std.shape[0] != model.num_measurements) or not bool(
+            (torch.isfinite(std) & (std >= 0)).all()):
+        raise ValueError(f"noise_std must be a number or {model.num_measurements} "
+                         f"standard deviations >= 0, got {std.tolist()}")
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+    lead = torch.broadcast_shapes(xi.shape[:-1], frame_poses.shape[:-2])
+    T, m, n = frame_poses.shape[-2], model.num_contacts, model.num_measurements
+    frame_poses = frame_poses.detach().expand(lead + frame_poses.shape[-2:])
+    xi = xi.detach()
+    if model.sensor.frame_dim == 7:
+        check_quaternions("frame_poses", frame_poses)
+    hit = torch.ones(lead + (T,), dtype=torch.bool)
+    if approach is not None:
+        if model.sensor.frame_dim != 7:
+            raise ValueError("approach moves poses: the sensor's frames are not poses "
+                             f"(frame_dim {model.sensor.frame_dim})")
+        a = as_tensor(approach)
+        check_float_tensor("approach", a, last_dims=(3,))
+        a = a.to(model.dtype)
+        norm = a.norm(dim=-1, keepdim=True)
+        if not bool((norm > 0).all()):
+            raise ValueError("approach must be a non-zero direction")
+        try:
+            a = (a / norm).expand(lead + (T, 3))
+        except RuntimeError:
+            raise ValueError(f"approach of shape {tuple(a.shape)} does not broadcast to "
+                             f"{tuple(lead + (T, 3))}") from None
+        frame_poses, hit = _guarded_move(model, xi, frame_poses, a, float(travel))
+    with torch.no_grad():
+        feats = model.contacts(xi, frame_poses)
+        gaps = feats.gap.reshape(lead + (T, m))
+        normal = feats.normal.reshape(lead + (T, m, 3))
+        point = feats.point.reshape(lead + (T, m, 3))
+        contacts = (gaps <= contact_gap) & hit.unsqueeze(-1)
+        if forces is None:
+            shape = lead + (T, m)
+            u = torch.rand(shape + (3,), generator=generator, dtype=model.dtype)
+            fn = f_lo + (f_hi - f_lo) * u[..., 0]
+            mu = model.force_layer.friction.to(model.dtype)
+            radius = friction_fraction * mu * fn * u[..., 1].sqrt()
+            angle = 2 * torch.pi * u[..., 2]
+            f = torch.stack((fn, radius * torch.cos(angle), radius * torch.sin(angle)), -1)
+            forces = (f * contacts.unsqueeze(-1)).flatten(-2)
+        else:
+            forces = as_tensor(forces)
+            check_float_tensor("forces", forces, last_dims=(3 * m,), min_ndim=2)
+            try:
+                forces = forces.detach().to(model.dtype).expand(lead + (T, 3 * m))
+            except RuntimeError:
+                raise ValueError(f"forces of shape {tuple(forces.shape)} does not broadcast "
+                                 f"to {tuple(lead + (T, 3 * m))}") from None
+        P = model.sensor(point, -normal, frame_poses)  # (..., T, n, 3m)
+        gamma = (P @ forces.unsqueeze(-1)).squeeze(-1)
+        if bool((std > 0).any()):
+            noise = torch.randn(gamma.shape, generator=generator, dtype=model.dtype)
+            gamma = gamma + noise * std
+    return SimulatedReadings(gamma, frame_poses, forces, contacts, gaps)
