@@ -403,6 +403,18 @@ def test_convex_decomposition_rejects_what_coacd_would_crash_or_hang_on(case, ma
         convex_decomposition((v, f), cache_dir=False)
 
 
+def test_convex_decomposition_warns_on_an_open_mesh_it_decomposes_as_it_is():
+    import trimesh
+
+    from torchgpe.geometry import convex_decomposition
+
+    box = trimesh.creation.box([1.0, 1.0, 1.0])
+    open_box = (np.asarray(box.vertices), np.asarray(box.faces)[:-1])
+    with pytest.warns(UserWarning, match="not watertight"):
+        pieces = convex_decomposition(open_box, cache_dir=False, preprocess_mode="off")
+    assert len(pieces) >= 1
+
+
 # ------------------------------------------------------------------- trackers and priors
 def test_gauss_newton_tracker_runs_in_float32():
     spec, model = make_model(dtype=torch.float32)

@@ -269,3 +269,15 @@ def test_hybrid_learning_quick(tmp_path):
         geo = list(csv.DictReader(fh))
     assert {r["variant"] for r in geo} >= {"truth", "cost", "implicit"}
     assert (tmp_path / "hybrid_learning_quick.png").stat().st_size > 10_000
+
+
+def test_own_meshes_example():
+    """Two mesh files and readings from the model: the estimate is within three of its
+    standard deviations of the truth on every coordinate, and converged."""
+    pytest.importorskip("coacd")
+    out = run("examples/own_meshes.py")
+    assert "status CONVERGED" in out
+    for line in out.splitlines()[1:]:
+        words = line.split()
+        truth, estimate, std = float(words[2]), float(words[5]), float(words[7])
+        assert abs(estimate - truth) <= 3 * std + 1e-3, line

@@ -102,6 +102,37 @@ def test_user_mesh_file_makes_a_dish(tmp_path):
     assert model.num_contacts == 1 and model.num_measurements == 6
 
 
+def _mug():
+    """A mug (a cup with a handle on +y), foot on z = 0: its widest point is the handle."""
+    cup = dishes.revolve_profile([(0.0, 0.0), (0.04, 0.0), (0.04, 0.09), (0.036, 0.09),
+                                  (0.036, 0.004), (0.0, 0.004)])
+    handle = trimesh.creation.box((0.012, 0.05, 0.05)).apply_translation((0.0, 0.055, 0.045))
+    return trimesh.util.concatenate([cup, handle])
+
+
+def test_a_handled_object_takes_its_grasp_frame():
+    """The rim is not found where the handle is the widest part; the grasp frame given
+    (the rim's wall on +x, fingers closing along x, the wrist above) is used as is."""
+    mesh = _mug()
+    q = tg.axis_angle_to_quaternion(torch.tensor([0.0, 0.0, -math.pi / 2], dtype=F64))
+    frame = torch.cat((torch.tensor([0.038, 0.0, 0.08], dtype=F64), q))
+    spec = dishes.dish_from_mesh(mesh, "mug", grasp_frame=frame)
+    grasp_point = np.array([0.038, 0.0, 0.08])
+    moved = spec.mesh.vertices[np.argmin(np.linalg.norm(np.asarray(mesh.vertices) - grasp_point,
+                                                        axis=1))]
+    near = np.asarray(mesh.vertices)[np.argmin(np.linalg.norm(np.asarray(mesh.vertices)
+                                                              - grasp_point, axis=1))]
+    R = tg.quaternion_to_matrix(q).numpy()
+    np.testing.assert_allclose(moved, R.T @ (near - grasp_point), atol=1e-12)
+    np.testing.assert_allclose(spec.axis, R.T @ np.array([0.0, 0.0, 1.0]), atol=1e-12)
+    model = dishes.nominal_model(spec, max_vertices=None)
+    assert model.num_contacts == 1
+    with pytest.raises(ValueError, match="grasp_frame"):
+        dishes.dish_from_mesh(mesh, grasp_frame=[0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="far outside"):
+        dishes.dish_from_mesh(mesh, grasp_frame=[38.0, 0.0, 80.0, 1.0, 0.0, 0.0, 0.0])
+
+
 def test_revolve_profile_rejects_bad_profiles():
     with pytest.raises(ValueError, match="profile"):
         dishes.revolve_profile([(0.0, 0.0), (-0.1, 0.0), (0.0, 0.01)])

@@ -185,10 +185,34 @@ def _grasp_frame(mesh, grasp_radius: float):
     return np.stack((x, n, z), axis=1), origin
 
 
+def _check_grasp_frame(grasp_frame, vertices: np.ndarray):
+    """``(R, t)`` of a user's (7,) grasp-frame pose in the dish frame, or a ``ValueError``
+    (its point must lie within the mesh's bounding box, grown by its size)."""
+    from ..geometry.pose import quaternion_to_matrix
+
+    g = np.asarray(grasp_frame, dtype=float).reshape(-1) if not torch.is_tensor(
+        grasp_frame) else grasp_frame.detach().double().cpu().numpy().reshape(-1)
+    if g.shape != (7,) or not np.isfinite(g).all() or not np.linalg.norm(g[3:]) > 1e-9:
+        raise ValueError(f"grasp_frame must be a finite (7,) pose (x, y, z, qw, qx, qy, qz) "
+                         f"with a non-zero quaternion, got {np.asarray(grasp_frame).tolist()}")
+    lo, hi = vertices.min(0), vertices.max(0)
+    if ((g[:3] < lo - (hi - lo)) | (g[:3] > hi + (hi - lo))).any():
+        raise ValueError(f"grasp_frame's point {g[:3].tolist()} is far outside the mesh "
+                         f"(bounds {lo.tolist()} .. {hi.tolist()}): is it in the mesh's frame "
+                         "and units?")
+    R = quaternion_to_matrix(torch.as_tensor(g[3:] / np.linalg.norm(g[3:]))).numpy()
+    return R, g[:3]
+
+
 def _as_grasp_frame(mesh, grasp_radius: float):
     """The mesh moved into its grasp frame, with the dish axis, the foot centre and the
     dish frame's pose there."""
-    R, t = _grasp_frame(mesh, grasp_radius)
+    return _in_frame(mesh, _grasp_frame(mesh, grasp_radius))
+
+
+def _in_frame(mesh, frame):
+    """``_as_grasp_frame`` for the grasp frame ``(R, t)`` in the dish frame."""
+    R, t = frame
     T = np.eye(4)
     T[:3, :3] = R.T
     T[:3, 3] = -R.T @ t
@@ -211,12 +235,19 @@ def _floor_touches(tilt_deg: float) -> list[Touch]:
 
 
 def dish_from_mesh(mesh, name: str = "dish", *, grasp_inset: float = 0.012,
-                   tilt_deg: float = 25.0, friction: float = 0.5,
+                   grasp_frame=None, tilt_deg: float = 25.0, friction: float = 0.5,
                    mass: float = 0.5) -> DishSpec:
     """A :class:`DishSpec` from a dish mesh (``trimesh.Trimesh`` or a file path), given in
-    the dish frame: axis z, the foot on z = 0, rotationally symmetric or nearly so.
+    the dish frame: axis z, the foot on z = 0.
 
-    The grasp point is on the rim, ``grasp_inset`` inside its outer radius on +x.
+    Args:
+        grasp_inset: for a rotationally symmetric dish: the grasp point is on the rim,
+            ``grasp_inset`` inside its outer radius on +x.
+        grasp_frame: for any other object (a mug by its rim, a handled object), where no
+            rim can be found from the mesh: the (7,) pose of the grasp frame in the mesh's
+            frame, its origin at the grasp point, y along the fingers' closing axis and z
+            towards the wrist. ``grasp_inset`` is then unused.
+        tilt_deg, friction, mass: the floor touches' tilt, the friction and the mass.
     """
     from ..geometry.support_geometry import load_mesh
 
@@ -229,6 +260,10 @@ def dish_from_mesh(mesh, name: str = "dish", *, grasp_inset: float = 0.012,
     v = np.asarray(mesh.vertices)
     radius = float(np.hypot(v[:, 0], v[:, 1]).max())
     depth = float(v[:, 2].max() - v[:, 2].min())
+    if grasp_frame is not None:
+        grasped, axis, centre, frame = _in_frame(mesh, _check_grasp_frame(grasp_frame, v))
+        return DishSpec(name, grasped, radius, depth, axis, centre, _floor_touches(tilt_deg),
+                        frame, friction, mass)
     if not (isinstance(grasp_inset, (int, float)) and 0 <= grasp_inset
             and radius - grasp_inset > 1e-6 * radius):
         raise ValueError(f"grasp_inset must be in [0, {radius:g}) (the rim's radius), got "

@@ -158,10 +158,14 @@ int64_t tg_wrist_model_linearize(
     double *gd_res = (double *)malloc(sizeof(double) * (size_t)(Bp + 1));
     double *u = (double *)malloc(sizeof(double) * (size_t)(k * n3 + 1));
     double *act = (double *)malloc(sizeof(double) * (size_t)(Bp + 1)); /* contact activity */
-    if (!gd_res || !u || !act) {
-        free(work); free(iwork); free(gd_res); free(u); free(act);
+    /* per step: the contacts with a non-zero activity (those the force solve sees; the
+     * others' columns of P are zero, their forces and tangents none) and their count */
+    int64_t *live = (int64_t *)malloc(sizeof(int64_t) * (size_t)(Bp + N + 1));
+    if (!gd_res || !u || !act || !live) {
+        free(work); free(iwork); free(gd_res); free(u); free(act); free(live);
         return -1;
     }
+    int64_t *n_live = live + Bp;
     int64_t rc = tg_gd_posed_mapped_f64(N, nthreads, gd_prm, X, k, dX, m_i, n_i, V_i, p_i, c_i,
                                         Xj, m_j, n_j, V_j, p_j, c_j, deg2, x0, sigma, normals,
                                         point, wi, wj, gd_iters, gd_res, gd_status, dsig, dx,
@@ -234,27 +238,55 @@ int64_t tg_wrist_model_linearize(
             ge[a] = s;
             pred[NM * e + a] = s; /* the whitened reading, for now */
         }
-        /* Q = Ps^T Ps + diag(w_rep D_inv^2), c = Ps^T gamma, Ps = P D_inv */
+        /* Q = Ps^T Ps + diag(w_rep D_inv^2), c = Ps^T gamma, Ps = P D_inv, over the live
+         * contacts only (compact index ci <-> i = 3 live[q] + comp; a contact beyond the
+         * horizon is a block of its own, decoupled from the readings: it changes no other
+         * contact's solution and takes no force) */
+        int64_t *le = live + e * m, nl = 0;
+        for (int64_t q = 0; q < m; ++q)
+            if (act[e * m + q] > 0) le[nl++] = q;
+        n_live[e] = nl;
+        const int64_t nc = 3 * nl;
         double *Qe = Q + (size_t)e * nn, *ce = c + (size_t)e * n3;
-        for (int64_t i = 0; i < n3; ++i) {
-            for (int64_t j = 0; j <= i; ++j) {
+        for (int64_t ci = 0; ci < nc; ++ci) {
+            const int64_t i = 3 * le[ci / 3] + ci % 3;
+            for (int64_t cj = 0; cj <= ci; ++cj) {
+                const int64_t j = 3 * le[cj / 3] + cj % 3;
                 double s = 0;
                 for (int a = 0; a < NM; ++a) s += Pe[a * n3 + i] * Pe[a * n3 + j];
                 s *= D_inv[i] * D_inv[j];
-                Qe[i * n3 + j] = Qe[j * n3 + i] = s;
+                Qe[ci * nc + cj] = Qe[cj * nc + ci] = s;
             }
             double pos = gaps[e * m + i / 3] > 0 ? gaps[e * m + i / 3] : 0;
-            Qe[i * n3 + i] += (k2 * pos * pos + reg) * D_inv[i] * D_inv[i];
+            Qe[ci * nc + ci] += (k2 * pos * pos + reg) * D_inv[i] * D_inv[i];
             double s = 0;
             for (int a = 0; a < NM; ++a) s += Pe[a * n3 + i] * ge[a];
-            ce[i] = s * D_inv[i];
-            if (f0) g0[e * n3 + i] = f0[e * n3 + i] / D_inv[i];
+            ce[ci] = s * D_inv[i];
+            if (f0) g0[e * n3 + ci] = f0[e * n3 + i] / D_inv[i];
         }
         taus[e] = smoothing;
     }
-    rc = tg_socp_solve(N, m, Q, c, taus, tau_rel, f0 ? g0 : 0, max_newton, warm_budget,
-                       socp_tols, g, z, tau_out, f_iters, force_status);
-    if (rc != 0) goto done;
+    int64_t all_live = 1;
+    for (int64_t e = 0; e < N; ++e) all_live &= n_live[e] == m;
+    if (all_live) {
+        rc = tg_socp_solve(N, m, Q, c, taus, tau_rel, f0 ? g0 : 0, max_newton, warm_budget,
+                           socp_tols, g, z, tau_out, f_iters, force_status);
+        if (rc != 0) goto done;
+    } else {
+        for (int64_t e = 0; e < N; ++e) {
+            if (n_live[e] == 0) { /* nothing within the horizon: no forces */
+                force_status[e] = 1;
+                tau_out[e] = smoothing;
+                f_iters[e] = 0;
+                continue;
+            }
+            rc = tg_socp_solve(1, n_live[e], Q + (size_t)e * nn, c + (size_t)e * n3, taus + e,
+                               tau_rel, f0 ? g0 + e * n3 : 0, max_newton, warm_budget,
+                               socp_tols, g + e * n3, z + e * n3, tau_out + e, f_iters + e,
+                               force_status + e);
+            if (rc != 0) goto done;
+        }
+    }
     /* the force tangents (NativeForces.jvp), the predictions and the residuals */
     const double sk1 = sqrt(k1);
     for (int64_t e = 0; e < N; ++e) {
@@ -262,9 +294,14 @@ int64_t tg_wrist_model_linearize(
         const double *Pe = P + (size_t)e * NM * n3, *dPe = dP + (size_t)e * k * NM * n3;
         const double *ge_w = pred + NM * e; /* the whitened reading */
         double *f = forces + e * n3, res[NM], Pf[NM];
+        const int64_t *le = live + e * m, nc = 3 * n_live[e];
         int conv = force_status[e] == 1; /* a failed problem: zero forces, flagged */
         for (int pass = 0; pass < 2; ++pass) {
-            for (int64_t i = 0; i < n3; ++i) f[i] = conv ? g[e * n3 + i] * D_inv[i] : 0.0;
+            for (int64_t i = 0; i < n3; ++i) f[i] = 0.0;
+            for (int64_t ci = 0; ci < nc && conv; ++ci) {
+                const int64_t i = 3 * le[ci / 3] + ci % 3;
+                f[i] = g[e * n3 + ci] * D_inv[i];
+            }
             for (int a = 0; a < NM; ++a) {
                 double s = 0;
                 for (int64_t i = 0; i < n3; ++i) s += Pe[a * n3 + i] * f[i];
@@ -272,7 +309,7 @@ int64_t tg_wrist_model_linearize(
                 res[a] = ge_w[a] - s;
             }
             for (int64_t i = 0; i < k * n3; ++i) u[i] = 0;
-            if (!conv || k == 0) break;
+            if (!conv || k == 0 || nc == 0) break;
             /* rhs = D_inv [dP^T res - P^T (dP f) - dw f], dw = 2 k2 relu(gap) dgap per cone */
             for (int64_t t = 0; t < k; ++t) {
                 const double *dPt = dPe + (size_t)t * NM * n3;
@@ -282,21 +319,33 @@ int64_t tg_wrist_model_linearize(
                     for (int64_t i = 0; i < n3; ++i) s += dPt[a * n3 + i] * f[i];
                     dPf[a] = s;
                 }
-                for (int64_t i = 0; i < n3; ++i) {
+                for (int64_t ci = 0; ci < nc; ++ci) {
+                    const int64_t i = 3 * le[ci / 3] + ci % 3;
                     double s = 0;
                     for (int a = 0; a < NM; ++a)
                         s += dPt[a * n3 + i] * res[a] - Pe[a * n3 + i] * dPf[a];
                     const int64_t b = e * m + i / 3;
                     double pos = gaps[b] > 0 ? gaps[b] : 0;
                     s -= 2 * k2 * pos * dsig[b * k + t] * f[i];
-                    rhs[t * n3 + i] = s * D_inv[i];
+                    rhs[t * nc + ci] = s * D_inv[i];
                 }
             }
-            /* one elimination for the k tangents */
-            int64_t bad = tg_socp_sensitivity_multi(1, m, k, Q + (size_t)e * nn, g + e * n3,
-                                                    z + e * n3, tau_out + e, rhs, u);
+            /* one elimination for the k tangents (compact), then spread to every contact */
+            int64_t bad = tg_socp_sensitivity_multi(1, nc / 3, k, Q + (size_t)e * nn,
+                                                    g + e * n3, z + e * n3, tau_out + e, rhs,
+                                                    u);
             if (bad < 0) { rc = -1; goto done; }
-            if (bad == 0) break;
+            if (bad == 0) {
+                for (int64_t t = k - 1; t >= 0; --t)
+                    for (int64_t ci = nc - 1; ci >= 0; --ci) {
+                        /* in place, last entries first: a target is never below its
+                         * source, nor a source still to be read */
+                        const double v = u[t * nc + ci];
+                        u[t * nc + ci] = 0.0;
+                        u[t * n3 + 3 * le[ci / 3] + ci % 3] = v;
+                    }
+                break;
+            }
             conv = 0; /* no derivatives: flagged as a numerical failure */
             force_status[e] = -1;
         }
@@ -328,6 +377,7 @@ done:
     free(gd_res);
     free(u);
     free(act);
+    free(live);
     return rc;
 }
 

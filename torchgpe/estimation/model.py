@@ -156,8 +156,7 @@ class ContactModel(nn.Module):
             come within it inside their bounds (:meth:`broad_phase`): the same estimate,
             in time that follows the pieces near the touches rather than the whole
             environment. ``inf`` (the default): every pair counts at every gap, as in
-            eq. 10, and nothing is dropped. 0.5 suits a mesh environment of many pieces
-            (:meth:`from_meshes`).
+            eq. 10, and nothing is dropped. :meth:`from_meshes` takes 0.25.
 
         The defaults of ``friction``, ``k1``, ``k2`` and ``smoothing`` are the values of
         the peg-in-hole experiments (:func:`torchgpe.datasets.peg_in_hole.nominal_model`,
@@ -255,6 +254,66 @@ class ContactModel(nn.Module):
         env = SupportCompound([SupportGeometry.fit_polytope(vertices(v), p)
                                for v in environment_polytopes])
         return cls(obj, env, parameterization, sensor, **kwargs)
+
+    @classmethod
+    def from_meshes(cls, object_mesh, environment, parameterization, sensor=None, *,
+                    tolerance: float | None = None, decompose_object: bool = False,
+                    decomposition: dict | None = None, floor_size: float = 0.6,
+                    horizon: float = 0.25, dtype=torch.float64, **kwargs) -> "ContactModel":
+        """A ready model from a user's own meshes: the held object and its environment.
+
+        Args:
+            object_mesh: the object, a ``trimesh.Trimesh`` or a file ``trimesh.load``
+                reads, in the object frame (the frame ``parameterization`` poses). Its
+                convex hull, within ``tolerance`` (:meth:`SupportGeometry.from_mesh`), or
+                with ``decompose_object`` its CoACD pieces.
+            environment: a mesh or file in the environment frame, decomposed into convex
+                pieces by CoACD (:meth:`SupportCompound.from_mesh_decomposition`, cached on
+                disk; a convex mesh stays one piece), or ``"floor"``: the plane z = 0 of
+                the environment frame (a cube of side ``floor_size`` below it, fitted at
+                p = 300, whose smoothed top face is flat to 0.2 mm over 10 cm).
+            parameterization: ``xi -> object pose`` in the holding frame (e.g.
+                :class:`PlanarGraspOffset`).
+            sensor: default :class:`WristForceTorqueSensor` at the holding frame.
+            tolerance: the bodies' relative support error (default 0.5%,
+                ``torchgpe.geometry.support_geometry.MESH_TOLERANCE``).
+            decomposition: arguments of :func:`torchgpe.geometry.convex_decomposition`
+                (``threshold``, ``cache_dir``, ...).
+            horizon: the contacts' horizon (0.25: a pair whose bodies must grow by a
+                quarter to touch takes no force, and one that must grow by an eighth its
+                full weight), with which the estimators drop the pairs that cannot touch
+                within their bounds.
+            kwargs: the constructor's (``friction``, ``k1``, ``k2``, ``smoothing``,
+                ``covariance``, ``environment_pose``, ...). Their defaults (mu = 0.5, k1 =
+                1e3, k2 = 3e2, smoothing 1e-3) are those of the peg-in-hole and
+                dish-placing experiments.
+
+        The growth centres are the pieces' centroids (of their kept vertices).
+        """
+        from ..geometry.support_geometry import MESH_TOLERANCE, load_mesh
+        from .sensors import WristForceTorqueSensor
+
+        tol = MESH_TOLERANCE if tolerance is None else tolerance
+        decomposition = dict(decomposition or {})
+        if decompose_object:
+            obj = SupportCompound.from_mesh_decomposition(load_mesh(object_mesh, "object_mesh"),
+                                                          tolerance=tol, dtype=dtype,
+                                                          **decomposition)
+        else:
+            obj = SupportGeometry.from_mesh(load_mesh(object_mesh, "object_mesh"),
+                                            tolerance=tol, dtype=dtype)
+        if isinstance(environment, str) and environment == "floor":
+            env = _floor(floor_size, dtype)
+        else:
+            mesh = load_mesh(environment, "environment")
+            if _is_convex(mesh):
+                env = SupportGeometry.from_mesh(mesh, tolerance=tol, dtype=dtype)
+            else:
+                env = SupportCompound.from_mesh_decomposition(mesh, tolerance=tol, dtype=dtype,
+                                                              **decomposition)
+        return cls(obj, env, parameterization,
+                   WristForceTorqueSensor() if sensor is None else sensor,
+                   horizon=horizon, **kwargs)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -670,6 +729,28 @@ class ContactModel(nn.Module):
             out = ModelOutput(residual, 0.5 * (residual * residual).sum(-1), f, pred, gap,
                               feats.normal.reshape(lt + feats.normal.shape[-3:]), conv)
         return out, J
+
+
+def _is_convex(mesh) -> bool:
+    """Whether a mesh is its own convex hull (to within 1e-6 of its size in volume)."""
+    try:
+        hull = mesh.convex_hull
+        return bool(mesh.is_watertight) and abs(hull.volume - mesh.volume) <= 1e-6 * hull.volume
+    except Exception:  # noqa: BLE001 - a degenerate mesh is decomposed (and checked) instead
+        return False
+
+
+def _floor(size: float, dtype) -> SupportGeometry:
+    """The plane z = 0 as a cube of side ``size`` below it, fitted at p = 300, its smoothed
+    top face at z = 0."""
+    if not (isinstance(size, (int, float)) and 0 < size < float("inf")):
+        raise ValueError(f"floor_size must be a finite number > 0, got {size!r}")
+    h = 0.5 * float(size)
+    box = torch.tensor([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)],
+                       dtype=dtype)
+    cube = SupportGeometry.fit_polytope(box, 300.0)
+    top = float(cube.support(torch.tensor([0.0, 0.0, 1.0], dtype=dtype)))
+    return SupportGeometry(cube.vertices - torch.tensor([0.0, 0.0, top], dtype=dtype), 300.0)
 
 
 def _gather_slots(t: torch.Tensor, piece_map: torch.Tensor, tail: int) -> torch.Tensor:

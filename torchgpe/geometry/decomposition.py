@@ -58,7 +58,9 @@ def convex_decomposition(mesh, *, threshold: float = 0.05, max_convex_hull: int 
     """Convex pieces of a mesh by CoACD: a list of (k_i x 3) vertex arrays.
 
     Args:
-        mesh: a ``trimesh.Trimesh`` (ideally watertight) or a ``(vertices, faces)`` pair.
+        mesh: a ``trimesh.Trimesh`` or a ``(vertices, faces)`` pair, watertight (a mesh
+            that is not raises a ``ValueError``, since CoACD's preprocessing would not
+            terminate; with ``preprocess_mode='off'`` it gives a ``UserWarning``).
         threshold: CoACD's concavity threshold (smaller: more, finer pieces).
         max_convex_hull: cap on the number of pieces (-1: none).
         seed: CoACD's random seed (its search is randomised).
@@ -81,15 +83,21 @@ def convex_decomposition(mesh, *, threshold: float = 0.05, max_convex_hull: int 
     faces = _check_faces(faces, len(vertices))
     if not threshold > 0:
         raise ValueError(f"threshold must be positive, got {threshold}")
-    if coacd_settings.get("preprocess_mode", "auto") != "off":
-        import trimesh
+    import trimesh
 
-        if not trimesh.Trimesh(vertices, faces, process=False).is_watertight:
+    if not trimesh.Trimesh(vertices, faces, process=False).is_watertight:
+        if coacd_settings.get("preprocess_mode", "auto") != "off":
             raise ValueError(
                 "mesh is not watertight (open edges or non-manifold): CoACD's preprocessing "
                 "does not terminate on such meshes. Close it first (e.g. "
                 "trimesh.repair.fill_holes), or pass preprocess_mode='off' to decompose "
                 "the surface as it is.")
+        import warnings
+
+        warnings.warn("mesh is not watertight (open edges or non-manifold): CoACD "
+                      "decomposes its surface as it is (preprocess_mode='off'), and a hole it "
+                      "does not close is filled in or lost. Check the pieces, or close the "
+                      "mesh first (trimesh.repair.fill_holes).", UserWarning, stacklevel=2)
     settings = dict(threshold=float(threshold), max_convex_hull=int(max_convex_hull),
                     seed=int(seed), **coacd_settings)
     path = None

@@ -248,8 +248,8 @@ def _approximation(hull: np.ndarray, c: np.ndarray, p, tolerance, max_vertices):
     else:
         k_max = _max_facet_vertices(kept)
         pv = max(10.0, math.log(max(k_max, 2)) / (2.0 * tolerance))
-        while True:
-            out = attempt(min(pv, _MAX_AUTO_P))
+        while True:  # (integral exponents: eq. 4's powers take the kernels' fast path)
+            out = attempt(float(math.ceil(min(pv, _MAX_AUTO_P))))
             if max(1.0 - out[2], out[3] - 1.0) <= tolerance or pv >= _MAX_AUTO_P:
                 break
             pv *= 1.25

@@ -1,0 +1,203 @@
+"""Benchmark: a user's own mesh scene against the Table I hole, in one run.
+
+The scene is built with trimesh: a 24 x 24 x 4 cm shape sorter (a plate with six holes:
+triangular, rectangular, elliptic, hexagonal, round and square, cut with manifold3d
+booleans), decomposed by CoACD into
+convex pieces (at least 25), and its three pegs (a triangular prism, a box, an elliptic
+cylinder), each held at an uncertain planar offset (3 mm, 3 deg) and touched three times
+on the rim of its own hole in MuJoCo, which collides the pieces themselves. Per peg:
+
+- time per estimate (one problem per call, 3 starts; PF50) of the all-default model
+  (``ContactModel.from_meshes``: bodies within 0.5% of the hulls, horizon 0.25) with the
+  broad phase, of the same model without it, and of the Table I rect peg's model on its
+  own data, interleaved dataset by dataset;
+- the culled estimate against the unculled one, on every dataset;
+- the median errors of the all-default model and of the peg-in-hole recipe
+  (``ContactModel.from_polytopes`` at p = 150) on the same data.
+
+    python benchmarks/bench_mesh_scene.py            # 3 pegs x 10 datasets
+    python benchmarks/bench_mesh_scene.py --quick    # 1 peg x 3 datasets
+
+Needs ``mujoco``, ``coacd`` and ``manifold3d``. The decomposition is cached on disk
+(``TORCHGPE_CACHE``). Writes ``experiments/results/bench_mesh_scene.{csv,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import time
+
+import numpy as np
+import torch
+
+import torchgpe as tg
+from torchgpe.datasets import peg_in_hole as pih
+from _results import write_results
+
+CLEARANCE = 1e-3
+HALF_HEIGHT = 0.05
+THRESHOLD = 0.1  # CoACD's concavity threshold for the plate
+
+
+def _ring(name: str) -> np.ndarray:
+    """The peg's cross-section (k, 2) about its centre."""
+    if name == "triangle":
+        a = np.arange(3) * 2 * np.pi / 3
+        return 0.022 * np.stack((np.cos(a), np.sin(a)), -1)
+    if name == "box":
+        return np.array([[0.016, 0.012], [-0.016, 0.012], [-0.016, -0.012], [0.016, -0.012]])
+    a = np.arange(24) * 2 * np.pi / 24
+    return np.stack((0.024 * np.cos(a), 0.014 * np.sin(a)), -1)
+
+
+HOLES = {"triangle": (-0.07, 0.06), "box": (0.07, 0.06), "ellipse": (0.0, -0.07)}
+# two more holes that no peg of the benchmark goes into, as on a toy shape sorter
+OTHER_HOLES = {(-0.075, -0.065): ("hexagon", 0.02), (0.075, -0.065): ("circle", 0.018),
+               (0.0, 0.0): ("square", 0.015)}
+
+
+def _prism(ring: np.ndarray, z0: float, z1: float) -> np.ndarray:
+    return np.concatenate((np.c_[ring, np.full(len(ring), z1)],
+                           np.c_[ring, np.full(len(ring), z0)]))
+
+
+def fixture_mesh():
+    """The shape sorter, its top at z = 0, watertight."""
+    import trimesh
+
+    plate = trimesh.creation.box((0.24, 0.24, 0.04)).apply_translation((0, 0, -0.02))
+    cutters = []
+    for name, (cx, cy) in HOLES.items():
+        inner = pih._offset_polygon(_ring(name), CLEARANCE) + np.array([cx, cy])
+        cutters.append(trimesh.convex.convex_hull(_prism(inner, -0.1, 0.05)))
+    for (cx, cy), (shape, r) in OTHER_HOLES.items():
+        k = {"hexagon": 6, "circle": 32, "square": 4}[shape]
+        a = np.arange(k) * 2 * np.pi / k + (np.pi / 4 if shape == "square" else 0.0)
+        ring = r * np.stack((np.cos(a), np.sin(a)), -1) + np.array([cx, cy])
+        cutters.append(trimesh.convex.convex_hull(_prism(ring, -0.1, 0.05)))
+    return trimesh.boolean.difference([plate] + cutters, engine="manifold")
+
+
+def peg_spec(name: str, pieces) -> pih.PegInHoleSpec:
+    """The peg, the fixture's pieces and three touches on its hole's rim."""
+    cx, cy = HOLES[name]
+    inner = pih._offset_polygon(_ring(name), CLEARANCE)
+    touches = [pih.Touch(t.tilt, (t.tip[0] + cx, t.tip[1] + cy, t.tip[2]), t.direction)
+               for t in pih._touches(float(inner[:, 0].max()) + 0.008,
+                                     float(inner[:, 1].max()) + 0.008, 10.0)]
+    return pih.PegInHoleSpec(name, _prism(_ring(name), -HALF_HEIGHT, HALF_HEIGHT),
+                             [np.asarray(p) for p in pieces], touches)
+
+
+def _estimate(est, fp, gamma):
+    t0 = time.perf_counter()
+    r = est(fp, gamma, generator=torch.Generator().manual_seed(0))
+    return r, time.perf_counter() - t0
+
+
+def _errors(r, xi):
+    d = (r.xi - xi).abs()
+    return 1e3 * float(d[:2].norm()), math.degrees(float(d[2]))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pegs", nargs="+", default=list(HOLES))
+    ap.add_argument("--datasets", type=int, default=10)
+    ap.add_argument("--std", type=float, default=1e-3, help="reading noise (low: 1e-3)")
+    ap.add_argument("--quick", action="store_true", help="1 peg, 3 datasets")
+    ap.add_argument("--out", default=os.path.join("experiments", "results"))
+    args = ap.parse_args()
+    if args.quick:
+        args.pegs, args.datasets = ["box"], 3
+    torch.set_num_threads(1)
+    from torchgpe.geometry import convex_decomposition
+
+    mesh = fixture_mesh()
+    decomposition = dict(threshold=THRESHOLD)
+    pieces = convex_decomposition(mesh, **decomposition)
+    print(f"fixture: {len(pieces)} CoACD pieces")
+    prior, bounds = pih.offset_prior()
+    table1 = pih.rect_peg()
+    t1_model = pih.nominal_model(table1)
+    t1_data = pih.generate_datasets(table1, args.datasets, seed=0)
+    t1_gamma = t1_data.noisy_gamma(args.std, torch.Generator().manual_seed(1))
+    rows = []
+    for name in args.pegs:
+        import trimesh
+
+        spec = peg_spec(name, pieces)
+        data = pih.generate_datasets(spec, args.datasets, seed=0)
+        gamma = data.noisy_gamma(args.std, torch.Generator().manual_seed(1))
+        peg_mesh = trimesh.convex.convex_hull(spec.peg_vertices)
+        param = spec.parameterization()
+        defaults = tg.ContactModel.from_meshes(peg_mesh, mesh, param, friction=spec.friction,
+                                               decomposition=decomposition)
+        recipe = tg.ContactModel.from_polytopes(spec.peg_vertices, spec.hole_pieces, param,
+                                                tg.WristForceTorqueSensor(), p=150.0,
+                                                friction=spec.friction)
+        models = {"defaults, broad phase": (defaults, True),
+                  "defaults, every pair": (defaults, False),
+                  "recipe p=150": (recipe, True), "Table I rect": (t1_model, True)}
+        est = {k: {m: tg.make_estimator(model, prior, m, bounds=bounds, broad_phase=bp,
+                                        **({"num_particles": 50} if m == "particle-filter"
+                                           else {}))
+                   for m in ("gauss-newton", "particle-filter")}
+               for k, (model, bp) in models.items()}
+        times = {(k, m): [] for k in models for m in ("gauss-newton", "particle-filter")}
+        errors = {k: [] for k in models}
+        pairs, diff = {}, 0.0
+        for i in range(len(data.xi)):  # interleaved, dataset by dataset
+            for m in ("gauss-newton", "particle-filter"):
+                out = {}
+                for k in models:
+                    fp, g, xi = ((t1_data.gripper_poses[i % len(t1_data.xi)],
+                                  t1_gamma[i % len(t1_data.xi)], t1_data.xi[i % len(t1_data.xi)])
+                                 if k == "Table I rect" else
+                                 (data.gripper_poses[i], gamma[i], data.xi[i]))
+                    if i == 0:
+                        _estimate(est[k][m], fp, g)  # warm-up
+                    r, dt = _estimate(est[k][m], fp, g)
+                    times[(k, m)].append(dt)
+                    out[k] = r
+                    if m == "gauss-newton":
+                        errors[k].append(_errors(r, xi))
+                        pairs[k] = r.contact_pairs
+                if m == "gauss-newton":
+                    diff = max(diff, float((out["defaults, broad phase"].xi
+                                            - out["defaults, every pair"].xi).abs().max()))
+        t1 = {m: statistics.median(times[("Table I rect", m)])
+              for m in ("gauss-newton", "particle-filter")}
+        for k in models:
+            gn = statistics.median(times[(k, "gauss-newton")])
+            pf = statistics.median(times[(k, "particle-filter")])
+            row = dict(peg=name, model=k, pieces=len(models[k][0].environment_geometry),
+                       pairs=pairs[k], gn_ms=1e3 * gn, gn_over_table1=gn / t1["gauss-newton"],
+                       pf50_ms=1e3 * pf, pf50_over_table1=pf / t1["particle-filter"],
+                       median_pos_err_mm=statistics.median(e[0] for e in errors[k]),
+                       median_rot_err_deg=statistics.median(e[1] for e in errors[k]),
+                       culled_vs_full_max_dxi=diff if k.startswith("defaults") else float("nan"))
+            rows.append(row)
+            print(f"{name:8s} {k:22s} pieces {row['pieces']:3d} pairs/step {row['pairs']:3d}  "
+                  f"GN {row['gn_ms']:7.1f} ms ({row['gn_over_table1']:5.2f}x Table I)  PF50 "
+                  f"{row['pf50_ms']:7.1f} ms ({row['pf50_over_table1']:5.2f}x)  err "
+                  f"{row['median_pos_err_mm']:.3f} mm {row['median_rot_err_deg']:.3f} deg")
+        print(f"{name:8s} culled against unculled: max |dxi| {diff:.2e}")
+    write_results(args.out, "bench_mesh_scene", rows, [
+        ("peg", "peg", "s"), ("model", "model", "s"), ("pieces", "pieces", "d"),
+        ("pairs/step", "pairs", "d"), ("GN ms", "gn_ms", ".1f"),
+        ("GN / Table I", "gn_over_table1", ".2f"), ("PF50 ms", "pf50_ms", ".1f"),
+        ("PF50 / Table I", "pf50_over_table1", ".2f"),
+        ("median pos. err. (mm)", "median_pos_err_mm", ".3f"),
+        ("median rot. err. (deg)", "median_rot_err_deg", ".3f"),
+        ("culled - full, max |dxi|", "culled_vs_full_max_dxi", ".1e")],
+        preamble=f"Mesh scene ({len(pieces)} CoACD pieces) against the Table I rect hole, "
+                 f"{args.datasets} datasets per peg, noise {args.std}, one thread, medians "
+                 "per estimate (one problem per call).")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,47 @@
+"""Your own meshes, end to end: two mesh files and readings made by the model itself, to the
+grasp-offset estimate and its covariance.
+
+    python examples/own_meshes.py
+"""
+import math
+import os
+import tempfile
+
+import numpy as np
+import torch
+import trimesh
+
+import torchgpe as tg
+
+# Two mesh files, as you would have them (made here with trimesh): a box held in the
+# gripper, and a step block (non-convex: CoACD cuts it into convex pieces, cached on disk).
+folder = tempfile.mkdtemp()
+object_file, block_file = os.path.join(folder, "box.stl"), os.path.join(folder, "step.stl")
+trimesh.creation.box((0.03, 0.02, 0.08)).export(object_file)
+profile = np.array([[-0.1, -0.04], [0.1, -0.04], [0.1, 0.03], [0.0, 0.03], [0.0, 0.0], [-0.1, 0.0]])
+step = trimesh.creation.extrude_triangulation(profile, [[0, 1, 4], [0, 4, 5], [1, 2, 4], [2, 3, 4]], 0.2)
+step.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1, 0, 0]))
+step.apply_translation((0, 0.1, 0)).export(block_file)
+
+# The model: the box 6 cm below the gripper at an unknown planar offset, the block below.
+grasp = tg.PlanarGraspOffset(torch.tensor([0.0, 0.0, -0.06, 1.0, 0.0, 0.0, 0.0], dtype=torch.float64))
+model = tg.ContactModel.from_meshes(object_file, block_file, grasp)
+
+# Four touches: the gripper tilted over the block, moved down until the box touches it.
+tilts = [(0.3, 0.1), (-0.3, 0.2), (0.2, -0.3), (-0.2, -0.3)]
+places = [(0.05, 0.0), (-0.05, 0.02), (-0.02, -0.03), (0.06, 0.03)]
+frames = torch.stack([torch.cat((torch.tensor([x, y, 0.2], dtype=torch.float64), tg.axis_angle_to_quaternion(
+    torch.tensor([a, b, 0.0], dtype=torch.float64)))) for (x, y), (a, b) in zip(places, tilts)])
+truth = torch.tensor([0.002, -0.001, math.radians(2.0)], dtype=torch.float64)
+touches = tg.simulate_readings(model, truth, frames, approach=[0.0, 0.0, -1.0], travel=0.3,
+                               noise_std=0.01, generator=torch.Generator().manual_seed(0))
+
+prior, bounds = tg.offset_prior([0.003, 0.003, math.radians(3.0)])
+estimator = tg.make_estimator(model, prior, bounds=bounds, covariance=True)
+result = estimator(touches.frame_poses, touches.gamma, generator=torch.Generator().manual_seed(1))
+std = result.covariance.diagonal().sqrt()
+print(f"{len(model.environment_geometry)} pieces, {result.contact_pairs} pairs per touch kept; "
+      f"status {tg.SolverStatus(int(result.status)).name}")
+for name, unit, k in (("x", "mm", 0), ("z", "mm", 1), ("theta", "deg", 2)):
+    f = 1e3 if unit == "mm" else 180 / math.pi
+    print(f"{name:5s} truth {f * truth[k]:7.3f} {unit}  estimate {f * result.xi[k]:7.3f} +- {f * std[k]:.3f}")
