@@ -27,11 +27,11 @@ step.apply_translation((0, 0.1, 0)).export(block_file)
 grasp = tg.PlanarGraspOffset(torch.tensor([0.0, 0.0, -0.06, 1.0, 0.0, 0.0, 0.0], dtype=torch.float64))
 model = tg.ContactModel.from_meshes(object_file, block_file, grasp)
 
-# Four touches: the gripper tilted over the block, moved down until the box touches it.
-tilts = [(0.3, 0.1), (-0.3, 0.2), (0.2, -0.3), (-0.2, -0.3)]
-places = [(0.05, 0.0), (-0.05, 0.02), (-0.02, -0.03), (0.06, 0.03)]
-frames = torch.stack([torch.cat((torch.tensor([x, y, 0.2], dtype=torch.float64), tg.axis_angle_to_quaternion(
-    torch.tensor([a, b, 0.0], dtype=torch.float64)))) for (x, y), (a, b) in zip(places, tilts)])
+# Four touches: the gripper (x, y, tilts) over the block, moved down until the box touches.
+touches = torch.tensor([[0.05, 0.0, 0.3, 0.1], [-0.05, 0.02, -0.3, 0.2], [-0.02, -0.03, 0.2, -0.3],
+                        [0.06, 0.03, -0.2, -0.3]], dtype=torch.float64)
+frames = torch.cat((touches[:, :2], torch.full((4, 1), 0.2, dtype=torch.float64),
+                    tg.axis_angle_to_quaternion(torch.cat((touches[:, 2:], torch.zeros(4, 1)), -1))), -1)
 truth = torch.tensor([0.002, -0.001, math.radians(2.0)], dtype=torch.float64)
 touches = tg.simulate_readings(model, truth, frames, approach=[0.0, 0.0, -1.0], travel=0.3,
                                noise_std=0.01, generator=torch.Generator().manual_seed(0))
@@ -42,6 +42,5 @@ result = estimator(touches.frame_poses, touches.gamma, generator=torch.Generator
 std = result.covariance.diagonal().sqrt()
 print(f"{len(model.environment_geometry)} pieces, {result.contact_pairs} pairs per touch kept; "
       f"status {tg.SolverStatus(int(result.status)).name}")
-for name, unit, k in (("x", "mm", 0), ("z", "mm", 1), ("theta", "deg", 2)):
-    f = 1e3 if unit == "mm" else 180 / math.pi
+for name, unit, f, k in (("x", "mm", 1e3, 0), ("z", "mm", 1e3, 1), ("theta", "deg", 180 / math.pi, 2)):
     print(f"{name:5s} truth {f * truth[k]:7.3f} {unit}  estimate {f * result.xi[k]:7.3f} +- {f * std[k]:.3f}")

@@ -160,12 +160,12 @@ int64_t tg_wrist_model_linearize(
     double *act = (double *)malloc(sizeof(double) * (size_t)(Bp + 1)); /* contact activity */
     /* per step: the contacts with a non-zero activity (those the force solve sees; the
      * others' columns of P are zero, their forces and tangents none) and their count */
-    int64_t *live = (int64_t *)malloc(sizeof(int64_t) * (size_t)(Bp + N + 1));
+    int64_t *live = (int64_t *)malloc(sizeof(int64_t) * (size_t)(Bp + N + n3 + 1));
     if (!gd_res || !u || !act || !live) {
         free(work); free(iwork); free(gd_res); free(u); free(act); free(live);
         return -1;
     }
-    int64_t *n_live = live + Bp;
+    int64_t *n_live = live + Bp, *full = n_live + N; /* full: compact -> full index */
     int64_t rc = tg_gd_posed_mapped_f64(N, nthreads, gd_prm, X, k, dX, m_i, n_i, V_i, p_i, c_i,
                                         Xj, m_j, n_j, V_j, p_j, c_j, deg2, x0, sigma, normals,
                                         point, wi, wj, gd_iters, gd_res, gd_status, dsig, dx,
@@ -247,11 +247,12 @@ int64_t tg_wrist_model_linearize(
             if (act[e * m + q] > 0) le[nl++] = q;
         n_live[e] = nl;
         const int64_t nc = 3 * nl;
+        for (int64_t ci = 0; ci < nc; ++ci) full[ci] = 3 * le[ci / 3] + ci % 3;
         double *Qe = Q + (size_t)e * nn, *ce = c + (size_t)e * n3;
         for (int64_t ci = 0; ci < nc; ++ci) {
-            const int64_t i = 3 * le[ci / 3] + ci % 3;
+            const int64_t i = full[ci];
             for (int64_t cj = 0; cj <= ci; ++cj) {
-                const int64_t j = 3 * le[cj / 3] + cj % 3;
+                const int64_t j = full[cj];
                 double s = 0;
                 for (int a = 0; a < NM; ++a) s += Pe[a * n3 + i] * Pe[a * n3 + j];
                 s *= D_inv[i] * D_inv[j];
