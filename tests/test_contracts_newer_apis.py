@@ -411,7 +411,8 @@ def test_convex_decomposition_warns_on_an_open_mesh_it_decomposes_as_it_is():
     box = trimesh.creation.box([1.0, 1.0, 1.0])
     open_box = (np.asarray(box.vertices), np.asarray(box.faces)[:-1])
     with pytest.warns(UserWarning, match="not watertight"):
-        pieces = convex_decomposition(open_box, cache_dir=False, preprocess_mode="off")
+        pieces = convex_decomposition(open_box, cache_dir=False, preprocess_mode="off",
+                                      threshold=0.5)
     assert len(pieces) >= 1
 
 

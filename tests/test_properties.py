@@ -81,10 +81,21 @@ def test_converged_elements_are_certified_in_float64(scene):
     oi, oj = pose_i[:, :3], pose_j[:, :3]  # the boxes' centres
     gap = ((oi + sigma[:, None] * (wi - oi)) - (oj + sigma[:, None] * (wj - oj))).norm(dim=-1)
     size = max(max(ext_i), max(ext_j)) * sigma.clamp_min(1.0)
-    # float32: a solution counts as converged only if its residual in float64 is within
-    # 50x float32's tolerance (1e-3); in units of the body size that is a few 1e-3
-    tol = 1e-6 if dtype == F64 else 5e-3
-    assert bool((gap[conv] <= tol * size[conv]).all()), (gap / size)[conv].max()
+    if dtype == F64:
+        assert bool((gap[conv] <= 1e-6 * size[conv]).all()), (gap / size)[conv].max()
+        return
+    # float32: the support points are too ill-conditioned to certify with (a 1e-7 turn of
+    # a 1000:1 plate's normal moves them by 1e-2 of its size; whether they passed depended
+    # on the normal's last bit, which varied from run to run). The growth factor is not:
+    # by polar duality sigma >= e.x / (h_i(x) + h_j(-x)) for every x (supports about the
+    # centres), with equality at the solution and an error quadratic in the normal's, so
+    # a converged sigma must equal the bound at its own normal to float32's tolerance.
+    e = oj - oi
+    h_i = ci.support(x, pose_i) - (x * oi).sum(-1)
+    h_j = cj.support(-x, pose_j) + (x * oj).sum(-1)
+    dual = (e * x).sum(-1) / (h_i + h_j)
+    err = (dual - sigma).abs() / sigma.clamp_min(1e-30)
+    assert bool((err[conv] <= 5e-3).all()), err[conv].max()
 
 
 @PROFILE
