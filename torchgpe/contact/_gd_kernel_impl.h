@@ -750,6 +750,9 @@ static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) 
     free(scratch);
 }
 
+/* tg_gd_posed over m_j slots per object pose, slot c of pose o being the environment piece
+ * piece_j[(o % map_rows) m_j + c] (V_j, p_j, c_j hold every piece): the pairs the broad
+ * phase kept at each step. piece_j NULL: slot c is piece c. */
 int64_t FN(tg_gd_posed_mapped)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
                                int64_t k, const REAL *dX, int64_t m_i, int64_t n_i,
                                const REAL *V_i, const REAL *p_i, const REAL *c_i,
@@ -758,7 +761,13 @@ int64_t FN(tg_gd_posed_mapped)(int64_t Bo, int64_t nthreads, const double *prm, 
                                REAL *sigma, REAL *x, REAL *point, REAL *wit_i, REAL *wit_j,
                                int64_t *iters, REAL *res, int64_t *status, REAL *d_sigma,
                                REAL *d_x, REAL *d_point, const int64_t *piece_j,
-                               int64_t map_rows);
+                               int64_t map_rows) {
+    FN(posed_t) job = {n_i > n_j ? n_i : n_j, k, m_i, n_i, m_j, n_j, prm, X, dX, V_i, p_i,
+                       c_i, Xj, V_j, p_j, c_j, x0, 7, 0, (REAL)deg2, sigma, x, point, wit_i,
+                       wit_j, res, d_sigma, d_x, d_point, iters, status, piece_j,
+                       map_rows > 0 ? map_rows : 1};
+    return FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
+}
 
 /* Bo object poses X (Bo, 7) against the environment pose Xj (7): every object piece (m_i,
  * centred vertices V_i (m_i, n_i, 3), exponents p_i, centres c_i (m_i, 3)) against every
@@ -778,24 +787,6 @@ int64_t FN(tg_gd_posed)(int64_t Bo, int64_t nthreads, const double *prm, const R
                                   wit_j, iters, res, status, d_sigma, d_x, d_point, 0, 1);
 }
 
-/* tg_gd_posed over m_j slots per object pose, slot c of pose o being the environment piece
- * piece_j[(o % map_rows) m_j + c] (V_j, p_j, c_j hold every piece): the pairs the broad
- * phase kept at each step. piece_j NULL: slot c is piece c. */
-int64_t FN(tg_gd_posed_mapped)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
-                               int64_t k, const REAL *dX, int64_t m_i, int64_t n_i,
-                               const REAL *V_i, const REAL *p_i, const REAL *c_i,
-                               const REAL *Xj, int64_t m_j, int64_t n_j, const REAL *V_j,
-                               const REAL *p_j, const REAL *c_j, double deg2, const REAL *x0,
-                               REAL *sigma, REAL *x, REAL *point, REAL *wit_i, REAL *wit_j,
-                               int64_t *iters, REAL *res, int64_t *status, REAL *d_sigma,
-                               REAL *d_x, REAL *d_point, const int64_t *piece_j,
-                               int64_t map_rows) {
-    FN(posed_t) job = {n_i > n_j ? n_i : n_j, k, m_i, n_i, m_j, n_j, prm, X, dX, V_i, p_i,
-                       c_i, Xj, V_j, p_j, c_j, x0, 7, 0, (REAL)deg2, sigma, x, point, wit_i,
-                       wit_j, res, d_sigma, d_x, d_point, iters, status, piece_j,
-                       map_rows > 0 ? map_rows : 1};
-    return FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
-}
 
 /* Solve B pairs on up to nthreads threads. Returns 0, or -1 if a workspace could not be
  * allocated (or a thread not started; its share then runs on the calling thread). */

@@ -358,23 +358,25 @@ class ContactModel(nn.Module):
         low, high = _as_box_pair(low, high, self.num_parameters, self.dtype)
         from ..geometry.pose import pose_apply, quaternion_to_matrix
 
-        s = 1.0 + self.horizon
-        F = self.sensor.frame_pose(frame_poses.detach().to(self.dtype))
+        s = 1.0 + self.horizon  # (on the CPU: a few small tensor ops per piece)
+        F = self.sensor.frame_pose(frame_poses.detach().to(self.dtype)).cpu()
         F = F.reshape(-1, T, 1, 7)  # (problems, T, 1, 7)
-        E = self.environment_pose.detach()
+        E = self.environment_pose.detach().cpu()
         R_env = quaternion_to_matrix(E[3:])
         axes = torch.cat((R_env.T, -R_env.T))  # (6, 3) the environment frame's axes
         obj = []  # per object piece: its grown hull's points' balls in the world, per step
         for pc in self.object_geometry.pieces:
             grow = s * float(pc.num_vertices) ** (1.0 / float(pc.p.detach()))
-            c = pc.center.detach()
-            mid, r = self.parameterization.reach(low, high,
-                                                 c + grow * pc.centered_vertices.detach())
-            obj.append((pose_apply(F, mid), r, pose_apply(F, c.unsqueeze(0))[..., 0, :]))
+            c = pc.center.detach().cpu()
+            mid, r = self.parameterization.reach(
+                low, high, (c + grow * pc.centered_vertices.detach().cpu()).to(
+                    self.environment_pose.device))
+            obj.append((pose_apply(F, mid.cpu()), r.cpu(),
+                        pose_apply(F, c.unsqueeze(0))[..., 0, :]))
         near = torch.zeros(T, n_env, dtype=torch.bool)
         for j, pc in enumerate(self.environment_geometry.pieces):
-            c_j = E[:3] + R_env @ pc.center.detach()
-            W = pc.centered_vertices.detach() @ R_env.T  # (n, 3) world-frame arms
+            c_j = E[:3] + R_env @ pc.center.detach().cpu()
+            W = pc.centered_vertices.detach().cpu() @ R_env.T  # (n, 3) world-frame arms
             beta_j = float(pc.num_vertices) ** (1.0 / float(pc.p.detach()))
             for Q, r, c_i in obj:  # Q (problems, T, n_i, 3), c_i (problems, T, 3)
                 d = c_j - c_i
@@ -519,17 +521,24 @@ class ContactModel(nn.Module):
             xi: (..., n_xi) parameters.
             frame_poses: (..., T, d) per-step data of the holding frame (as :meth:`forward`).
         """
+        xi, frame_poses = self.check_pose_data(xi, frame_poses)
+        return self._features(self._object_poses(xi, frame_poses))
+
+    def check_pose_data(self, xi, frame_poses):
+        """``(xi, frame_poses)`` as tensors, checked: ``xi (..., n_xi)`` and ``frame_poses
+        (..., T, d)`` finite, in the model's dtype, unit-normalisable quaternions for
+        poses, and as many steps as a culled model takes."""
         xi, frame_poses = as_tensor(xi), as_tensor(frame_poses)
         check_float_tensor("xi", xi, last_dims=(self.num_parameters,))
         check_float_tensor("frame_poses", frame_poses, last_dims=(self.sensor.frame_dim,),
                            min_ndim=2)
         if frame_poses.dtype != self.dtype or xi.dtype != self.dtype:
-            raise TypeError(f"xi and frame_poses must have the geometry's dtype {self.dtype}, "
+            raise TypeError(f"xi and frame_poses must have the model's dtype {self.dtype}, "
                             f"got {xi.dtype} and {frame_poses.dtype}")
         if self.sensor.frame_dim == 7:
             check_quaternions("frame_poses", frame_poses)
         self._check_steps(frame_poses)
-        return self._features(self._object_poses(xi, frame_poses))
+        return xi, frame_poses
 
     def gaps(self, xi: torch.Tensor, frame_poses: torch.Tensor) -> torch.Tensor:
         """(..., T, m) the gaps ``sigma - 1`` of every object/environment piece pair at

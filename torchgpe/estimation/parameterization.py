@@ -89,7 +89,7 @@ class PlanarGraspOffset(nn.Module):
         A point at distance ``rho`` from the closing axis (through the object origin)
         sweeps an arc of ``rho |theta_hi - theta_lo|``, whose chord from the middle is at
         most half of it; the translation adds half the box's diagonal in the plane."""
-        low, high = as_tensor(low).to(points.dtype), as_tensor(high).to(points.dtype)
+        low, high = as_tensor(low).to(points), as_tensor(high).to(points)
         mid = 0.5 * (low + high)
         centre = pose_apply(self.forward(mid).unsqueeze(-2), points)
         half = 0.5 * (high - low)

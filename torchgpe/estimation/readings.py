@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import torch
 
-from .._validation import as_tensor, check_float_tensor, check_quaternions
+from .._validation import as_tensor, check_float_tensor
 
 __all__ = ["SimulatedReadings", "simulate_readings"]
 
@@ -107,13 +107,7 @@ def simulate_readings(model, xi, frame_poses, forces=None, noise_std=0.0, genera
 
     if not isinstance(model, ContactModel):
         raise TypeError(f"model must be a ContactModel, got {type(model).__name__}")
-    xi, frame_poses = as_tensor(xi), as_tensor(frame_poses)
-    check_float_tensor("xi", xi, last_dims=(model.num_parameters,))
-    check_float_tensor("frame_poses", frame_poses, last_dims=(model.sensor.frame_dim,),
-                       min_ndim=2)
-    if xi.dtype != model.dtype or frame_poses.dtype != model.dtype:
-        raise TypeError(f"xi and frame_poses must have the model's dtype {model.dtype}, got "
-                        f"{xi.dtype} and {frame_poses.dtype}")
+    xi, frame_poses = model.check_pose_data(xi, frame_poses)
     for name, v in (("travel", travel), ("contact_gap", contact_gap)):
         if not (isinstance(v, (int, float)) and 0 < v < float("inf")):
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -138,8 +132,6 @@ def simulate_readings(model, xi, frame_poses, forces=None, noise_std=0.0, genera
     T, m, n = frame_poses.shape[-2], model.num_contacts, model.num_measurements
     frame_poses = frame_poses.detach().expand(lead + frame_poses.shape[-2:])
     xi = xi.detach()
-    if model.sensor.frame_dim == 7:
-        check_quaternions("frame_poses", frame_poses)
     hit = torch.ones(lead + (T,), dtype=torch.bool)
     if approach is not None:
         if model.sensor.frame_dim != 7:
