@@ -165,6 +165,8 @@ def test_culled_model_contract():
     culled = model.culled(near)
     assert culled.piece_map.shape == (3, 2) and culled.num_contacts == 2
     assert model.culled(near) is culled  # remembered
+    lone = torch.zeros(3, 6, dtype=torch.bool)  # no step can touch anything: one slot
+    assert model.culled(lone).piece_map.shape == (3, 1)
     assert model.culled(torch.ones(3, 6, dtype=torch.bool)) is model
     with pytest.raises(ValueError, match="steps"):
         culled(xi, fp[..., :2, :], gamma[..., :2, :])

@@ -407,7 +407,10 @@ class ContactModel(nn.Module):
         mu = layer.friction
         if not bool((mu == mu[0]).all()):
             near = near.any(0, keepdim=True).expand(near.shape)
-        near = near | ~near.any(-1, keepdim=True)  # a step that keeps nothing keeps all
+        # a step that can touch nothing keeps one piece (all of its pairs take no force)
+        first = torch.zeros_like(near)
+        first[:, 0] = True
+        near = near | (~near.any(-1, keepdim=True) & first)
         slots = int(near.sum(-1).max())
         if slots == n_env:
             return self
