@@ -476,7 +476,7 @@ class SupportGeometry(nn.Module):
         tolerance of the whole; ``p``, when not given, is the smallest on a 1.25x ladder
         (up to 2000) whose certified bulge fits the tolerance; the vertices are then scaled
         about the centre so that the error is split between inside and outside. A box
-        takes its 8 corners at about ``p = 140``, a 32-sided cylinder its 64 at about 350.
+        takes its 8 corners at ``p = 139``, a 32-sided cylinder (trimesh's) its 64 at 434.
 
         Args:
             points: (k x 3) points (or a mesh's vertices); only hull vertices are used.
