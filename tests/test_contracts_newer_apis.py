@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 import torchgpe as tg
 from torchgpe.estimation import GaussNewtonTracker, ParticleFilterTracker, whitened_model
-from torchgpe.estimation.model import _kernel_model_args, kernel_model_args
+from torchgpe.estimation.model import _compiled_model_args, compiled_model_args
 
 from estimation._problems import XI_TRUE, make_model, reference_problem, synthetic_problem
 
@@ -26,7 +26,7 @@ F64 = torch.float64
 
 def _same_args(a, b):
     return all(torch.equal(a[k], b[k]) for k in ("V_i", "p_i", "c_i", "V_j", "p_j", "c_j",
-                                                "pose_j", "D_inv"))
+                                                "pose_j", "cone_inverse"))
 
 
 # --------------------------------------------------------------- the kernel-argument cache
@@ -51,19 +51,19 @@ def _edit(model, route: str, factor: float):
 @pytest.mark.parametrize("route", ["data_mul", "data_assign", "numpy_view", "friction"])
 def test_kernel_arguments_follow_edits_that_bypass_the_version_counter(route):
     _, model = make_model()
-    kernel_model_args(model)
+    compiled_model_args(model)
     _edit(model, route, 1.05)
-    assert _same_args(kernel_model_args(model), _kernel_model_args(model))
+    assert _same_args(compiled_model_args(model), _compiled_model_args(model))
 
 
 def test_kernel_arguments_follow_vector_to_parameters():
     _, model = make_model(learnable=True)
-    kernel_model_args(model)
+    compiled_model_args(model)
     params = list(model.parameters())
     with torch.no_grad():
         torch.nn.utils.vector_to_parameters(
             1.03 * torch.nn.utils.parameters_to_vector(params), params)
-    assert _same_args(kernel_model_args(model), _kernel_model_args(model))
+    assert _same_args(compiled_model_args(model), _compiled_model_args(model))
 
 
 def test_a_deep_copy_edited_once_is_estimated_on_its_own_geometry():
@@ -116,7 +116,7 @@ def test_kernel_arguments_under_random_edit_streams(edits):
     for route, factor in edits:
         if route != "none":
             _edit(model, route, factor)
-        assert _same_args(kernel_model_args(model), _kernel_model_args(model))
+        assert _same_args(compiled_model_args(model), _compiled_model_args(model))
 
 
 # ----------------------------------------------------------------- joint-torque memo

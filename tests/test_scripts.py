@@ -64,6 +64,20 @@ def test_benchmark_quick(tmp_path):
                if r["speedup_over_reference"])
 
 
+def test_grasp_offset_6dof_quick(tmp_path):
+    pytest.importorskip("mujoco")
+    import csv
+    out = run("experiments/grasp_offset_6dof.py", "--quick", "--out", str(tmp_path), timeout=600)
+    assert "Ours" in out and "PF50" in out
+    with open(tmp_path / "grasp_offset_6dof_quick.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["shape", "noise", "method", "pos_err_mm", "rot_err_deg", "at_ms"]
+    assert len(rows) == 4 and {r["method"] for r in rows} == {"Ours", "PF50"}
+    low = {r["method"]: r for r in rows if r["noise"] == "low"}
+    assert float(low["Ours"]["pos_err_mm"]) < 1.0 and float(low["Ours"]["rot_err_deg"]) < 1.0
+    assert float(low["Ours"]["at_ms"]) < float(low["PF50"]["at_ms"])
+
+
 def test_estimation_benchmark_quick(tmp_path):
     import csv
 

@@ -11,7 +11,7 @@ from ._status import SolverStatus
 from .contact import GrowthDistance, GrowthDistanceResult, growth_distance
 from .estimation import (ContactModel, EstimationResult, GaussNewtonEstimator,
                          JointTorqueSensor, ParticleFilterEstimator, PlanarGraspOffset,
-                         PriorTerm, WristForceTorqueSensor, make_estimator, offset_prior,
+                         PoseOffset, PriorTerm, WristForceTorqueSensor, make_estimator, offset_prior,
                          simulate_readings, uniform_prior)
 from .forces import ContactForceLayer, ForceSolveError, contact_frame, wrench_map
 from .geometry import (SupportCompound, SupportGeometry, axis_angle_to_quaternion,
@@ -34,6 +34,7 @@ __all__ = [
     "contact_frame",
     "wrench_map",
     "ContactModel",
+    "PoseOffset",
     "PlanarGraspOffset",
     "PriorTerm",
     "WristForceTorqueSensor",

@@ -11,7 +11,10 @@ package is installed. Nothing is compiled at run time. The library is loaded onl
 - ``TORCHGPE_NO_CKERNEL`` is unset or ``0``.
 
 Otherwise every solver runs its pure-PyTorch path, which is also the path for non-CPU
-tensors and the reference the tests compare the kernels with. A missing or refused library
+tensors and the reference the tests compare the kernels with. The interface (status codes,
+shared constants, structures, every exported prototype) is declared once, in
+``_ckernels.h``; this module builds its ctypes structures (``STRUCTS``), signatures and
+``CONSTANTS`` from that header, and the C sources include it. A missing or refused library
 gives one ``RuntimeWarning`` that says why. ``calls`` counts kernel launches by name, so
 that tests can tell that a call really went through the kernel.
 """
@@ -22,75 +25,69 @@ import ctypes
 import hashlib
 import importlib.machinery
 import os
+import re
 import stat
 import warnings
 from collections import Counter
 from pathlib import Path
 
-__all__ = ["available", "library", "calls", "source_digest", "unavailable_reason"]
+__all__ = ["available", "library", "calls", "source_digest", "unavailable_reason", "CONSTANTS",
+           "STRUCTS"]
 
 _HERE = Path(__file__).parent
 #: the kernel sources (relative to the package), in digest order; setup.py builds these
 SOURCES = ("contact/_gd_kernel.c", "forces/_socp_kernel.c", "estimation/_model_kernel.c",
-           "contact/_gd_kernel_impl.h")
+           "contact/_gd_kernel_impl.h", "_ckernels.h")
 _lib: ctypes.CDLL | None = None
 _reason: str | None = None  # why the library is not used (None: not tried yet / loaded)
 _tried = False
 calls: Counter = Counter()
 
 _i64, _f64, _ptr = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
-# Signatures of every exported kernel: (restype, argtypes). A pointer is a tensor's
-# data_ptr(); shapes and dtypes are checked by the Python wrappers that call them.
-_SIGNATURES = {
-    "tg_socp_solve": (_i64, [_i64, _i64] + [_ptr] * 3 + [_f64] + [_ptr, _i64, _i64]
-                      + [_ptr] * 6),
-    "tg_socp_sensitivity": (_i64, [_i64, _i64] + [_ptr] * 6),
-    "tg_source_digest": (ctypes.c_char_p, []),
-    # tg_wrist_model_linearize(E, T, k, nthreads, gd_params, X, dX, m_i, n_i, V_i, p_i, c_i,
-    #   X_j, m_j, n_j, V_j, p_j, c_j, deg2, x0, S, gamma, W, D_inv, reg, smoothing, tau_rel,
-    #   max_newton, warm_budget, socp_tols, f0, k1, k2, horizon, piece_j, residual, J,
-    #   forces, pred, gaps, normals, gd_status, force_status)
-    "tg_wrist_model_linearize": (_i64, [_i64] * 4 + [_ptr] * 3 + [_i64, _i64] + [_ptr] * 4
-                                 + [_i64, _i64] + [_ptr] * 3 + [_f64] + [_ptr] * 5
-                                 + [_f64] * 3 + [_i64, _i64, _ptr, _ptr, _f64, _f64, _f64]
-                                 + [_ptr] * 9),
-    # tg_planar_wrist_lm(P, S, T, nthreads, gd_params, m_i, n_i, V_i, p_i, c_i, X_j, m_j, n_j,
-    #   V_j, p_j, c_j, deg2, nominal, axis, F, S, G, W, D_inv, reg, smoothing, tau_rel,
-    #   max_newton, warm_budget, socp_tols, k1, k2, horizon, piece_j, max_iterations, tol,
-    #   step_tol, damping,
-    #   C, factors, max_step, lower, upper, drop_starts, lambda_max, prior_mean, prior_U,
-    #   xi, res, cost, forces,
-    #   pred, gaps, normals, conv, iters, done, J or NULL)
-    "tg_planar_wrist_lm": (_i64, [_i64] * 4 + [_ptr] + [_i64] * 2 + [_ptr] * 4 + [_i64] * 2
-                           + [_ptr] * 3 + [_f64, _ptr, _i64] + [_ptr] * 5 + [_f64] * 3
-                           + [_i64] * 2 + [_ptr] + [_f64] * 3 + [_ptr, _i64] + [_f64] * 3
-                           + [_i64]
-                           + [_ptr] * 4 + [_i64, _f64] + [_ptr] * 13),
-}
-# tg_gd_solve_{f64,f32}(B, nthreads, params, dhat, R_i, V_i, n_i, V_i_stride, p_i,
-#   p_i_stride, R_j, V_j, n_j, V_j_stride, p_j, p_j_stride, x0, x, sig, iters, res,
-#   status, arm_i, arm_j, y, Ainv, xl_i, h_i, s_i, H_i, w_i, e_i, lu_i, xl_j, h_j, s_j,
-#   H_j, w_j, e_j, lu_j)
-_GD_ARGS = ([_i64, _i64, _ptr, _ptr, _ptr, _ptr, _i64, _i64, _ptr, _i64,
-             _ptr, _ptr, _i64, _i64, _ptr, _i64] + [_ptr] * 24)
-# tg_gd_posed_{f64,f32}(Bo, nthreads, params, X, k, dX, m_i, n_i, V_i, p_i, c_i, X_j, m_j,
-#   n_j, V_j, p_j, c_j, deg2, x0, sigma, x, point, witness_i, witness_j, iters, res,
-#   status, d_sigma, d_x, d_point)
-_GD_POSED_ARGS = ([_i64, _i64, _ptr, _ptr, _i64, _ptr, _i64, _i64, _ptr, _ptr, _ptr, _ptr,
-                   _i64, _i64, _ptr, _ptr, _ptr, _f64] + [_ptr] * 12)
-# tg_gd_pairs_{f64,f32}(Bo, nthreads, params, X, X_stride, Xj, Xj_stride, m_i, n_i, V_i,
-#   o_i, p_i, c_i, m_j, n_j, V_j, o_j, p_j, c_j, deg_rel, x0, sigma, x, point, witness_i,
-#   witness_j, iters, res, status)
-_GD_PAIRS_IN = ([_i64, _i64, _ptr, _ptr, _i64, _ptr, _i64, _i64, _i64] + [_ptr] * 4
-                + [_i64, _i64] + [_ptr] * 4 + [_f64])
-# tg_gd_pairs_vjp_{f64,f32}(<the inputs of tg_gd_pairs up to deg_rel>, sigma, x, status,
-#   g_sigma, g_x, g_point, g_witness_i, g_witness_j, gX, gXj, gV_i, gp_i, gV_j, gp_j)
-for _s in ("f64", "f32"):
-    _SIGNATURES[f"tg_gd_solve_{_s}"] = (_i64, _GD_ARGS)
-    _SIGNATURES[f"tg_gd_posed_{_s}"] = (_i64, _GD_POSED_ARGS)
-    _SIGNATURES[f"tg_gd_pairs_{_s}"] = (_i64, _GD_PAIRS_IN + [_ptr] * 9)
-    _SIGNATURES[f"tg_gd_pairs_vjp_{_s}"] = (_i64, _GD_PAIRS_IN + [_ptr] * 14)
+#: the one declaration of the compiled interface: constants, structures and prototypes
+HEADER = _HERE / "_ckernels.h"
+_C_TYPES = {"int64_t": _i64, "double": _f64}
 
+
+def _parse_header(text: str):
+    """``(constants, structures, signatures)`` from ``_ckernels.h``: ``#define TG_NAME
+    number`` lines, ``typedef struct {...} tg_name_t;`` blocks (ctypes Structures with the
+    same fields) and the prototypes of the exported functions."""
+    text = re.sub(r"/\*.*?\*/", " ", text, flags=re.S)
+    constants = {name: (int(v) if re.fullmatch(r"[+-]?\d+", v) else float(v))
+                 for name, v in re.findall(r"#define\s+(TG_\w+)\s+\(?([-+0-9.eE]+)\)?", text)}
+    structs: dict[str, type] = {}
+    for body, name in re.findall(r"typedef struct\s*\{(.*?)\}\s*(\w+)\s*;", text, flags=re.S):
+        fields = []
+        for decl in filter(None, (d.strip() for d in body.split(";"))):
+            base = re.match(r"(?:const\s+)?(\w+)", decl).group(1)
+            for item in decl[decl.index(base) + len(base):].split(","):
+                item = item.strip()
+                fields.append((item.lstrip("*").strip(), _ptr if item.startswith("*")
+                               else _C_TYPES[base]))
+        structs[name] = type(name, (ctypes.Structure,), {"_fields_": fields})
+
+    def ctype(decl: str):
+        decl = decl.strip()
+        base = re.match(r"(?:const\s+)?(\w+)", decl).group(1)
+        if "*" not in decl:
+            return _C_TYPES[base]
+        if base in structs:
+            return ctypes.POINTER(structs[base])
+        return ctypes.c_char_p if base == "char" else _ptr
+
+    signatures = {}
+    for ret, name, args in re.findall(r"^([\w ]+?\*?)\s*(tg_\w+)\(([^)]*)\);", text,
+                                      flags=re.M):
+        argtypes = [] if args.strip() in ("", "void") else [ctype(a) for a in args.split(",")]
+        signatures[name] = (ctype(ret), argtypes)
+    return constants, structs, signatures
+
+
+CONSTANTS, STRUCTS, _HEADER_SIGNATURES = _parse_header(HEADER.read_text())
+# Signatures of every exported kernel: (restype, argtypes); a pointer is a tensor's
+# data_ptr(), and shapes and dtypes are checked by the Python wrappers that call them.
+_SIGNATURES = dict(_HEADER_SIGNATURES)
 
 def source_digest() -> str:
     """Digest of the kernel sources in this package (the one ``setup.py`` embeds)."""

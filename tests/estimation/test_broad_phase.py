@@ -10,7 +10,6 @@ import torch
 
 import torchgpe as tg
 from torchgpe.estimation import PlanarGraspOffset, WristForceTorqueSensor, contact_activity
-from torchgpe.estimation import model as model_module
 
 F64 = torch.float64
 
@@ -87,7 +86,7 @@ def test_horizon_model_compiled_and_pytorch_paths_agree_and_match_forward_ad(mon
     torch.testing.assert_close(J, J_ad, rtol=1e-7, atol=1e-9 * float(J_ad.abs().max()))
     torch.testing.assert_close(o.forces, o_ad.forces, rtol=1e-8, atol=1e-10)
     if _kernels.available():
-        monkeypatch.setattr(model_module, "_fused_linearize_applies", lambda *a: False)
+        monkeypatch.setattr(model, "backend", "torch")
         o_e, J_e = model.linearize(starts, fp3, g3)
         # the compiled force solve leaves the contacts beyond the horizon out, the PyTorch
         # one keeps them as blocks of their own: one solution, to the solver's tolerance
@@ -144,11 +143,8 @@ def test_culled_estimate_equals_the_full_one(method, kwargs):
 
 
 def test_culled_estimate_equals_the_full_one_on_the_pytorch_path(monkeypatch):
-    import torchgpe.estimation.estimator as estimator_module
-
-    monkeypatch.setattr(model_module, "_fused_linearize_applies", lambda *a: False)
-    monkeypatch.setattr(estimator_module, "_compiled_lm_applies", lambda *a: False)
     model = _grid_model()
+    model.backend = "torch"
     xi, fp, gamma = _data(model, batch=1)
     culled = _estimates(model, "gauss-newton", xi, fp, gamma, True, num_starts=1)
     full = _estimates(model, "gauss-newton", xi, fp, gamma, False, num_starts=1)

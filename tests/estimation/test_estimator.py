@@ -301,9 +301,13 @@ def test_one_bad_problem_does_not_take_down_the_batch(method):
     assert res.xi.shape == (5, 3) and bool(torch.isfinite(res.xi).all())
     assert bool(torch.isfinite(res.cost).all())
     if method == "gauss-newton":  # (the PF's random draws depend on the batch)
+        # the compiled path is batch-independent to rounding; PyTorch's growth distance
+        # takes batch-size-dependent routes (a float32 presolve, compaction) that agree to
+        # its tolerance
+        atol = 1e-9 if res.backend == "compiled" else 1e-5
         for i in range(3):
             alone = est(fp[i], gamma[i], initial_xi=xi0[i])
-            torch.testing.assert_close(res.xi[i], alone.xi, rtol=0, atol=1e-9)
+            torch.testing.assert_close(res.xi[i], alone.xi, rtol=0, atol=atol)
 
 
 def test_estimation_status(problem):
@@ -360,23 +364,23 @@ def test_laplace_covariance_is_s2_inverse_fisher_of_the_reference_jacobian(probl
 def test_kernel_arguments_follow_the_model():
     """The compiled kernels' model arguments are remembered while the model is unchanged,
     and rebuilt when a body changes in place (an optimizer step) or k1 does."""
-    from torchgpe.estimation.model import kernel_model_args
+    from torchgpe.estimation.model import compiled_model_args
 
     _, model = make_model()
-    a = kernel_model_args(model)
-    assert kernel_model_args(model) is a
+    a = compiled_model_args(model)
+    assert compiled_model_args(model) is a
     with torch.no_grad():
         model.object_geometry.pieces[0].vertices.mul_(1.01)
-    b = kernel_model_args(model)
+    b = compiled_model_args(model)
     assert b is not a
     torch.testing.assert_close(b["V_i"], 1.01 * a["V_i"])
     model.k1 = 2 * model.k1
-    assert kernel_model_args(model)["k1"] == model.k1
+    assert compiled_model_args(model)["struct"].k1 == model.k1
     # a buffer replaced by a new tensor, even one of the same values and size
     piece = model.environment_geometry.pieces[0]
-    c = kernel_model_args(model)
+    c = compiled_model_args(model)
     piece.vertices = 1.02 * piece.vertices
-    d = kernel_model_args(model)
+    d = compiled_model_args(model)
     assert d is not c
     torch.testing.assert_close(d["V_j"][0, :piece.num_vertices],
                                piece.centered_vertices.to(torch.float64))

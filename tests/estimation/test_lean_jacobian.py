@@ -169,7 +169,6 @@ def test_auto_takes_the_lean_path_and_cvxpy_models_the_reference(monkeypatch):
 def test_compiled_model_kernel_matches_the_eager_lean_path(gen, peg, variant, monkeypatch):
     """The wrist-sensor model's linearize runs as one compiled call; it agrees with the
     eager lean path (which is checked against forward-mode AD above)."""
-    import torchgpe.estimation.model as model_module
     from torchgpe import _kernels
 
     if not _kernels.available():
@@ -183,12 +182,12 @@ def test_compiled_model_kernel_matches_the_eager_lean_path(gen, peg, variant, mo
     if variant == "warm":
         first, _ = model.linearize(xi + 1e-4, fp3, g3)
         kw = {"initial_normal": first.normals, "initial_forces": first.forces}
-    before = _kernels.calls["wrist_model_linearize"]
+    before = _kernels.calls["model_linearize"]
     o, J = model.linearize(xi, fp3, g3, **kw)
-    assert _kernels.calls["wrist_model_linearize"] == before + 1
-    monkeypatch.setattr(model_module, "_fused_linearize_applies", lambda *a: False)
+    assert _kernels.calls["model_linearize"] == before + 1
+    monkeypatch.setattr(model, "backend", "torch")
     o_e, J_e = model.linearize(xi, fp3, g3, **kw)
-    assert _kernels.calls["wrist_model_linearize"] == before + 1
+    assert _kernels.calls["model_linearize"] == before + 1
     _assert_linearizations_agree(o, J, o_e, J_e)
 
 
@@ -202,15 +201,6 @@ def _assert_linearizations_agree(o, J, o_ref, J_ref):
         a, b = getattr(o, name), getattr(o_ref, name)
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10 * max(float(b.abs().max()), 1.0))
     assert torch.equal(o.converged, o_ref.converged)
-
-
-def _python_paths(monkeypatch):
-    """Route the estimator and the model's inference to their PyTorch loops."""
-    import torchgpe.estimation.estimator as estimator_module
-    import torchgpe.estimation.model as model_module
-
-    monkeypatch.setattr(estimator_module, "_compiled_lm_applies", lambda *a: False)
-    monkeypatch.setattr(model_module, "_fused_linearize_applies", lambda *a: False)
 
 
 @pytest.mark.parametrize("peg", ["rect", "hexa"])
@@ -237,12 +227,12 @@ def test_compiled_estimator_matches_the_python_loop(peg, options, monkeypatch):
     runs = {}
     for mode in ("compiled", "python"):
         with pytest.MonkeyPatch.context() as mp:
-            if mode == "python":
-                _python_paths(mp)
-            before = _kernels.calls["planar_wrist_lm"]
+            if mode == "python":  # the PyTorch loop on the PyTorch model
+                mp.setattr(model, "backend", "torch")
+            before = _kernels.calls["lm_solve"]
             batch = est(fp, gamma, generator=torch.Generator().manual_seed(3))
             one = est(fp[2], gamma[2], generator=torch.Generator().manual_seed(4))
-            assert _kernels.calls["planar_wrist_lm"] - before == (2 if mode == "compiled" else 0)
+            assert _kernels.calls["lm_solve"] - before == (2 if mode == "compiled" else 0)
         runs[mode] = (batch, one)
     for a, b in zip(runs["compiled"], runs["python"]):
         torch.testing.assert_close(a.xi, b.xi, rtol=0, atol=1e-9)
@@ -262,12 +252,12 @@ def test_compiled_inference_matches_the_model_forward(gen, monkeypatch):
     spec, fp, gamma = _peg_data("hexa", 3)
     model = pih.nominal_model(spec)
     xi = 0.004 * torch.randn(3, 5, 3, generator=gen, dtype=F64)
-    before = _kernels.calls["wrist_model_linearize"]
+    before = _kernels.calls["model_linearize"]
     with torch.no_grad():
         fast = model(xi, fp.unsqueeze(-3), gamma.unsqueeze(-3))
-    assert _kernels.calls["wrist_model_linearize"] == before + 1
+    assert _kernels.calls["model_linearize"] == before + 1
     slow = model(xi.requires_grad_(), fp.unsqueeze(-3), gamma.unsqueeze(-3))
-    assert _kernels.calls["wrist_model_linearize"] == before + 1 and slow.cost.requires_grad
+    assert _kernels.calls["model_linearize"] == before + 1 and slow.cost.requires_grad
     for a, b in zip(fast, slow):
         b = b.detach()
         if a.is_floating_point():

@@ -84,7 +84,10 @@ def test_implicit_derivative_on_simulated_contact_data(make):
     fd = (up - down) / 2e-4
     # dz / d(z scale) is about the peg's half-height (0.05 m): a longer peg, a higher grasp
     assert bool((fd[:, 1] > 0.03).all())
-    torch.testing.assert_close(implicit, fd, rtol=0.03, atol=2e-4)
+    # the differences are as precise as the re-estimates: PyTorch's growth distance stops
+    # at its tolerance, about 1e-7 m of xi here, 5e-4 after the division by 2e-4
+    atol = 2e-4 if est.path()[0] == "compiled" else 1e-3
+    torch.testing.assert_close(implicit, fd, rtol=0.03, atol=atol)
 
 
 # ---------------------------------------------------------------- learnable reading weights

@@ -95,9 +95,10 @@ def test_prior_term_names_bad_input():
         model.with_terms([object()])
 
 
+@pytest.mark.skipif(not _kernels.available(), reason="kernels disabled")
 @pytest.mark.parametrize("peg", ["rect", "hexa"])
 def test_compiled_estimator_with_a_prior_takes_the_python_loops_steps(peg, monkeypatch):
-    """One PriorTerm runs inside the compiled LM (tg_planar_wrist_lm); it takes the same
+    """One PriorTerm runs inside the compiled LM (tg_lm_solve); it takes the same
     iterations as the PyTorch loop and lands within 1e-9 of it, on MuJoCo data; a second
     term, or another kind, makes it step aside."""
     spec = pih.rect_peg() if peg == "rect" else pih.hex_peg()
@@ -109,18 +110,15 @@ def test_compiled_estimator_with_a_prior_takes_the_python_loops_steps(peg, monke
     term = PriorTerm(mean, std=torch.tensor([2e-3, 2e-3, 0.03], dtype=F64))
     pm = model.with_terms([term])
 
-    def run():  # (explicit damping factors: "auto" picks per path)
-        est = tg.make_estimator(pm, prior, bounds=bounds, damping_factors=(1.0,))
+    def run(backend=None):  # (explicit damping factors: "auto" picks per path)
+        est = tg.make_estimator(pm, prior, bounds=bounds, damping_factors=(1.0,),
+                                backend=backend)
         return est(data.gripper_poses, gamma, generator=torch.Generator().manual_seed(1))
 
-    before = _kernels.calls["planar_wrist_lm"]
+    before = _kernels.calls["lm_solve"]
     r_c = run()
-    assert _kernels.calls["planar_wrist_lm"] == before + 1
-    import torchgpe.estimation.estimator as estimator_module
-
-    with monkeypatch.context() as mp:
-        mp.setattr(estimator_module, "_compiled_lm_applies", lambda *a: False)
-        r_p = run()
+    assert _kernels.calls["lm_solve"] == before + 1
+    r_p = run("torch")
     assert torch.equal(r_c.iterations, r_p.iterations) and torch.equal(r_c.status, r_p.status)
     torch.testing.assert_close(r_c.xi, r_p.xi, rtol=0, atol=1e-9)
     torch.testing.assert_close(r_c.cost, r_p.cost, rtol=1e-9, atol=0)
@@ -128,6 +126,6 @@ def test_compiled_estimator_with_a_prior_takes_the_python_loops_steps(peg, monke
                        model.parameterization, model.sensor, k1=model.k1, k2=model.k2,
                        environment_pose=model.environment_pose, force_layer=model.force_layer,
                        terms=[term, term])
-    before = _kernels.calls["planar_wrist_lm"]
+    before = _kernels.calls["lm_solve"]
     tg.make_estimator(two, prior, bounds=bounds)(data.gripper_poses[:1], gamma[:1])
-    assert _kernels.calls["planar_wrist_lm"] == before
+    assert _kernels.calls["lm_solve"] == before

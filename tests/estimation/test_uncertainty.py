@@ -189,6 +189,10 @@ def test_mahalanobis_and_errors():
 @pytest.mark.parametrize("path", ["compiled", "pytorch-loop"])
 @pytest.mark.parametrize("with_prior", [False, True])
 def test_covariance_comes_from_the_last_lm_jacobian(path, with_prior, monkeypatch):
+    from torchgpe import _kernels
+
+    if path == "compiled" and not _kernels.available():
+        pytest.skip("kernels disabled")
     """With covariance_from_last_step the covariance is built from the LM's own last
     Jacobian, not one more: it equals laplace_covariance at the estimate to the solvers'
     tolerance, on both paths, with and without a prior term (whose rows the compiled path
@@ -205,14 +209,13 @@ def test_covariance_comes_from_the_last_lm_jacobian(path, with_prior, monkeypatc
     fp, gamma = synthetic_problem(model, spec, XI_PEG[0])
     noisy = gamma + 0.05 * torch.randn((3,) + gamma.shape,
                                        generator=torch.Generator().manual_seed(3), dtype=F64)
-    if path == "pytorch-loop":
-        monkeypatch.setattr(est_mod, "_compiled_lm_applies", lambda *a: False)
     calls = []
     real = est_mod.model_jacobian
     monkeypatch.setattr(est_mod, "model_jacobian", lambda *a, **k: calls.append(1) or real(*a, **k))
     prior, bounds = pih.offset_prior()
     r = tg.make_estimator(model, prior, bounds=bounds, covariance=True,
-                          covariance_from_last_step=True)(
+                          covariance_from_last_step=True,
+                          backend="torch" if path == "pytorch-loop" else None)(
         fp, noisy, generator=torch.Generator().manual_seed(0))
     n_calls = len(calls)
     ref = laplace_covariance(model, r.xi.detach(), fp, noisy)

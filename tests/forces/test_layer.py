@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from torchgpe import _kernels
+from torchgpe import SolverStatus, _kernels
 from torchgpe.forces import ContactForceLayer, ForceSolveError, _ckernel
 from _helpers import make_generator, reference_path
 
@@ -226,6 +226,7 @@ def test_pytorch_path_gradcheck():
 
 
 def test_missing_kernels_fall_back_to_pytorch(monkeypatch):
+    monkeypatch.delenv("TORCHGPE_NO_CKERNEL", raising=False)
     monkeypatch.setattr(_kernels, "_tried", False)
     monkeypatch.setattr(_kernels, "_lib", None)
     monkeypatch.setattr(_kernels, "_library_path", lambda: None)
@@ -379,7 +380,7 @@ def test_native_solver_converges_on_badly_scaled_problems(kernel):
         smoothing = 0.0 if trial % 2 == 0 else 10 ** (6 * float(torch.rand(1, generator=gen)) - 6)
         g, z, tau, it, status = solve(Q, c, torch.full((B,), smoothing, dtype=F64),
                                       0.0 if smoothing else 1e-12, max_iter=300, warm_budget=8)
-        assert bool((status == 1).all()), (trial, status.tolist())
+        assert bool((status == SolverStatus.CONVERGED).all()), (trial, status.tolist())
         G, Z = g.view(B, m, 3), z.view(B, m, 3)
         for X in (G, Z):  # strictly inside every cone
             assert bool((X[..., 0] > X[..., 1:].norm(dim=-1)).all())

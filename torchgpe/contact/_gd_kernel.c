@@ -11,6 +11,8 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "../_ckernels.h"
+
 /* params[] layout (torchgpe/contact/_solver.py: kernel_params) */
 enum { P_TOL, P_STEP_TOL, P_ETA, P_DELTA0, P_DELTA_MAX, P_STEP_RESIDUAL_FACTOR,
        P_DIRECT_BUDGET, P_STAGE_BUDGET, P_STAGE_TOL, P_P0, P_P_FACTOR, P_MAX_ITERATIONS,

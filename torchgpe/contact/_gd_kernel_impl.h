@@ -310,9 +310,9 @@ static FN(outcome_t) FN(dogleg)(FN(pair_t) *P, REAL *x, int64_t max_it, REAL tol
         REAL rho = (fn2 - fn2t) / (pred >= tiny ? pred : tiny);
         if (!(isfinite(fn2t) && tt > 0)) rho = -1;
         int accept = rho > eta;
-        int grow = rho > (REAL)0.75 && step >= (REAL)0.99 * delta;
-        if (rho < (REAL)0.25)
-            delta = (REAL)0.25 * step;
+        int grow = rho > (REAL)TG_DOGLEG_GROW_ABOVE && step >= (REAL)TG_DOGLEG_AT_BOUNDARY * delta;
+        if (rho < (REAL)TG_DOGLEG_SHRINK_BELOW)
+            delta = (REAL)TG_DOGLEG_SHRINK_BELOW * step;
         else if (grow)
             delta = 2 * delta < delta_max ? 2 * delta : delta_max;
         if (accept) {

@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import torch
 
+from .. import _kernels
 from .._status import SolverStatus
 from .._validation import tolerance
 from ..geometry._support import SupportTerms, support_terms
@@ -40,6 +41,10 @@ __all__ = ["SolveResult", "SupportTerms", "solve_growth_distance", "posed_suppor
 _ETA = 1e-4  # minimum actual/predicted reduction ratio to accept a step
 _DELTA0 = 0.25
 _DELTA_MAX = 4.0
+# the trust region's update, shared with the compiled kernel (_ckernels.h)
+_SHRINK_BELOW = _kernels.CONSTANTS["TG_DOGLEG_SHRINK_BELOW"]
+_GROW_ABOVE = _kernels.CONSTANTS["TG_DOGLEG_GROW_ABOVE"]
+_AT_BOUNDARY = _kernels.CONSTANTS["TG_DOGLEG_AT_BOUNDARY"]
 _STEP_RESIDUAL_FACTOR = 50.0  # residual allowance of the MINPACK-style step test
 _DIRECT_BUDGET = 40  # iterations before an element is re-solved by continuation in p
 _STAGE_BUDGET = 20
@@ -218,7 +223,7 @@ def _support(body: _Body, x):
     lh = lM + torch.log(torch.exp_(z).sum(0)) / p
     lu = la.sub_(lh)
     e = torch.exp_(lu.mul_(p - 2.0).clamp_min_(zmin))
-    p_min = p if not isinstance(p, torch.Tensor) else float(p.min())
+    p_min = p if not isinstance(p, torch.Tensor) else (float(p.min()) if p.numel() else 3.0)
     if p_min < 3.0:
         e.mul_((a > 0).to(dtype))
     inv_h = torch.exp(-lh)
@@ -299,7 +304,7 @@ def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterati
         x_l = torch.where(good, x32 / x32.norm(dim=0), x_l)
     x, sig, it, res, status = _dogleg(d_l, Rij, bi, bj, x_l, first, tol)
     it = it + it32
-    p_max = max(float(p_i.max()), float(p_j.max()))
+    p_max = max(float(p_i.max()), float(p_j.max())) if p_i.numel() and p_j.numel() else 0.0
     retry = status != SolverStatus.CONVERGED
     if p_max > _P0 and bool(retry.any()):
         idx = retry.nonzero().squeeze(-1)
@@ -478,8 +483,8 @@ def _dogleg(d, Rij, bi: _Body, bj: _Body, x0, max_iterations: int, tol: float):
         ok = torch.isfinite(fn2t) & (tt > 0)
         rho = torch.where(ok, rho, torch.full_like(rho, -1.0))
         accept = rho > _ETA
-        grow = (rho > 0.75) & (step >= 0.99 * delta)
-        delta = torch.where(rho < 0.25, 0.25 * step,
+        grow = (rho > _GROW_ABOVE) & (step >= _AT_BOUNDARY * delta)
+        delta = torch.where(rho < _SHRINK_BELOW, _SHRINK_BELOW * step,
                             torch.where(grow, torch.clamp(2 * delta, max=_DELTA_MAX), delta))
         acc = accept.to(dtype)
         x = torch.lerp(x, xt, acc)

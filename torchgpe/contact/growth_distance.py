@@ -716,10 +716,10 @@ def growth_distance_tangent(geom_i, pose_i: torch.Tensor, dpose_i: torch.Tensor,
         raise ValueError(f"dpose_i must have shape pose_i.shape[:-1] + (k, 7), got "
                          f"{tuple(dpose_i.shape)} for pose_i {tuple(pose_i.shape)}")
     with torch.no_grad():
-        fused = _posed_on_kernel(geom_i, pose_i.detach(), dpose_i.detach(), geom_j,
-                                 pose_j.detach(), max_iterations, tol, initial_normal)
-        if fused is not None:  # the CPU kernel does it all, tangents included
-            result, (d_sigma, d_normal, d_point) = fused
+        compiled = _posed_on_kernel(geom_i, pose_i.detach(), dpose_i.detach(), geom_j,
+                                    pose_j.detach(), max_iterations, tol, initial_normal)
+        if compiled is not None:  # the CPU kernel does it all, tangents included
+            result, (d_sigma, d_normal, d_point) = compiled
             return result, d_sigma, d_normal, d_point
         pairs = _prepare(geom_i, pose_i.detach(), geom_j, pose_j.detach(), max_iterations, tol,
                          initial_normal, dpose_i=dpose_i.detach())

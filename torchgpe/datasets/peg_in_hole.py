@@ -312,8 +312,10 @@ def settle(model, data, seconds: float):
 
 def simulate_touches(spec: PegInHoleSpec, xi: np.ndarray, *, force_threshold: float = 20.0,
                      speed: float = 0.002, settle_s: float = 0.5,
-                     max_travel: float | None = None):
-    """Three guarded touches with the peg held at grasp offset ``xi`` (3,).
+                     max_travel: float | None = None, parameterization=None, touches=None):
+    """Guarded touches (default: the spec's three) with the peg held at grasp offset ``xi``
+    of ``parameterization`` (default: the spec's planar offset, ``xi`` (3,); a
+    :class:`~torchgpe.PoseOffset` for others, e.g. ``PoseOffset.full``, ``xi`` (6,)).
 
     Returns ``(gamma (T, 6), gripper_poses (T, 7), commanded (T, 7), num_contacts (T,))``:
     the settled force/torque readings, the settled gripper poses, the commanded (held)
@@ -322,10 +324,12 @@ def simulate_touches(spec: PegInHoleSpec, xi: np.ndarray, *, force_threshold: fl
     import mujoco
 
     max_travel = spec.max_travel if max_travel is None else max_travel
-    offset = spec.parameterization()(torch.as_tensor(xi, dtype=torch.float64)).numpy()
+    param = spec.parameterization() if parameterization is None else parameterization
+    with torch.no_grad():
+        offset = param(torch.as_tensor(xi, dtype=torch.float64)).numpy()
     model = mujoco.MjModel.from_xml_string(scene_xml(spec, offset))
     gammas, poses, commanded, ncon = [], [], [], []
-    for touch in spec.touches:
+    for touch in spec.touches if touches is None else touches:
         data = mujoco.MjData(model)
         start = _approach_pose(spec, touch)
         data.qpos[:7] = start

@@ -13,7 +13,7 @@ from .estimator import (EstimationResult, GaussNewtonEstimator, cost_gradient, c
                         uniform_prior)
 from .learning import DiagonalWhitener, LearnedInitializer, learnable_noise, train_initializer
 from .model import ContactModel, ModelOutput, contact_activity
-from .parameterization import PlanarGraspOffset
+from .parameterization import PlanarGraspOffset, PoseOffset
 from .particle_filter import ParticleFilterEstimator
 from .readings import SimulatedReadings, simulate_readings
 from .sensors import (JointTorqueSensor, LinkContactJointTorqueSensor, Sensor,
@@ -23,7 +23,7 @@ from .tracking import GaussNewtonTracker, ParticleFilterTracker, whitened_model
 from .uncertainty import (CovarianceCalibration, calibrate_covariance, chi2_quantile, coverage,
                           mahalanobis2)
 
-__all__ = ["PlanarGraspOffset", "Sensor", "WristForceTorqueSensor", "JointTorqueSensor",
+__all__ = ["PoseOffset", "PlanarGraspOffset", "Sensor", "WristForceTorqueSensor", "JointTorqueSensor",
            "LinkContactJointTorqueSensor", "ContactModel",
            "ModelOutput", "contact_activity", "simulate_readings", "SimulatedReadings",
            "offset_prior",

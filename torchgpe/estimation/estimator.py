@@ -14,7 +14,9 @@ import torch.autograd.forward_ad as fwAD
 from torch import nn
 
 from .._status import SolverStatus
+from ..backend import check_backend, select
 from .._validation import as_tensor, check_float_tensor, check_int, numbers_tensor
+from . import _lm
 from .model import ContactModel, ModelOutput
 
 __all__ = ["EstimationResult", "GaussNewtonEstimator", "model_jacobian", "cost_gradient",
@@ -55,6 +57,8 @@ class EstimationResult:
         contact_pairs: the object/environment piece pairs the estimator evaluated: those
             the broad phase kept (:meth:`ContactModel.broad_phase`), or all of them.
             ``forces`` always has every pair, zero for those dropped.
+        backend: the path the estimate took, ``"compiled"`` or ``"torch"``
+            (:func:`torchgpe.backend.select`; the particle filter's model evaluations).
     """
 
     xi: torch.Tensor
@@ -65,6 +69,7 @@ class EstimationResult:
     start_costs: torch.Tensor
     covariance: torch.Tensor | None = None
     contact_pairs: int | None = None
+    backend: str | None = None
 
     @property
     def converged(self) -> torch.Tensor:
@@ -355,6 +360,11 @@ class GaussNewtonEstimator(nn.Module):
             updates. That Jacobian comes from warm-started solves, so the covariance
             depends on the path to ``xi*`` at the solvers' tolerance (about 4e-6 relative
             measured); the default, a fresh Jacobian, is a function of ``xi*`` alone.
+        backend: ``"auto"``, ``"compiled"`` or ``"torch"``: the path of the whole estimate
+            (:func:`torchgpe.backend.select`, ``task="estimate"``); default: the model's
+            ``backend``. The compiled estimate is one call for every start of every
+            problem; the ``"torch"`` loop below is its specification, step for step.
+            ``EstimationResult.backend`` says which ran.
     """
 
     def __init__(self, model: ContactModel, prior, *, num_starts: int = 3,
@@ -362,8 +372,10 @@ class GaussNewtonEstimator(nn.Module):
                  damping: float = 1e-1, include_center: bool = True, bounds=None,
                  newton_polish: int = 0, max_step=None, drop_starts: bool = True,
                  damping_factors="auto", covariance: bool = False,
-                 covariance_from_last_step: bool = False, broad_phase: bool = True):
+                 covariance_from_last_step: bool = False, broad_phase: bool = True,
+                 backend: str | None = None):
         super().__init__()
+        self.backend = None if backend is None else check_backend(backend)
         self.broad_phase = bool(broad_phase)
         self.calibration = check_covariance_option(covariance)
         self.covariance = covariance is not False
@@ -400,6 +412,13 @@ class GaussNewtonEstimator(nn.Module):
             self.max_step = None
         register_bounds(self, bounds, model.num_parameters, model.dtype)
 
+    def path(self, model: ContactModel | None = None) -> tuple[str, str]:
+        """``("compiled" | "torch", reason)``: the path an estimate takes
+        (:func:`torchgpe.backend.select`)."""
+        model = self.model if model is None else model
+        backend = model.backend if self.backend is None else self.backend
+        return select(model, backend=backend, task="estimate")
+
     def initial_starts(self, batch, generator=None) -> torch.Tensor:
         device = self.model.environment_pose.device
         xi0 = self.prior(tuple(batch) + (self.num_starts,), generator, self.model.dtype)
@@ -418,103 +437,25 @@ class GaussNewtonEstimator(nn.Module):
         model = self.model if model is None else model
         fp, g = frame_poses.unsqueeze(-3), gamma.unsqueeze(-3)
         xi = xi0.clone()
-        if _compiled_lm_applies(model, xi):
+        if self.path(model)[0] == "compiled":
             res = self._solve_compiled(frame_poses, gamma, xi, self._factors(xi),
                                        return_jacobian, model)
             return res if return_jacobian else res[:4]
         out, J = model_jacobian(model, xi, fp, g)
-        lam = torch.full(xi.shape[:-1], self.damping, dtype=xi.dtype, device=xi.device)
-        nu = torch.full_like(lam, 2.0)
-        done = torch.zeros(xi.shape[:-1], dtype=torch.bool, device=xi.device)
-        dropped = torch.zeros_like(done)
-        iters = torch.zeros(xi.shape[:-1], dtype=torch.int64, device=xi.device)
-        n = xi.shape[-1]
-        f64 = torch.float64
-        eye = torch.eye(n, dtype=f64, device=xi.device)
-        factors = self._factors(xi)
-        max_factor = float(factors.max())
+        opts = _lm.Options(self.tol, self.step_tol, self._factors(xi), self.max_step,
+                           self.lower, self.upper, self.drop_starts)
+        fp_c, g_c = fp.unsqueeze(-3), g.unsqueeze(-3)  # against (..., S, C) trials
+
+        def evaluate(trials, out_c, J_c, active):
+            return self._trial(model, trials, fp_c, g_c, out_c, J_c, active)
+
+        state = _lm.init(xi, out, J, self.damping)
         for _ in range(self.max_iterations):
-            # the normal equations in float64 whatever the model's dtype: J^T J squares the
-            # condition number of J, whose columns mix units (N/m and N/rad)
-            J64, r64 = J.to(f64), out.residual.to(f64)
-            JtJ = J64.transpose(-1, -2) @ J64
-            Jtr = (J64.transpose(-1, -2) @ r64.unsqueeze(-1)).squeeze(-1)
-            D = JtJ.diagonal(dim1=-2, dim2=-1).clamp_min(1e-30)
-            # one damped step per candidate damping lam * factor (..., S, C, n): all the
-            # candidates' trials run in one batched model call, so a rejected long step
-            # does not cost an iteration when a shorter one succeeds
-            lam_c = lam.to(f64).unsqueeze(-1) * factors  # (..., S, C)
-            A = (JtJ.unsqueeze(-3) + lam_c[..., None, None] * torch.diag_embed(D).unsqueeze(-3)
-                 + (1e-14 * D.amax(-1))[..., None, None, None] * eye)
-            step = -torch.linalg.solve(A, Jtr[..., None, :, None].expand(
-                A.shape[:-1] + (1,))).squeeze(-1)
-            # the most the Gauss-Newton model can still gain: 1/2 g^T (J^T J)^-1 g
-            gn = torch.linalg.lstsq(JtJ + 1e-14 * torch.diag_embed(D), Jtr.unsqueeze(-1)).solution
-            model_gain = (0.5 * (Jtr * gn.squeeze(-1)).sum(-1)).to(xi.dtype)
-            step, Jtr, JtJ = step.to(xi.dtype), Jtr.to(xi.dtype), JtJ.to(xi.dtype)
-            # (a start whose contact features did not all converge has an untrusted cost:
-            # it may not stop, win or be dropped on it)
-            done = done | ((model_gain <= self.tol * out.cost) & out.converged)
-            if self.drop_starts and xi.ndim >= 2 and xi.shape[-2] > 1:
-                # a start whose cost, less all that its Gauss-Newton model can still gain,
-                # is above a converged start's cost cannot win: stop it
-                conv_cost = torch.where(done & ~dropped, out.trusted_cost,
-                                        torch.full_like(out.cost, float("inf")))
-                best = conv_cost.amin(-1, keepdim=True)
-                hopeless = ~done & out.converged & (out.cost - model_gain > best * (1 + 1e-9))
-                dropped = dropped | hopeless
-                done = done | hopeless
-            step = torch.where(done[..., None, None], torch.zeros_like(step), step)
-            if self.max_step is not None:  # a trust region on top of the damping
-                ratio = (step.abs() / self.max_step).amax(-1, keepdim=True)
-                step = step / ratio.clamp_min(1.0)
-            xc = xi.unsqueeze(-2)
-            if self.lower is not None:
-                step = (xc + step).clamp(self.lower, self.upper) - xc
-            cdim = xi.ndim - 1  # the candidates' dimension in every (..., S, C, ...) tensor
-            C = step.shape[-2]
-            out_c = ModelOutput(*(t.unsqueeze(cdim).expand(t.shape[:cdim] + (C,) + t.shape[cdim:])
-                                  for t in out))
-            J_c = J.unsqueeze(cdim).expand(J.shape[:cdim] + (C,) + J.shape[cdim:])
-            active = (~done).unsqueeze(-1).expand(step.shape[:-1])
-            trial, Jt = self._trial(model, xc + step, fp.unsqueeze(-3), g.unsqueeze(-3), out_c,
-                                    J_c, active)
-            predicted = -(step * Jtr.unsqueeze(-2)).sum(-1) - 0.5 * (
-                step * (step @ JtJ)).sum(-1)  # (..., S, C)
-            actual = out.trusted_cost.unsqueeze(-1) - trial.cost
-            # a trial whose contact features did not all converge is not trusted
-            ok = (actual > 0) & active & torch.isfinite(trial.cost) & trial.converged
-            pick = torch.where(ok, trial.cost, torch.full_like(trial.cost, float("inf"))
-                               ).argmin(-1, keepdim=True)  # (..., S, 1)
-
-            def chosen(t):  # (..., S, C, *tail) -> (..., S, *tail): the best candidate
-                idx = pick.reshape(pick.shape + (1,) * (t.ndim - pick.ndim))
-                return t.gather(cdim, idx.expand(t.shape[:cdim] + (1,) + t.shape[cdim + 1:])
-                                ).squeeze(cdim)
-
-            accept = ok.any(-1)
-            step, predicted, actual = chosen(step), chosen(predicted), chosen(actual)
-            trial = ModelOutput(*(chosen(t) for t in trial))
-            Jt = chosen(Jt)
-            lam_pick = chosen(lam_c).to(lam.dtype)
-            rho = actual / predicted.clamp_min(1e-300)
-            # Nielsen's damping update from the accepted candidate: shrink by up to 3 after
-            # a good step; after a rejection of all, grow past the largest by a doubling
-            # factor
-            shrink = torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3)
-            lam = torch.where(accept, lam_pick * shrink,
-                              torch.where(done, lam, lam * max_factor * nu))
-            nu = torch.where(accept, torch.full_like(nu, 2.0), torch.where(done, nu, 2 * nu))
-            lam = lam.clamp(1e-12, _LAMBDA_MAX)
-            small_decrease = accept & (actual <= self.tol * out.cost)
-            tiny_step = step.abs().amax(-1) <= self.step_tol
-            xi = torch.where(accept.unsqueeze(-1), xi + step, xi)
-            out = ModelOutput(*(torch.where(_expand(accept, a), b, a) for a, b in zip(out, trial)))
-            J = torch.where(accept[..., None, None], Jt, J)
-            iters = iters + (~done).to(torch.int64)
-            done = done | small_decrease | tiny_step | (lam >= _LAMBDA_MAX)
-            if bool(done.all()):
+            state = _lm.step(state, evaluate, opts)
+            if bool(state.done.all()):
                 break
+        xi, out, iters, J = state.xi, state.out, state.iterations, state.J
+        done, dropped = state.done, state.dropped
         if return_jacobian:
             return xi, out, iters, done & ~dropped, J
         return xi, out, iters, done & ~dropped
@@ -523,40 +464,38 @@ class GaussNewtonEstimator(nn.Module):
         factors = self.damping_factors
         if isinstance(factors, str):  # "auto": candidates pay where the solves are overhead-bound
             small = xi.numel() // xi.shape[-1] <= _SMALL_BATCH
-            factors = _SMALL_BATCH_FACTORS if small and not _compiled_lm_applies(
-                self.model, xi) else (1.0,)
+            factors = _SMALL_BATCH_FACTORS if small and self.path()[0] != "compiled" else (1.0,)
         return torch.as_tensor(factors, dtype=torch.float64, device=xi.device).reshape(-1)
 
     def _solve_compiled(self, frame_poses, gamma, xi, factors, return_jacobian=False,
                         model=None):
         """:meth:`solve` as one call of the compiled estimator (``_model_kernel.c``,
-        ``tg_planar_wrist_lm``): the same iteration, step for step, for a float64 CPU model
-        with a :class:`PlanarGraspOffset` and a wrist force/torque sensor (tested against
-        the loop in :meth:`solve`)."""
+        ``tg_lm_solve``): the same iteration, step for step, on the compiled model with a
+        :class:`PoseOffset` (tested against the loop in :meth:`solve`)."""
+        import ctypes
+
         from .. import _kernels
-        from .model import _ptr, kernel_model_args, kernel_output
+        from .model import _ptr, compiled_model_args, compiled_output, compiled_steps
 
         model, f64 = self.model if model is None else model, torch.float64
         batch, S, n = xi.shape[:-2], xi.shape[-2], xi.shape[-1]
-        T = frame_poses.shape[-2]
+        T, nr = frame_poses.shape[-2], model.num_measurements
         P = 1
         for d in batch:
             P *= d
-        F = frame_poses.to(f64).expand(batch + (T, 7)).reshape(P, T, 7).contiguous()
-        sensor_poses = model.sensor.sensor_pose(F).contiguous()
-        G = gamma.to(f64).expand(batch + (T, model.num_measurements)).reshape(
-            P, T, model.num_measurements).contiguous()
-        a = kernel_model_args(model)
-        m_i = a["V_i"].shape[0]
-        m_j = a["V_j"].shape[0] if model.piece_map is None else model.piece_map.shape[1]
-        m, E = m_i * m_j, P * S
-        R = T * (model.num_measurements + m)
+        frames = frame_poses.expand(batch + frame_poses.shape[-2:])
+        F = model.sensor.frame_pose(frames).to(f64).reshape(P, T, 7).contiguous()
+        steps, keep = compiled_steps(model, frames, gamma.expand(batch + (T, nr)), P * T)
+        a = compiled_model_args(model)
+        m, E = a["m_i"] * a["m_j"], P * S
+        R = T * (nr + m)
         param = model.parameterization
         nominal = param.nominal.to(f64).contiguous()
+        basis = param.basis.to(f64).contiguous()
         xi = xi.to(f64).reshape(E, n).contiguous().clone()
         new = xi.new_empty
         res, cost, forces = new(E, R), new(E), new(E, T, 3 * m)
-        pred, gaps, normals = new(E, T, model.num_measurements), new(E, T, m), new(E, T, m, 3)
+        pred, gaps, normals = new(E, T, nr), new(E, T, m), new(E, T, m, 3)
         conv, iters, done = (torch.empty(E, dtype=torch.int64) for _ in range(3))
         J = new(E, R, n) if return_jacobian else None
         max_step = None if self.max_step is None else self.max_step.to(f64).contiguous()
@@ -564,7 +503,7 @@ class GaussNewtonEstimator(nn.Module):
         upper = None if self.upper is None else self.upper.to(f64).contiguous()
         factors = factors.to(f64).contiguous()
         prior_mean = prior_U = None
-        if len(model.terms):  # one PriorTerm (_compiled_lm_applies)
+        if len(model.terms):  # one PriorTerm (torchgpe.backend)
             term = model.terms[0]
             if term.mean.shape != (n,) or term.sqrt_precision.shape != (n, n):
                 raise ValueError(f"the model's PriorTerm must have mean ({n},) and precision "
@@ -572,28 +511,26 @@ class GaussNewtonEstimator(nn.Module):
                                  f"{tuple(term.sqrt_precision.shape)}")
             prior_mean = term.mean.detach().to(f64).expand(P, n).contiguous()
             prior_U = term.sqrt_precision.to(f64).contiguous()
-        _kernels.calls["planar_wrist_lm"] += 1
-        rc = _kernels.library().tg_planar_wrist_lm(
-            P, S, T, torch.get_num_threads(), a["gd_params"], m_i, a["V_i"].shape[1],
-            a["V_i"].data_ptr(), a["p_i"].data_ptr(), a["c_i"].data_ptr(),
-            a["pose_j"].data_ptr(), m_j, a["V_j"].shape[1], a["V_j"].data_ptr(),
-            a["p_j"].data_ptr(), a["c_j"].data_ptr(), a["deg2"], nominal.data_ptr(),
-            param.closing_axis, F.data_ptr(), sensor_poses.data_ptr(), G.data_ptr(),
-            _ptr(a["W"]), a["D_inv"].data_ptr(), a["reg"], a["smoothing"], a["tau_rel"],
-            a["max_newton"], a["warm_budget"], a["socp_tols"], a["k1"], a["k2"], a["horizon"],
-            _ptr(model.piece_map), self.max_iterations, self.tol, self.step_tol, self.damping, factors.numel(),
-            factors.data_ptr(), _ptr(max_step), _ptr(lower), _ptr(upper),
-            int(self.drop_starts), _LAMBDA_MAX, _ptr(prior_mean), _ptr(prior_U),
-            xi.data_ptr(), res.data_ptr(),
-            cost.data_ptr(), forces.data_ptr(), pred.data_ptr(), gaps.data_ptr(),
-            normals.data_ptr(), conv.data_ptr(), iters.data_ptr(), done.data_ptr(), _ptr(J))
+        options = _kernels.STRUCTS["tg_lm_options_t"](
+            num_parameters=n, nominal=nominal.data_ptr(), basis=basis.data_ptr(),
+            max_iterations=self.max_iterations, tol=self.tol, step_tol=self.step_tol,
+            damping=self.damping, num_factors=factors.numel(), factors=factors.data_ptr(),
+            max_step=_ptr(max_step), lower=_ptr(lower), upper=_ptr(upper),
+            drop_starts=int(self.drop_starts), prior_mean=_ptr(prior_mean),
+            prior_sqrt_precision=_ptr(prior_U))
+        out = _kernels.STRUCTS["tg_lm_out_t"](*(_ptr(t) for t in (
+            res, cost, forces, pred, gaps, normals, J, conv, iters, done)))
+        _kernels.calls["lm_solve"] += 1
+        rc = _kernels.library().tg_lm_solve(ctypes.byref(a["struct"]), ctypes.byref(options),
+                                            P, S, T, F.data_ptr(), ctypes.byref(steps),
+                                            xi.data_ptr(), ctypes.byref(out))
         if rc != 0:
             raise MemoryError("the compiled estimator could not allocate its workspace")
         lead = batch + (S,)
-        out = kernel_output(model, res.reshape(lead + (R,)), forces.reshape(lead + (T, 3 * m)),
-                            pred.reshape(lead + (T, model.num_measurements)),
-                            gaps.reshape(lead + (T, m)),
-                            normals.reshape(lead + (T, m_i, m_j, 3)), conv.bool().reshape(lead))
+        out = compiled_output(model, res.reshape(lead + (R,)), forces.reshape(lead + (T, 3 * m)),
+                              pred.reshape(lead + (T, nr)), gaps.reshape(lead + (T, m)),
+                              normals.reshape(lead + (T, a["m_i"], a["m_j"], 3)),
+                              conv.bool().reshape(lead))
         xi = xi.reshape(lead + (n,))
         if J is not None:
             J = J.reshape(lead + (R, n)).to(model.dtype)
@@ -707,31 +644,11 @@ class GaussNewtonEstimator(nn.Module):
         return EstimationResult(xi=xi_best, forces=full_forces(full, model, forces), cost=cost,
                                 status=estimation_status(pick(done), pick(out.converged)),
                                 iterations=pick(iters), start_costs=out.cost, covariance=cov,
-                                contact_pairs=model.num_contacts)
+                                contact_pairs=model.num_contacts, backend=self.path(model)[0])
 
 
-_LAMBDA_MAX = 1e10
-
-
-def _compiled_lm_applies(model, xi) -> bool:
-    """Whether :meth:`GaussNewtonEstimator.solve` runs as one compiled call: the compiled
-    model kernel applies and the parameterization is a :class:`PlanarGraspOffset`."""
-    from .model import _fused_linearize_applies
-    from .parameterization import PlanarGraspOffset
-
-    from .terms import PriorTerm
-
-    terms_ok = len(model.terms) == 0 or (len(model.terms) == 1
-                                          and type(model.terms[0]) is PriorTerm)
-    return (type(model.parameterization) is PlanarGraspOffset and xi.ndim >= 2
-            and model.force_layer.on_failure == "flag" and terms_ok
-            and _fused_linearize_applies(model, xi))
 _SMALL_BATCH = 16  # starts in all, up to which damping_factors="auto" tries candidates
 _SMALL_BATCH_FACTORS = (0.125, 1.0, 8.0)
-
-
-def _expand(mask, t):
-    return mask.reshape(mask.shape + (1,) * (t.ndim - mask.ndim))
 
 
 def cost_gradient(model: ContactModel, xi, frame_poses, gamma, **kwargs):

@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from .._status import SolverStatus
+from ..backend import check_backend, select
 from .._validation import (as_tensor, broadcast_batch, check_float_tensor,
                            check_quaternions, check_same_dtype_device, scale)
 from ..contact.growth_distance import _differentiable, growth_distance, growth_distance_tangent
@@ -166,6 +167,9 @@ class ContactModel(nn.Module):
         force_layer: optional prebuilt ``ContactForceLayer`` (default: native backend,
             which has forward-mode derivatives for Gauss-Newton Jacobians).
         num_parameters: ``n_xi`` when ``parameterization`` has no such attribute.
+        backend: ``"auto"`` (default), ``"compiled"`` or ``"torch"``: the path of
+            :meth:`linearize` and of the values-only forward (:func:`torchgpe.backend.select`
+            decides it and says why; autograd through the model always runs on PyTorch).
     """
 
     def __init__(self, object_geometry, environment_geometry, parameterization: Callable,
@@ -173,8 +177,9 @@ class ContactModel(nn.Module):
                  k2: float = 3e2, smoothing: float = 1e-3, horizon: float = float("inf"),
                  covariance=None, environment_pose: torch.Tensor | None = None,
                  force_layer: ContactForceLayer | None = None, num_parameters: int | None = None,
-                 terms=()):
+                 terms=(), backend: str = "auto"):
         super().__init__()
+        self.backend = check_backend(backend)
         self.object_geometry = _as_compound("object_geometry", object_geometry)
         self.environment_geometry = _as_compound("environment_geometry", environment_geometry)
         check_same_dtype_device("object_geometry", self.object_geometry.stacked()[0],
@@ -487,6 +492,17 @@ class ContactModel(nn.Module):
         out = self._contacts(xi, frame_poses, gamma, initial_normal, initial_forces)
         return self._with_terms(xi, out)[0]
 
+    def path(self, X: torch.Tensor | None = None) -> tuple[str, str]:
+        """``("compiled" | "torch", reason)``: the path of :meth:`linearize` (and of the
+        values-only forward) on this model, for object poses ``X`` where given
+        (:func:`torchgpe.backend.select`)."""
+        if X is not None and (X.device.type != "cpu" or X.dtype != torch.float64):
+            if self.backend == "compiled":
+                raise ValueError(f"backend='compiled' cannot run this model: its inputs are "
+                                 f"{X.dtype} on {X.device} (compiled: float64 on the CPU)")
+            return "torch", f"the inputs are {X.dtype} on {X.device}"
+        return select(self, backend=self.backend)
+
     def _check_steps(self, frame_poses) -> None:
         if self.piece_map is not None and frame_poses.shape[-2] != self.piece_map.shape[0]:
             raise ValueError(f"this culled model is for {self.piece_map.shape[0]} steps "
@@ -573,11 +589,11 @@ class ContactModel(nn.Module):
 
     def _contacts(self, xi, frame_poses, gamma, initial_normal, initial_forces) -> ModelOutput:
         X = self._object_poses(xi, frame_poses)
-        if _fused_linearize_applies(self, X) and not _differentiable(
-                [X, gamma] + list(self.parameters()) + list(self.buffers())):
+        if not _differentiable([X, gamma] + list(self.parameters()) + list(
+                self.buffers())) and self.path(X)[0] == "compiled":
             # values only (inference, the particle filter): one call of the compiled model
-            return _fused_linearize(self, X, X.new_empty(X.shape[:-1] + (0, 7)), frame_poses,
-                                    gamma, initial_normal, initial_forces)[0]
+            return _compiled_linearize(self, X, X.new_empty(X.shape[:-1] + (0, 7)),
+                                       frame_poses, gamma, initial_normal, initial_forces)[0]
         feats, P, g, w, a3 = self._force_problem(X, frame_poses, gamma, initial_normal)
         lead, m = feats.sigma.shape[:-2], self.num_contacts  # (..., T)
         gap = feats.gap.reshape(lead + (m,))
@@ -687,9 +703,9 @@ class ContactModel(nn.Module):
             X, dX = pose_compose_tangent(poses.expand(lead + (T, 7)),
                                          pose.unsqueeze(-2).expand(lead + (T, 7)),
                                          dpose.unsqueeze(-3).expand(lead + (T, k, 7)))
-            if _fused_linearize_applies(self, X):
-                return _fused_linearize(self, X, dX, frame_poses, gamma, initial_normal,
-                                        initial_forces)
+            if self.path(X)[0] == "compiled":
+                return _compiled_linearize(self, X, dX, frame_poses, gamma, initial_normal,
+                                           initial_forces)
             feats, d_sigma, d_normal, d_point = self._features_tangent(X, dX, initial_normal)
             m = self.num_contacts
             lt = lead + (T,)
@@ -800,22 +816,8 @@ def _as_box_pair(low, high, n: int, dtype):
 _CULLED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def _fused_linearize_applies(model: ContactModel, X: torch.Tensor) -> bool:
-    """Whether :meth:`ContactModel.linearize` runs as one compiled call (``_model_kernel.c``):
-    a float64 CPU model with a :class:`WristForceTorqueSensor`, the native force layer
-    without its own covariance, one environment pose, and the compiled kernels."""
-    from .. import _kernels
-    from .sensors import WristForceTorqueSensor
-
-    layer = model.force_layer
-    return (X.device.type == "cpu" and X.dtype == torch.float64 and model.dtype == torch.float64
-            and type(model.sensor) is WristForceTorqueSensor and layer.solver == "native"
-            and layer.whitener is None and model.environment_pose.ndim == 1
-            and model.num_parameters <= 64 and _kernels.available())
-
-
 def _sources(model: ContactModel) -> list[torch.Tensor]:
-    """The tensors :func:`kernel_model_args` reads."""
+    """The tensors :func:`compiled_model_args` reads."""
     tensors = [model.environment_pose, model.force_layer.friction]
     if model.whitener is not None:
         tensors.append(model.whitener)
@@ -838,34 +840,38 @@ def _same_values(saved: list[torch.Tensor], tensors: list[torch.Tensor]) -> bool
         torch.equal(a, b) for a, b in zip(saved, tensors))  # (False on another shape)
 
 
-#: model -> (copies of the source tensors, numbers, kernel arguments); weakly keyed, so
+#: model -> (copies of the source tensors, numbers, compiled arguments); weakly keyed, so
 #: that the ctypes objects in the arguments never reach a model's pickle or deep copy,
 #: and a copy starts without them
-_KERNEL_ARGS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_COMPILED_ARGS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def kernel_model_args(model: ContactModel) -> dict:
-    """The model's bodies, force layer and penalties as the compiled model kernel takes them
-    (contiguous float64 tensors and numbers; ``_model_kernel.c``), remembered while the
-    values they come from are unchanged (an estimator calls the kernel once per estimate;
-    a tracker, once per sample).
+def compiled_model_args(model: ContactModel) -> dict:
+    """The model's bodies, force layer and penalties as the compiled model takes them: the
+    ``tg_model_t`` structure of ``_ckernels.h`` under ``"struct"``, with the contiguous
+    float64 tensors it points into, remembered while the values they come from are
+    unchanged (an estimator calls the kernel once per estimate; a tracker, once per
+    sample).
 
     The key is the values themselves (copies of every source tensor, compared at each
     call), not the tensors' identity and version counters, which edits through ``.data``,
     a numpy view or ``vector_to_parameters`` bypass, and which a deep copy can match."""
     tensors, numbers = _sources(model), _numbers(model)
-    cached = _KERNEL_ARGS.get(model)
+    cached = _COMPILED_ARGS.get(model)
     with torch.no_grad():
         if cached is not None and cached[1] == numbers and _same_values(cached[0], tensors):
-            return cached[2]
-        args = _kernel_model_args(model)
-        _KERNEL_ARGS[model] = ([t.detach().clone() for t in tensors], numbers, args)
+            args = cached[2]
+        else:
+            args = _compiled_model_args(model)
+            _COMPILED_ARGS[model] = ([t.detach().clone() for t in tensors], numbers, args)
+    args["struct"].nthreads = torch.get_num_threads()  # the caller's, at each call
     return args
 
 
-def _kernel_model_args(model: ContactModel) -> dict:
+def _compiled_model_args(model: ContactModel) -> dict:
     import ctypes
 
+    from .. import _kernels
     from .._validation import tolerance
     from ..contact._kernel import _params
     from ..contact.growth_distance import _pieces
@@ -882,25 +888,62 @@ def _kernel_model_args(model: ContactModel) -> dict:
     V_i, p_i, c_i, V_j, p_j, c_j = (t.detach().to(f64).contiguous()
                                    for t in (V_i, p_i, c_i, V_j, p_j, c_j))
     scale = max(float(V_i.abs().max()), float(V_j.abs().max()))
-    return dict(
-        gd_params=_params(f64, 50, tolerance(f64, "residual")), V_i=V_i, p_i=p_i, c_i=c_i,
-        pose_j=model.environment_pose.to(f64).contiguous(), V_j=V_j, p_j=p_j, c_j=c_j,
-        deg2=(tolerance(f64, "degenerate") * scale) ** 2,
-        W=None if model.whitener is None else model.whitener.to(f64).contiguous(),
-        D_inv=layer.cone_inverse().to(f64).contiguous(), reg=layer.regularization,
+    piece_map = model.piece_map
+    keep = dict(gd_params=_params(f64, 50, tolerance(f64, "residual")), V_i=V_i, p_i=p_i,
+                c_i=c_i, pose_j=model.environment_pose.to(f64).contiguous(), V_j=V_j, p_j=p_j,
+                c_j=c_j, piece_j=None if piece_map is None else piece_map.contiguous(),
+                whitener=None if model.whitener is None else model.whitener.to(f64).contiguous(),
+                cone_inverse=layer.cone_inverse().to(f64).contiguous())
+    struct = _kernels.STRUCTS["tg_model_t"](
+        gd_params=ctypes.addressof(keep["gd_params"]),
+        m_i=V_i.shape[0], n_i=V_i.shape[1], V_i=_ptr(V_i), p_i=_ptr(p_i), c_i=_ptr(c_i),
+        pose_j=_ptr(keep["pose_j"]),
+        m_j=V_j.shape[0] if piece_map is None else piece_map.shape[1], n_j=V_j.shape[1],
+        V_j=_ptr(V_j), p_j=_ptr(p_j), c_j=_ptr(c_j),
+        deg2=(tolerance(f64, "degenerate") * scale) ** 2, piece_j=_ptr(keep["piece_j"]),
+        num_readings=model.num_measurements, whitener=_ptr(keep["whitener"]),
+        cone_inverse=_ptr(keep["cone_inverse"]), regularization=layer.regularization,
         smoothing=layer.smoothing, tau_rel=0.0 if layer.smoothing > 0 else _EXACT_TAU,
-        max_newton=layer.max_iterations, warm_budget=_WARM_BUDGET, socp_tols=_SOCP_TOLS,
-        k1=model.k1, k2=model.k2, horizon=model.horizon)
+        max_newton=layer.max_iterations, warm_budget=_WARM_BUDGET,
+        socp_tols=ctypes.addressof(_SOCP_TOLS), k1=model.k1, k2=model.k2,
+        horizon=model.horizon)
+    return dict(keep, struct=struct, m_i=V_i.shape[0], m_j=struct.m_j)
 
 
 def _ptr(t):
     return None if t is None else t.data_ptr()
 
 
-def _fused_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_normal,
-                     initial_forces):
+def compiled_steps(model: ContactModel, frames: torch.Tensor, gamma: torch.Tensor, N: int):
+    """The ``tg_steps_t`` of ``N`` steps of data ``frames (..., d)``, ``gamma (..., n)``
+    (both expanded to the same leading shape): the sensor's wrench pose, readout and
+    feature pose (:meth:`readout` of the built-in sensors), with the tensors it points
+    into."""
+    from .. import _kernels
+
+    f64 = torch.float64
+    n = model.num_measurements
+    S, A, Phi = model.sensor.readout(frames)
+    lead = frames.shape[:-1]
+    for name, t, tail in (("wrench pose", S, (7,)), ("readout matrix", A, (n, 6)),
+                          ("feature pose", Phi, (7,))):
+        if t is not None and tuple(t.shape) != tuple(lead) + tail:
+            raise ValueError(f"the sensor's {name} has shape {tuple(t.shape)}, expected "
+                             f"{tuple(lead) + tail} ({n} readings per step, steps "
+                             f"{tuple(lead)})")
+    keep = [S.reshape(N, 7).to(f64).contiguous(), None if A is None else
+            A.reshape(N, n, 6).to(f64).contiguous(), None if Phi is None else
+            Phi.reshape(N, 7).to(f64).contiguous(), gamma.reshape(N, n).to(f64).contiguous()]
+    struct = _kernels.STRUCTS["tg_steps_t"](*(_ptr(t) for t in keep))
+    return struct, keep
+
+
+def _compiled_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_normal,
+                        initial_forces):
     """:meth:`ContactModel.linearize` from the object poses ``X (..., T, 7)`` and their
-    tangents ``dX (..., T, k, 7)`` in one call of the compiled model kernel."""
+    tangents ``dX (..., T, k, 7)`` in one call of the compiled model."""
+    import ctypes
+
     from .. import _kernels
     from ..contact.growth_distance import _initial_normals
     from ..forces._native import ForceSolveError
@@ -912,16 +955,14 @@ def _fused_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_nor
     for d in lead:
         E *= d
     N = E * T
-    a = kernel_model_args(model)
-    piece_map = model.piece_map
-    m_i = a["V_i"].shape[0]
-    m_j = a["V_j"].shape[0] if piece_map is None else piece_map.shape[1]
+    a = compiled_model_args(model)
+    m_i, m_j = a["m_i"], a["m_j"]
     m, n = m_i * m_j, model.num_measurements
     x0 = None
     if initial_normal is not None:
         x0 = _initial_normals(initial_normal, lt + (m_i, m_j), N * m, f64).contiguous()
-    S = model.sensor.sensor_pose(frame_poses.expand(lt + (7,))).reshape(N, 7).contiguous()
-    g = gamma.expand(lt + (n,)).reshape(N, n).to(f64).contiguous()
+    frames = frame_poses.expand(lt + frame_poses.shape[-1:])
+    steps, keep = compiled_steps(model, frames, gamma.expand(lt + (n,)), N)
     f0 = None
     if initial_forces is not None:
         f0 = initial_forces.expand(lt + (3 * m,)).reshape(N, 3 * m).to(f64).contiguous()
@@ -933,27 +974,23 @@ def _fused_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_nor
     forces, pred, gaps, normals = new(N, 3 * m), new(N, n), new(N, m), new(N * m, 3)
     gd_status = torch.empty(N * m, dtype=torch.int64)
     f_status = torch.empty(N, dtype=torch.int64)
-    _kernels.calls["wrist_model_linearize"] += 1
-    rc = _kernels.library().tg_wrist_model_linearize(
-        E, T, k, torch.get_num_threads(), a["gd_params"], X.data_ptr(), dX.data_ptr(), m_i,
-        a["V_i"].shape[1], a["V_i"].data_ptr(), a["p_i"].data_ptr(), a["c_i"].data_ptr(),
-        a["pose_j"].data_ptr(), m_j, a["V_j"].shape[1], a["V_j"].data_ptr(),
-        a["p_j"].data_ptr(), a["c_j"].data_ptr(), a["deg2"], _ptr(x0), S.data_ptr(),
-        g.data_ptr(), _ptr(a["W"]), a["D_inv"].data_ptr(), a["reg"], a["smoothing"],
-        a["tau_rel"], a["max_newton"], a["warm_budget"], a["socp_tols"], _ptr(f0), a["k1"],
-        a["k2"], a["horizon"], _ptr(piece_map), residual.data_ptr(), J.data_ptr(), forces.data_ptr(), pred.data_ptr(),
-        gaps.data_ptr(), normals.data_ptr(), gd_status.data_ptr(), f_status.data_ptr())
+    out = _kernels.STRUCTS["tg_model_out_t"](*(t.data_ptr() for t in (
+        residual, J, forces, pred, gaps, normals, gd_status, f_status)))
+    _kernels.calls["model_linearize"] += 1
+    rc = _kernels.library().tg_model_linearize(
+        ctypes.byref(a["struct"]), E, T, k, X.data_ptr(), dX.data_ptr(), _ptr(x0),
+        ctypes.byref(steps), _ptr(f0), ctypes.byref(out))
     if rc < 0:
-        raise MemoryError("the model kernel could not allocate its workspace")
-    f_ok = f_status == 1
+        raise MemoryError("the compiled model could not allocate its workspace")
+    f_ok = f_status == SolverStatus.CONVERGED
     if layer_raises(model) and not bool(f_ok.all()):
         raise ForceSolveError(f"the native force solve did not converge (or its sensitivity "
                               f"system is singular) for {int((~f_ok).sum())} of {N} problems")
     conv = ((gd_status == SolverStatus.CONVERGED).reshape(lt + (m,)).all(-1)
             & f_ok.reshape(lt)).reshape(lead + (T,)).all(-1)
-    out = kernel_output(model, residual.reshape(lead + (R,)), forces.reshape(lt + (3 * m,)),
-                        pred.reshape(lt + (n,)), gaps.reshape(lt + (m,)),
-                        normals.reshape(lt + (m_i, m_j, 3)), conv)
+    out = compiled_output(model, residual.reshape(lead + (R,)), forces.reshape(lt + (3 * m,)),
+                          pred.reshape(lt + (n,)), gaps.reshape(lt + (m,)),
+                          normals.reshape(lt + (m_i, m_j, 3)), conv)
     return out, J.reshape(lead + (R, k))
 
 
@@ -962,7 +999,7 @@ def layer_raises(model) -> bool:
     return model.force_layer.on_failure == "raise"
 
 
-def kernel_output(model, residual, forces, pred, gaps, normals, conv) -> ModelOutput:
+def compiled_output(model, residual, forces, pred, gaps, normals, conv) -> ModelOutput:
     """A :class:`ModelOutput` from the compiled kernels' arrays (predictions whitened)."""
     if model.whitener is not None:
         pred = torch.linalg.solve_triangular(model.whitener.to(pred.dtype), pred.unsqueeze(-1),

@@ -161,5 +161,5 @@ class ParticleFilterEstimator(nn.Module):
                                 status=estimation_status(
                                     torch.ones_like(best_cost, dtype=torch.bool),
                                     torch.isfinite(best_cost)),
-                                iterations=iters,
-                                start_costs=cost, covariance=cov)
+                                iterations=iters, start_costs=cost, covariance=cov,
+                                backend=model.path()[0])

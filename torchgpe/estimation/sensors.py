@@ -99,6 +99,14 @@ class WristForceTorqueSensor(nn.Module):
         dP = dPk.permute(*range(dPk.ndim - 4), -3, -2, -4, -1)  # (..., k, 6, m, 3)
         return P, dP.reshape(dP.shape[:-2] + (3 * m,))
 
+    def readout(self, frame_pose: torch.Tensor):
+        """The reading as a linear map of the wrench at one frame, for the compiled path:
+        ``(wrench_pose (..., 7), A, feature_pose)`` with ``reading = A w``; here the sensor's
+        pose, ``A = None`` (the wrench itself) and ``feature_pose = None`` (the contact
+        features are in the world)."""
+        return self.sensor_pose(frame_pose), None, None
+
+
 def _values_only(q: torch.Tensor) -> bool:
     """Whether nothing differentiates through ``q`` (no grad mode or no grad, no dual)."""
     import torch.autograd.forward_ad as fwAD
@@ -237,6 +245,13 @@ class JointTorqueSensor(nn.Module):
         dPw = dPw.reshape(dPw.shape[:-2] + (3 * m,))
         return A @ Pw, A.unsqueeze(-3) @ dPw
 
+    def readout(self, q: torch.Tensor):
+        """The torques as a linear map of the wrench at the link frame, for the compiled
+        path: ``(link pose (..., 7), A (..., N, 6), None)``, ``tau = A w`` with ``A =
+        -J^T blockdiag(R, R)`` (pytorch-kinematics, once per distinct ``q``)."""
+        pose, A = self._values(q)
+        return pose, A, None
+
     def extra_repr(self) -> str:
         return f"link={self.link!r}, joints={self.frame_dim}"
 
@@ -293,6 +308,13 @@ class LinkContactJointTorqueSensor(nn.Module):
         dn = (Rk @ d_normal.unsqueeze(-1)).squeeze(-1)
         P, dP = self.torques.linearize(world, normal, q, dw, dn)
         return -P, -dP
+
+    def readout(self, q: torch.Tensor):
+        """The torques as a linear map of the wrench at the link frame, for the compiled
+        path: ``(link pose, -A, link pose)``: the contact features are in the link frame,
+        and the torques are those of the force on the link (:meth:`JointTorqueSensor.readout`)."""
+        pose, A = self.torques._values(q)
+        return pose, -A, pose
 
     def extra_repr(self) -> str:
         return f"link={self.torques.link!r}, joints={self.frame_dim}"

@@ -87,12 +87,21 @@ class PriorTerm(nn.Module):
         self.mean.copy_(mean)
         self.sqrt_precision.copy_(U)
 
+    def _check(self) -> None:
+        n = self.num_rows
+        if self.mean.shape != (n,) or self.sqrt_precision.shape != (n, n):
+            raise ValueError(f"the PriorTerm must have mean ({n},) and precision ({n}, {n}), "
+                             f"got {tuple(self.mean.shape)} and "
+                             f"{tuple(self.sqrt_precision.shape)}")
+
     def residual(self, xi: torch.Tensor) -> torch.Tensor:
         """(..., n_xi) rows ``U (xi - mean)``."""
+        self._check()
         d = xi - self.mean.to(xi.dtype)
         return d @ self.sqrt_precision.to(xi.dtype).T
 
     def jacobian(self, xi: torch.Tensor) -> torch.Tensor:
         """(..., n_xi, n_xi) ``d rows / d xi = U``."""
+        self._check()
         U = self.sqrt_precision.to(xi.dtype)
         return U.expand(xi.shape[:-1] + U.shape)

@@ -30,7 +30,7 @@ def socp_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
     Q (B, 3m, 3m), c (B, 3m), tau (B,) absolute barrier weights, initial (B, 3m) or None:
     float64 CPU tensors; ``tau_rel`` a barrier weight relative to each problem's scale,
     added to ``tau``. Returns g, z (B, 3m), the absolute barrier weights (B,), iterations
-    (B,) int64 and status (B,) int64 (1 converged, 0 iteration cap, -1 numerical failure).
+    (B,) int64 and status (B,) int64 (:class:`~torchgpe.SolverStatus`).
     """
     global _TOLS
     if _TOLS is None:

@@ -116,10 +116,6 @@ def _solve(Q, c, smoothing, max_newton, initial):
     tau = torch.full_like(c[:, 0], smoothing)
     g, z, tau, it, status = solve(Q, c, tau, 0.0 if smoothing > 0 else _EXACT_TAU, initial,
                                   max_iter=max_newton, warm_budget=_WARM_BUDGET)
-    # the solvers' own codes (1 converged, 0 iteration cap, -1 numerical failure)
-    status = torch.where(status == 1, int(SolverStatus.CONVERGED),
-                         torch.where(status == 0, int(SolverStatus.MAX_ITERATIONS),
-                                     int(SolverStatus.NUMERICAL_FAILURE)))
     return g, status, it, z, tau
 
 

@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import torch
 
+from .. import _kernels
+from .._status import SolverStatus
+
 __all__ = ["pdip_solve"]
 
 # The stopping rules, shared with the compiled kernel (which receives them as an array):
@@ -23,6 +26,8 @@ __all__ = ["pdip_solve"]
 # scaled barrier weight (a smoothing below it, relative to the problem's scale, is the
 # exact SOCP to within the tolerances, and is solved as that).
 TOLERANCES = (1e-12, 1e-9, 1e-3, 1e-13, 1e-8, 0.25, 5, 1e-12)
+#: the fraction of the step to the cones' boundary (_ckernels.h)
+_TO_BOUNDARY = _kernels.CONSTANTS["TG_SOCP_TO_BOUNDARY"]
 (_TOL_D, _TOL_C, _TOL_C_FLOOR, _TOL_GAP, _TOL_D_STALL, _TOL_C_STALL, _STALL,
  _TAU_FLOOR) = TOLERANCES
 
@@ -227,11 +232,13 @@ def pdip_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
         dzs = u - ds
         dz = _mv(Winv, dzs)
         rate = torch.clamp(_exit_rate(lam, det_lam, torch.stack((ds, dzs), 1), J),
-                           min=1.0 / 0.99)
-        alpha = torch.where(done, torch.zeros_like(rate), 0.99 / rate)[:, None, None]
+                           min=1.0 / _TO_BOUNDARY)
+        alpha = torch.where(done, torch.zeros_like(rate), _TO_BOUNDARY / rate)[:, None, None]
         # (a step that rounding pushed out of a cone shows as NaN at the next check)
         g, z = g + alpha * dg, z + alpha * dz
-    status = torch.where(conv, 1, torch.where(failed, -1, 0)).to(torch.int64)
+    status = torch.where(conv, int(SolverStatus.CONVERGED),
+                         torch.where(failed, int(SolverStatus.NUMERICAL_FAILURE),
+                                     int(SolverStatus.MAX_ITERATIONS))).to(torch.int64)
     g_out = g.reshape(B, n) * s3 * F.unsqueeze(-1)
     z_out = z.reshape(B, n) * F.unsqueeze(-1) / s3
     return g_out, z_out, tau_s * F * F, it, status

@@ -23,12 +23,16 @@
  * Converged (tolerances passed in from _pdip.TOLERANCES): stationarity to 1e-12 of its
  * terms' size and centrality to 1e-9 (or to its
  * rounding floor, below 1e-3); a stalled iteration on a nearly singular Q counts within
- * 1e-8 and 25%. Status per problem: 1 converged, 0 iteration cap, -1 numerical failure.
+ * 1e-8 and 25%. Status per problem: a SolverStatus (_ckernels.h).
  */
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+
+#include "../_ckernels.h"
+
+#define RUNNING (-1) /* a problem's status while it iterates */
 
 static int cholesky(double *A, int n) {
     for (int j = 0; j < n; ++j) {
@@ -195,17 +199,17 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
             memcpy(g, g0, sizeof(double) * n);
             central_dual(g, z, (int)m, mu_t);
         } else if (cold_start(Qs, c, g, z, H, n) != 0) {
-            iters_out[b] = 0; status_out[b] = -1; tau_out[b] = tau_s * F * F;
+            iters_out[b] = 0; status_out[b] = TG_NUMERICAL_FAILURE; tau_out[b] = tau_s * F * F;
             for (int i = 0; i < n; ++i) g_out[(size_t)b * n + i] = z_out[(size_t)b * n + i] = NAN;
             continue;
         }
 
-        int64_t status = 0, it = 0;
+        int64_t status = RUNNING, it = 0;
         double prev_cent = INFINITY, best = INFINITY;
         int since = 0;
         for (int64_t iter = 0; iter < max_iter; ++iter) {
             if (warm && iter == warm_budget) { /* a poor warm start: start again cold */
-                if (cold_start(Qs, c, g, z, H, n) != 0) { status = -1; break; }
+                if (cold_start(Qs, c, g, z, H, n) != 0) { status = TG_NUMERICAL_FAILURE; break; }
                 warm = 0;
                 prev_cent = best = INFINITY;
                 since = 0;
@@ -265,10 +269,10 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
             prev_cent = cent;
             double merit = fmax(rd_max / rd_scale, mu_t > 0.0 ? cent / mu_t : mu);
             if (merit < 0.5 * best) { best = merit; since = 0; } else ++since;
-            if (rd_max <= tol_d * rd_scale && centred) { status = 1; break; }
+            if (rd_max <= tol_d * rd_scale && centred) { status = TG_CONVERGED; break; }
             if (since >= stall && rd_max <= tol_d_stall * rd_scale &&
-                (mu_t > 0.0 ? cent <= tol_c_stall * mu_t : mu <= tol_d_stall)) { status = 1; break; }
-            if (!isfinite(mu) || !isfinite(rd_max)) { status = -1; break; }
+                (mu_t > 0.0 ? cent <= tol_c_stall * mu_t : mu <= tol_d_stall)) { status = TG_CONVERGED; break; }
+            if (!isfinite(mu) || !isfinite(rd_max)) { status = TG_NUMERICAL_FAILURE; break; }
             it = iter + 1;
 
             /* H = Q + blockdiag(W^-2), Jacobi-scaled, factorised */
@@ -290,7 +294,7 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
                     }
                     H[(size_t)i * n + i] += 1e-12;
                 }
-                if (cholesky(H, n) != 0) { status = -1; break; }
+                if (cholesky(H, n) != 0) { status = TG_NUMERICAL_FAILURE; break; }
             }
 
             double target = mu_t;
@@ -330,7 +334,7 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
             for (int i = 0; i < n; ++i) dg[i] = (rhs[i] - (r[i] - z[i])) * dH[i];
             cholesky_solve(H, n, dg);
             for (int i = 0; i < n; ++i) dg[i] *= dH[i];
-            double rate = 1.0 / 0.99; /* full steps where the boundary is far */
+            double rate = 1.0 / TG_SOCP_TO_BOUNDARY; /* full steps where the boundary is far */
             for (int k = 0; k < m; ++k) {
                 mv3(Winv + 9 * k, dg + 3 * k, ds + 3 * k);
                 for (int i = 0; i < 3; ++i) dzs[3 * k + i] = u[3 * k + i] - ds[3 * k + i];
@@ -340,12 +344,13 @@ int64_t tg_socp_solve(int64_t B, int64_t m, const double *Q_all, const double *c
                 if (e1 > rate) rate = e1;
                 if (e2 > rate) rate = e2;
             }
-            double alpha = 0.99 / rate;
+            double alpha = TG_SOCP_TO_BOUNDARY / rate;
             for (int i = 0; i < n; ++i) { g[i] += alpha * dg[i]; z[i] += alpha * dz[i]; }
             for (int k = 0; k < m; ++k)
-                if (!interior(g + 3 * k) || !interior(z + 3 * k)) { status = -1; break; }
-            if (status != 0) break;
+                if (!interior(g + 3 * k) || !interior(z + 3 * k)) { status = TG_NUMERICAL_FAILURE; break; }
+            if (status != RUNNING) break;
         }
+        if (status == RUNNING) status = TG_MAX_ITERATIONS;
         for (int i = 0; i < n; ++i) {
             g_out[(size_t)b * n + i] = g[i] * sc[i / 3] * F;
             z_out[(size_t)b * n + i] = z[i] * F / sc[i / 3];
