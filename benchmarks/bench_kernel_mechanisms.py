@@ -1,6 +1,6 @@
 """Benchmark: the compiled-kernel mechanisms, measured on this project's own kernel.
 
-Candidates (issue 9): plain C built at install time and called through ctypes (what
+Candidates: plain C built at install time and called through ctypes (what
 torchgpe ships), numba (``njit(cache=True)``, ``prange``), and the two PyTorch routes, a
 ``torch.library.custom_op`` around the same C call and a ``torch.utils.cpp_extension``
 JIT build. For each it measures what a user pays:

@@ -1,4 +1,4 @@
-"""External contact localisation from a simulated Panda's joint torques (issue 14).
+"""External contact localisation from a simulated Panda's joint torques.
 
 A post (a 6 x 4 x 20 cm box) stands at an unknown planar pose, uniform in +-5 cm and
 +-30 deg about its nominal pose. The arm's hand touches it ``k`` times (k = 1-3: from the

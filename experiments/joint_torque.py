@@ -1,5 +1,5 @@
 """Grasp-offset estimation from a simulated Panda's joint torques, and the covariance's
-calibration there (issue 13).
+calibration there.
 
 MuJoCo simulates the arm (``torchgpe.datasets.panda``) holding the Table I pegs at an
 uncertain grasp offset and making the three guarded touches of the peg study. Each settled

@@ -1,4 +1,4 @@
-"""Tracking a slipping grasp at sensor rate (issue 14).
+"""Tracking a slipping grasp at sensor rate.
 
 MuJoCo runs the peg study's three touches in one go with a grasp that slips
 (``torchgpe.datasets.slip``: the grasp offset is three jointed, frictional degrees of
