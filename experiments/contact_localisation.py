@@ -45,7 +45,7 @@ from tqdm import tqdm  # noqa: E402
 import torchgpe as tg  # noqa: E402
 from torchgpe.datasets import localisation as loc  # noqa: E402
 from torchgpe.datasets.panda import panda_chain  # noqa: E402
-from torchgpe.estimation import ContactParticleFilter, fit_planar_pose_to_points  # noqa: E402
+from torchgpe.applications import ContactParticleFilter, fit_planar_pose_to_points  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
 from _results import write_results  # noqa: E402

@@ -21,7 +21,7 @@ from _problems import F64, XI_TRUE, make_model, synthetic_problem  # noqa: E402
 
 import torchgpe as tg  # noqa: E402
 from torchgpe.datasets import peg_in_hole as pih  # noqa: E402
-from torchgpe.estimation.estimator import cost_hessian  # noqa: E402
+from torchgpe.estimation import cost_hessian  # noqa: E402
 
 
 def main(draws: int = 200, std: float = 0.02):

@@ -58,7 +58,7 @@ from tqdm import tqdm  # noqa: E402
 
 import torchgpe as tg  # noqa: E402
 from torchgpe.datasets import peg_in_hole as pih  # noqa: E402
-from torchgpe.estimation.learning import (LearnedInitializer, learnable_noise,  # noqa: E402
+from torchgpe.applications.learning import (LearnedInitializer, learnable_noise,  # noqa: E402
                                           train_initializer)
 from torchgpe.geometry import learnable_geometry, learned_scale  # noqa: E402
 

@@ -52,8 +52,8 @@ from tqdm import tqdm  # noqa: E402
 import torchgpe as tg  # noqa: E402
 from torchgpe.datasets import peg_in_hole as pih  # noqa: E402
 from torchgpe.datasets import slip  # noqa: E402
-from torchgpe.estimation import (GaussNewtonTracker, ParticleFilterTracker,  # noqa: E402
-                                 whitened_model)
+from torchgpe.applications import (GaussNewtonTracker, ParticleFilterTracker,  # noqa: E402
+                                   whitened_model)
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
 from _results import write_results  # noqa: E402

@@ -191,3 +191,33 @@ def test_a_readout_that_does_not_match_the_readings_is_named(wrist_model):
     frames = torch.tensor([[0, 0, 0.1, 1.0, 0, 0, 0]], dtype=F64)
     with pytest.raises(ValueError, match="readout matrix"):
         compiled_steps(model, frames, torch.zeros(1, 6, dtype=F64), 1)
+
+
+def test_the_layout_follows_the_data_flow():
+    """The estimation core imports nothing from the applications; their names stay
+    importable from torchgpe.estimation (loaded on first use), as the same objects."""
+    import subprocess
+    import sys
+
+    code = ("import sys, torchgpe; "
+            "assert 'torchgpe.applications' not in sys.modules, 'core imported applications'; "
+            "from torchgpe.estimation import GaussNewtonTracker; "
+            "import torchgpe.applications as a; assert GaussNewtonTracker is a.GaussNewtonTracker")
+    subprocess.run([sys.executable, "-c", code], check=True)
+    import torchgpe.estimation as est
+    with pytest.raises(AttributeError, match="no attribute"):
+        est.not_a_name  # noqa: B018
+
+
+def test_a_missing_optional_dependency_names_its_extra(monkeypatch):
+    """An optional part that is not installed raises an ImportError that names the extra
+    to install; a module that is not optional is a ValueError."""
+    import sys
+
+    from torchgpe._optional import require
+
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # an import of it raises ImportError
+    with pytest.raises(ImportError, match=r'torchgpe\[mujoco\]'):
+        require("mujoco", "simulating touches")
+    with pytest.raises(ValueError, match="not an optional dependency"):
+        require("torch", "x")

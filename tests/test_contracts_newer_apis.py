@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import torchgpe as tg
-from torchgpe.estimation import GaussNewtonTracker, ParticleFilterTracker, whitened_model
+from torchgpe.applications import GaussNewtonTracker, ParticleFilterTracker, whitened_model
 from torchgpe.estimation.model import _compiled_model_args, compiled_model_args
 
 from estimation._problems import XI_TRUE, make_model, reference_problem, synthetic_problem
@@ -326,7 +326,7 @@ def test_float32_laplace_covariance_matches_float64():
     J^T J condition test called it unobservable in float32."""
     from types import SimpleNamespace
 
-    from torchgpe.estimation.estimator import covariance_from_jacobian
+    from torchgpe.estimation.uncertainty import covariance_from_jacobian
 
     gen = torch.Generator().manual_seed(3)
     J = torch.randn(30, 3, generator=gen, dtype=F64) * torch.tensor([3e3, 3e3, 2.0])
@@ -353,7 +353,7 @@ def _init_data(N=8, T=3):
                                          ("validation", "validation xi"),
                                          ("noise", "noise_std")])
 def test_train_initializer_names_bad_training_data(case, match):
-    from torchgpe.estimation import LearnedInitializer, train_initializer
+    from torchgpe.applications import LearnedInitializer, train_initializer
 
     init = LearnedInitializer(3, 6, 3, hidden=(8,))
     fp, g, xi = _init_data()
@@ -374,7 +374,7 @@ def test_train_initializer_names_bad_training_data(case, match):
 
 
 def test_learnable_noise_names_a_wrong_channel_count():
-    from torchgpe.estimation import learnable_noise
+    from torchgpe.applications import learnable_noise
 
     _, model = make_model()
     with pytest.raises(ValueError, match="std"):

@@ -2,7 +2,9 @@
 
 Data flow: ``geometry`` (support-function bodies) -> ``contact`` (growth distance) ->
 ``forces`` (measurement maps, the contact-force layer) -> ``estimation`` (the bi-level
-estimator and its particle-filter baseline).
+estimator and its particle-filter baseline) -> ``applications`` (tracking, contact
+localisation, learning through the estimator). ``backend`` chooses between the compiled
+kernels and the PyTorch path; ``datasets`` makes MuJoCo touches.
 """
 
 from importlib.metadata import PackageNotFoundError, version

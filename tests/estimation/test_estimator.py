@@ -331,7 +331,7 @@ def test_laplace_covariance_is_s2_inverse_fisher_of_the_reference_jacobian(probl
     the readings' residual variance over T n - n_xi - force_dof, the force fits' degrees of
     freedom from central differences of the predicted readings in the readings
     (sum_i d pred_i / d gamma_i at xi*); the particle filter's is a valid covariance."""
-    from torchgpe.estimation.estimator import model_jacobian
+    from torchgpe.estimation import model_jacobian
 
     spec, model, fp, gamma = problem
     noisy = gamma + 0.05 * torch.randn(gamma.shape, generator=torch.Generator().manual_seed(3),

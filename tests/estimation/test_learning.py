@@ -6,7 +6,7 @@ import torch
 
 import torchgpe as tg
 from torchgpe.datasets import peg_in_hole as pih
-from torchgpe.estimation.learning import (DiagonalWhitener, LearnedInitializer, learnable_noise,
+from torchgpe.applications.learning import (DiagonalWhitener, LearnedInitializer, learnable_noise,
                                           train_initializer)
 from torchgpe.geometry import learnable_geometry
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 import torchgpe as tg
-from torchgpe.estimation import (ContactParticleFilter, LinkContactJointTorqueSensor,
-                                 fit_planar_pose_to_points)
+from torchgpe.applications import ContactParticleFilter, fit_planar_pose_to_points
+from torchgpe.estimation import LinkContactJointTorqueSensor
 from torchgpe.estimation.model import _forward_ad_tangents
 
 pk = pytest.importorskip("pytorch_kinematics")

@@ -11,8 +11,8 @@ import torch
 
 import torchgpe as tg
 from torchgpe.datasets import peg_in_hole as pih
-from torchgpe.estimation import (GaussNewtonTracker, ParticleFilterTracker, PriorTerm,
-                                 whitened_model)
+from torchgpe.applications import GaussNewtonTracker, ParticleFilterTracker, whitened_model
+from torchgpe.estimation import PriorTerm
 from _problems import F64, XI_TRUE, reference_problem
 
 

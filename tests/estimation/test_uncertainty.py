@@ -11,7 +11,7 @@ import torch
 import torchgpe as tg
 from torchgpe.estimation import (CovarianceCalibration, calibrate_covariance, chi2_quantile,
                                  coverage, mahalanobis2)
-from torchgpe.estimation.estimator import laplace_covariance
+from torchgpe.estimation.uncertainty import laplace_covariance
 
 F64 = torch.float64
 STD = 0.0005  # reading noise (N, N m) of the exact-model problem
@@ -197,7 +197,8 @@ def test_covariance_comes_from_the_last_lm_jacobian(path, with_prior, monkeypatc
     Jacobian, not one more: it equals laplace_covariance at the estimate to the solvers'
     tolerance, on both paths, with and without a prior term (whose rows the compiled path
     adds after the call)."""
-    import torchgpe.estimation.estimator as est_mod
+    import torchgpe.estimation.gauss_newton as gn_mod
+    import torchgpe.estimation.uncertainty as unc_mod
     from torchgpe.datasets import peg_in_hole as pih
 
     from _problems import XI_TRUE as XI_PEG, make_model, synthetic_problem
@@ -210,8 +211,10 @@ def test_covariance_comes_from_the_last_lm_jacobian(path, with_prior, monkeypatc
     noisy = gamma + 0.05 * torch.randn((3,) + gamma.shape,
                                        generator=torch.Generator().manual_seed(3), dtype=F64)
     calls = []
-    real = est_mod.model_jacobian
-    monkeypatch.setattr(est_mod, "model_jacobian", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = gn_mod.model_jacobian
+    for mod in (gn_mod, unc_mod):
+        monkeypatch.setattr(mod, "model_jacobian",
+                            lambda *a, **k: calls.append(1) or real(*a, **k))
     prior, bounds = pih.offset_prior()
     r = tg.make_estimator(model, prior, bounds=bounds, covariance=True,
                           covariance_from_last_step=True,

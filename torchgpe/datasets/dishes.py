@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .._optional import require
 from ..estimation.parameterization import PlanarGraspOffset
 from ..geometry.pose import axis_angle_to_quaternion, pose_compose
 from .peg_in_hole import (NoisyReadings, Touch, _invert, _mesh_xml, _quat_str, _rotation,
@@ -359,7 +360,7 @@ def simulate_touches(spec: DishSpec, xi: np.ndarray, *, force_threshold: float =
     Returns ``(gamma (T, 6), gripper_poses (T, 7))``: the settled force/torque readings and
     the settled gripper poses.
     """
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     offset = spec.parameterization()(torch.as_tensor(xi, dtype=torch.float64)).numpy()
     model = mujoco.MjModel.from_xml_string(touch_scene_xml(spec, offset))
@@ -647,7 +648,7 @@ def simulate_placement(spec: DishSpec, rack: RackSpec, xi_true, xi_used, *, slot
     :func:`placement_pose` for ``xi_used`` (the estimate), ``approach`` above it, straight
     down into the slot, releases, withdraws, and the scene runs ``hold_s`` more seconds.
     ``frames``, a list, collects ``(t, dish_pose)`` for drawing."""
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     offset = spec.parameterization()(torch.as_tensor(np.asarray(xi_true, dtype=float))).numpy()
     model = mujoco.MjModel.from_xml_string(placement_scene_xml(spec, rack, offset))

@@ -23,6 +23,8 @@ import math
 import os
 from typing import Any, Callable, Sequence
 
+from .._optional import require
+
 __all__ = ["map_tasks", "chunks", "EXECUTORS"]
 
 EXECUTORS = ("serial", "process", "ray")
@@ -119,7 +121,7 @@ def _one_thread() -> None:
 
 def _run_ray(fn, args, results, weights, bar) -> None:
     try:
-        import ray
+        ray = require("ray", "executor='ray'")
     except ImportError:
         raise ImportError("executor='ray' needs Ray: pip install 'torchgpe[ray]'") from None
     remote = ray.remote(fn)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .._optional import require
 from ..estimation.parameterization import PlanarGraspOffset
 from .panda import (ARM_OPTION, HOME_Q, _vec, arm_actuators_xml, arm_guarded_move, arm_xml,
                     panda_chain)
@@ -121,7 +122,7 @@ def localisation_scene_xml(spec: PostSpec, post_pose: np.ndarray,
 
 
 def _centre_of_pressure(model, data) -> np.ndarray:
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     f6, total, point = np.zeros(6), 0.0, np.zeros(3)
     for i in range(data.ncon):
@@ -141,7 +142,7 @@ def simulate_contacts(spec: PostSpec, xi: np.ndarray, num_contacts: int = 3, *, 
 
     Returns ``(tau (k, 7), q (k, 7), contact_point (k, 3), num_contacts (k,))``.
     """
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     chain = panda_chain() if chain is None else chain
     pose = spec.parameterization()(torch.as_tensor(xi, dtype=torch.float64)).numpy()

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .._optional import require
 from ..forces.robots import PANDA_DH, PANDA_GRIPPER, panda_urdf, serial_chain_from_urdf
 from .peg_in_hole import (NoisyReadings, PegInHoleSpec, _approach_pose, _quat_str,
                           peg_and_hole_xml, sample_offsets)
@@ -164,7 +165,7 @@ def _world(pose_a: np.ndarray, pose_b: np.ndarray) -> np.ndarray:
 def contact_joint_torques(model, data) -> np.ndarray:
     """``sum_c J_c^T f_c`` (nv,) from MuJoCo's contact forces (``mj_contactForce``) and
     point Jacobians (``mj_jac``): the independent check of ``qfrc_constraint``."""
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     tau = np.zeros(model.nv)
     f6 = np.zeros(6)
@@ -184,7 +185,7 @@ def contact_joint_torques(model, data) -> np.ndarray:
 def _external_force(model, data, site: int) -> float:
     """``|F|`` of the external wrench at ``site`` estimated from the joint torques,
     ``(J^T)^+ tau_ext``, as the Panda's ``O_F_ext_hat_K``."""
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
     mujoco.mj_jacSite(model, data, jacp, jacr, site)
@@ -210,7 +211,7 @@ def arm_guarded_move(model, chain, start: np.ndarray, direction, q_start: torch.
     angles at ``start`` (a warm start for the next move). ``RuntimeError`` past
     ``max_travel`` without contact.
     """
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     dt = model.opt.timestep
     d = np.asarray(direction, dtype=float)
@@ -282,7 +283,7 @@ def simulate_panda_touches(spec: PegInHoleSpec, xi: np.ndarray, *, chain=None,
     touches (see the module docstring). ``callback(model, data)``, optional, is called at
     each settled touch (for example to check more of MuJoCo's state).
     """
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     chain = panda_chain() if chain is None else chain
     offset = spec.parameterization()(torch.as_tensor(xi, dtype=torch.float64)).numpy()

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .._optional import require
 from ..estimation.parameterization import PlanarGraspOffset
 from ..geometry.pose import axis_angle_to_quaternion, pose_compose, quaternion_to_matrix
 from .._validation import check_int
@@ -287,7 +288,7 @@ def guarded_move(model, data, direction, speed: float, threshold: float, max_tra
     """Move the mocap target along ``direction`` at ``speed`` until the sensed force passes
     ``threshold``; returns the distance travelled so far (``RuntimeError`` past
     ``max_travel``)."""
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     dt = model.opt.timestep
     while np.linalg.norm(data.sensordata[:3]) < threshold:
@@ -302,7 +303,7 @@ def guarded_move(model, data, direction, speed: float, threshold: float, max_tra
 def settle(model, data, seconds: float):
     """Run ``seconds`` with the target held; returns the reading (6,) and the gripper pose
     (7,), its quaternion normalised."""
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     for _ in range(int(seconds / model.opt.timestep)):
         mujoco.mj_step(model, data)
@@ -321,7 +322,7 @@ def simulate_touches(spec: PegInHoleSpec, xi: np.ndarray, *, force_threshold: fl
     the settled force/torque readings, the settled gripper poses, the commanded (held)
     mocap poses, and MuJoCo's contact counts. ``max_travel`` defaults to the spec's.
     """
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     max_travel = spec.max_travel if max_travel is None else max_travel
     param = spec.parameterization() if parameterization is None else parameterization

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .._optional import require
 from .peg_in_hole import (PegInHoleSpec, _approach_pose, _invert, _quat_str, _rotation,
                           held_object_scene_xml, peg_and_hole_xml)
 
@@ -99,7 +100,7 @@ def simulate_slip_sequence(spec: PegInHoleSpec, xi0: np.ndarray, *, grip: Grip =
                            scrub: float = 0.001, scrub_s: float = 2.0, above: float = 0.003,
                            lift: float = 0.005, transfer_s: float = 0.3) -> SlipSequence:
     """One continuous run of the three touches (see the module docstring)."""
-    import mujoco
+    mujoco = require("mujoco", "simulating touches")
 
     model = mujoco.MjModel.from_xml_string(slip_scene_xml(spec, xi0, grip))
     data = mujoco.MjData(model)

@@ -1,36 +1,53 @@
-"""Uncertain-pose estimation (paper Sec. IV): parameterizations, the model, the estimators.
+"""Uncertain-pose estimation (paper Sec. IV): parameterizations, sensors, the model, the
+estimators and their uncertainty.
 
-Data flow: a parameterization ``xi -> object pose`` and a measurement model
-(:class:`WristForceTorqueSensor`) make a :class:`ContactModel` (residuals of eq. 11, through
+Data flow: a parameterization ``xi -> object pose`` and a measurement model (a
+:class:`Sensor`) make a :class:`ContactModel` (residuals of eq. 11, through
 ``growth_distance`` and ``ContactForceLayer``), which :class:`GaussNewtonEstimator` or the
-:class:`ParticleFilterEstimator` baseline minimise over ``xi``.
+:class:`ParticleFilterEstimator` baseline minimises over ``xi``; both return an
+:class:`EstimationResult`.
+
+Modules: ``parameterization``, ``sensors``, ``model``, ``readings`` (simulated readings),
+``terms`` (extra cost terms), ``priors``, ``derivatives`` (Jacobians and the implicit
+derivative of ``xi*``), ``gauss_newton``, ``particle_filter``, ``result``, ``uncertainty``
+and ``estimator`` (:func:`make_estimator`). Tracking, contact localisation and learning are
+in :mod:`torchgpe.applications`.
 """
 
-from .contact_particle_filter import (ContactParticleFilter, ContactPointEstimate,
-                                      fit_planar_pose_to_points)
-from .estimator import (EstimationResult, GaussNewtonEstimator, cost_gradient, cost_hessian,
-                        implicit_estimate, make_estimator, model_jacobian, offset_prior,
-                        uniform_prior)
-from .learning import DiagonalWhitener, LearnedInitializer, learnable_noise, train_initializer
+from .derivatives import cost_gradient, cost_hessian, implicit_estimate, model_jacobian
+from .estimator import make_estimator
+from .gauss_newton import GaussNewtonEstimator
 from .model import ContactModel, ModelOutput, contact_activity
 from .parameterization import PlanarGraspOffset, PoseOffset
 from .particle_filter import ParticleFilterEstimator
+from .priors import offset_prior, uniform_prior
 from .readings import SimulatedReadings, simulate_readings
+from .result import EstimationResult
 from .sensors import (JointTorqueSensor, LinkContactJointTorqueSensor, Sensor,
                       WristForceTorqueSensor)
 from .terms import PriorTerm
-from .tracking import GaussNewtonTracker, ParticleFilterTracker, whitened_model
 from .uncertainty import (CovarianceCalibration, calibrate_covariance, chi2_quantile, coverage,
                           mahalanobis2)
 
-__all__ = ["PoseOffset", "PlanarGraspOffset", "Sensor", "WristForceTorqueSensor", "JointTorqueSensor",
-           "LinkContactJointTorqueSensor", "ContactModel",
+__all__ = ["PoseOffset", "PlanarGraspOffset", "Sensor", "WristForceTorqueSensor",
+           "JointTorqueSensor", "LinkContactJointTorqueSensor", "ContactModel",
            "ModelOutput", "contact_activity", "simulate_readings", "SimulatedReadings",
-           "offset_prior",
+           "offset_prior", "uniform_prior",
            "GaussNewtonEstimator", "ParticleFilterEstimator", "EstimationResult",
-           "make_estimator", "uniform_prior", "model_jacobian", "cost_gradient",
+           "make_estimator", "model_jacobian", "cost_gradient",
            "cost_hessian", "implicit_estimate", "PriorTerm", "CovarianceCalibration",
-           "calibrate_covariance", "coverage", "mahalanobis2", "chi2_quantile",
-           "ContactParticleFilter", "ContactPointEstimate", "fit_planar_pose_to_points",
-           "GaussNewtonTracker", "ParticleFilterTracker", "whitened_model",
-           "LearnedInitializer", "train_initializer", "learnable_noise", "DiagonalWhitener"]
+           "calibrate_covariance", "coverage", "mahalanobis2", "chi2_quantile"]
+
+# the applications' names, importable from here as well (they live in torchgpe.applications,
+# which imports this package, so they load on first use)
+_APPLICATIONS = ("ContactParticleFilter", "ContactPointEstimate", "fit_planar_pose_to_points",
+                 "GaussNewtonTracker", "ParticleFilterTracker", "whitened_model",
+                 "LearnedInitializer", "train_initializer", "learnable_noise",
+                 "DiagonalWhitener")
+
+
+def __getattr__(name):
+    if name in _APPLICATIONS:
+        from .. import applications
+        return getattr(applications, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -12,9 +12,10 @@ import torch
 from torch import nn
 
 from .._validation import as_tensor, check_float_tensor, check_int
-from .estimator import (EstimationResult, broad_phase_model, check_covariance_option,
-                        check_prior, estimation_status, full_forces, register_bounds)
 from .model import ContactModel
+from .priors import check_prior, register_bounds
+from .result import EstimationResult, broad_phase_model, estimation_status, full_forces
+from .uncertainty import check_covariance_option
 
 __all__ = ["ParticleFilterEstimator"]
 

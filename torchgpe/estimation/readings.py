@@ -129,7 +129,7 @@ def simulate_readings(model, xi, frame_poses, forces=None, noise_std=0.0, genera
     if generator is not None and not isinstance(generator, torch.Generator):
         raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
     lead = torch.broadcast_shapes(xi.shape[:-1], frame_poses.shape[:-2])
-    T, m, n = frame_poses.shape[-2], model.num_contacts, model.num_measurements
+    T, m = frame_poses.shape[-2], model.num_contacts
     frame_poses = frame_poses.detach().expand(lead + frame_poses.shape[-2:])
     xi = xi.detach()
     hit = torch.ones(lead + (T,), dtype=torch.bool)

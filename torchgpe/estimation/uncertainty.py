@@ -33,9 +33,11 @@ from dataclasses import dataclass
 import torch
 
 from .._validation import check_float_tensor
+from .derivatives import model_jacobian
 
 __all__ = ["mahalanobis2", "coverage", "chi2_quantile", "CovarianceCalibration",
-           "calibrate_covariance"]
+           "calibrate_covariance", "laplace_covariance",
+           "covariance_from_jacobian"]
 
 
 def _check_pair(error: torch.Tensor, covariance: torch.Tensor) -> int:
@@ -200,3 +202,64 @@ def calibrate_covariance(error: torch.Tensor, covariance: torch.Tensor, *,
         best = fits[0]
     _, model_error, scale = best
     return CovarianceCalibration(model_error, scale, float(level), int(error.shape[0]))
+
+
+def laplace_covariance(model, xi: torch.Tensor, frame_poses: torch.Tensor,
+                       gamma: torch.Tensor) -> torch.Tensor:
+    """(..., n_xi, n_xi) ``s^2 (J^T J)^-1`` at ``xi`` (see :class:`EstimationResult`)."""
+    with torch.no_grad():
+        out, J = model_jacobian(model, xi.detach(), frame_poses, gamma)
+        return covariance_from_jacobian(model, J, out.residual, gamma.shape[-2],
+                                        _force_dof(model, xi, frame_poses, gamma))
+
+
+def _force_dof(model, xi, frame_poses, gamma):
+    """:meth:`ContactModel.force_dof` where the covariance needs it (a model that does not
+    whiten its readings), else None."""
+    return None if model.whitener is not None else model.force_dof(xi.detach(), frame_poses,
+                                                                   gamma)
+
+
+def covariance_from_jacobian(model, J: torch.Tensor, residual: torch.Tensor,
+                             num_steps: int, force_dof=None) -> torch.Tensor:
+    """:func:`laplace_covariance` from the residual Jacobian ``J (..., R, n_xi)`` (terms'
+    rows included) and the residuals ``(..., R)`` at the estimate, e.g. the estimator's
+    own at its last iterate. Without a reading covariance, ``s^2 = ||r_meas||^2 / (T n -
+    n_xi - force_dof)``, ``force_dof (...)`` the readings' degrees of freedom the force
+    fits take (:meth:`ContactModel.force_dof`; None counts none)."""
+    with torch.no_grad():
+        n, dtype = J.shape[-1], J.dtype
+        # the normal matrix in float64, scaled to a unit diagonal (D F D): its condition
+        # then measures the directions' observability, not the units of xi
+        J64 = J.to(torch.float64)
+        F = J64.transpose(-1, -2) @ J64
+        d = F.diagonal(dim1=-2, dim2=-1)
+        s = torch.where(d > 0, d.clamp_min(1e-300).rsqrt(), torch.zeros_like(d))
+        Fs = s.unsqueeze(-1) * F * s.unsqueeze(-2)
+        eye = torch.eye(n, dtype=F.dtype, device=F.device).expand(F.shape)
+        inv_s, info = torch.linalg.solve_ex(Fs, eye)
+        inv = s.unsqueeze(-1) * inv_s * s.unsqueeze(-2)
+        # a singular (or numerically singular) J^T J: an unobservable direction. J has
+        # the relative accuracy of its dtype, so J^T J's condition may reach eps(J)^-2
+        evals = torch.linalg.eigvalsh(Fs)
+        floor = max(1e3 * torch.finfo(torch.float64).eps, (10 * torch.finfo(dtype).eps) ** 2)
+        cond_ok = ((info == 0) & torch.isfinite(inv).all(-1).all(-1) & (d > 0).all(-1)
+                   & (evals[..., 0] > evals[..., -1] * floor))
+        inv = torch.where(cond_ok[..., None, None], inv, torch.full_like(inv, float("inf")))
+        if model.whitener is None:
+            T, m = num_steps, model.num_measurements
+            r_meas = residual[..., :T * m].to(torch.float64)
+            dof = torch.as_tensor(float(T * m - n), dtype=torch.float64)
+            if force_dof is not None:
+                dof = dof - torch.as_tensor(force_dof, dtype=torch.float64)
+            inv = inv * ((r_meas * r_meas).sum(-1) / dof.clamp_min(1.0))[..., None, None]
+        return inv.to(dtype)
+
+
+def check_covariance_option(covariance):
+    """The estimators' ``covariance`` argument, a bool or a ``CovarianceCalibration``:
+    returns the calibration (or None), or raises a ``TypeError``."""
+    if not isinstance(covariance, (bool, CovarianceCalibration)):
+        raise TypeError(f"covariance must be a bool or a CovarianceCalibration, got "
+                        f"{type(covariance).__name__}")
+    return covariance if isinstance(covariance, CovarianceCalibration) else None

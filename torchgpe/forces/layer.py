@@ -7,6 +7,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from .._optional import require
 from .._status import SolverStatus
 from .._validation import all_true, check_float_tensor, check_int, check_same_dtype_device
 from ._native import ForceSolveError, NativeForces, _implicit_u
@@ -159,8 +160,11 @@ class ContactForceLayer(nn.Module):
     def _build_cvxpy_layer(self, mu):
         # imported here, not at module level: cvxpy costs about 3 s to import, and the
         # default (native) backend does not need it
-        import cvxpy as cp
-        from cvxpylayers.torch import CvxpyLayer
+        cp = require("cvxpy", f"ContactForceLayer(solver={self.solver!r})")
+        CvxpyLayer = require("cvxpylayers.torch",
+                             f"ContactForceLayer(solver={self.solver!r})").CvxpyLayer
+        if self.solver == "MOREAU":
+            require("moreau", "ContactForceLayer(solver='MOREAU')")
 
         # A fresh Problem for every layer: two MOREAU layers built from one cp.Problem
         # silently return wrong answers (regression-tested).
@@ -358,7 +362,7 @@ class ContactForceLayer(nn.Module):
         # settings is more accurate at 1). The barrier of the smoothed cone is invariant
         # under C but not under s, so s = 1 there. The scales are constants of the
         # reparametrisation (detached): the optimum does not depend on them.
-        B, m3 = P.shape[0], 3 * self.m
+        B = P.shape[0]
         with torch.no_grad():
             blocks = P.detach().reshape(B, self.n, self.m, 3).square().sum((1, 3)).sqrt()
             c = 1.0 / blocks.clamp_min(1e-300)  # (B, m)

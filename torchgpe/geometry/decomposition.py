@@ -14,6 +14,8 @@ import os
 
 import numpy as np
 
+from .._optional import require
+
 __all__ = ["convex_decomposition", "default_cache_dir"]
 
 
@@ -25,7 +27,7 @@ def default_cache_dir() -> str:
 
 
 def _key(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> str:
-    import coacd
+    coacd = require("coacd", "convex decomposition")
 
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(vertices, dtype=np.float64).tobytes())
@@ -107,7 +109,7 @@ def convex_decomposition(mesh, *, threshold: float = 0.05, max_convex_hull: int 
         if os.path.exists(path):
             with np.load(path) as data:
                 return [data[f"piece{k}"] for k in range(int(data["count"]))]
-    import coacd
+    coacd = require("coacd", "convex decomposition")
 
     coacd.set_log_level("error")  # CoACD logs every step to C stdout otherwise
     parts = coacd.run_coacd(coacd.Mesh(vertices.astype(np.float64), faces.astype(np.int32)),

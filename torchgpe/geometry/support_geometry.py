@@ -448,7 +448,6 @@ class SupportGeometry(nn.Module):
             p: the exponent.
             **kwargs: as for the constructor (``center`` defaults to ``"centroid"``).
         """
-        from scipy.spatial import ConvexHull
 
         kwargs.setdefault("center", "centroid")
         body = cls.from_points(points, p, **kwargs)

@@ -26,9 +26,11 @@ import torch
 from torch import nn
 
 from .._validation import as_tensor, check_float_tensor, check_int
-from .estimator import EstimationResult, GaussNewtonEstimator, uniform_prior
-from .model import ContactModel
-from .terms import PriorTerm
+from ..estimation.gauss_newton import GaussNewtonEstimator
+from ..estimation.model import ContactModel
+from ..estimation.priors import uniform_prior
+from ..estimation.result import EstimationResult
+from ..estimation.terms import PriorTerm
 
 __all__ = ["GaussNewtonTracker", "ParticleFilterTracker", "whitened_model"]
 

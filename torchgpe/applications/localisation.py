@@ -28,7 +28,7 @@ from .._validation import as_tensor, check_float_tensor, check_int
 from ..forces.layer import ContactForceLayer
 from ..geometry.pose import pose_apply, quaternion_to_matrix
 from ..geometry.support_geometry import fibonacci_sphere
-from .sensors import JointTorqueSensor
+from ..estimation.sensors import JointTorqueSensor
 
 __all__ = ["ContactParticleFilter", "ContactPointEstimate", "fit_planar_pose_to_points"]
 

@@ -1,0 +1,370 @@
+"""The bi-level estimator of Problem 1: Levenberg-Marquardt (damped Gauss-Newton) with
+multi-start on eq. 11 (paper Sec. IV), on the compiled LM or the PyTorch one."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .._validation import as_tensor, check_float_tensor, check_int
+from ..backend import check_backend, select
+from . import _lm
+from .derivatives import cost_gradient, cost_hessian, implicit_estimate, model_jacobian
+from .model import ContactModel, ModelOutput
+from .priors import check_prior, register_bounds
+from .result import EstimationResult, broad_phase_model, estimation_status, full_forces
+from .uncertainty import (_force_dof, check_covariance_option, covariance_from_jacobian,
+                          laplace_covariance)
+
+__all__ = ["GaussNewtonEstimator"]
+
+
+class GaussNewtonEstimator(nn.Module):
+    """Levenberg-Marquardt (damped Gauss-Newton) on eq. 11 with multi-start.
+
+    Every start of every problem runs in one batch: each iteration is one growth-distance
+    call and one force solve for all ``problems x starts x steps x contacts`` at once, with
+    the Jacobian from forward-mode implicit derivatives (:func:`model_jacobian`). The best
+    final cost over the starts wins.
+
+    Args:
+        model: the :class:`ContactModel`.
+        prior: sampler of initial ``xi`` (see :func:`uniform_prior`).
+        num_starts: starts per problem (the paper uses 3); the first is the prior's centre
+            when ``include_center``.
+        max_iterations: LM iteration cap.
+        tol: converged when the Gauss-Newton model can lower the cost by at most ``tol``
+            relative (``1/2 g^T (J^T J)^-1 g <= tol * cost``, a gradient test in the
+            problem's own metric), or an accepted step lowers it by less than that, or a
+            step is below ``step_tol`` (max-norm, in ``xi`` units), or the damping
+            saturates (no decrease is possible: a minimum to rounding).
+        damping: initial LM damping (relative to ``diag(J^T J)``).
+        include_center: start one of the starts at the prior's centre.
+        bounds: optional ``(low, high)`` box for ``xi``; trial points are projected onto it
+            (projected LM), e.g. a few times the prior's support.
+        max_step: optional (n_xi,) largest step per coordinate (a box trust region); a
+            longer step is shortened along its direction. Keeps trial points, and with them
+            the contact solves, in plausible configurations; default: half the prior's
+            width when the prior has bounds.
+        damping_factors: the damping candidates per iteration, relative to the current
+            damping ``lam``: each iteration tries the step of every ``lam * factor`` in one
+            batched model call and keeps the best accepted one (``(1.0,)``: classic LM).
+            ``"auto"``: ``(1/8, 1, 8)`` for at most 16 starts in all on the PyTorch loop
+            (where a model call costs its overhead, so that three candidates cost little
+            more than one and save iterations: 20-25% less time per peg-in-hole estimate),
+            else ``(1.0,)``: a large batch, and the compiled estimator, cost by their size
+            (there the candidates doubled the time per estimate; measured).
+        drop_starts: stop a start once a converged start of the same problem has a cost
+            below the start's own cost minus the most its Gauss-Newton model can still
+            gain: locally it cannot win. Such a start keeps its cost in ``start_costs``
+            and is never reported as converged.
+        newton_polish: Newton steps on the exact gradient (with :func:`cost_hessian`) after
+            LM, kept where they do not raise the cost (beyond its rounding). LM stops at the
+            resolution of the cost; the polish drives the gradient to that of the solvers,
+            which is what the implicit derivative of ``xi*`` assumes (stationarity).
+        covariance: also return the estimate's Laplace covariance
+            (``EstimationResult.covariance``): one more Jacobian at ``xi*`` (measured: 1.2
+            ms on a 3.2 ms peg-in-hole estimate, so it is off by default), and for a model
+            that does not whiten its readings the force fits' degrees of freedom
+            (:meth:`ContactModel.force_dof`, about 3 ms more per call). A
+            :class:`~torchgpe.estimation.CovarianceCalibration` (from
+            :func:`~torchgpe.estimation.calibrate_covariance` on a calibration run with
+            known truths) returns the calibrated covariance instead.
+        broad_phase: where the model has a finite ``horizon`` and the estimator has
+            ``bounds``, solve on the pairs that can come within the horizon inside them
+            (:func:`broad_phase_model`): the same estimate, in time that follows the
+            pieces near the touches. ``False`` solves on every pair.
+        covariance_from_last_step: build it from the LM's own last Jacobian instead (the
+            compiled estimator returns it): 0.1-0.15 ms instead of 1.2 ms, for a tracker's
+            updates. That Jacobian comes from warm-started solves, so the covariance
+            depends on the path to ``xi*`` at the solvers' tolerance (about 4e-6 relative
+            measured); the default, a fresh Jacobian, is a function of ``xi*`` alone.
+        backend: ``"auto"``, ``"compiled"`` or ``"torch"``: the path of the whole estimate
+            (:func:`torchgpe.backend.select`, ``task="estimate"``); default: the model's
+            ``backend``. The compiled estimate is one call for every start of every
+            problem; the ``"torch"`` loop below is its specification, step for step.
+            ``EstimationResult.backend`` says which ran.
+    """
+
+    def __init__(self, model: ContactModel, prior, *, num_starts: int = 3,
+                 max_iterations: int = 100, tol: float = 1e-4, step_tol: float = 1e-8,
+                 damping: float = 1e-1, include_center: bool = True, bounds=None,
+                 newton_polish: int = 0, max_step=None, drop_starts: bool = True,
+                 damping_factors="auto", covariance: bool = False,
+                 covariance_from_last_step: bool = False, broad_phase: bool = True,
+                 backend: str | None = None):
+        super().__init__()
+        self.backend = None if backend is None else check_backend(backend)
+        self.broad_phase = bool(broad_phase)
+        self.calibration = check_covariance_option(covariance)
+        self.covariance = covariance is not False
+        self.covariance_from_last_step = bool(covariance_from_last_step)
+        check_int("num_starts", num_starts, 1)
+        check_int("max_iterations", max_iterations, 1)
+        if not (tol > 0 and step_tol > 0 and damping > 0):
+            raise ValueError("tol, step_tol and damping must be positive")
+        self.model, self.prior = model, check_prior(prior, model.num_parameters)
+        self.num_starts, self.max_iterations = int(num_starts), int(max_iterations)
+        self.tol, self.step_tol, self.damping = float(tol), float(step_tol), float(damping)
+        self.include_center = bool(include_center)
+        check_int("newton_polish", newton_polish, 0)
+        self.newton_polish = int(newton_polish)
+        self.drop_starts = bool(drop_starts)
+        if isinstance(damping_factors, str) and damping_factors != "auto":
+            raise ValueError(f"damping_factors must be 'auto' or positive numbers, got "
+                             f"{damping_factors!r}")
+        self.damping_factors = damping_factors
+        for f in ((_SMALL_BATCH_FACTORS, (1.0,)) if isinstance(damping_factors, str)
+                  else (damping_factors,)):
+            f = torch.as_tensor(f, dtype=torch.float64).reshape(-1)
+            if f.numel() < 1 or not bool((f > 0).all() & torch.isfinite(f).all()):
+                raise ValueError(f"damping_factors must be 'auto' or positive numbers, got "
+                                 f"{damping_factors}")
+        if max_step is None and hasattr(prior, "low"):
+            max_step = 0.5 * (prior.high - prior.low)
+        if max_step is not None:
+            max_step = torch.as_tensor(max_step, dtype=model.dtype)
+            if max_step.shape != (model.num_parameters,) or not bool((max_step > 0).all()):
+                raise ValueError(f"max_step must be {model.num_parameters} positive numbers")
+            self.register_buffer("max_step", max_step)
+        else:
+            self.max_step = None
+        register_bounds(self, bounds, model.num_parameters, model.dtype)
+
+    def path(self, model: ContactModel | None = None) -> tuple[str, str]:
+        """``("compiled" | "torch", reason)``: the path an estimate takes
+        (:func:`torchgpe.backend.select`)."""
+        model = self.model if model is None else model
+        backend = model.backend if self.backend is None else self.backend
+        return select(model, backend=backend, task="estimate")
+
+    def initial_starts(self, batch, generator=None) -> torch.Tensor:
+        device = self.model.environment_pose.device
+        xi0 = self.prior(tuple(batch) + (self.num_starts,), generator, self.model.dtype)
+        xi0 = xi0.to(device)  # drawn where the generator lives (the CPU)
+        if self.include_center and hasattr(self.prior, "low"):
+            centre = (0.5 * (self.prior.low + self.prior.high)).to(xi0.dtype).to(device)
+            xi0[..., 0, :] = centre
+        return xi0
+
+    @torch.no_grad()
+    def solve(self, frame_poses, gamma, xi0, *, return_jacobian: bool = False, model=None):
+        """Run LM from ``xi0 (..., S, n_xi)``; returns per-start xi, output, iterations and
+        done, and with ``return_jacobian`` the residual Jacobian at each start's last
+        iterate (..., S, R, n_xi), terms' rows included. ``model``: the estimator's own
+        (default) or its culled form (:func:`broad_phase_model`)."""
+        model = self.model if model is None else model
+        fp, g = frame_poses.unsqueeze(-3), gamma.unsqueeze(-3)
+        xi = xi0.clone()
+        if self.path(model)[0] == "compiled":
+            res = self._solve_compiled(frame_poses, gamma, xi, self._factors(xi),
+                                       return_jacobian, model)
+            return res if return_jacobian else res[:4]
+        out, J = model_jacobian(model, xi, fp, g)
+        opts = _lm.Options(self.tol, self.step_tol, self._factors(xi), self.max_step,
+                           self.lower, self.upper, self.drop_starts)
+        fp_c, g_c = fp.unsqueeze(-3), g.unsqueeze(-3)  # against (..., S, C) trials
+
+        def evaluate(trials, out_c, J_c, active):
+            return self._trial(model, trials, fp_c, g_c, out_c, J_c, active)
+
+        state = _lm.init(xi, out, J, self.damping)
+        for _ in range(self.max_iterations):
+            state = _lm.step(state, evaluate, opts)
+            if bool(state.done.all()):
+                break
+        xi, out, iters, J = state.xi, state.out, state.iterations, state.J
+        done, dropped = state.done, state.dropped
+        if return_jacobian:
+            return xi, out, iters, done & ~dropped, J
+        return xi, out, iters, done & ~dropped
+
+    def _factors(self, xi):
+        factors = self.damping_factors
+        if isinstance(factors, str):  # "auto": candidates pay where the solves are overhead-bound
+            small = xi.numel() // xi.shape[-1] <= _SMALL_BATCH
+            factors = _SMALL_BATCH_FACTORS if small and self.path()[0] != "compiled" else (1.0,)
+        return torch.as_tensor(factors, dtype=torch.float64, device=xi.device).reshape(-1)
+
+    def _solve_compiled(self, frame_poses, gamma, xi, factors, return_jacobian=False,
+                        model=None):
+        """:meth:`solve` as one call of the compiled estimator (``_model_kernel.c``,
+        ``tg_lm_solve``): the same iteration, step for step, on the compiled model with a
+        :class:`PoseOffset` (tested against the loop in :meth:`solve`)."""
+        import ctypes
+
+        from .. import _kernels
+        from .model import _ptr, compiled_model_args, compiled_output, compiled_steps
+
+        model, f64 = self.model if model is None else model, torch.float64
+        batch, S, n = xi.shape[:-2], xi.shape[-2], xi.shape[-1]
+        T, nr = frame_poses.shape[-2], model.num_measurements
+        P = 1
+        for d in batch:
+            P *= d
+        frames = frame_poses.expand(batch + frame_poses.shape[-2:])
+        F = model.sensor.frame_pose(frames).to(f64).reshape(P, T, 7).contiguous()
+        steps, keep = compiled_steps(model, frames, gamma.expand(batch + (T, nr)), P * T)
+        a = compiled_model_args(model)
+        m, E = a["m_i"] * a["m_j"], P * S
+        R = T * (nr + m)
+        param = model.parameterization
+        nominal = param.nominal.to(f64).contiguous()
+        basis = param.basis.to(f64).contiguous()
+        xi = xi.to(f64).reshape(E, n).contiguous().clone()
+        new = xi.new_empty
+        res, cost, forces = new(E, R), new(E), new(E, T, 3 * m)
+        pred, gaps, normals = new(E, T, nr), new(E, T, m), new(E, T, m, 3)
+        conv, iters, done = (torch.empty(E, dtype=torch.int64) for _ in range(3))
+        J = new(E, R, n) if return_jacobian else None
+        max_step = None if self.max_step is None else self.max_step.to(f64).contiguous()
+        lower = None if self.lower is None else self.lower.to(f64).contiguous()
+        upper = None if self.upper is None else self.upper.to(f64).contiguous()
+        factors = factors.to(f64).contiguous()
+        prior_mean = prior_U = None
+        if len(model.terms):  # one PriorTerm (torchgpe.backend)
+            term = model.terms[0]
+            if term.mean.shape != (n,) or term.sqrt_precision.shape != (n, n):
+                raise ValueError(f"the model's PriorTerm must have mean ({n},) and precision "
+                                 f"({n}, {n}), got {tuple(term.mean.shape)} and "
+                                 f"{tuple(term.sqrt_precision.shape)}")
+            prior_mean = term.mean.detach().to(f64).expand(P, n).contiguous()
+            prior_U = term.sqrt_precision.to(f64).contiguous()
+        options = _kernels.STRUCTS["tg_lm_options_t"](
+            num_parameters=n, nominal=nominal.data_ptr(), basis=basis.data_ptr(),
+            max_iterations=self.max_iterations, tol=self.tol, step_tol=self.step_tol,
+            damping=self.damping, num_factors=factors.numel(), factors=factors.data_ptr(),
+            max_step=_ptr(max_step), lower=_ptr(lower), upper=_ptr(upper),
+            drop_starts=int(self.drop_starts), prior_mean=_ptr(prior_mean),
+            prior_sqrt_precision=_ptr(prior_U))
+        out = _kernels.STRUCTS["tg_lm_out_t"](*(_ptr(t) for t in (
+            res, cost, forces, pred, gaps, normals, J, conv, iters, done)))
+        _kernels.calls["lm_solve"] += 1
+        rc = _kernels.library().tg_lm_solve(ctypes.byref(a["struct"]), ctypes.byref(options),
+                                            P, S, T, F.data_ptr(), ctypes.byref(steps),
+                                            xi.data_ptr(), ctypes.byref(out))
+        if rc != 0:
+            raise MemoryError("the compiled estimator could not allocate its workspace")
+        lead = batch + (S,)
+        out = compiled_output(model, res.reshape(lead + (R,)), forces.reshape(lead + (T, 3 * m)),
+                              pred.reshape(lead + (T, nr)), gaps.reshape(lead + (T, m)),
+                              normals.reshape(lead + (T, a["m_i"], a["m_j"], 3)),
+                              conv.bool().reshape(lead))
+        xi = xi.reshape(lead + (n,))
+        if J is not None:
+            J = J.reshape(lead + (R, n)).to(model.dtype)
+        out, J = model._with_terms(xi, out, J)  # the terms' rows, and the cost with them
+        return xi, out, iters.reshape(lead), done.bool().reshape(lead), J
+
+    @staticmethod
+    def _trial(model, xi, fp, g, out, J, active):
+        """Model and Jacobian at ``xi`` for the active starts only (the rest keep ``out``).
+
+        Stopped starts are left out of the solves: late iterations then cost what the
+        slowest problems need, not what the whole batch does.
+        """
+        lead = xi.shape[:-1]
+        if not bool(active.any()):
+            return out, J
+        if bool(active.all()):
+            return model_jacobian(model, xi, fp, g, initial_normal=out.normals,
+                                  initial_forces=out.forces)
+        idx = active.reshape(-1).nonzero().squeeze(-1)
+
+        def rows(t, tail: int):  # (lead..., *tail dims) -> (active, *tail dims)
+            t = t.expand(lead + t.shape[t.ndim - tail:])
+            return t.reshape((-1,) + t.shape[len(lead):])[idx]
+
+        t_act, J_act = model_jacobian(model, rows(xi, 1), rows(fp, 2), rows(g, 2),
+                                      initial_normal=rows(out.normals, 4),
+                                      initial_forces=rows(out.forces, 2))
+
+        def scatter(full, part):
+            flat = full.reshape((-1,) + full.shape[len(lead):]).clone()
+            flat[idx] = part
+            return flat.reshape(full.shape)
+
+        return (ModelOutput(*(scatter(a, b) for a, b in zip(out, t_act))), scatter(J, J_act))
+
+    @torch.no_grad()
+    def _polish(self, model, xi, cost, forces, frame_poses, gamma):
+        for _ in range(self.newton_polish):
+            g, _, _ = cost_gradient(model, xi, frame_poses, gamma)
+            H = cost_hessian(model, xi, frame_poses, gamma)
+            step = -torch.linalg.solve(H, g.unsqueeze(-1)).squeeze(-1)
+            trial = model(xi + step, frame_poses, gamma)
+            # at the optimum the cost changes below its rounding: allow that much
+            ok = (trial.cost <= cost * (1 + 1e-10)) & torch.isfinite(trial.cost)
+            xi = torch.where(ok.unsqueeze(-1), xi + step, xi)
+            cost = torch.where(ok, trial.cost, cost)
+            forces = torch.where(ok[..., None, None], trial.forces, forces)
+        return xi, cost, forces
+
+    def forward(self, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
+                initial_xi: torch.Tensor | None = None,
+                generator: torch.Generator | None = None) -> EstimationResult:
+        """Estimate ``xi`` for a batch of problems.
+
+        Args:
+            frame_poses: (..., T, 7) holding-frame (gripper) poses per step.
+            gamma: (..., T, n) readings per step.
+            initial_xi: optional (..., S, n_xi) starts (default: ``num_starts`` from the
+                prior).
+            generator: for the prior's samples.
+        """
+        model = self.model
+        frame_poses, gamma, initial_xi = (as_tensor(t) for t in (frame_poses, gamma, initial_xi))
+        model.check_data(frame_poses, gamma)
+        batch = torch.broadcast_shapes(frame_poses.shape[:-2], gamma.shape[:-2])
+        if initial_xi is None:
+            xi0 = self.initial_starts(batch, generator)
+        else:
+            check_float_tensor("initial_xi", initial_xi, last_dims=(model.num_parameters,),
+                               min_ndim=2)
+            try:
+                xi0 = initial_xi.detach().to(model.dtype).expand(batch + initial_xi.shape[-2:])
+            except RuntimeError:
+                raise ValueError(f"initial_xi of shape {tuple(initial_xi.shape)} does not "
+                                 f"broadcast to the batch {tuple(batch)} + (S, "
+                                 f"{model.num_parameters})") from None
+        full = model
+        if self.broad_phase:
+            model = broad_phase_model(model, self.lower, self.upper, frame_poses, xi0)
+        J = None
+        if self.covariance and self.covariance_from_last_step and not self.newton_polish:
+            xi, out, iters, done, J = self.solve(frame_poses, gamma, xi0, return_jacobian=True,
+                                                 model=model)
+        else:
+            xi, out, iters, done = self.solve(frame_poses, gamma, xi0, model=model)
+        trusted = out.trusted_cost
+        best = torch.where(torch.isfinite(trusted.amin(-1)), trusted.argmin(-1),
+                           out.cost.argmin(-1))  # (...)
+
+        def pick(t):
+            idx = best.reshape(best.shape + (1,) * (t.ndim - best.ndim))
+            idx = idx.expand(best.shape + (1,) + t.shape[best.ndim + 1:])
+            return t.gather(best.ndim, idx).squeeze(best.ndim)
+
+        xi_best, cost, forces = pick(xi), pick(out.cost), pick(out.forces)
+        if self.newton_polish:
+            xi_best, cost, forces = self._polish(model, xi_best, cost, forces, frame_poses,
+                                                 gamma)
+        cov = None
+        if self.covariance:
+            if J is None:
+                cov = laplace_covariance(model, xi_best, frame_poses, gamma)
+            else:
+                cov = covariance_from_jacobian(model, pick(J), pick(out.residual),
+                                               gamma.shape[-2],
+                                               _force_dof(model, xi_best, frame_poses, gamma))
+        if cov is not None and self.calibration is not None:
+            cov = self.calibration.apply(cov)
+        xi_best = implicit_estimate(model, xi_best, frame_poses, gamma)
+        return EstimationResult(xi=xi_best, forces=full_forces(full, model, forces), cost=cost,
+                                status=estimation_status(pick(done), pick(out.converged)),
+                                iterations=pick(iters), start_costs=out.cost, covariance=cov,
+                                contact_pairs=model.num_contacts, backend=self.path(model)[0])
+
+
+_SMALL_BATCH = 16  # starts in all, up to which damping_factors="auto" tries candidates
+_SMALL_BATCH_FACTORS = (0.125, 1.0, 8.0)

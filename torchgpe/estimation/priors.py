@@ -1,0 +1,74 @@
+"""What is known before the touches: a prior sampler of starting offsets, and the box
+bounds the estimators keep their iterates in."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .._validation import numbers_tensor
+
+__all__ = ["uniform_prior", "offset_prior"]
+
+
+def _as_box(name: str, value, dtype=torch.float64) -> torch.Tensor:
+    """Finite numbers (a tensor, array or list) as a float tensor, or an error naming
+    ``name``."""
+    t = numbers_tensor(name, value, dtype)
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} must be finite, got {t.tolist()}")
+    return t
+
+
+def check_prior(prior, num_parameters: int):
+    """``prior``, a sampler ``(shape, generator, dtype) -> (..., n_xi)``, or a
+    ``TypeError`` (a ``(low, high)`` pair is not one: use ``uniform_prior(low, high)``)."""
+    if not callable(prior):
+        hint = (" (for a box, pass uniform_prior(low, high))"
+                if isinstance(prior, (tuple, list)) else "")
+        raise TypeError(f"prior must be a callable sampler (shape, generator, dtype) -> "
+                        f"(..., {num_parameters}), got {type(prior).__name__}{hint}")
+    return prior
+
+
+def uniform_prior(low, high):
+    """A sampler ``(shape, generator, dtype) -> (..., n_xi)`` uniform in the box [low, high]."""
+    low, high = _as_box("low", low), _as_box("high", high)
+    if low.shape != high.shape or low.ndim != 1 or not bool((high > low).all()):
+        raise ValueError("low and high must be 1-D of equal length with high > low")
+
+    def sample(shape, generator=None, dtype=torch.float64):
+        u = torch.rand(tuple(shape) + low.shape, generator=generator, dtype=torch.float64)
+        return (low + (high - low) * u).to(dtype)
+
+    sample.low, sample.high = low, high
+    return sample
+
+
+def offset_prior(limits, *, bounds_factor: float = 3.0):
+    """``(prior, bounds)`` for an offset known to within ``±limits (n_xi,)``: the prior
+    uniform over the box (:func:`uniform_prior`), and the estimators' ``bounds``
+    ``bounds_factor`` (>= 1) times wider. For a planar grasp offset known to 3 mm and
+    3 deg: ``offset_prior([0.003, 0.003, math.radians(3)])``."""
+    lim = _as_box("limits", limits)
+    if lim.ndim != 1 or not lim.numel() or not bool((lim > 0).all()):
+        raise ValueError(f"limits must be positive numbers, one per parameter, got "
+                         f"{lim.tolist()}")
+    if not (isinstance(bounds_factor, (int, float)) and 1 <= bounds_factor < float("inf")):
+        raise ValueError(f"bounds_factor must be a finite number >= 1 (the bounds contain "
+                         f"the prior), got {bounds_factor!r}")
+    return uniform_prior(-lim, lim), (-bounds_factor * lim, bounds_factor * lim)
+
+
+def register_bounds(module: nn.Module, bounds, num_parameters: int, dtype) -> None:
+    """Register optional ``(low, high)`` box bounds as ``module.lower`` / ``module.upper``."""
+    if bounds is None:
+        module.lower = module.upper = None
+        return
+    if not isinstance(bounds, (tuple, list)) or len(bounds) != 2:
+        raise TypeError(f"bounds must be a (low, high) pair, got {type(bounds).__name__}")
+    lo, hi = _as_box("bounds low", bounds[0], dtype), _as_box("bounds high", bounds[1], dtype)
+    if lo.shape != (num_parameters,) or hi.shape != lo.shape or not bool((hi > lo).all()):
+        raise ValueError(f"bounds must be two ({num_parameters},) tensors with high > low")
+    module.register_buffer("lower", lo)
+    module.register_buffer("upper", hi)

@@ -1,0 +1,102 @@
+"""What an estimate returns, and what both estimators share: the result type, its status,
+the broad-phase model an estimator solves and the forces in the full model's layout."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .._status import SolverStatus
+from .model import ContactModel
+
+__all__ = ["EstimationResult"]
+
+
+@dataclass
+class EstimationResult:
+    """Estimates for a batch of problems, shaped ``batch (...)``.
+
+    Attributes:
+        xi: (..., n_xi) the estimate (differentiable, see :class:`GaussNewtonEstimator`).
+        forces: (..., T, 3m) contact forces at the estimate.
+        cost: (...) final high-level cost (eq. 11).
+        status: (...) int64 :class:`~torchgpe.SolverStatus`. ``CONVERGED``: the chosen start
+            met the stopping test within the budget (a particle filter: its best particle
+            is trusted) and all its contact features and force solves converged;
+            ``NUMERICAL_FAILURE``: they did not, at the estimate (its cost is not to be
+            trusted); ``MAX_ITERATIONS``: the iteration cap came first. Converged says
+            that the method ended as it should, not that the estimate is accurate: a
+            local minimum, or a particle filter whose prior excludes the truth, converges.
+        iterations: (...) int64 iterations of the chosen start (filter rounds for a
+            particle filter).
+        start_costs: (..., S) final cost of every start (or the particle costs).
+        covariance: (..., n_xi, n_xi) the estimate's covariance, or None (not computed).
+            Gauss-Newton: the Laplace approximation at ``xi*``, ``s^2 (J^T J)^-1`` from the
+            residual Jacobian of eq. 11, penalty rows included. ``s^2 = 1`` when the
+            model whitens its readings (a ``covariance``); otherwise ``s^2 = ||r_meas||^2
+            / (T n - n_xi - force_dof)``, the readings' residual variance at the estimate
+            (``force_dof``: the readings' degrees of freedom the force fits take,
+            :meth:`ContactModel.force_dof`), which also absorbs model mismatch. It ignores
+            what a local quadratic cannot see: other minima, and mismatch that biases
+            rather than spreads. Where ``J^T J`` is
+            singular (an unobservable direction) it is ``inf``. Particle filter: the
+            weighted covariance of the final particles (their spread under the last,
+            annealed likelihood, not a posterior).
+        contact_pairs: the object/environment piece pairs the estimator evaluated: those
+            the broad phase kept (:meth:`ContactModel.broad_phase`), or all of them.
+            ``forces`` always has every pair, zero for those dropped.
+        backend: the path the estimate took, ``"compiled"`` or ``"torch"``
+            (:func:`torchgpe.backend.select`; the particle filter's model evaluations).
+    """
+
+    xi: torch.Tensor
+    forces: torch.Tensor
+    cost: torch.Tensor
+    status: torch.Tensor
+    iterations: torch.Tensor
+    start_costs: torch.Tensor
+    covariance: torch.Tensor | None = None
+    contact_pairs: int | None = None
+    backend: str | None = None
+
+    @property
+    def converged(self) -> torch.Tensor:
+        """(...) bool, ``status == SolverStatus.CONVERGED``."""
+        return self.status == SolverStatus.CONVERGED
+
+
+def broad_phase_model(model: ContactModel, lower, upper, frame_poses, points):
+    """The model an estimator solves: ``model`` culled to the environment pieces that can
+    come within its horizon (:meth:`ContactModel.broad_phase`) anywhere in the box that
+    holds the bounds ``[lower, upper]`` and the points ``points (..., n_xi)`` it evaluates
+    outside them (its starts or initial particles). Without bounds, or with an infinite
+    horizon, ``model`` itself."""
+    if lower is None or model.horizon == float("inf") or not hasattr(
+            model.parameterization, "reach"):
+        return model
+    flat = points.detach().reshape(-1, points.shape[-1]).to(lower.dtype)
+    low = torch.minimum(lower, flat.amin(0)).cpu()
+    high = torch.maximum(upper, flat.amax(0)).cpu()
+    return model.culled(model.broad_phase(frame_poses, low, high))
+
+
+def full_forces(model: ContactModel, culled: ContactModel, forces: torch.Tensor):
+    """``forces (..., 3m')`` of the culled model's pairs in the full model's layout (zero
+    for the pairs dropped, which take none)."""
+    if culled is model:
+        return forces
+    piece_map = culled.piece_map.to(forces.device)  # (T, m')
+    T, slots = piece_map.shape
+    m_i, m_env = len(model.object_geometry), len(model.environment_geometry)
+    f = forces.reshape(forces.shape[:-1] + (m_i, slots, 3))  # (..., T, m_i, m', 3)
+    out = f.new_zeros(f.shape[:-2] + (m_env, 3))
+    idx = piece_map.reshape(T, 1, slots, 1).expand(f.shape)
+    return out.scatter(-2, idx, f).flatten(-3)
+
+
+def estimation_status(done: torch.Tensor, features_converged: torch.Tensor) -> torch.Tensor:
+    """The per-problem :class:`~torchgpe.SolverStatus` of an estimate."""
+    return torch.where(~features_converged, int(SolverStatus.NUMERICAL_FAILURE),
+                       torch.where(done, int(SolverStatus.CONVERGED),
+                                   int(SolverStatus.MAX_ITERATIONS)))
