@@ -1,4 +1,8 @@
-"""Demo: predict a force/torque measurement for two touching bodies, then recover the
+"""
+Contact forces from a measurement
+=================================
+
+Predict a force/torque measurement for two touching bodies, then recover the
 contact forces from a noisy measurement with ContactForceLayer.
 
 A held object made of two feet (a compound of two boxes) rests on a floor slab. The contact

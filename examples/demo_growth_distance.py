@@ -1,4 +1,8 @@
-"""Demo: growth distances and their gradients between a box and a hexagonal prism.
+"""
+Growth distances and their gradients
+====================================
+
+Growth distances and their gradients between a box and a hexagonal prism.
 
     python examples/demo_growth_distance.py
 """

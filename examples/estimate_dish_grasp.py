@@ -1,4 +1,8 @@
-"""Estimate how a dish sits in the gripper, from a mesh file, in a few lines.
+"""
+A dish grasp from a mesh file
+=============================
+
+Estimate how a dish sits in the gripper, from a mesh file, in a few lines.
 
 A user's own dish mesh (here a revolved profile written to an OBJ file, as a stand-in for
 a scan or a CAD export) becomes a smooth convex model; MuJoCo simulates four guarded

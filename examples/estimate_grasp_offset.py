@@ -1,4 +1,8 @@
-"""Estimate a peg's grasp offset from three touches simulated by MuJoCo.
+"""
+A peg grasp offset from MuJoCo touches
+======================================
+
+Estimate a peg's grasp offset from three touches simulated by MuJoCo.
 
 MuJoCo simulates the sharp peg and hole; the estimator sees only the 18 force/torque
 readings (plus noise), the settled gripper poses and the nominal geometry, smoothed by

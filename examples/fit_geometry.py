@@ -1,4 +1,8 @@
-"""Learn a body's vertices and p by gradient descent through growth_distance.
+"""
+Fitting a body by gradient descent
+==================================
+
+Learn a body's vertices and p by gradient descent through growth_distance.
 
 A hidden "true" box (p = 12) is probed by a known hexagonal prism at random poses; we
 record the growth factors and contact normals, then fit a learnable body that starts as

@@ -1,4 +1,8 @@
-"""Learn a peg's size from force/torque readings of known touches, then estimate with it.
+"""
+Learning a peg's size from readings
+===================================
+
+Learn a peg's size from force/torque readings of known touches, then estimate with it.
 
 The ContactModel is an nn.Module: its peg gets learnable per-axis scales (and p), Adam
 lowers the eq. 11 cost at the known grasp offsets of a calibration run, and the learned

@@ -1,4 +1,8 @@
-"""Your own meshes, end to end: two mesh files and readings made by the model itself, to the
+"""
+Your own meshes and readings
+============================
+
+Your own meshes, end to end: two mesh files and readings made by the model itself, to the
 grasp-offset estimate and its covariance.
 
     python examples/own_meshes.py

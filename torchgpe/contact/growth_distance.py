@@ -58,7 +58,7 @@ class GrowthDistance(torch.autograd.Function):
                            ellipsoid guess
         max_iterations, tol
 
-    Outputs ``x (B x 3)`` (unit normal from i to j), ``sig (B,)`` (= sigma/|c_i - c_j|),
+    Outputs ``x (B x 3)`` (unit normal from i to j), ``sig (B,)`` (= ``sigma / |c_i - c_j|``),
     the arms ``R_i s_i(R_i^T x)`` and ``R_j s_j(-R_j^T x)`` (B x 3: witness points minus
     centres), then non-differentiable ``iterations, residual, status`` (int64
     :class:`~torchgpe.SolverStatus`) and saved intermediates. On CPU the solve and the

@@ -158,10 +158,6 @@ class ContactModel(nn.Module):
             in time that follows the pieces near the touches rather than the whole
             environment. ``inf`` (the default): every pair counts at every gap, as in
             eq. 10, and nothing is dropped. :meth:`from_meshes` takes 0.25.
-
-        The defaults of ``friction``, ``k1``, ``k2`` and ``smoothing`` are the values of
-        the peg-in-hole experiments (:func:`torchgpe.datasets.peg_in_hole.nominal_model`,
-        Table I).
         covariance: optional (n x n) ``Sigma`` of one step's reading.
         environment_pose: (7,) pose of the environment frame; default identity.
         force_layer: optional prebuilt ``ContactForceLayer`` (default: native backend,
@@ -170,6 +166,9 @@ class ContactModel(nn.Module):
         backend: ``"auto"`` (default), ``"compiled"`` or ``"torch"``: the path of
             :meth:`linearize` and of the values-only forward (:func:`torchgpe.backend.select`
             decides it and says why; autograd through the model always runs on PyTorch).
+
+    The defaults of ``friction``, ``k1``, ``k2`` and ``smoothing`` are the values of the
+    peg-in-hole experiments (:func:`torchgpe.datasets.peg_in_hole.nominal_model`, Table I).
     """
 
     def __init__(self, object_geometry, environment_geometry, parameterization: Callable,
