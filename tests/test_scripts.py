@@ -295,3 +295,14 @@ def test_own_meshes_example():
         words = line.split()
         truth, estimate, std = float(words[2]), float(words[5]), float(words[7])
         assert abs(estimate - truth) <= 3 * std + 1e-3, line
+
+
+def test_own_robot_joint_torques_example():
+    """A URDF arm reading joint torques, readings from the model: compiled, converged, and
+    within three standard deviations of the truth on every coordinate."""
+    out = run("examples/own_robot_joint_torques.py")
+    assert "path compiled, status CONVERGED" in out
+    for line in out.splitlines()[1:]:
+        words = line.split()
+        truth, estimate, std = float(words[2]), float(words[5]), float(words[7])
+        assert abs(estimate - truth) <= 3 * std, line
