@@ -1,4 +1,4 @@
-"""Contracts under bad input (issue 10): each reproducer gives a ValueError/TypeError that
+"""Contracts under bad input: each reproducer gives a ValueError/TypeError that
 names the argument, or the promised result."""
 
 from __future__ import annotations

@@ -61,8 +61,8 @@ def product_files():
     yield ROOT / "README.md"
     yield from (ROOT / "docs").rglob("*.md")
     yield ROOT / "experiments" / "README.md"
-    for folder in ("torchgpe", "examples", "experiments", "benchmarks"):
-        yield from (ROOT / folder).rglob("*.py")
+    for folder in ("torchgpe", "examples", "experiments", "benchmarks", "tests"):
+        yield from (p for p in (ROOT / folder).rglob("*.py") if p.name != "test_docs.py")
 
 
 def test_no_development_log_words_in_the_product():
