@@ -306,3 +306,20 @@ def test_own_robot_joint_torques_example():
         words = line.split()
         truth, estimate, std = float(words[2]), float(words[5]), float(words[7])
         assert abs(estimate - truth) <= 3 * std, line
+
+
+def test_bench_vs_dgd_quick_without_dgd(tmp_path):
+    """Without DGD's headers the benchmark says how to get them, skips DGD's rows and
+    still times torchgpe on the same poses."""
+    import csv
+
+    env = {k: v for k, v in os.environ.items() if k != "DGD_INCLUDE"}
+    out = subprocess.run([sys.executable, "benchmarks/bench_vs_dgd.py", "--quick", "--out",
+                          str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "DGD headers not found" in out.stderr and "--dgd-include" in out.stderr
+    with open(tmp_path / "bench_vs_dgd_quick.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["solver"] for r in rows] == ["torchgpe (batched call)"]
+    assert float(rows[0]["converged"]) == 1.0 and float(rows[0]["forward_us"]) > 0
