@@ -323,3 +323,7 @@ def test_bench_vs_dgd_quick_without_dgd(tmp_path):
         rows = list(csv.DictReader(fh))
     assert [r["solver"] for r in rows] == ["torchgpe (batched call)"]
     assert float(rows[0]["converged"]) == 1.0 and float(rows[0]["forward_us"]) > 0
+
+
+def test_profile_loop_runs():
+    run("benchmarks/profile_growth_distance.py", "20", "1")
