@@ -138,7 +138,8 @@ def test_full_offset_estimate_compiled_and_pytorch_agree():
     if "compiled" in runs:
         a, b = runs["compiled"], runs["torch"]
         torch.testing.assert_close(a.xi, b.xi, rtol=0, atol=1e-10)
-        torch.testing.assert_close(a.start_costs, b.start_costs, rtol=1e-9, atol=0)
+        # (costs near 3e-5 agree to rounding: 1e-13 absolute)
+        torch.testing.assert_close(a.start_costs, b.start_costs, rtol=1e-9, atol=1e-12)
         assert torch.equal(a.iterations, b.iterations)
         xi = a.xi.detach().unsqueeze(-2) + 1e-3 * torch.randn(
             2, 3, 6, generator=torch.Generator().manual_seed(2), dtype=F64)

@@ -26,6 +26,7 @@ enum { CHECK_OK, CHECK_POSE_NONFINITE, CHECK_POSE_ZERO_QUAT, CHECK_P, CHECK_VERT
 #define MAX_THREADS 64
 #define MIN_PAIRS_PER_THREAD 256 /* below this a thread costs more than it saves */
 #define MAX_INT_POWER 1024       /* integral p up to this: r^p by squaring, no exp/log */
+#define POLYTOPE_ITERATIONS 32   /* portal refinement of the start, each phase (_solver.py) */
 
 #define REAL double
 #define SUFFIX _f64

@@ -354,6 +354,116 @@ static void FN(ellipsoid_guess)(FN(pair_t) *P, REAL *x) {
     }
 }
 
+/* ---- the sharp hulls' growth distance, as a start: the normal of the Minkowski
+ * difference M = A - Rij B of the two vertex sets where the ray from the origin (both
+ * centres) towards c_j leaves it, found by portal refinement (XenoCollide / MPR) on M
+ * shifted so that the ray's far point T is the origin. On a smooth body of exponent p
+ * the optimal normal lies close to it; the dogleg starts there. */
+static inline void FN(cross)(const REAL *a, const REAL *b, REAL *c) {
+    c[0] = a[1] * b[2] - a[2] * b[1];
+    c[1] = a[2] * b[0] - a[0] * b[2];
+    c[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+/* support vertex of M in direction n, minus T */
+static void FN(mink_support)(const FN(pair_t) *P, const REAL *n, const REAL *T, REAL *out) {
+    const REAL *V = P->bi.V;
+    int64_t ka = 0, kb = 0;
+    REAL best = -INFINITY;
+    for (int64_t k = 0; k < P->bi.n; ++k) {
+        REAL a = V[3 * k] * n[0] + V[3 * k + 1] * n[1] + V[3 * k + 2] * n[2];
+        if (a > best) { best = a; ka = k; }
+    }
+    REAL nj[3];
+    FN(mtv)(P->Rij, n, nj);
+    V = P->bj.V;
+    best = -INFINITY;
+    for (int64_t k = 0; k < P->bj.n; ++k) {
+        REAL a = -(V[3 * k] * nj[0] + V[3 * k + 1] * nj[1] + V[3 * k + 2] * nj[2]);
+        if (a > best) { best = a; kb = k; }
+    }
+    REAL vb[3];
+    FN(mv)(P->Rij, P->bj.V + 3 * kb, vb);
+    for (int q = 0; q < 3; ++q) out[q] = P->bi.V[3 * ka + q] - vb[q] - T[q];
+}
+
+/* x (unit, local frame of i) from the sharp hulls; returns 0 (x untouched) where the
+ * refinement does not find a portal */
+static int FN(polytope_guess)(const FN(pair_t) *P, REAL *x, int64_t max_it) {
+    REAL r_i = 0, r_j = 0;
+    for (int64_t k = 0; k < P->bi.n; ++k) {
+        REAL r = FN(dot)(P->bi.V + 3 * k, P->bi.V + 3 * k);
+        if (r > r_i) r_i = r;
+    }
+    for (int64_t k = 0; k < P->bj.n; ++k) {
+        REAL r = FN(dot)(P->bj.V + 3 * k, P->bj.V + 3 * k);
+        if (r > r_j) r_j = r;
+    }
+    const REAL L = 2 * (SQRT(r_i) + SQRT(r_j));
+    if (!(L > 0) || !isfinite(L)) return 0;
+    const REAL tiny = TINY, eps = EPS;
+    REAL T[3], v0[3], v1[3], v2[3], v3[3], v4[3], n[3], c[3], e1[3], e2[3];
+    for (int q = 0; q < 3; ++q) {
+        T[q] = -L * P->d[q]; /* along c_j - c_i */
+        v0[q] = -T[q];
+    }
+    FN(mink_support)(P, T, T, v1);
+    FN(cross)(v1, v0, n);
+    if (!(FN(dot)(n, n) > eps * eps * L * L * L * L)) return 0; /* the ray meets a vertex */
+    FN(mink_support)(P, n, T, v2);
+    for (int q = 0; q < 3; ++q) { e1[q] = v1[q] - v0[q]; e2[q] = v2[q] - v0[q]; }
+    FN(cross)(e1, e2, n);
+    if (FN(dot)(n, v0) > 0) {
+        for (int q = 0; q < 3; ++q) {
+            REAL t = v1[q]; v1[q] = v2[q]; v2[q] = t;
+            n[q] = -n[q];
+        }
+    }
+    int found = 0;
+    for (int64_t it = 0; it < max_it; ++it) {
+        FN(mink_support)(P, n, T, v3);
+        FN(cross)(v1, v3, c);
+        if (FN(dot)(c, v0) < 0) {
+            for (int q = 0; q < 3; ++q) { v2[q] = v3[q]; e1[q] = v1[q] - v0[q]; e2[q] = v3[q] - v0[q]; }
+            FN(cross)(e1, e2, n);
+            continue;
+        }
+        FN(cross)(v3, v2, c);
+        if (FN(dot)(c, v0) < 0) {
+            for (int q = 0; q < 3; ++q) { v1[q] = v3[q]; e1[q] = v3[q] - v0[q]; e2[q] = v2[q] - v0[q]; }
+            FN(cross)(e1, e2, n);
+            continue;
+        }
+        found = 1;
+        break;
+    }
+    if (!found) return 0;
+    REAL nn = 0;
+    for (int64_t it = 0; it < max_it; ++it) {
+        for (int q = 0; q < 3; ++q) { e1[q] = v2[q] - v1[q]; e2[q] = v3[q] - v1[q]; }
+        FN(cross)(e1, e2, n);
+        nn = SQRT(FN(dot)(n, n));
+        if (!(nn > tiny)) return 0;
+        FN(mink_support)(P, n, T, v4);
+        for (int q = 0; q < 3; ++q) e1[q] = v4[q] - v1[q];
+        if (FN(dot)(e1, n) <= 64 * eps * L * nn) break; /* the portal is a face of M */
+        FN(cross)(v4, v0, c);
+        if (FN(dot)(v1, c) > 0) {
+            if (FN(dot)(v2, c) > 0) { for (int q = 0; q < 3; ++q) v1[q] = v4[q]; }
+            else { for (int q = 0; q < 3; ++q) v3[q] = v4[q]; }
+        } else {
+            if (FN(dot)(v3, c) > 0) { for (int q = 0; q < 3; ++q) v2[q] = v4[q]; }
+            else { for (int q = 0; q < 3; ++q) v1[q] = v4[q]; }
+        }
+    }
+    for (int q = 0; q < 3; ++q) e1[q] = v1[q] - v0[q];
+    if (FN(dot)(n, e1) < 0) nn = -nn; /* outward: away from the centres */
+    REAL xn[3] = {n[0] / nn, n[1] / nn, n[2] / nn};
+    if (!(FN(dot)(xn, P->d) < 0) || !isfinite(xn[0] + xn[1] + xn[2])) return 0;
+    for (int q = 0; q < 3; ++q) x[q] = xn[q];
+    return 1;
+}
+
 /* Direct solve, then continuation in p for elements that did not converge. */
 static FN(outcome_t) FN(solve_pair)(FN(pair_t) *P, REAL *x, const double *prm) {
     const int64_t max_it = (int64_t)prm[P_MAX_ITERATIONS];
@@ -490,7 +600,7 @@ static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const 
         } else {
             for (int q = 0; q < 3; ++q) x[q] = -d[q];
         }
-    } else {
+    } else if (!FN(polytope_guess)(&P, x, POLYTOPE_ITERATIONS)) {
         FN(ellipsoid_guess)(&P, x);
     }
     FN(outcome_t) o = FN(solve_pair)(&P, x, prm);

@@ -36,7 +36,8 @@ from .._validation import tolerance
 from ..geometry._support import SupportTerms, support_terms
 
 __all__ = ["SolveResult", "SupportTerms", "solve_growth_distance", "posed_support_terms",
-           "solution_terms", "bordered_inverse", "newton_direction", "sym_from_matrix"]
+           "solution_terms", "bordered_inverse", "newton_direction", "sym_from_matrix",
+           "polytope_guess", "cold_start"]
 
 _ETA = 1e-4  # minimum actual/predicted reduction ratio to accept a step
 _DELTA0 = 0.25
@@ -256,6 +257,113 @@ def ellipsoid_guess(dhat, R_i, V_i, R_j, V_j):
     n = x0.norm(dim=-1, keepdim=True)
     good = torch.isfinite(n) & (n > 0)
     return torch.where(good, x0 / torch.where(good, n, torch.ones_like(n)), -dhat)
+
+
+#: portal-refinement iterations of the polytope start (each phase), as the kernel's
+_POLYTOPE_ITERATIONS = 32
+
+
+def _vertex_support(V, n):
+    """The vertex of ``V`` ((n, 3) shared or (B, n, 3)) farthest along ``n (B, 3)``: the
+    first of the largest dot products, as the kernel's strict comparison picks."""
+    dots = n @ V.T if V.dim() == 2 else (V @ n.unsqueeze(-1)).squeeze(-1)
+    idx = dots.argmax(-1)
+    if V.dim() == 2:
+        return V[idx]
+    return V.gather(1, idx.view(-1, 1, 1).expand(-1, 1, 3)).squeeze(1)
+
+
+@torch.no_grad()
+def polytope_guess(dhat, R_i, V_i, R_j, V_j):
+    """Initial normals from the sharp hulls: where the ray from the centres towards body
+    j leaves the Minkowski difference ``A - B`` of the two vertex sets, its outward face
+    normal, found by portal refinement (XenoCollide's MPR) in body i's frame. The smooth
+    bodies' optimal normal lies close to it (the dogleg then takes about 5 iterations at
+    p = 20 and at p = 150, against 10 and 26 from :func:`ellipsoid_guess`). Returns
+    ``(x (B, 3) world unit normals, found (B,))``; where no portal is found, ``x`` is the
+    ellipsoid guess. The kernel's ``polytope_guess`` is the same algorithm, step for step."""
+    dtype = dhat.dtype
+    eps, tiny = torch.finfo(dtype).eps, torch.finfo(dtype).tiny
+    RiT = R_i.transpose(-1, -2)
+    d = (RiT @ dhat.unsqueeze(-1)).squeeze(-1)
+    Rij = RiT @ R_j
+    B = d.shape[0]
+
+    def radius(V):
+        r = (V * V).sum(-1).amax(-1)
+        return r.expand(B) if r.dim() == 0 else r
+
+    L = 2 * (radius(V_i).sqrt() + radius(V_j).sqrt())
+    T = -L.unsqueeze(-1) * d
+    v0 = -T
+
+    def support(n):
+        va = _vertex_support(V_i, n)
+        nj = (Rij.transpose(-1, -2) @ n.unsqueeze(-1)).squeeze(-1)
+        vb = (Rij @ _vertex_support(V_j, -nj).unsqueeze(-1)).squeeze(-1)
+        return va - vb - T
+
+    def cross(a, b):
+        return torch.linalg.cross(a, b, dim=-1)
+
+    def dot(a, b):
+        return (a * b).sum(-1)
+
+    def pick(mask, a, b):
+        return torch.where(mask.unsqueeze(-1), a, b)
+
+    ok = torch.isfinite(L) & (L > 0)
+    v1 = support(T)
+    n = cross(v1, v0)
+    ok &= dot(n, n) > eps * eps * L ** 4
+    v2 = support(n)
+    n = cross(v1 - v0, v2 - v0)
+    flip = dot(n, v0) > 0
+    v1, v2, n = pick(flip, v2, v1), pick(flip, v1, v2), pick(flip, -n, n)
+    active, found = ok.clone(), torch.zeros_like(ok)
+    v3 = v2
+    for _ in range(_POLYTOPE_ITERATIONS):  # phase 1: a portal the ray passes through
+        if not bool(active.any()):
+            break
+        v3 = pick(active, support(n), v3)
+        c1 = active & (dot(cross(v1, v3), v0) < 0)
+        c2 = active & ~c1 & (dot(cross(v3, v2), v0) < 0)
+        v2 = pick(c1, v3, v2)
+        v1 = pick(c2, v3, v1)
+        n = pick(c1, cross(v1 - v0, v3 - v0), pick(c2, cross(v3 - v0, v2 - v0), n))
+        done = active & ~c1 & ~c2
+        found |= done
+        active &= ~done
+    ok &= found
+    active = ok.clone()
+    nn = torch.ones_like(L)
+    for _ in range(_POLYTOPE_ITERATIONS):  # phase 2: refine the portal to a face of M
+        if not bool(active.any()):
+            break
+        n = pick(active, cross(v2 - v1, v3 - v1), n)
+        nn = torch.where(active, n.norm(dim=-1), nn)
+        bad = active & ~(nn > tiny)
+        ok &= ~bad
+        active &= ~bad
+        v4 = support(n)
+        conv = active & (dot(v4 - v1, n) <= 64 * eps * L * nn)
+        active &= ~conv
+        c = cross(v4, v0)
+        a1, a2, a3 = dot(v1, c) > 0, dot(v2, c) > 0, dot(v3, c) > 0
+        v1 = pick(active & ((a1 & a2) | (~a1 & ~a3)), v4, v1)
+        v3 = pick(active & a1 & ~a2, v4, v3)
+        v2 = pick(active & ~a1 & a3, v4, v2)
+    nn = torch.where(dot(n, v1 - v0) < 0, -nn, nn)
+    xl = n / nn.unsqueeze(-1)
+    ok &= (dot(xl, d) < 0) & torch.isfinite(xl).all(-1)
+    x = (R_i @ xl.unsqueeze(-1)).squeeze(-1)
+    return torch.where(ok.unsqueeze(-1), x, ellipsoid_guess(dhat, R_i, V_i, R_j, V_j)), ok
+
+
+def cold_start(dhat, R_i, V_i, R_j, V_j):
+    """The initial normals of a solve without a warm start: :func:`polytope_guess`, else
+    :func:`ellipsoid_guess`."""
+    return polytope_guess(dhat, R_i, V_i, R_j, V_j)[0]
 
 
 @torch.no_grad()

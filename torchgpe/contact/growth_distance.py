@@ -19,8 +19,8 @@ from ..geometry.pose import quaternion_to_matrix, quaternion_to_matrix_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
 from ._kernel import (PairsCheckError, PairsSpec, kernel_pairs, kernel_pairs_vjp, kernel_posed,
                       kernel_solve, use_kernel)
-from ._solver import (_sym33, _sym_mv, ellipsoid_guess, newton_direction, posed_support_terms, solution_terms,
-                      solve_growth_distance)
+from ._solver import (_sym33, _sym_mv, cold_start, newton_direction, posed_support_terms,
+                      solution_terms, solve_growth_distance)
 
 __all__ = ["GrowthDistance", "GrowthDistanceResult", "growth_distance"]
 
@@ -77,7 +77,7 @@ class GrowthDistance(torch.autograd.Function):
                      xl_j, T_j.h, T_j.s, T_j.H, T_j.w, T_j.e, T_j.lu)
         else:
             if x0 is None:
-                x0 = ellipsoid_guess(dhat, R_i, V_i, R_j, V_j)
+                x0 = cold_start(dhat, R_i, V_i, R_j, V_j)
             sol = solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0,
                                         max_iterations=max_iterations, tol=tol)
             with torch.no_grad():
@@ -466,7 +466,7 @@ def _prepare_bodies(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial
         n0 = x0.norm(dim=-1, keepdim=True)
         x0 = torch.where(n0 > 0, x0 / torch.where(n0 > 0, n0, torch.ones_like(n0)), -dhat.detach())
     else:
-        x0 = None  # the ellipsoid guess (in the kernel, or in GrowthDistance.forward)
+        x0 = None  # the cold start (in the kernel, or in GrowthDistance.forward)
 
     return _Pairs((dhat, Ri, Vi, pi, Rj, Vj, pj), x0, cw_i, cw_j, dist, degenerate, out_shape,
                   int(max_iterations), tol, tangents)
@@ -664,7 +664,7 @@ def _general(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial_normal
             *inputs, x0, max_iterations=int(max_iterations), tol=tol, terms=False)
     else:
         if x0 is None:
-            x0 = ellipsoid_guess(dhat, Ri, Vi, Rj, Vj)
+            x0 = cold_start(dhat, Ri, Vi, Rj, Vj)
         x, sig, iters, res, status = solve_growth_distance(
             *inputs, x0, max_iterations=int(max_iterations), tol=tol)
         _, _, arm_i, _, _, arm_j = posed_support_terms(Ri, Vi, pi, Rj, Vj, pj, x, hessian=False)
