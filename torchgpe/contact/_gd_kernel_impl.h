@@ -569,7 +569,8 @@ typedef struct {
 } FN(sol_t);
 
 /* Solve one pair: rotations Ri, Rj, unit world dhat, centred vertices and exponents,
- * optional world initial normal x0 (else the ellipsoid guess). With terms, also A_hat^-1
+ * optional world initial normal x0 (else the polytope guess, or the ellipsoid guess where
+ * it finds no portal). With terms, also A_hat^-1
  * and the per-vertex terms (w, e, lu: NULL for none). scratch holds 2 n_max. */
 static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const REAL *Vi,
                           int64_t n_i, REAL p_i, const REAL *Vj, int64_t n_j, REAL p_j,

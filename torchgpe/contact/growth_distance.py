@@ -55,7 +55,7 @@ class GrowthDistance(torch.autograd.Function):
         V_i, V_j           centred vertices, (n x 3) shared or (B x n x 3)
         p_i, p_j           exponents, (1,) shared or (B,)
         x0 (B x 3)         unit initial normals (not differentiated), or None: the
-                           ellipsoid guess
+                           cold start (the sharp hulls' normal)
         max_iterations, tol
 
     Outputs ``x (B x 3)`` (unit normal from i to j), ``sig (B,)`` (= ``sigma / |c_i - c_j|``),
