@@ -93,3 +93,39 @@ def test_converges_to_sharp_polytope_lp(seed):
         errors.append(sharp - s)
     assert errors == sorted(errors, reverse=True)
     assert errors[-1] < 0.02 * sharp
+
+
+def test_polytope_start_is_the_sharp_hulls_growth_distance_normal():
+    """The cold start's normal is the face normal of the sharp hulls' growth distance,
+    checked against an independent LP: with M the Minkowski difference of the two vertex
+    sets (world frame), ``min sum(w) s.t. M^T w = c_j - c_i, w >= 0`` is the sharp growth
+    distance, and its dual ``max d.y s.t. m_k.y <= 1`` is the outward normal (unique at
+    generic poses)."""
+    from scipy.optimize import linprog
+
+    from torchgpe.contact._solver import polytope_guess
+
+    gen = make_generator(31)
+    box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0)
+    hexa = tg.SupportGeometry.prism(6, 0.03, 0.04, p=20.0)
+    n = 40
+    pi, pj = random_pose((n,), gen), random_pose((n,), gen)
+    pj = torch.cat((pi[:, :3] + 0.1 * torch.nn.functional.normalize(
+        torch.randn(n, 3, generator=gen, dtype=torch.float64), dim=-1), pj[:, 3:]), -1)
+    R_i, R_j = tg.quaternion_to_matrix(pi[:, 3:]), tg.quaternion_to_matrix(pj[:, 3:])
+    c_i = pi[:, :3] + (R_i @ box.center.unsqueeze(-1)).squeeze(-1)
+    c_j = pj[:, :3] + (R_j @ hexa.center.unsqueeze(-1)).squeeze(-1)
+    dhat = torch.nn.functional.normalize(c_i - c_j, dim=-1)
+    V_i, V_j = box.centered_vertices.detach(), hexa.centered_vertices.detach()
+    x, found = polytope_guess(dhat, R_i, V_i, R_j, V_j)
+    assert bool(found.all())
+    for k in range(n):
+        A = (R_i[k] @ V_i.T).T.numpy()
+        B = (R_j[k] @ V_j.T).T.numpy()
+        M = (A[:, None, :] - B[None, :, :]).reshape(-1, 3)
+        d = (c_j[k] - c_i[k]).numpy()
+        lp = linprog(c=-d, A_ub=M, b_ub=np.ones(len(M)), bounds=[(None, None)] * 3,
+                     method="highs")
+        assert lp.status == 0
+        y = lp.x / np.linalg.norm(lp.x)
+        assert np.degrees(np.arccos(np.clip(float(y @ x[k].numpy()), -1, 1))) < 1e-5, k
