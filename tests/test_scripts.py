@@ -9,11 +9,25 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def run(*args, timeout=300):
+def run_process(*args, timeout=300, env=None):
+    """Run a script from the repository root; it must succeed. Returns the process."""
     out = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True,
-                         timeout=timeout)
+                         timeout=timeout, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
-    return out.stdout
+    return out
+
+
+def run(*args, timeout=300):
+    return run_process(*args, timeout=timeout).stdout
+
+
+def assert_within_three_std(out: str, slack: float = 0.0):
+    """The examples' lines after the first, ``name truth T unit estimate E +- S``: every
+    estimate within three standard deviations (plus ``slack``) of its truth."""
+    for line in out.splitlines()[1:]:
+        words = line.split()
+        truth, estimate, std = float(words[2]), float(words[5]), float(words[7])
+        assert abs(estimate - truth) <= 3 * std + slack, line
 
 
 def test_demo_prints_distances_and_gradients():
@@ -291,10 +305,7 @@ def test_own_meshes_example():
     pytest.importorskip("coacd")
     out = run("examples/own_meshes.py")
     assert "status CONVERGED" in out
-    for line in out.splitlines()[1:]:
-        words = line.split()
-        truth, estimate, std = float(words[2]), float(words[5]), float(words[7])
-        assert abs(estimate - truth) <= 3 * std + 1e-3, line
+    assert_within_three_std(out, slack=1e-3)
 
 
 def test_own_robot_joint_torques_example():
@@ -302,10 +313,7 @@ def test_own_robot_joint_torques_example():
     within three standard deviations of the truth on every coordinate."""
     out = run("examples/own_robot_joint_torques.py")
     assert "path compiled, status CONVERGED" in out
-    for line in out.splitlines()[1:]:
-        words = line.split()
-        truth, estimate, std = float(words[2]), float(words[5]), float(words[7])
-        assert abs(estimate - truth) <= 3 * std, line
+    assert_within_three_std(out)
 
 
 def test_bench_vs_dgd_quick_without_dgd(tmp_path):
@@ -314,10 +322,7 @@ def test_bench_vs_dgd_quick_without_dgd(tmp_path):
     import csv
 
     env = {k: v for k, v in os.environ.items() if k != "DGD_INCLUDE"}
-    out = subprocess.run([sys.executable, "benchmarks/bench_vs_dgd.py", "--quick", "--out",
-                          str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300, env=env)
-    assert out.returncode == 0, out.stderr[-3000:]
+    out = run_process("benchmarks/bench_vs_dgd.py", "--quick", "--out", str(tmp_path), env=env)
     assert "DGD headers not found" in out.stderr and "--dgd-include" in out.stderr
     with open(tmp_path / "bench_vs_dgd_quick.csv") as fh:
         rows = list(csv.DictReader(fh))

@@ -53,8 +53,8 @@ def kernel_solve(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterations: int,
     """Solve eq. 7 for a flat batch on the kernel.
 
     Inputs as :func:`~torchgpe.contact._solver.solve_growth_distance`; ``x0 (B, 3)`` or
-    None (the cold start of :func:`~torchgpe.contact._solver.cold_start`, computed in the kernel). Returns ``(SolveResult, arm_i,
-    arm_j, extra)``; ``extra`` is None, or with ``terms=True`` the tuple
+    None (the cold start of :func:`~torchgpe.contact._solver.cold_start`, computed in the
+    kernel). Returns ``(SolveResult, arm_i, arm_j, extra)``; ``extra`` is None, or with ``terms=True`` the tuple
     ``(y, Ainv, xl_i, T_i, xl_j, T_j)`` of :func:`~torchgpe.contact._solver.solution_terms`
     (``Ainv`` in the (B x 6) layout), with ``SupportTerms`` whose per-vertex fields are
     batch-major (B x n) here.

@@ -357,6 +357,8 @@ def polytope_guess(dhat, R_i, V_i, R_j, V_j):
     xl = n / nn.unsqueeze(-1)
     ok &= (dot(xl, d) < 0) & torch.isfinite(xl).all(-1)
     x = (R_i @ xl.unsqueeze(-1)).squeeze(-1)
+    if bool(ok.all()):  # the usual case: no fallback to compute
+        return x, ok
     return torch.where(ok.unsqueeze(-1), x, ellipsoid_guess(dhat, R_i, V_i, R_j, V_j)), ok
 
 
