@@ -95,30 +95,25 @@ def bench_torchgpe(box, hexa, pose_i, pose_j, min_time):
         with torch.no_grad():
             return tg.growth_distance(box, pose_i, hexa, pose_j)
 
-    def pose_backward():
-        pi, pj = pose_i.detach().requires_grad_(), pose_j.detach().requires_grad_()
+    def backward_through(geometry: bool):
+        """fwd + the backward of sigma to both poses, and with ``geometry`` to both
+        vertex sets and p as well (set once, outside the timed call)."""
         for b in (box, hexa):
-            b.vertices.requires_grad_(False)
-            b.p.requires_grad_(False)
-        tg.growth_distance(box, pi, hexa, pj).sigma.sum().backward()
+            b.vertices.requires_grad_(geometry)
+            b.p.requires_grad_(geometry)
 
-    def full_backward():
-        pi, pj = pose_i.detach().requires_grad_(), pose_j.detach().requires_grad_()
-        for b in (box, hexa):
-            b.vertices.requires_grad_(True)
-            b.p.requires_grad_(True)
-        tg.growth_distance(box, pi, hexa, pj).sigma.sum().backward()
-        for b in (box, hexa):
-            b.vertices.grad = b.p.grad = None
+        def call():
+            pi, pj = pose_i.detach().requires_grad_(), pose_j.detach().requires_grad_()
+            tg.growth_distance(box, pi, hexa, pj).sigma.sum().backward()
+            for b in (box, hexa):
+                b.vertices.grad = b.p.grad = None
+        return call
 
     res = forward()
     n = pose_i.shape[0]
     t_fwd = time_call(forward, min_time) / n
-    t_pose = time_call(pose_backward, min_time) / n
-    t_full = time_call(full_backward, min_time) / n
-    for b in (box, hexa):
-        b.vertices.requires_grad_(True)
-        b.p.requires_grad_(True)
+    t_pose = time_call(backward_through(False), min_time) / n
+    t_full = time_call(backward_through(True), min_time) / n
     return (t_fwd * 1e6, t_pose * 1e6, t_full * 1e6, res.sigma.numpy(),
             float(res.converged.double().mean()), float(res.iterations.double().mean()))
 
