@@ -118,6 +118,44 @@ def bench_torchgpe(box, hexa, pose_i, pose_j, min_time):
             float(res.converged.double().mean()), float(res.iterations.double().mean()))
 
 
+class _Trivial(torch.autograd.Function):
+    """The least an autograd Function of the same call costs: two poses in, one value per
+    pair out, and a backward that returns a gradient for each pose."""
+
+    @staticmethod
+    def forward(ctx, pose_i, pose_j):
+        return (pose_i * pose_j).sum(-1)
+
+    @staticmethod
+    def backward(ctx, g):
+        return g[:, None].expand(-1, 7).clone(), g[:, None].expand(-1, 7).clone()
+
+
+def bench_one_pair(p: float, min_time: float, rounds: int = 5):
+    """One differentiable pair, one call: ``growth_distance(...).sigma.sum().backward()``
+    against the same call of :class:`_Trivial`, in alternating rounds (the median of each
+    round's median). Returns ``(trivial_us, torchgpe_us, torchgpe_forward_us)``."""
+    box, hexa, pose_i, pose_j = make_problem(1, torch.float64, p)
+    for b in (box, hexa):
+        b.vertices.requires_grad_(False)
+        b.p.requires_grad_(False)
+    a, b = pose_i.detach().requires_grad_(), pose_j.detach().requires_grad_()
+
+    def trivial():
+        _Trivial.apply(a, b).sum().backward()
+
+    def ours():
+        tg.growth_distance(box, a, hexa, b).sigma.sum().backward()
+
+    def ours_forward():
+        with torch.no_grad():
+            tg.growth_distance(box, pose_i, hexa, pose_j)
+
+    t = np.array([[time_call(f, min_time / rounds) for f in (trivial, ours, ours_forward)]
+                  for _ in range(rounds)])
+    return tuple(float(v) * 1e6 for v in np.median(t, 0))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=16384)
@@ -185,6 +223,22 @@ def main():
                       f"with vertex and p gradients / DGD TRN: {full_b / trn[1]:.2f}")
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    triv, one, one_fwd = bench_one_pair(20.0, 3 * args.min_time)
+    print(f"one pair, fwd + backward of sigma to both poses: torchgpe {one:.1f} us, a trivial "
+          f"autograd.Function {triv:.1f} us ({one / triv:.2f}x); forward alone (no_grad) "
+          f"{one_fwd:.1f} us")
+    write_results(
+        args.out, "bench_one_pair" + ("_quick" if args.quick else ""),
+        [dict(call="a trivial autograd.Function (two poses in, one value out)", us=triv,
+              ratio=1.0),
+         dict(call="torchgpe growth_distance, fwd + backward to both poses", us=one,
+              ratio=one / triv),
+         dict(call="torchgpe growth_distance, forward alone (no_grad)", us=one_fwd,
+              ratio=one_fwd / triv)],
+        [("call", "call", "s"), ("us", "us", ".1f"), ("/ trivial Function", "ratio", ".2f")],
+        preamble="One box/prism pair (p = 20, float64, one thread), one call: "
+                 "`f(pose_i, pose_j).sum().backward()` for both functions, timed in "
+                 "alternating rounds in the same run (median of the rounds' medians).")
     flags = " ".join(CXXFLAGS)
     write_results(
         args.out, "bench_vs_dgd" + ("_quick" if args.quick else ""), rows,

@@ -26,7 +26,7 @@ _PARAMS: dict = {}
 def use_kernel(*tensors: torch.Tensor) -> bool:
     """Whether a solve on these tensors runs on the compiled kernel (CPU, float32/64)."""
     t = tensors[0]
-    return t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64) and \
+    return t.is_cpu and (t.dtype == torch.float64 or t.dtype == torch.float32) and \
         _kernels.available()
 
 
@@ -203,23 +203,33 @@ def _raise(rc: int):
         raise PairsCheckError(rc)
 
 
-def kernel_pairs(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, *, views: bool = True):
+def kernel_pairs(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, *, views: bool = True,
+                 prepared=None):
     """growth_distance on the kernel, checks included: ``X (Bo or 1, 7)``, ``Xj``, raw
     vertices ``V (m, n, 3)`` or ``(n, 3)`` and exponents ``(m,)`` or ``()``. Returns
     ``(sigma, x, point, witness_i, witness_j, iterations, residual, status)`` shaped
     ``spec.out_shape`` (+ (3,)); raises :class:`PairsCheckError` where a check fails.
     With ``views`` the outputs are views of three buffers (cheaper; not for outputs of an
-    autograd Function, which must not be views if they are to be modified in place)."""
+    autograd Function, which must not be views if they are to be modified in place).
+    ``prepared`` is a list that receives the call's leading arguments and the tensors
+    they point into (:func:`_pairs_inputs`), for a later :func:`kernel_pairs_vjp`."""
     args, keep = _pairs_inputs(spec, X, Xj, V_i, p_i, V_j, p_j)
-    shape, dtype = spec.out_shape, keep[0].dtype
+    if prepared is not None:
+        prepared[:] = (args, keep)
+    shape, dtype = tuple(spec.out_shape), keep[0].dtype
+    shape3 = shape + (3,)
     if views:  # three allocations, split by unbind (a third of the cost of eight)
-        x, point, wit_i, wit_j = torch.empty((4,) + shape + (3,), dtype=dtype).unbind(0)
+        x, point, wit_i, wit_j = torch.empty((4,) + shape3, dtype=dtype).unbind(0)
         sigma, res = torch.empty((2,) + shape, dtype=dtype).unbind(0)
         iters, status = torch.empty((2,) + shape, dtype=torch.int64).unbind(0)
     else:  # separate tensors: outputs of an autograd Function may then be modified in place
-        x, point, wit_i, wit_j = (torch.empty(shape + (3,), dtype=dtype) for _ in range(4))
+        x, point, wit_i, wit_j = (torch.empty(shape3, dtype=dtype),
+                                  torch.empty(shape3, dtype=dtype),
+                                  torch.empty(shape3, dtype=dtype),
+                                  torch.empty(shape3, dtype=dtype))
         sigma, res = torch.empty(shape, dtype=dtype), torch.empty(shape, dtype=dtype)
-        iters, status = (torch.empty(shape, dtype=torch.int64) for _ in range(2))
+        iters = torch.empty(shape, dtype=torch.int64)
+        status = torch.empty(shape, dtype=torch.int64)
     x0 = None if spec.x0 is None else spec.x0.data_ptr()
     lib = _kernels.library()
     fn = lib.tg_gd_pairs_f64 if dtype == torch.float64 else lib.tg_gd_pairs_f32
@@ -230,14 +240,16 @@ def kernel_pairs(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, *, views: bool = Tr
 
 
 def kernel_pairs_vjp(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, sigma, x, status, cotangents,
-                     needs):
+                     needs, prepared=None):
     """Reverse mode of :func:`kernel_pairs`: ``cotangents`` of (sigma, x, point,
     witness_i, witness_j), each a tensor or None; ``needs`` six flags for the gradients of
     (X, Xj, V_i, p_i, V_j, p_j). Returns those gradients (None where not needed), shaped
-    like the inputs."""
-    args, keep = _pairs_inputs(spec, X, Xj, V_i, p_i, V_j, p_j)
+    like the inputs. ``prepared``: what the forward's :func:`kernel_pairs` put in its
+    ``prepared`` list, for these same tensors (their arguments are then not rebuilt)."""
+    args, keep = prepared if prepared else _pairs_inputs(spec, X, Xj, V_i, p_i, V_j, p_j)
     grads = [torch.empty_like(t) if need else None for t, need in zip(keep, needs)]
-    cots = [None if g is None else g.detach().contiguous() for g in cotangents]
+    cots = [None if g is None else g if g.is_contiguous() else g.contiguous()
+            for g in cotangents]
     lib = _kernels.library()
     fn = lib.tg_gd_pairs_vjp_f64 if keep[0].dtype == torch.float64 else lib.tg_gd_pairs_vjp_f32
     _kernels.calls["growth_distance_pairs_vjp"] += 1

@@ -489,8 +489,9 @@ def _kernel_applies(tensors) -> bool:
     t0 = tensors[0]
     if not use_kernel(t0):
         return False
+    dtype = t0.dtype
     for t in tensors:
-        if t.dtype != t0.dtype or t.device != t0.device:
+        if t.dtype != dtype or not t.is_cpu:
             return False
     if torch.autograd.forward_ad._current_level >= 0:
         return False
@@ -509,8 +510,9 @@ class _KernelPairs(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, X, Xj, V_i, p_i, V_j, p_j, spec, bodies):
-        outs = kernel_pairs(spec, X, Xj, V_i, p_i, V_j, p_j, views=False)
-        ctx.spec, ctx.bodies = spec, bodies
+        prepared = []
+        outs = kernel_pairs(spec, X, Xj, V_i, p_i, V_j, p_j, views=False, prepared=prepared)
+        ctx.spec, ctx.bodies, ctx.prepared = spec, bodies, prepared
         ctx.set_materialize_grads(False)  # unused outputs: no zero cotangents
         ctx.save_for_backward(X, Xj, V_i, p_i, V_j, p_j)
         # the solution, copied: a user may modify the outputs in place
@@ -528,7 +530,7 @@ class _KernelPairs(torch.autograd.Function):
             return _KernelPairs._differentiable_backward(ctx, (X, Xj, V_i, p_i, V_j, p_j),
                                                          cots, needs)
         grads = kernel_pairs_vjp(ctx.spec, X, Xj, V_i, p_i, V_j, p_j, sigma, x, status, cots,
-                                 needs)
+                                 needs, ctx.prepared)
         return (*grads, None, None)
 
     @staticmethod
@@ -606,7 +608,9 @@ def _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_norm
                      tolerance(dtype, "degenerate"), x0, out_shape, max_iterations, tol)
     tensors = (X, Xj, V_i, p_i, V_j, p_j)
     try:
-        if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        if torch.is_grad_enabled() and (X.requires_grad or Xj.requires_grad or
+                                        V_i.requires_grad or p_i.requires_grad or
+                                        V_j.requires_grad or p_j.requires_grad):
             outs = _KernelPairs.apply(*tensors, spec, (raw_i, raw_j))
         else:
             outs = kernel_pairs(spec, *tensors)
