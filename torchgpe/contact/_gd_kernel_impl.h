@@ -36,8 +36,9 @@ static void FN(set_p)(FN(body_t) *b, REAL p) {
 }
 
 /* Support point s (3) and ds/dx H (6: 00 01 02 11 12 22) of a centred body at direction
- * x. Optionally the per-vertex terms w = u^(p-1), e = u^(p-2), lu = log u (0 where
- * inactive). Returns h, or 0 where no vertex is active (x = 0 or a bad body). */
+ * x. Optionally the per-vertex terms w = u^(p-1), e = u^(p-2) (w_out, e_out) and
+ * lu = log u (lu_out; only the p gradient needs it), 0 where inactive. Returns h, or 0
+ * where no vertex is active (x = 0 or a bad body). */
 static REAL FN(support)(const FN(body_t) *b, const REAL *x, REAL *s, REAL *H, REAL *a,
                         REAL *rp, REAL *w_out, REAL *e_out, REAL *lu_out) {
     const REAL *V = b->V;
@@ -54,7 +55,9 @@ static REAL FN(support)(const FN(body_t) *b, const REAL *x, REAL *s, REAL *H, RE
     if (H)
         for (int q = 0; q < 6; ++q) H[q] = 0;
     if (w_out)
-        for (int64_t k = 0; k < n; ++k) w_out[k] = e_out[k] = lu_out[k] = 0;
+        for (int64_t k = 0; k < n; ++k) w_out[k] = e_out[k] = 0;
+    if (lu_out)
+        for (int64_t k = 0; k < n; ++k) lu_out[k] = 0;
     if (!(amax > 0)) return 0;
     const REAL inv_amax = 1 / amax;
     const REAL r_min = b->r_min;
@@ -99,8 +102,8 @@ static REAL FN(support)(const FN(body_t) *b, const REAL *x, REAL *s, REAL *H, RE
         if (w_out) {
             w_out[k] = w;
             e_out[k] = e;
-            lu_out[k] = LOG(u);
         }
+        if (lu_out) lu_out[k] = LOG(u);
     }
     if (H) {
         const REAL c = (p - 1) * inv_h;
@@ -1040,7 +1043,8 @@ static void FN(quat_vjp)(const REAL *q, const REAL *G, REAL *gq) {
 }
 
 /* the vjp of a centred body's support point s(xl; V, p) with local cotangent g
- * (geometry._support.support_vjp_params), accumulated into gV (n, 3) and gp (1) */
+ * (geometry._support.support_vjp_params), accumulated into gV (n, 3) and gp (1), either
+ * NULL where not wanted (lu is read only for gp) */
 static void FN(support_vjp)(const FN(body_t) *b, const REAL *xl, REAL h, const REAL *s,
                             const REAL *w, const REAL *e, const REAL *lu, const REAL *g,
                             REAL *gV, REAL *gp) {
@@ -1049,13 +1053,17 @@ static void FN(support_vjp)(const FN(body_t) *b, const REAL *xl, REAL h, const R
     for (int64_t k = 0; k < b->n; ++k) {
         if (w[k] == 0) continue;
         const REAL *v = b->V + 3 * k;
-        const REAL coef = c * (e[k] * FN(dot)(v, g) - sg * w[k]);
-        for (int q = 0; q < 3; ++q) gV[3 * k + q] += coef * xl[q] + w[k] * g[q];
-        const REAL wl = w[k] * lu[k];
-        for (int q = 0; q < 3; ++q) m[q] += wl * v[q];
-        L += wl * EXP(lu[k]);
+        if (gV) {
+            const REAL coef = c * (e[k] * FN(dot)(v, g) - sg * w[k]);
+            for (int q = 0; q < 3; ++q) gV[3 * k + q] += coef * xl[q] + w[k] * g[q];
+        }
+        if (gp) {
+            const REAL wl = w[k] * lu[k];
+            for (int q = 0; q < 3; ++q) m[q] += wl * v[q];
+            L += wl * EXP(lu[k]);
+        }
     }
-    *gp += FN(dot)(g, m) - pm1 / b->p * L * sg;
+    if (gp) *gp += FN(dot)(g, m) - pm1 / b->p * L * sg;
 }
 
 typedef struct {
@@ -1123,10 +1131,12 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
             FN(mtv)(Ri, x, xl_i);
             FN(mtv)(Rj, x, xl_j);
             for (int q = 0; q < 3; ++q) xl_j[q] = -xl_j[q];
-            const REAL h_i = FN(support)(&bi, xl_i, s_i, Hi, scratch, scratch + J->n_max, w_i,
-                                         e_i, lu_i);
-            const REAL h_j = FN(support)(&bj, xl_j, s_j, Hj, scratch, scratch + J->n_max, w_j,
-                                         e_j, lu_j);
+            /* per-vertex terms only for the bodies' own gradients (lu only for p's) */
+            const int geo_i = J->gV_i || J->gp_i, geo_j = J->gV_j || J->gp_j;
+            const REAL h_i = FN(support)(&bi, xl_i, s_i, Hi, scratch, scratch + J->n_max,
+                                         geo_i ? w_i : 0, e_i, J->gp_i ? lu_i : 0);
+            const REAL h_j = FN(support)(&bj, xl_j, s_j, Hj, scratch, scratch + J->n_max,
+                                         geo_j ? w_j : 0, e_j, J->gp_j ? lu_j : 0);
             FN(mv)(Ri, s_i, a_i);
             FN(mv)(Rj, s_j, a_j);
             for (int q = 0; q < 3; ++q) y[q] = a_i[q] - a_j[q];
@@ -1175,10 +1185,12 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
             REAL Hg_i[3], Hg_j[3];
             FN(smv)(Hi, g_i, Hg_i);
             FN(smv)(Hj, g_j, Hg_j);
-            FN(support_vjp)(&bi, xl_i, h_i, s_i, w_i, e_i, lu_i, g_i,
-                            J->gV_i ? aV_i + 3 * n_i * a : aV_i, J->gp_i ? ap_i + a : ap_i);
-            FN(support_vjp)(&bj, xl_j, h_j, s_j, w_j, e_j, lu_j, g_j,
-                            J->gV_j ? aV_j + 3 * n_j * c : aV_j, J->gp_j ? ap_j + c : ap_j);
+            if (geo_i)
+                FN(support_vjp)(&bi, xl_i, h_i, s_i, w_i, e_i, lu_i, g_i,
+                                J->gV_i ? aV_i + 3 * n_i * a : 0, J->gp_i ? ap_i + a : 0);
+            if (geo_j)
+                FN(support_vjp)(&bj, xl_j, h_j, s_j, w_j, e_j, lu_j, g_j,
+                                J->gV_j ? aV_j + 3 * n_j * c : 0, J->gp_j ? ap_j + c : 0);
             /* dh = dvec / dist, dvec = cw_i - cw_j */
             const REAL cd = FN(dot)(cot, dh);
             for (int q = 0; q < 3; ++q) {
