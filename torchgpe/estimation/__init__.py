@@ -43,7 +43,7 @@ __all__ = ["PoseOffset", "PlanarGraspOffset", "Sensor", "WristForceTorqueSensor"
 _APPLICATIONS = ("ContactParticleFilter", "ContactPointEstimate", "fit_planar_pose_to_points",
                  "GaussNewtonTracker", "ParticleFilterTracker", "whitened_model",
                  "LearnedInitializer", "train_initializer", "learnable_noise",
-                 "DiagonalWhitener")
+                 "DiagonalWhitener", "plan_next_touch", "TouchPlan", "gaussian_belief")
 
 
 def __getattr__(name):
