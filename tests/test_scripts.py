@@ -205,6 +205,25 @@ def test_tracking_quick(tmp_path):
     assert (tmp_path / "tracking_quick.png").stat().st_size > 10_000
 
 
+def test_active_touch_quick(tmp_path):
+    pytest.importorskip("mujoco")
+    import csv
+    run("experiments/active_touch.py", "--quick", "--out", str(tmp_path), timeout=600)
+    with open(tmp_path / "active_touch_quick.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["shape", "strategy", "touches", "pos_err_mm", "rot_err_deg",
+                             "plan_ms"]
+    assert len(rows) == 3 * 3 * 3  # 3 shapes, 3 strategies, 3 touches
+    planned = [r for r in rows if r["strategy"] == "planned"]
+    assert all(0 < float(r["plan_ms"]) < 1000 for r in planned)
+    assert all(r["plan_ms"] == "nan" for r in rows if r["strategy"] != "planned")
+    # a few touches bring the peg's estimate within millimetres of the truth
+    last = [r for r in rows if r["shape"].startswith("peg") and r["touches"] == "3"]
+    assert all(float(r["pos_err_mm"]) < 3.0 for r in last)
+    assert (tmp_path / "active_touch_quick_summary.md").exists()
+    assert (tmp_path / "active_touch_quick.png").stat().st_size > 10_000
+
+
 def test_dish_example():
     out = run("examples/estimate_dish_grasp.py")
     assert "converged" in out

@@ -32,7 +32,6 @@ import torch
 from .._validation import as_tensor, check_float_tensor
 from ..estimation.derivatives import model_jacobian
 from ..estimation.model import ContactModel
-from ..estimation.readings import simulate_readings
 from ..estimation.result import EstimationResult
 
 __all__ = ["TouchPlan", "plan_next_touch", "gaussian_belief"]
@@ -188,7 +187,8 @@ def _noise_rows(model: ContactModel, noise_std, dtype):
 def _first_contact(model: ContactModel, xi, frames, direction, travel: float,
                    iterations: int = 40, gap_tol: float = 1e-10):
     """The guarded moves' stops: ``s (B,)`` along ``direction`` (B, 3) from ``frames``
-    (B, 7) to the first touch at ``xi`` (B, n), ``hit (B,)`` and the touching pair (B,).
+    (B, 7) to the first touch at ``xi`` (B, n), ``hit (B,)``, the touching pair (B,), and
+    every pair's contact point and normal there (B, m, 3).
 
     Conservative advancement: along a straight move a pair's ``sigma`` is the gauge of the
     bodies' Minkowski difference at an affine function of ``s``, so it is convex in ``s``,
@@ -202,6 +202,9 @@ def _first_contact(model: ContactModel, xi, frames, direction, travel: float,
     live = torch.ones(B, dtype=torch.bool)
     hit = torch.zeros(B, dtype=torch.bool)
     pair = torch.zeros(B, dtype=torch.int64)
+    m = model.num_contacts
+    point = torch.zeros(B, m, 3, dtype=frames.dtype)
+    normal = torch.zeros(B, m, 3, dtype=frames.dtype)
     for _ in range(iterations):
         X = X0.clone()
         X[..., :3] = X0[..., :3] + s[:, None, None] * direction[:, None, :]
@@ -212,6 +215,8 @@ def _first_contact(model: ContactModel, xi, frames, direction, travel: float,
         touch = live & (gmin <= gap_tol)
         hit = hit | touch
         pair = torch.where(touch, k, pair)
+        point = torch.where(touch[:, None, None], feats.point.reshape(B, m, 3), point)
+        normal = torch.where(touch[:, None, None], feats.normal.reshape(B, m, 3), normal)
         steps = torch.where(dg < 0, -g / torch.where(dg < 0, dg, -torch.ones_like(dg)),
                             torch.full_like(g, math.inf))
         step = steps.min(-1).values
@@ -219,7 +224,7 @@ def _first_contact(model: ContactModel, xi, frames, direction, travel: float,
         if not bool(live.any()):
             break
         s = torch.where(live, s + step, s)
-    return torch.where(hit, s, torch.zeros_like(s)), hit, pair
+    return torch.where(hit, s, torch.zeros_like(s)), hit, pair, point, normal
 
 
 def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force: float = 10.0,
@@ -275,7 +280,7 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
         xi = samples.unsqueeze(0).expand(K, S, n).reshape(K * S, n)
         f0 = frames.unsqueeze(1).expand(K, S, 7).reshape(K * S, 7)
         d = direction.unsqueeze(1).expand(K, S, 3).reshape(K * S, 3)
-        s, hit, pair = _first_contact(model, xi, f0, d, float(travel))
+        s, hit, pair, point, normal = _first_contact(model, xi, f0, d, float(travel))
         fc = f0.clone()
         fc[:, :3] = f0[:, :3] + s[:, None] * d
         # the reading of a normal force at the touching pair
@@ -283,7 +288,8 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
         f = torch.zeros(K * S, m, 3, dtype=dtype)
         f[torch.arange(K * S), pair, 0] = float(force)
         f = (f * hit[:, None, None]).reshape(K * S, 1, 3 * m)
-        gamma = simulate_readings(model, xi, fc[:, None, :], forces=f).gamma
+        P = model.sensor(point[:, None], -normal[:, None], fc[:, None, :])  # (KS, 1, n, 3m)
+        gamma = (P @ f.unsqueeze(-1)).squeeze(-1)
         _, J = model_jacobian(model, xi, fc[:, None, :], gamma)
         Jr = J[:, :model.num_measurements, :] / std[:, None]  # the reading rows, whitened
         info = Jr.transpose(-1, -2) @ Jr  # (K S, n, n)

@@ -43,7 +43,7 @@ from .peg_in_hole import sample_offsets as _planar_offsets
 __all__ = ["DishSpec", "RackSpec", "DishDataset", "PlacementOutcome", "dinner_plate",
            "deep_plate", "saucer", "dish_from_mesh", "revolve_profile", "simulate_touches",
            "generate_grasps", "nominal_model", "offset_prior", "placement_pose",
-           "simulate_placement", "placement_success", "rack_for"]
+           "simulate_placement", "placement_success", "rack_for", "start_pose"]
 
 #: the support error the dishes' 64-vertex hulls at p = 300 are held to (they reach 0.6%)
 DISH_TOLERANCE = 0.01
@@ -347,10 +347,18 @@ def _approach_pose(spec: DishSpec, touch: Touch) -> np.ndarray:
     return np.concatenate((np.asarray(touch.tip) - pts[np.argmin(pts[:, 2])], q))
 
 
+def start_pose(spec: DishSpec, touch: Touch, start_height: float = 0.07) -> np.ndarray:
+    """(7,) the gripper pose where :func:`simulate_touches` starts ``touch``: the nominal
+    dish's lowest point ``start_height`` above the floor."""
+    start = _approach_pose(spec, touch)
+    start[2] += start_height - touch.tip[2]
+    return start
+
+
 def simulate_touches(spec: DishSpec, xi: np.ndarray, *, force_threshold: float = 15.0,
                      fast: float = 0.02, slow: float = 0.0005, start_height: float = 0.07,
-                     settle_s: float = 0.3, max_travel: float = 0.15):
-    """The floor touches with the dish held at grasp offset ``xi`` (3,).
+                     settle_s: float = 0.3, max_travel: float = 0.15, touches=None):
+    """The floor touches (default: the spec's) with the dish held at grasp offset ``xi`` (3,).
 
     Each touch starts with the nominal dish's lowest point ``start_height`` above the floor
     (the true dish, up to 15 mm and 10 deg off, swings its far rim by several cm), moves
@@ -366,10 +374,9 @@ def simulate_touches(spec: DishSpec, xi: np.ndarray, *, force_threshold: float =
     model = mujoco.MjModel.from_xml_string(touch_scene_xml(spec, offset))
     dt = model.opt.timestep
     gammas, poses = [], []
-    for touch in spec.touches:
+    for touch in spec.touches if touches is None else touches:
         data = mujoco.MjData(model)
-        start = _approach_pose(spec, touch)
-        start[2] += start_height - touch.tip[2]
+        start = start_pose(spec, touch, start_height)
         data.qpos[:7] = start
         data.mocap_pos[0], data.mocap_quat[0] = start[:3], start[3:]
         mujoco.mj_forward(model, data)

@@ -38,7 +38,7 @@ from .generation import chunks, default_chunk, map_tasks
 
 __all__ = ["PegInHoleSpec", "rect_peg", "hex_peg", "Touch", "PegDataset", "generate_datasets",
            "simulate_touches", "scene_xml", "sample_offsets", "nominal_model", "offset_prior",
-           "peg_world_pose", "hole_pose", "perturbed_peg"]
+           "peg_world_pose", "hole_pose", "perturbed_peg", "start_pose"]
 
 WRIST_TO_PEG = 0.06  # nominal peg centre below the wrist (gripper origin), metres
 
@@ -281,6 +281,12 @@ def _approach_pose(spec: PegInHoleSpec, touch: Touch) -> np.ndarray:
     pts = (R @ (Rn @ verts.T + spec.nominal[:3, None])).T  # gripper origin at 0
     centre_low = pts[np.abs(pts[:, 2] - pts[:, 2].min()) < 1e-6].mean(0)  # lowest edge/face
     return np.concatenate((np.asarray(touch.tip) - centre_low, q))
+
+
+def start_pose(spec: PegInHoleSpec, touch: Touch) -> np.ndarray:
+    """(7,) the gripper pose where :func:`simulate_touches` starts ``touch`` (the nominal
+    peg's lowest point at ``touch.tip``)."""
+    return _approach_pose(spec, touch)
 
 
 def guarded_move(model, data, direction, speed: float, threshold: float, max_travel: float,

@@ -1,0 +1,421 @@
+"""Active touch in MuJoCo: touches planned by expected information gain against a fixed
+plan and random touches, on the peg-in-hole scene (rect peg) and a dish (dinner plate).
+
+For each of ``N`` random grasp offsets (low noise, std 0.001 on the readings) the robot
+starts from the prior and touches up to 8 times; after each touch the Gauss-Newton
+estimator re-estimates from all touches so far, warm-started at the previous estimate
+(plus draws of the prior). Strategies:
+
+* **planned**: greedy, :func:`torchgpe.applications.plan_next_touch` over 64 candidate
+  guarded moves (the peg's lowest point over the hole's walls at 16 azimuths, 2 tilts and
+  3 turns of the tilt's axis, keeping those tilted by at least 5 deg about the closing
+  axis; the dish tilted about 16 horizontal axes by 4 angles), with the belief after the
+  previous touch;
+* **fixed**: the scene's own touch plan (Table I's 3 touches for the peg, the dish's 4),
+  then the same plan again at other tilts;
+* **random**: uniform from the same candidates, without repeats.
+
+The peg runs twice: with Table I's model (``p = 150``) and a sharper one (``p = 400``).
+
+Readings are modelled with their effective noise ``s``, measured first on a calibration
+split (the fixed plan on 8 other offsets: ``s^2 = ||r||^2 / dof`` at the estimates, noise
+and model mismatch together). The estimate is the MAP one: the prior (its uniform box as a
+Gaussian of the same variances) enters as a :class:`~torchgpe.PriorTerm` weighted for
+readings of noise ``s``. The belief is that estimate with the Laplace information of the
+readings at it, ``J^T J / s^2``, plus the prior's. The plan's predicted force is the median
+settled force of the screening touches. Candidates are screened once at the nominal grasp:
+one whose MuJoCo touch fails, or stops more than 2 mm from the model's predicted stop
+(another part of the scene touched first), is left out.
+
+Reported per (shape, strategy, touches k): the median position and rotation errors over
+the offsets, and the median planning time of one touch. The final covariances' 95%
+coverage is calibrated by leave-one-out (each offset's covariance calibrated, with
+:func:`torchgpe.estimation.calibrate_covariance`, on the other offsets' final estimates).
+
+    python experiments/active_touch.py            # 24 offsets, 8 touches (about 8 min)
+    python experiments/active_touch.py --quick    # CI: 2 offsets, 3 touches, 8 candidates
+
+Writes experiments/results/active_touch.{csv,png} and active_touch_summary.{csv,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import torchgpe as tg  # noqa: E402
+from torchgpe.applications import plan_next_touch  # noqa: E402
+from torchgpe.datasets import dishes  # noqa: E402
+from torchgpe.datasets import peg_in_hole as pih  # noqa: E402
+from torchgpe.estimation import calibrate_covariance, coverage, model_jacobian  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+from _results import write_results  # noqa: E402
+
+OUT = os.path.join(os.path.dirname(__file__), "results")
+NOISE = 0.001
+TARGET_MM, TARGET_DEG = 0.3, 0.3
+STRATEGIES = ("planned", "fixed", "random")
+DOWN = (0.0, 0.0, -1.0)
+F64 = torch.float64
+PEG_P = (150.0, 400.0)  # the peg model's exponents: Table I's, and a sharper one
+
+
+@dataclass
+class Scene:
+    """What the loop needs of a scene: its model, prior, candidates and simulator."""
+
+    name: str
+    model: object  # the nominal model, readings not whitened
+    make_model: object  # covariance -> the nominal model with that reading covariance
+    prior: object
+    bounds: tuple
+    limits: torch.Tensor  # the prior's half-widths (uniform box)
+    candidates: list  # Touch
+    fixed: list  # Touch, at least max_touches
+    simulate: object  # (xi (3,) numpy, touch) -> (gamma (6,), gripper pose (7,)) or None
+    start: object  # touch -> (7,) start pose of the move
+    offsets: object  # (n, generator) -> (n, 3)
+    travel: float
+    num_starts: int = 3
+    frames: torch.Tensor = field(default=None)
+
+
+def _peg_scene(max_touches: int, p: float = PEG_P[0]) -> Scene:
+    spec = pih.rect_peg()
+    a, b = (float(v) for v in np.abs(spec.peg_vertices).max(0)[:2])
+    ha, hb = a + 1e-3, b + 1e-3  # the opening (clearance 1 mm)
+    candidates = []
+    for k in range(16):  # the lowest point over the wall at azimuth phi, 9 mm from the edge
+        phi = 2 * math.pi * k / 16
+        u = np.array([math.cos(phi), math.sin(phi)])
+        edge = min(ha / max(abs(u[0]), 1e-12), hb / max(abs(u[1]), 1e-12))
+        tip = (edge + 0.009) * u
+        for tilt_deg in (10.0, 15.0):
+            for twist_deg in (0.0, 30.0, -30.0):  # the tilt's axis turned about z: a corner
+                t, w = math.radians(tilt_deg), phi + math.radians(twist_deg)
+                axis = np.array([-math.sin(w), math.cos(w)])  # lowers the side towards w
+                if abs(t * axis[1]) < math.radians(5.0):
+                    # the tilt about the closing axis must exceed the grasp's rotation (3 deg)
+                    # well, or a rotation of the grasp tips the touching edge from one corner
+                    # to the other (a contact the smooth model cannot follow)
+                    continue
+                candidates.append(pih.Touch(tilt=(t * axis[0], t * axis[1], 0.0),
+                                            tip=(float(tip[0]), float(tip[1]), 0.008)))
+    fixed = []
+    for tilt in (10.0, 14.0, 18.0):  # the Table I plan, then again at other tilts
+        fixed += pih.rect_peg(tilt_deg=tilt).touches
+    prior, bounds = pih.offset_prior()
+
+    def simulate(xi, touch):
+        try:
+            g, p, _, _ = pih.simulate_touches(spec, xi, touches=[touch])
+        except RuntimeError:  # no contact within the move's travel
+            return None
+        return g[0], p[0]
+
+    return Scene(f"peg_p{int(p)}", pih.nominal_model(spec, p=p),
+                 lambda cov: pih.nominal_model(spec, p=p, covariance=cov), prior, bounds,
+                 pih._offset_limits(pih.MAX_SHIFT, pih.MAX_ANGLE_DEG), candidates,
+                 fixed[:max(max_touches, 3)], simulate, lambda t: pih.start_pose(spec, t),
+                 pih.sample_offsets, travel=spec.max_travel)
+
+
+def _dish_scene(max_touches: int) -> Scene:
+    spec = dishes.dinner_plate()
+    candidates = []
+    for k in range(16):
+        phi = 2 * math.pi * k / 16
+        for tilt_deg in (10.0, 17.0, 24.0, 31.0):
+            t = math.radians(tilt_deg)
+            candidates.append(pih.Touch(tilt=(t * math.cos(phi), t * math.sin(phi), 0.0),
+                                        tip=(0.0, 0.0, 0.008)))
+    fixed = []
+    for tilt in (25.0, 15.0):  # the dish's plan (4 touches), then again at another tilt
+        fixed += dishes.dinner_plate(tilt_deg=tilt).touches
+    prior, bounds = dishes.offset_prior()
+
+    def simulate(xi, touch):
+        try:
+            g, p = dishes.simulate_touches(spec, xi, touches=[touch])
+        except RuntimeError:
+            return None
+        return g[0], p[0]
+
+    return Scene("dish", dishes.nominal_model(spec),
+                 lambda cov: dishes.nominal_model(spec, covariance=cov), prior, bounds,
+                 pih._offset_limits(dishes.MAX_SHIFT, dishes.MAX_ANGLE_DEG), candidates,
+                 fixed[:max(max_touches, 4)], simulate, lambda t: dishes.start_pose(spec, t),
+                 dishes.sample_offsets, travel=0.15, num_starts=10)
+
+
+def _direction(n: int) -> torch.Tensor:
+    return torch.tensor(DOWN, dtype=F64).expand(n, 3)
+
+
+def screen(scene: Scene, limit: int) -> float:
+    """Keep the candidates (at most ``limit``) whose MuJoCo touch at the nominal grasp
+    stops within 2 mm of the model's predicted stop; sets ``scene.frames`` and returns the
+    median settled force of those touches (N), the plan's predicted force."""
+    frames = torch.stack([torch.as_tensor(scene.start(t)) for t in scene.candidates])
+    zero = torch.zeros(3, dtype=F64)
+    plan = plan_next_touch(scene.model, zero[None].expand(2, 3).clone() + torch.tensor(
+        [[0.0, 0.0, 0.0], [1e-9, 0.0, 0.0]], dtype=F64), frames, _direction(len(frames)),
+        noise_std=1.0, travel=scene.travel)
+    keep, forces = [], []
+    for k, touch in enumerate(tqdm(scene.candidates, desc=f"screening {scene.name}",
+                                   leave=False)):
+        if len(keep) == limit:
+            break
+        out = scene.simulate(np.zeros(3), touch)
+        if out is None or not bool(plan.hit[k, 0]):
+            continue
+        if abs(float(out[1][2] - plan.contact_frame_poses[k, 0, 2])) <= 2e-3:
+            keep.append(k)
+            forces.append(float(np.linalg.norm(out[0][:3])))
+    scene.candidates = [scene.candidates[k] for k in keep]
+    scene.frames = frames[keep]
+    return float(np.median(forces))
+
+
+def prior_gaussian(scene: Scene):
+    """The uniform prior box as a Gaussian of the same variances."""
+    return torch.zeros(3, dtype=F64), torch.diag(scene.limits.to(F64) ** 2 / 3)
+
+
+def estimation_model(scene: Scene, sigma: float):
+    """The model the loop estimates with: the nominal one (Table I's, readings in their
+    units) with the prior as a Gaussian term weighted for readings of noise ``sigma``:
+    the cost is ``1/2 ||r||^2 + sigma^2/2 (xi - mu)^T Sigma_0^-1 (xi - mu)``, the
+    posterior's negative log up to the factor ``sigma^2``."""
+    mean, cov = prior_gaussian(scene)
+    return scene.model.with_terms([tg.PriorTerm(mean, std=cov.diagonal().sqrt() / sigma)])
+
+
+def belief_after(scene: Scene, model, xi, poses, gammas, sigma: float):
+    """``(mean, covariance)``: the estimate, with the information of its readings'
+    rows (and penetration rows) at it, for readings of noise ``sigma``, plus the prior's."""
+    _, J = model_jacobian(model, xi, poses, gammas)
+    rows = poses.shape[0] * (model.num_measurements + model.num_contacts)
+    Jd = J[:rows] / sigma
+    cov = torch.linalg.inv(Jd.T @ Jd + torch.linalg.inv(prior_gaussian(scene)[1]))
+    return xi.detach(), 0.5 * (cov + cov.T)
+
+
+def estimate(scene: Scene, est, poses, gammas, previous, generator):
+    starts = est.initial_starts((), generator)[: scene.num_starts - 1 if previous is not None
+                                               else scene.num_starts]
+    if previous is not None:
+        starts = torch.cat((previous[None], starts))
+    return est(poses, gammas, initial_xi=starts)
+
+
+def effective_noise(scene: Scene, num: int, seed: int) -> float:
+    """The readings' effective noise, measured on ``num`` calibration offsets (their own
+    seed) with the fixed plan's first touches: ``s^2 = ||r||^2 / dof`` of the reading rows
+    at the estimates (the noise and the model's mismatch together)."""
+    gen = torch.Generator().manual_seed(seed)
+    truths = scene.offsets(num, gen)
+    est = tg.make_estimator(scene.model, scene.prior, "gauss-newton", bounds=scene.bounds,
+                            num_starts=scene.num_starts)
+    T = 3 if scene.name.startswith("peg") else 4
+    n, r2, dof = scene.model.num_measurements, 0.0, 0.0
+    for i in tqdm(range(num), desc=f"noise of {scene.name}", leave=False):
+        outs = [scene.simulate(truths[i].numpy(), t) for t in scene.fixed[:T]]
+        if any(o is None for o in outs):
+            continue
+        gam = torch.as_tensor(np.stack([o[0] for o in outs])) + NOISE * torch.randn(
+            T, n, generator=gen, dtype=F64)
+        poses = torch.as_tensor(np.stack([o[1] for o in outs]))
+        xi = estimate(scene, est, poses, gam, None, gen).xi.detach()
+        r = scene.model(xi, poses, gam).residual[: T * n]
+        r2 += float((r * r).sum())
+        dof += T * n - 3 - float(scene.model.force_dof(xi, poses, gam))
+    return math.sqrt(r2 / max(dof, 1.0))
+
+
+def run_offset(scene: Scene, model, strategy: str, truth, force: float, max_touches: int,
+               seed: int, sigma: float):
+    """One touch loop; returns per-touch rows (errors, planning ms) and the final belief's
+    error and covariance."""
+    gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    est = tg.make_estimator(model, scene.prior, "gauss-newton", bounds=scene.bounds,
+                            num_starts=scene.num_starts)
+    belief = prior_gaussian(scene)
+    poses, gammas, rows = [], [], []
+    previous, unused = None, list(range(len(scene.candidates)))
+    for k in range(1, max_touches + 1):
+        plan_ms = float("nan")
+        if strategy == "planned":
+            t0 = time.perf_counter()
+            plan = plan_next_touch(model, belief, scene.frames, _direction(len(scene.frames)),
+                                   force=force, noise_std=sigma, travel=scene.travel)
+            plan_ms = 1e3 * (time.perf_counter() - t0)
+            touch = scene.candidates[plan.best]
+        elif strategy == "random":
+            touch = scene.candidates[unused.pop(int(rng.integers(len(unused))))]
+        else:
+            touch = scene.fixed[k - 1]
+        out = scene.simulate(truth.numpy(), touch)
+        if out is not None:  # a move that met nothing tells nothing (to this estimator)
+            gammas.append(torch.as_tensor(out[0]) + NOISE * torch.randn(
+                model.num_measurements, generator=gen, dtype=F64))
+            poses.append(torch.as_tensor(out[1]))
+        if poses:
+            P, G = torch.stack(poses), torch.stack(gammas)
+            previous = estimate(scene, est, P, G, previous, gen).xi.detach()
+            belief = belief_after(scene, model, previous, P, G, sigma)
+        err = (belief[0] - truth).abs()
+        rows.append(dict(shape=scene.name, strategy=strategy, touches=k,
+                         pos_err_mm=1e3 * float(err[:2].norm()),
+                         rot_err_deg=math.degrees(float(err[2])), plan_ms=plan_ms))
+    return rows, (belief[0] - truth, belief[1])
+
+
+def needed(med_rows, stay: bool = False):
+    """The fewest touches at which both medians are within the target (with ``stay``:
+    and remain so at every later touch), or None."""
+    ok = [r["pos_err_mm"] <= TARGET_MM and r["rot_err_deg"] <= TARGET_DEG for r in med_rows]
+    for i, r in enumerate(med_rows):
+        if ok[i] and (not stay or all(ok[i:])):
+            return r["touches"]
+    return None
+
+
+def loo_coverage(errors, covs, level=0.95):
+    """Coverage of each final covariance calibrated on the other offsets' estimates."""
+    inside = []
+    for i in range(len(errors)):
+        rest = [j for j in range(len(errors)) if j != i]
+        cal = calibrate_covariance(errors[rest], covs[rest], level=level)
+        inside.append(coverage(errors[i:i + 1], cal.apply(covs[i:i + 1]), level))
+    return float(np.mean(inside))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--offsets", type=int, default=24)
+    ap.add_argument("--touches", type=int, default=8)
+    ap.add_argument("--candidates", type=int, default=64)
+    ap.add_argument("--calibration", type=int, default=8,
+                    help="offsets that measure the readings' effective noise")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true", help="CI: 2 offsets, 3 touches")
+    ap.add_argument("--out", default=OUT)
+    args = ap.parse_args()
+    if args.quick:
+        args.offsets, args.touches, args.candidates, args.calibration = 2, 3, 8, 2
+    torch.set_num_threads(1)
+    rows, summary, curves = [], [], {}
+    makers = [lambda k, p=p: _peg_scene(k, p) for p in PEG_P] + [_dish_scene]
+    for make in makers:
+        scene = make(args.touches)
+        if args.quick:  # every other azimuth: candidates spread round the scene
+            scene.candidates = scene.candidates[::max(1, len(scene.candidates) // 8)]
+        force = screen(scene, args.candidates)
+        sigma = effective_noise(scene, args.calibration, 7919 + args.seed)
+        model = estimation_model(scene, sigma)
+        truths = scene.offsets(args.offsets, torch.Generator().manual_seed(104729 + args.seed))
+        for strategy in STRATEGIES:
+            per, finals = [], []
+            for i in tqdm(range(args.offsets), desc=f"{scene.name} {strategy}", leave=False):
+                r, final = run_offset(scene, model, strategy, truths[i], force, args.touches,
+                                      1000 * args.seed + i, sigma)
+                per += r
+                finals.append(final)
+            med = []
+            for k in range(1, args.touches + 1):
+                at = [r for r in per if r["touches"] == k]
+                med.append(dict(shape=scene.name, strategy=strategy, touches=k,
+                                pos_err_mm=float(np.median([r["pos_err_mm"] for r in at])),
+                                rot_err_deg=float(np.median([r["rot_err_deg"] for r in at])),
+                                plan_ms=float(np.median([r["plan_ms"] for r in at]))))
+            rows += med
+            curves[scene.name, strategy] = med
+            e = torch.stack([f[0] for f in finals])
+            c = torch.stack([f[1] for f in finals])
+            plans = [r["plan_ms"] for r in per if r["plan_ms"] == r["plan_ms"]]
+            summary.append(dict(
+                shape=scene.name, strategy=strategy, candidates=len(scene.candidates),
+                touches_to_target=needed(med), touches_to_stay=needed(med, stay=True),
+                final_pos_err_mm=med[-1]["pos_err_mm"],
+                final_rot_err_deg=med[-1]["rot_err_deg"],
+                plan_ms_median=float(np.median(plans)) if plans else float("nan"),
+                plan_ms_max=float(np.max(plans)) if plans else float("nan"),
+                coverage95_as_estimated=coverage(e, c, 0.95),
+                coverage95_calibrated=loo_coverage(e, c) if len(e) >= 20 else float("nan"),
+                force=force, sigma=sigma))
+            print(summary[-1], flush=True)
+    name = "active_touch" + ("_quick" if args.quick else "")
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, name + ".csv"), "w") as fh:
+        keys = ("shape", "strategy", "touches", "pos_err_mm", "rot_err_deg", "plan_ms")
+        fh.write(",".join(keys) + "\n")
+        for r in rows:
+            fh.write(",".join(f"{r[k]:.6g}" if isinstance(r[k], float) else str(r[k])
+                              for k in keys) + "\n")
+    for r in summary:
+        for key in ("touches_to_target", "touches_to_stay"):
+            r[key] = "-" if r[key] is None else str(r[key])
+    write_results(
+        args.out, name + "_summary", summary,
+        [("shape", "shape", "s"), ("strategy", "strategy", "s"),
+         ("candidates", "candidates", "d"),
+         (f"touches to {TARGET_MM} mm and {TARGET_DEG} deg (medians)", "touches_to_target",
+          "s"), ("... and within them from there on", "touches_to_stay", "s"),
+         (f"pos err after {args.touches} (mm)", "final_pos_err_mm", ".2f"),
+         (f"rot err after {args.touches} (deg)", "final_rot_err_deg", ".2f"),
+         ("plan ms (median)", "plan_ms_median", ".1f"), ("plan ms (max)", "plan_ms_max", ".1f"),
+         ("95% coverage, as estimated", "coverage95_as_estimated", ".2f"),
+         ("95% coverage, calibrated (leave-one-out)", "coverage95_calibrated", ".2f")],
+        preamble=f"Active touch in MuJoCo, {args.offsets} grasp offsets per shape, up to "
+                 f"{args.touches} touches, noise std {NOISE}; median errors over the offsets. "
+                 "`-`: the target is not reached within the touches. Effective reading noise "
+                 "(calibration split): " + ", ".join(
+                     f"{r['shape']} {r['sigma']:.4f}" for r in summary[::len(STRATEGIES)])
+                 + "; predicted force (N, the median settled force of the screening touches): "
+                 + ", ".join(
+                     f"{r['shape']} {r['force']:.1f}" for r in summary[::len(STRATEGIES)]) + ".")
+    figure(curves, args.touches, os.path.join(args.out, name + ".png"))
+    print(open(os.path.join(args.out, name + "_summary.md")).read())
+
+
+def figure(curves, touches, path):
+    shapes = list(dict.fromkeys(s for s, _ in curves))
+    fig, axes = plt.subplots(2, len(shapes), figsize=(5.5 * len(shapes), 7), squeeze=False)
+    for col, shape in enumerate(shapes):
+        for strategy, style in zip(STRATEGIES, ("o-", "s--", "^:")):
+            med = curves[shape, strategy]
+            k = [r["touches"] for r in med]
+            axes[0, col].semilogy(k, [r["pos_err_mm"] for r in med], style, label=strategy)
+            axes[1, col].semilogy(k, [r["rot_err_deg"] for r in med], style, label=strategy)
+        axes[0, col].axhline(TARGET_MM, color="gray", lw=0.8)
+        axes[1, col].axhline(TARGET_DEG, color="gray", lw=0.8)
+        axes[0, col].set_title(shape)
+        axes[0, col].set_ylabel("median position error (mm)")
+        axes[1, col].set_ylabel("median rotation error (deg)")
+        axes[1, col].set_xlabel("touches")
+        for ax in axes[:, col]:
+            ax.set_xticks(range(1, touches + 1))
+            ax.grid(alpha=0.3)
+            ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
