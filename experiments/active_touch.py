@@ -32,7 +32,7 @@ the offsets, and the median planning time of one touch. The final covariances' 9
 coverage is calibrated by leave-one-out (each offset's covariance calibrated, with
 :func:`torchgpe.estimation.calibrate_covariance`, on the other offsets' final estimates).
 
-    python experiments/active_touch.py            # 24 offsets, 8 touches (about 8 min)
+    python experiments/active_touch.py            # 24 offsets, 8 touches (about 3 min)
     python experiments/active_touch.py --quick    # CI: 2 offsets, 3 touches, 8 candidates
 
 Writes experiments/results/active_touch.{csv,png} and active_touch_summary.{csv,md}.
