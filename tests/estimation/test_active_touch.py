@@ -49,6 +49,7 @@ def test_stops_agree_with_the_guarded_move_of_simulate_readings():
         torch.testing.assert_close(plan.contact_frame_poses[k], sim.frame_poses[:, 0],
                                    rtol=0, atol=1e-9)
         assert bool(plan.hit[k].all())
+    assert bool(plan.converged.all())
     assert not bool(plan.hit[4].any())
     assert float(plan.contact_probability[4]) == 0.0
     assert float(plan.information_gain[4]) == 0.0

@@ -55,6 +55,9 @@ class TouchPlan(NamedTuple):
         contact_frame_poses: (K, S, 7) the holding frame's predicted pose at the touch for
             each of the belief's ``S`` samples (the start pose where it touches nothing).
         hit: (K, S) bool, whether the move touches something under each sample.
+        converged: (K, S) bool, whether every growth distance and force solve of the
+            prediction converged; a sample where one did not adds no information (its
+            posterior is the belief's own), and is flagged here rather than trusted.
         samples: (S, n_xi) the belief's samples, and ``weights`` (S,) theirs.
     """
 
@@ -65,6 +68,7 @@ class TouchPlan(NamedTuple):
     covariance: torch.Tensor
     contact_frame_poses: torch.Tensor
     hit: torch.Tensor
+    converged: torch.Tensor
     samples: torch.Tensor
     weights: torch.Tensor
 
@@ -187,8 +191,9 @@ def _noise_rows(model: ContactModel, noise_std, dtype):
 def _first_contact(model: ContactModel, xi, frames, direction, travel: float,
                    iterations: int = 40, gap_tol: float = 1e-10):
     """The guarded moves' stops: ``s (B,)`` along ``direction`` (B, 3) from ``frames``
-    (B, 7) to the first touch at ``xi`` (B, n), ``hit (B,)``, the touching pair (B,), and
-    every pair's contact point and normal there (B, m, 3).
+    (B, 7) to the first touch at ``xi`` (B, n), ``hit (B,)``, the touching pair (B,),
+    every pair's contact point and normal there (B, m, 3), and whether every growth
+    distance of the last evaluation converged (B,).
 
     Conservative advancement: along a straight move a pair's ``sigma`` is the gauge of the
     bodies' Minkowski difference at an affine function of ``s``, so it is convex in ``s``,
@@ -205,12 +210,14 @@ def _first_contact(model: ContactModel, xi, frames, direction, travel: float,
     m = model.num_contacts
     point = torch.zeros(B, m, 3, dtype=frames.dtype)
     normal = torch.zeros(B, m, 3, dtype=frames.dtype)
+    ok = torch.ones(B, dtype=torch.bool)
     for _ in range(iterations):
         X = X0.clone()
         X[..., :3] = X0[..., :3] + s[:, None, None] * direction[:, None, :]
         feats, d_sigma, _, _ = model._features_tangent(X, dX)
         g = feats.sigma.reshape(B, -1) - 1.0  # (B, m)
         dg = d_sigma.reshape(B, -1)
+        ok = torch.where(live, feats.converged.reshape(B, -1).all(-1), ok)
         gmin, k = g.min(-1)
         touch = live & (gmin <= gap_tol)
         hit = hit | touch
@@ -224,7 +231,7 @@ def _first_contact(model: ContactModel, xi, frames, direction, travel: float,
         if not bool(live.any()):
             break
         s = torch.where(live, s + step, s)
-    return torch.where(hit, s, torch.zeros_like(s)), hit, pair, point, normal
+    return torch.where(hit, s, torch.zeros_like(s)), hit, pair, point, normal, ok
 
 
 def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force: float = 10.0,
@@ -280,7 +287,7 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
         xi = samples.unsqueeze(0).expand(K, S, n).reshape(K * S, n)
         f0 = frames.unsqueeze(1).expand(K, S, 7).reshape(K * S, 7)
         d = direction.unsqueeze(1).expand(K, S, 3).reshape(K * S, 3)
-        s, hit, pair, point, normal = _first_contact(model, xi, f0, d, float(travel))
+        s, hit, pair, point, normal, ok = _first_contact(model, xi, f0, d, float(travel))
         fc = f0.clone()
         fc[:, :3] = f0[:, :3] + s[:, None] * d
         # the reading of a normal force at the touching pair
@@ -290,10 +297,11 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
         f = (f * hit[:, None, None]).reshape(K * S, 1, 3 * m)
         P = model.sensor(point[:, None], -normal[:, None], fc[:, None, :])  # (KS, 1, n, 3m)
         gamma = (P @ f.unsqueeze(-1)).squeeze(-1)
-        _, J = model_jacobian(model, xi, fc[:, None, :], gamma)
+        out, J = model_jacobian(model, xi, fc[:, None, :], gamma)
         Jr = J[:, :model.num_measurements, :] / std[:, None]  # the reading rows, whitened
+        ok = ok & out.converged & torch.isfinite(Jr).all(-1).all(-1)
         info = Jr.transpose(-1, -2) @ Jr  # (K S, n, n)
-        info = torch.where(hit[:, None, None], info, torch.zeros_like(info))
+        info = torch.where((hit & ok)[:, None, None], info, torch.zeros_like(info))
         # posterior in the belief's square root: Sigma_post = R (I + R^T F R)^-1 R^T
         C = Sigma.to(torch.float64)
         ev, V = torch.linalg.eigh(0.5 * (C + C.T))
@@ -316,7 +324,8 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
             tr = (post.diagonal(dim1=-2, dim2=-1) * Wd).sum(-1)  # (K, S)
             score = (wk * ((C.diagonal() * Wd).sum() - tr)).sum(-1)
         order = torch.argsort(score, descending=True, stable=True)
-    return TouchPlan(order=order, score=score.to(dtype), information_gain=information_gain.to(dtype),
+    return TouchPlan(order=order, score=score.to(dtype),
+                     information_gain=information_gain.to(dtype),
                      contact_probability=prob.to(dtype), covariance=cov.to(dtype),
-                     contact_frame_poses=fc.reshape(K, S, 7), hit=hit_ks, samples=samples,
-                     weights=w)
+                     contact_frame_poses=fc.reshape(K, S, 7), hit=hit_ks,
+                     converged=ok.reshape(K, S), samples=samples, weights=w)
