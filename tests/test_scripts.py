@@ -224,6 +224,15 @@ def test_active_touch_quick(tmp_path):
     assert (tmp_path / "active_touch_quick.png").stat().st_size > 10_000
 
 
+def test_active_touch_example():
+    """The planned loop ends closer than the same number of touches in order (4 offsets)."""
+    import re
+    out = run("examples/active_touch.py")
+    rows = {line.split()[0]: [float(v) for v in re.findall(r"(\d+\.\d+) mm", line)]
+            for line in out.strip().splitlines()}
+    assert len(rows["planned"]) == 4 and rows["planned"][-1] < rows["in"][-1]
+
+
 def test_dish_example():
     out = run("examples/estimate_dish_grasp.py")
     assert "converged" in out
