@@ -78,8 +78,7 @@ class Scene:
     """What the loop needs of a scene: its model, prior, candidates and simulator."""
 
     name: str
-    model: object  # the nominal model, readings not whitened
-    make_model: object  # covariance -> the nominal model with that reading covariance
+    model: object  # the nominal model, readings in their units
     prior: object
     bounds: tuple
     limits: torch.Tensor  # the prior's half-widths (uniform box)
@@ -126,8 +125,7 @@ def _peg_scene(max_touches: int, p: float = PEG_P[0]) -> Scene:
             return None
         return g[0], p[0]
 
-    return Scene(f"peg_p{int(p)}", pih.nominal_model(spec, p=p),
-                 lambda cov: pih.nominal_model(spec, p=p, covariance=cov), prior, bounds,
+    return Scene(f"peg_p{int(p)}", pih.nominal_model(spec, p=p), prior, bounds,
                  pih._offset_limits(pih.MAX_SHIFT, pih.MAX_ANGLE_DEG), candidates,
                  fixed[:max(max_touches, 3)], simulate, lambda t: pih.start_pose(spec, t),
                  pih.sample_offsets, travel=spec.max_travel)
@@ -154,8 +152,7 @@ def _dish_scene(max_touches: int) -> Scene:
             return None
         return g[0], p[0]
 
-    return Scene("dish", dishes.nominal_model(spec),
-                 lambda cov: dishes.nominal_model(spec, covariance=cov), prior, bounds,
+    return Scene("dish", dishes.nominal_model(spec), prior, bounds,
                  pih._offset_limits(dishes.MAX_SHIFT, dishes.MAX_ANGLE_DEG), candidates,
                  fixed[:max(max_touches, 4)], simulate, lambda t: dishes.start_pose(spec, t),
                  dishes.sample_offsets, travel=0.15, num_starts=10)
@@ -170,19 +167,18 @@ def screen(scene: Scene, limit: int) -> float:
     stops within 2 mm of the model's predicted stop; sets ``scene.frames`` and returns the
     median settled force of those touches (N), the plan's predicted force."""
     frames = torch.stack([torch.as_tensor(scene.start(t)) for t in scene.candidates])
-    zero = torch.zeros(3, dtype=F64)
-    plan = plan_next_touch(scene.model, zero[None].expand(2, 3).clone() + torch.tensor(
-        [[0.0, 0.0, 0.0], [1e-9, 0.0, 0.0]], dtype=F64), frames, _direction(len(frames)),
-        noise_std=1.0, travel=scene.travel)
+    # the model's own guarded moves at the nominal grasp
+    predicted = tg.simulate_readings(scene.model, torch.zeros(3, dtype=F64), frames[:, None],
+                                     approach=DOWN, travel=scene.travel)
     keep, forces = [], []
     for k, touch in enumerate(tqdm(scene.candidates, desc=f"screening {scene.name}",
                                    leave=False)):
         if len(keep) == limit:
             break
         out = scene.simulate(np.zeros(3), touch)
-        if out is None or not bool(plan.hit[k, 0]):
+        if out is None or not bool(predicted.contacts[k, 0].any()):
             continue
-        if abs(float(out[1][2] - plan.contact_frame_poses[k, 0, 2])) <= 2e-3:
+        if abs(float(out[1][2] - predicted.frame_poses[k, 0, 2])) <= 2e-3:
             keep.append(k)
             forces.append(float(np.linalg.norm(out[0][:3])))
     scene.candidates = [scene.candidates[k] for k in keep]
