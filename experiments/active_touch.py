@@ -319,7 +319,7 @@ def main():
     makers = [lambda k, p=p: _peg_scene(k, p) for p in PEG_P] + [_dish_scene]
     for make in makers:
         scene = make(args.touches)
-        if args.quick:  # every other azimuth: candidates spread round the scene
+        if args.quick:  # 8 candidates, spread round the scene
             scene.candidates = scene.candidates[::max(1, len(scene.candidates) // 8)]
         force = screen(scene, args.candidates)
         sigma = effective_noise(scene, args.calibration, 7919 + args.seed)

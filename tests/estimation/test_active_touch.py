@@ -108,6 +108,7 @@ def test_a_batch_of_candidates_scores_as_each_alone_and_samples_count_by_weight(
     hits = [bool(tg.simulate_readings(model, p, low, approach=DOWN,
                                       travel=stop + 1e-4).gaps.min() <= 1e-6)
             for p in particles]
+    assert 0 < sum(hits) < 4  # mixed: some particles touch within the travel, some not
     assert float(plan.contact_probability[0]) == pytest.approx(sum(hits) / 4)
     assert isinstance(plan, TouchPlan) and plan.best in range(1)
 
