@@ -231,6 +231,8 @@ def _first_contact(model: ContactModel, xi, frames, direction, travel: float,
         if not bool(live.any()):
             break
         s = torch.where(live, s + step, s)
+    # a move that touches nothing: any unit normal (its reading is zero, its force none)
+    normal = torch.where(hit[:, None, None], normal, direction[:, None, :].expand(B, m, 3))
     return torch.where(hit, s, torch.zeros_like(s)), hit, pair, point, normal, ok
 
 
