@@ -101,10 +101,19 @@ def gaussian_belief(mean, covariance) -> tuple[torch.Tensor, torch.Tensor]:
     return mean.detach(), covariance.detach()
 
 
+def _sqrt_psd(cov: torch.Tensor) -> torch.Tensor:
+    """(n, n) float64 ``R`` with ``R R^T = cov``, by eigendecomposition (a singular ``cov``
+    has one as well)."""
+    C = cov.to(torch.float64)
+    ev, V = torch.linalg.eigh(0.5 * (C + C.T))
+    return V * ev.clamp_min(0).sqrt()
+
+
 def _belief(belief, n: int, dtype):
-    """``(samples (S, n), weights (S,), covariance (n, n))`` of a belief: a Gaussian (an
-    :class:`EstimationResult` with a covariance, or ``(mean, covariance)``) as its
-    ``2 n + 1`` sigma points, or samples ``(S, n)`` with equal weights (their covariance)."""
+    """``(samples (S, n), weights (S,), covariance (n, n), its root R)`` of a belief
+    (:func:`_sqrt_psd`): a Gaussian (an :class:`EstimationResult` with a covariance, or
+    ``(mean, covariance)``) as its ``2 n + 1`` sigma points, or samples ``(S, n)`` with
+    equal weights (their covariance)."""
     if isinstance(belief, EstimationResult):
         if belief.covariance is None:
             raise ValueError("belief is an EstimationResult without a covariance: estimate "
@@ -121,14 +130,13 @@ def _belief(belief, n: int, dtype):
             raise ValueError(f"belief mean must have the model's {n} parameters, got "
                              f"{mean.shape[0]}")
         mean, cov = mean.to(dtype), cov.to(dtype)
-        C = cov.to(torch.float64)
-        w, V = torch.linalg.eigh(0.5 * (C + C.T))
-        root = (V * w.clamp_min(0).sqrt()).to(dtype)  # root @ root.T = Sigma
+        R = _sqrt_psd(cov)
+        root = R.to(dtype)
         # sigma points with equal weights: mean and covariance exact
         c = math.sqrt(n + 0.5)
         samples = torch.cat((mean[None], mean + c * root.T, mean - c * root.T))
         weights = torch.full((2 * n + 1,), 1.0 / (2 * n + 1), dtype=dtype)
-        return samples, weights, cov
+        return samples, weights, cov, R
     if isinstance(belief, torch.Tensor):
         check_float_tensor("belief samples", belief, last_dims=(n,))
         if belief.ndim != 2 or belief.shape[0] < 2:
@@ -138,9 +146,10 @@ def _belief(belief, n: int, dtype):
         weights = torch.full((samples.shape[0],), 1.0 / samples.shape[0], dtype=dtype)
         d = samples - samples.mean(0)
         cov = d.T @ d / (samples.shape[0] - 1)
-        if not float(torch.linalg.eigvalsh(cov.to(torch.float64))[-1]) > 0:
+        R = _sqrt_psd(cov)
+        if not float(R.abs().max()) > 0:
             raise ValueError("belief samples are all equal: no uncertainty to reduce")
-        return samples, weights, cov
+        return samples, weights, cov, R
     raise TypeError("belief must be an EstimationResult with a covariance, a (mean, "
                     f"covariance) pair or samples (S, n_xi); got {type(belief).__name__}")
 
@@ -273,7 +282,7 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
         if not (isinstance(v, (int, float)) and 0 < v < math.inf):
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
     dtype, n = model.dtype, model.num_parameters
-    samples, w, Sigma = _belief(belief, n, dtype)
+    samples, w, Sigma, R = _belief(belief, n, dtype)
     frames, direction = _check_candidates(candidates, approach, dtype)
     std = _noise_rows(model, noise_std, dtype)
     W = None
@@ -305,9 +314,6 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
         info = Jr.transpose(-1, -2) @ Jr  # (K S, n, n)
         info = torch.where((hit & ok)[:, None, None], info, torch.zeros_like(info))
         # posterior in the belief's square root: Sigma_post = R (I + R^T F R)^-1 R^T
-        C = Sigma.to(torch.float64)
-        ev, V = torch.linalg.eigh(0.5 * (C + C.T))
-        R = V * ev.clamp_min(0).sqrt()
         M = torch.eye(n, dtype=torch.float64) + R.T @ info.to(torch.float64) @ R
         M = 0.5 * (M + M.transpose(-1, -2))
         gain = 0.5 * torch.linalg.slogdet(M).logabsdet  # (K S,)
@@ -324,7 +330,7 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
         else:
             Wd = W.to(torch.float64)
             tr = (post.diagonal(dim1=-2, dim2=-1) * Wd).sum(-1)  # (K, S)
-            score = (wk * ((C.diagonal() * Wd).sum() - tr)).sum(-1)
+            score = (wk * ((Sigma.to(torch.float64).diagonal() * Wd).sum() - tr)).sum(-1)
         order = torch.argsort(score, descending=True, stable=True)
     return TouchPlan(order=order, score=score.to(dtype),
                      information_gain=information_gain.to(dtype),
