@@ -180,11 +180,13 @@ typedef struct {
     const REAL *Rij; /* (9) R_i^T R_j */
     FN(body_t) bi, bj;
     REAL *a, *rp;    /* scratch (n_max) */
+    REAL s_i[3], s_j[3]; /* the support points at the dogleg's current x (raw_y's) */
 } FN(pair_t);
 
-/* raw y = s_i(x) - Rij s_j(-Rij^T x) and H_i + Rij H_j Rij^T */
-static void FN(raw_y)(FN(pair_t) *P, const REAL *x, REAL *y, REAL *Hs) {
-    REAL si[3], Hi[6], xj[3], sj[3], Hj[6], t[3], Hc[6];
+/* raw y = s_i(x) - Rij s_j(-Rij^T x) and H_i + Rij H_j Rij^T; the support points s_i(x)
+ * and s_j(-Rij^T x) go to si, sj */
+static void FN(raw_y)(FN(pair_t) *P, const REAL *x, REAL *y, REAL *Hs, REAL *si, REAL *sj) {
+    REAL Hi[6], xj[3], Hj[6], t[3], Hc[6];
     FN(support)(&P->bi, x, si, Hi, P->a, P->rp, 0, 0, 0);
     FN(mtv)(P->Rij, x, xj);
     xj[0] = -xj[0]; xj[1] = -xj[1]; xj[2] = -xj[2];
@@ -221,10 +223,10 @@ static FN(outcome_t) FN(dogleg)(FN(pair_t) *P, REAL *x, int64_t max_it, REAL tol
     const REAL delta_max = (REAL)prm[P_DELTA_MAX];
     const REAL srf = (REAL)prm[P_STEP_RESIDUAL_FACTOR];
     REAL yr[3], Hs[6], y[3], A[6], F[3];
-    FN(raw_y)(P, x, yr, Hs);
+    FN(raw_y)(P, x, yr, Hs, P->s_i, P->s_j);
     if (FN(dot)(yr, d) >= 0) { /* a stale warm start: restart at -d */
         for (int q = 0; q < 3; ++q) x[q] = -d[q];
-        FN(raw_y)(P, x, yr, Hs);
+        FN(raw_y)(P, x, yr, Hs, P->s_i, P->s_j);
     }
     REAL ell = FN(dot)(x, yr);
     if (!(ell >= tiny)) ell = tiny;
@@ -307,8 +309,8 @@ static FN(outcome_t) FN(dogleg)(FN(pair_t) *P, REAL *x, int64_t max_it, REAL tol
         REAL inv_n = 1 / SQRT(nx2 >= tiny ? nx2 : tiny);
         for (int q = 0; q < 3; ++q) xt[q] *= inv_n;
         REAL tt = t + pt;
-        REAL yrt[3], Hst[6], yt[3], At[6], Ft[3];
-        FN(raw_y)(P, xt, yrt, Hst);
+        REAL yrt[3], Hst[6], yt[3], At[6], Ft[3], sit[3], sjt[3];
+        FN(raw_y)(P, xt, yrt, Hst, sit, sjt);
         REAL fn2t = FN(scaled)(d, yrt, Hst, tt, ell, yt, At, Ft);
         REAL rho = (fn2 - fn2t) / (pred >= tiny ? pred : tiny);
         if (!(isfinite(fn2t) && tt > 0)) rho = -1;
@@ -324,6 +326,8 @@ static FN(outcome_t) FN(dogleg)(FN(pair_t) *P, REAL *x, int64_t max_it, REAL tol
                 x[q] = xt[q] * nxt;
                 y[q] = yt[q];
                 F[q] = Ft[q];
+                P->s_i[q] = sit[q]; /* s is 0-homogeneous: s(xt) = s(x) */
+                P->s_j[q] = sjt[q];
             }
             for (int q = 0; q < 6; ++q) A[q] = At[q];
             t = tt;
@@ -628,11 +632,15 @@ static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const 
     for (int q = 0; q < 3; ++q) S->xl_i[q] = x[q];
     FN(mtv)(Rij, x, S->xl_j);
     for (int q = 0; q < 3; ++q) S->xl_j[q] = -S->xl_j[q];
+    if (!terms) { /* the arms alone: the support points of the solve's last evaluation */
+        FN(mv)(Ri, P.s_i, S->a_i);
+        FN(mv)(Rj, P.s_j, S->a_j);
+        return;
+    }
     S->h_i = FN(support)(&P.bi, S->xl_i, S->s_i, S->H_i, P.a, P.rp, w_i, e_i, lu_i);
     S->h_j = FN(support)(&P.bj, S->xl_j, S->s_j, S->H_j, P.a, P.rp, w_j, e_j, lu_j);
     FN(mv)(Ri, S->s_i, S->a_i);
     FN(mv)(Rj, S->s_j, S->a_j);
-    if (!terms) return;
     REAL Hc[6], A[6], Ainv_l[6];
     FN(congruence)(Rij, S->H_j, Hc);
     for (int q = 0; q < 6; ++q) A[q] = o.sig * (S->H_i[q] + Hc[q]);
