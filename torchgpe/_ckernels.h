@@ -129,7 +129,7 @@ int64_t tg_gd_pairs_f64(int64_t Bo, int64_t nthreads, const double *prm, const d
                         const double *V_j, const double *o_j, const double *p_j,
                         const double *c_j, double deg_rel, const double *x0, double *sigma,
                         double *x, double *point, double *wit_i, double *wit_j,
-                        int64_t *iters, double *res, int64_t *status);
+                        int64_t *iters, double *res, int64_t *status, double *arms);
 
 int64_t tg_gd_pairs_vjp_f64(int64_t Bo, int64_t nthreads, const double *prm,
                             const double *X, int64_t X_stride, const double *Xj,
@@ -138,6 +138,7 @@ int64_t tg_gd_pairs_vjp_f64(int64_t Bo, int64_t nthreads, const double *prm,
                             int64_t m_j, int64_t n_j, const double *V_j, const double *o_j,
                             const double *p_j, const double *c_j, double deg_rel,
                             const double *sigma, const double *x, const int64_t *status,
+                            const double *arms,
                             const double *g_sigma, const double *g_x,
                             const double *g_point, const double *g_wi, const double *g_wj,
                             double *gX, double *gXj, double *gV_i, double *gp_i,
@@ -180,7 +181,7 @@ int64_t tg_gd_pairs_f32(int64_t Bo, int64_t nthreads, const double *prm, const f
                         const float *o_j, const float *p_j, const float *c_j,
                         double deg_rel, const float *x0, float *sigma, float *x,
                         float *point, float *wit_i, float *wit_j, int64_t *iters,
-                        float *res, int64_t *status);
+                        float *res, int64_t *status, float *arms);
 
 int64_t tg_gd_pairs_vjp_f32(int64_t Bo, int64_t nthreads, const double *prm,
                             const float *X, int64_t X_stride, const float *Xj,
@@ -189,6 +190,7 @@ int64_t tg_gd_pairs_vjp_f32(int64_t Bo, int64_t nthreads, const double *prm,
                             int64_t m_j, int64_t n_j, const float *V_j, const float *o_j,
                             const float *p_j, const float *c_j, double deg_rel,
                             const float *sigma, const float *x, const int64_t *status,
+                            const float *arms,
                             const float *g_sigma, const float *g_x, const float *g_point,
                             const float *g_wi, const float *g_wj, float *gX, float *gXj,
                             float *gV_i, float *gp_i, float *gV_j, float *gp_j);

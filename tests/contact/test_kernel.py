@@ -346,33 +346,38 @@ def _pairs_case(name, gen):
     raise KeyError(name)
 
 
-def _values_and_grads(geom_i, pose_i, geom_j, pose_j, kw, gen, create_graph=False):
+def _values_and_grads(geom_i, pose_i, geom_j, pose_j, kw, gen, create_graph=False,
+                      fields=FIELDS):
     pi = pose_i.detach().clone().requires_grad_()
     pj = pose_j.detach().clone().requires_grad_()
     params = [t for t in list(geom_i.parameters()) + list(geom_j.parameters())]
     r = tg.growth_distance(geom_i, pi, geom_j, pj, **kw)
-    weights = [torch.randn(getattr(r, f).shape, generator=gen, dtype=F64) for f in FIELDS]
-    loss = sum((getattr(r, f) * w).sum() for f, w in zip(FIELDS, weights))
+    weights = [torch.randn(getattr(r, f).shape, generator=gen, dtype=F64) for f in fields]
+    loss = sum((getattr(r, f) * w).sum() for f, w in zip(fields, weights))
     grads = torch.autograd.grad(loss, [pi, pj] + params, create_graph=create_graph)
     return r, grads, (pi, pj, params)
 
 
 @needs_kernel
+@pytest.mark.parametrize("fields", [FIELDS, ("sigma",)], ids=["every-output", "sigma-alone"])
 @pytest.mark.parametrize("name", ["per-pair", "shared-pose_i", "broadcast", "compounds-warm",
                                   "compounds-capped", "compound-j-shared-pose_i"])
-def test_pairs_kernel_matches_the_general_path(name):
+def test_pairs_kernel_matches_the_general_path(name, fields):
     """Values, statuses and every gradient (both poses, every piece's vertices and p) of the
     one-call kernel and its compiled backward, against the general path (tensor-op set-up,
     GrowthDistance's autograd rules), to 1e-10 in float64; elements that did not converge
-    carry exactly zero gradient."""
+    carry exactly zero gradient. A loss of sigma alone takes the backward that uses the
+    forward's arms and no support Hessian."""
     geom_i, pose_i, geom_j, pose_j, kw = _pairs_case(name, make_generator(80))
     before = _kernels.calls.copy()
-    r_k, g_k, _ = _values_and_grads(geom_i, pose_i, geom_j, pose_j, kw, make_generator(1))
+    r_k, g_k, _ = _values_and_grads(geom_i, pose_i, geom_j, pose_j, kw, make_generator(1),
+                                    fields=fields)
     assert _kernels.calls["growth_distance_pairs"] == before["growth_distance_pairs"] + 1
     assert _kernels.calls["growth_distance_pairs_vjp"] == \
         before["growth_distance_pairs_vjp"] + 1
     with general_kernel_path():
-        r_g, g_g, _ = _values_and_grads(geom_i, pose_i, geom_j, pose_j, kw, make_generator(1))
+        r_g, g_g, _ = _values_and_grads(geom_i, pose_i, geom_j, pose_j, kw, make_generator(1),
+                                        fields=fields)
     assert _kernels.calls["growth_distance_pairs"] == before["growth_distance_pairs"] + 1
     assert torch.equal(r_k.status, r_g.status)  # (rotations rounded apart: +-1 iteration)
     assert (r_k.iterations - r_g.iterations).abs().max() <= 1
@@ -404,10 +409,17 @@ def test_pairs_kernel_gradcheck_and_double_backward():
         r = tg.growth_distance(a, pi, b, pj)
         return r.sigma, r.point, r.normal, r.witness_j
 
+    def sigma_alone(pi, pj, Va, pa):  # the backward that takes the forward's arms
+        a.vertices, a.p = Va, pa
+        return tg.growth_distance(a, pi, b, pj).sigma
+
     Va, pa = a.vertices.detach().clone(), a.p.detach().clone()
     inputs = [t.clone().requires_grad_() for t in (pi, pj, Va, pa)]
     before = _kernels.calls["growth_distance_pairs_vjp"]
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+    assert torch.autograd.gradcheck(sigma_alone, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+    assert torch.autograd.gradcheck(lambda pi, pj: sigma_alone(pi, pj, Va, pa), inputs[:2],
+                                    eps=1e-6, atol=1e-6, rtol=1e-5)  # no vertex terms
     assert _kernels.calls["growth_distance_pairs_vjp"] > before
 
     def hessian_row():

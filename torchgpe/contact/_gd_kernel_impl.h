@@ -742,6 +742,7 @@ typedef struct {
     /* NULL: slot c is environment piece c; else piece_j[(o % map_rows) m_j + c] */
     const int64_t *piece_j;
     int64_t map_rows;
+    REAL *arms; /* (B, 6) the world arms a_i, a_j at the solution, or NULL */
 } FN(posed_t);
 
 /* R of the quaternion q (w, x, y, z; any nonzero norm) and, with dq, its tangent dR */
@@ -828,6 +829,11 @@ static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) 
             J->wit_i[3 * b + q] = cw_i[q] + S.a_i[q];
             J->wit_j[3 * b + q] = cw_j[q] + S.a_j[q];
         }
+        if (J->arms)
+            for (int q = 0; q < 3; ++q) {
+                J->arms[6 * b + q] = S.a_i[q];
+                J->arms[6 * b + 3 + q] = S.a_j[q];
+            }
         if (k == 0) continue;
         /* the implicit tangents (GrowthDistance.jvp with body j fixed), per direction */
         REAL y[3], xy;
@@ -887,7 +893,7 @@ int64_t FN(tg_gd_posed_mapped)(int64_t Bo, int64_t nthreads, const double *prm, 
     FN(posed_t) job = {n_i > n_j ? n_i : n_j, k, m_i, n_i, m_j, n_j, prm, X, dX, V_i, p_i,
                        c_i, Xj, V_j, p_j, c_j, x0, 7, 0, (REAL)deg2, sigma, x, point, wit_i,
                        wit_j, res, d_sigma, d_x, d_point, iters, status, piece_j,
-                       map_rows > 0 ? map_rows : 1};
+                       map_rows > 0 ? map_rows : 1, 0};
     return FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
 }
 
@@ -1007,22 +1013,25 @@ static int64_t FN(pairs_setup)(int64_t Bo, const REAL *X, int64_t X_stride, cons
 /* growth_distance of Bo pose pairs (X (Bo or 1, 7) by X_stride 7 or 0, likewise Xj)
  * between the m_i pieces of body i (raw vertices V_i (m_i, n_i, 3) minus offsets o_i
  * (m_i, 3) or NULL, exponents p_i (m_i,), growth centres c_i (m_i, 3)) and the m_j of body
- * j; pairs and outputs as tg_gd_posed (B = Bo m_i m_j, piece j fastest). The inputs are
- * checked first (see pairs_setup for the return codes). */
+ * j; pairs and outputs as tg_gd_posed (B = Bo m_i m_j, piece j fastest), and, where arms
+ * is not NULL, the world arms a_i, a_j (B, 6) at each solution, for tg_gd_pairs_vjp. The
+ * inputs are checked first (see pairs_setup for the return codes). */
 int64_t FN(tg_gd_pairs)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
                         int64_t X_stride, const REAL *Xj, int64_t Xj_stride, int64_t m_i,
                         int64_t n_i, const REAL *V_i, const REAL *o_i, const REAL *p_i,
                         const REAL *c_i, int64_t m_j, int64_t n_j, const REAL *V_j,
                         const REAL *o_j, const REAL *p_j, const REAL *c_j, double deg_rel,
                         const REAL *x0, REAL *sigma, REAL *x, REAL *point, REAL *wit_i,
-                        REAL *wit_j, int64_t *iters, REAL *res, int64_t *status) {
+                        REAL *wit_j, int64_t *iters, REAL *res, int64_t *status,
+                        REAL *arms) {
     REAL *Vc, deg2;
     int64_t rc = FN(pairs_setup)(Bo, X, X_stride, Xj, Xj_stride, m_i, n_i, V_i, o_i, p_i, m_j,
                                  n_j, V_j, o_j, p_j, deg_rel, &Vc, &deg2);
     if (rc) return rc;
     FN(posed_t) job = {n_i > n_j ? n_i : n_j, 0, m_i, n_i, m_j, n_j, prm, X, 0, Vc, p_i,
                        c_i, Xj, Vc + 3 * m_i * n_i, p_j, c_j, x0, X_stride, Xj_stride, deg2,
-                       sigma, x, point, wit_i, wit_j, res, 0, 0, 0, iters, status};
+                       sigma, x, point, wit_i, wit_j, res, 0, 0, 0, iters, status, 0, 1,
+                       arms};
     rc = FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
     free(Vc);
     return rc;
@@ -1079,7 +1088,7 @@ typedef struct {
     const double *prm;
     const REAL *X, *Xj, *V_i, *p_i, *c_i, *V_j, *p_j, *c_j;
     REAL deg2;
-    const REAL *sigma, *x, *g_sigma, *g_x, *g_point, *g_wi, *g_wj;
+    const REAL *sigma, *x, *arms, *g_sigma, *g_x, *g_point, *g_wi, *g_wj;
     const int64_t *status;
     REAL *gX, *gXj, *gV_i, *gp_i, *gV_j, *gp_j;
     int64_t nthreads;   /* the ranges: [Bo t / nthreads, Bo (t + 1) / nthreads) */
@@ -1112,6 +1121,12 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
     REAL *w_j = lu_i + n_i, *e_j = w_j + n_j, *lu_j = e_j + n_j;
     const int64_t conv = (int64_t)J->prm[P_ST_CONVERGED], per = m_i * m_j;
     static const REAL zero3[3] = {0, 0, 0};
+    /* With the cotangent of sigma alone the support's Hessian drops out: the adjoint of
+     * the normal is then a multiple of x, and H x = 0 (s is 0-homogeneous); so with the
+     * forward's arms no support is evaluated unless a body's own gradient needs its
+     * per-vertex terms. */
+    const int need_H = J->g_x || J->g_point || J->g_wi || J->g_wj || !J->arms;
+    const int geo_i = J->gV_i || J->gp_i, geo_j = J->gV_j || J->gp_j;
     for (int64_t o = lo; o < hi; ++o) {
         const REAL *X = J->X + J->X_stride * o, *Xj = J->Xj + J->Xj_stride * o;
         REAL *gX = J->X_stride ? J->gX + 7 * o : aX, *gXj = J->Xj_stride ? J->gXj + 7 * o : aXj;
@@ -1140,23 +1155,37 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
             FN(mtv)(Rj, x, xl_j);
             for (int q = 0; q < 3; ++q) xl_j[q] = -xl_j[q];
             /* per-vertex terms only for the bodies' own gradients (lu only for p's) */
-            const int geo_i = J->gV_i || J->gp_i, geo_j = J->gV_j || J->gp_j;
-            const REAL h_i = FN(support)(&bi, xl_i, s_i, Hi, scratch, scratch + J->n_max,
-                                         geo_i ? w_i : 0, e_i, J->gp_i ? lu_i : 0);
-            const REAL h_j = FN(support)(&bj, xl_j, s_j, Hj, scratch, scratch + J->n_max,
-                                         geo_j ? w_j : 0, e_j, J->gp_j ? lu_j : 0);
-            FN(mv)(Ri, s_i, a_i);
-            FN(mv)(Rj, s_j, a_j);
+            REAL h_i = 0, h_j = 0;
+            if (need_H || geo_i) {
+                h_i = FN(support)(&bi, xl_i, s_i, need_H ? Hi : 0, scratch, scratch + J->n_max,
+                                  geo_i ? w_i : 0, e_i, J->gp_i ? lu_i : 0);
+                FN(mv)(Ri, s_i, a_i);
+            } else {
+                for (int q = 0; q < 3; ++q) a_i[q] = J->arms[6 * b + q];
+                FN(mtv)(Ri, a_i, s_i);
+            }
+            if (need_H || geo_j) {
+                h_j = FN(support)(&bj, xl_j, s_j, need_H ? Hj : 0, scratch, scratch + J->n_max,
+                                  geo_j ? w_j : 0, e_j, J->gp_j ? lu_j : 0);
+                FN(mv)(Rj, s_j, a_j);
+            } else {
+                for (int q = 0; q < 3; ++q) a_j[q] = J->arms[6 * b + 3 + q];
+                FN(mtv)(Rj, a_j, s_j);
+            }
             for (int q = 0; q < 3; ++q) y[q] = a_i[q] - a_j[q];
             /* A_hat^-1 in the world (solve_one's terms) */
-            REAL Rij[9], Hc[6], A[6], Ainv_l[6], Ainv[6];
-            for (int r = 0; r < 3; ++r)
-                for (int cc = 0; cc < 3; ++cc)
-                    Rij[3 * r + cc] = Ri[r] * Rj[cc] + Ri[3 + r] * Rj[3 + cc] + Ri[6 + r] * Rj[6 + cc];
-            FN(congruence)(Rij, Hj, Hc);
-            for (int q = 0; q < 6; ++q) A[q] = sig * (Hi[q] + Hc[q]);
-            FN(bordered_inverse)(A, xl_i, Ainv_l);
-            FN(congruence)(Ri, Ainv_l, Ainv);
+            REAL Ainv[6];
+            if (need_H) {
+                REAL Rij[9], Hc[6], A[6], Ainv_l[6];
+                for (int r = 0; r < 3; ++r)
+                    for (int cc = 0; cc < 3; ++cc)
+                        Rij[3 * r + cc] =
+                            Ri[r] * Rj[cc] + Ri[3 + r] * Rj[3 + cc] + Ri[6 + r] * Rj[6 + cc];
+                FN(congruence)(Rij, Hj, Hc);
+                for (int q = 0; q < 6; ++q) A[q] = sig * (Hi[q] + Hc[q]);
+                FN(bordered_inverse)(A, xl_i, Ainv_l);
+                FN(congruence)(Ri, Ainv_l, Ainv);
+            }
             /* output cotangents -> those of (x, sig, a_i, a_j) and of the centres */
             const REAL *gs = J->g_sigma ? J->g_sigma + b : 0;
             const REAL *gx = J->g_x ? J->g_x + 3 * b : zero3;
@@ -1172,16 +1201,19 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
             }
             const REAL g_dist = g_sigma * sig, g_sig = g_sigma * dist;
             /* GrowthDistance.backward */
-            REAL la[3], t1[3], t2[3], gxt[3], bb[3], cot[3], cy_i[3], cy_j[3], g_i[3], g_j[3];
-            FN(mtv)(Ri, g_ai, la);
-            FN(smv)(Hi, la, t1);
-            FN(mv)(Ri, t1, t2);
-            for (int q = 0; q < 3; ++q) gxt[q] = gx[q] + t2[q];
-            FN(mtv)(Rj, gwj, la);
-            FN(smv)(Hj, la, t1);
-            FN(mv)(Rj, t1, t2);
-            for (int q = 0; q < 3; ++q) gxt[q] -= t2[q];
-            FN(smv)(Ainv, gxt, bb);
+            REAL la[3], t1[3], t2[3], gxt[3], bb[3] = {0, 0, 0}, cot[3], cy_i[3], cy_j[3];
+            REAL g_i[3], g_j[3];
+            if (need_H) {
+                FN(mtv)(Ri, g_ai, la);
+                FN(smv)(Hi, la, t1);
+                FN(mv)(Ri, t1, t2);
+                for (int q = 0; q < 3; ++q) gxt[q] = gx[q] + t2[q];
+                FN(mtv)(Rj, gwj, la);
+                FN(smv)(Hj, la, t1);
+                FN(mv)(Rj, t1, t2);
+                for (int q = 0; q < 3; ++q) gxt[q] -= t2[q];
+                FN(smv)(Ainv, gxt, bb);
+            }
             const REAL cc = (g_sig - FN(dot)(y, bb)) / FN(dot)(x, y);
             for (int q = 0; q < 3; ++q) {
                 cot[q] = -(bb[q] + cc * x[q]);
@@ -1190,9 +1222,11 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
             }
             FN(mtv)(Ri, cy_i, g_i);
             FN(mtv)(Rj, cy_j, g_j);
-            REAL Hg_i[3], Hg_j[3];
-            FN(smv)(Hi, g_i, Hg_i);
-            FN(smv)(Hj, g_j, Hg_j);
+            REAL Hg_i[3] = {0, 0, 0}, Hg_j[3] = {0, 0, 0};
+            if (need_H) {
+                FN(smv)(Hi, g_i, Hg_i);
+                FN(smv)(Hj, g_j, Hg_j);
+            }
             if (geo_i)
                 FN(support_vjp)(&bi, xl_i, h_i, s_i, w_i, e_i, lu_i, g_i,
                                 J->gV_i ? aV_i + 3 * n_i * a : 0, J->gp_i ? ap_i + a : 0);
@@ -1229,7 +1263,8 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
 
 /* The reverse-mode product of tg_gd_pairs: from the cotangents of (sigma (B), x, point,
  * witness_i, witness_j (B, 3); NULL for none) at a solution (sigma, x, status from
- * tg_gd_pairs, same inputs), the gradients to the poses gX, gXj (shaped like X, Xj), the raw
+ * tg_gd_pairs, same inputs; arms from tg_gd_pairs or NULL, when the supports are evaluated
+ * again), the gradients to the poses gX, gXj (shaped like X, Xj), the raw
  * vertices gV_i, gV_j (m, n, 3) and the exponents gp_i, gp_j (m,); any gradient may be NULL
  * (not wanted). All are overwritten. Elements that did not converge contribute nothing.
  * Returns 0, -1 (memory), or a check code as tg_gd_pairs. */
@@ -1239,7 +1274,7 @@ int64_t FN(tg_gd_pairs_vjp)(int64_t Bo, int64_t nthreads, const double *prm, con
                             const REAL *c_i, int64_t m_j, int64_t n_j, const REAL *V_j,
                             const REAL *o_j, const REAL *p_j, const REAL *c_j, double deg_rel,
                             const REAL *sigma, const REAL *x, const int64_t *status,
-                            const REAL *g_sigma, const REAL *g_x, const REAL *g_point,
+                            const REAL *arms, const REAL *g_sigma, const REAL *g_x, const REAL *g_point,
                             const REAL *g_wi, const REAL *g_wj, REAL *gX, REAL *gXj,
                             REAL *gV_i, REAL *gp_i, REAL *gV_j, REAL *gp_j) {
     REAL *Vc, deg2;
@@ -1271,7 +1306,7 @@ int64_t FN(tg_gd_pairs_vjp)(int64_t Bo, int64_t nthreads, const double *prm, con
     for (int64_t t = 0; t < MAX_THREADS; ++t) partial[t] = 0;
     FN(pairs_vjp_t) job = {n_i > n_j ? n_i : n_j, Bo, m_i, n_i, m_j, n_j, X_stride, Xj_stride,
                            prm, X, Xj, Vc, p_i, c_i, Vc + 3 * m_i * n_i, p_j, c_j, deg2, sigma,
-                           x, g_sigma, g_x, g_point, g_wi, g_wj, status,
+                           x, arms, g_sigma, g_x, g_point, g_wi, g_wj, status,
                            gX ? gX : tmpX, gXj ? gXj : tmpXj, gV_i, gp_i, gV_j, gp_j, nthreads,
                            partial};
     rc = FN(parallel_for)(FN(run_pairs_vjp), &job, Bo, nthreads);

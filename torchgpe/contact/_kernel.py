@@ -204,7 +204,7 @@ def _raise(rc: int):
 
 
 def kernel_pairs(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, *, views: bool = True,
-                 prepared=None):
+                 prepared=None, arms=None):
     """growth_distance on the kernel, checks included: ``X (Bo or 1, 7)``, ``Xj``, raw
     vertices ``V (m, n, 3)`` or ``(n, 3)`` and exponents ``(m,)`` or ``()``. Returns
     ``(sigma, x, point, witness_i, witness_j, iterations, residual, status)`` shaped
@@ -212,7 +212,9 @@ def kernel_pairs(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, *, views: bool = Tr
     With ``views`` the outputs are views of three buffers (cheaper; not for outputs of an
     autograd Function, which must not be views if they are to be modified in place).
     ``prepared`` is a list that receives the call's leading arguments and the tensors
-    they point into (:func:`_pairs_inputs`), for a later :func:`kernel_pairs_vjp`."""
+    they point into (:func:`_pairs_inputs`), for a later :func:`kernel_pairs_vjp`.
+    ``arms``, a contiguous ``spec.out_shape + (6,)`` tensor or None, receives the world
+    arms ``a_i, a_j`` at each solution (what the backward of sigma alone needs)."""
     args, keep = _pairs_inputs(spec, X, Xj, V_i, p_i, V_j, p_j)
     if prepared is not None:
         prepared[:] = (args, keep)
@@ -235,17 +237,19 @@ def kernel_pairs(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, *, views: bool = Tr
     fn = lib.tg_gd_pairs_f64 if dtype == torch.float64 else lib.tg_gd_pairs_f32
     _kernels.calls["growth_distance_pairs"] += 1
     _raise(fn(*args, x0, sigma.data_ptr(), x.data_ptr(), point.data_ptr(), wit_i.data_ptr(),
-              wit_j.data_ptr(), iters.data_ptr(), res.data_ptr(), status.data_ptr()))
+              wit_j.data_ptr(), iters.data_ptr(), res.data_ptr(), status.data_ptr(),
+              None if arms is None else arms.data_ptr()))
     return sigma, x, point, wit_i, wit_j, iters, res, status
 
 
 def kernel_pairs_vjp(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, sigma, x, status, cotangents,
-                     needs, prepared=None):
+                     needs, prepared=None, arms=None):
     """Reverse mode of :func:`kernel_pairs`: ``cotangents`` of (sigma, x, point,
     witness_i, witness_j), each a tensor or None; ``needs`` six flags for the gradients of
     (X, Xj, V_i, p_i, V_j, p_j). Returns those gradients (None where not needed), shaped
     like the inputs. ``prepared``: what the forward's :func:`kernel_pairs` put in its
-    ``prepared`` list, for these same tensors (their arguments are then not rebuilt)."""
+    ``prepared`` list, for these same tensors (their arguments are then not rebuilt).
+    ``arms``: the forward's arms, or None (the supports are then evaluated again)."""
     args, keep = prepared if prepared else _pairs_inputs(spec, X, Xj, V_i, p_i, V_j, p_j)
     grads = [torch.empty_like(t) if need else None for t, need in zip(keep, needs)]
     cots = [None if g is None else g if g.is_contiguous() else g.contiguous()
@@ -254,6 +258,7 @@ def kernel_pairs_vjp(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, sigma, x, statu
     fn = lib.tg_gd_pairs_vjp_f64 if keep[0].dtype == torch.float64 else lib.tg_gd_pairs_vjp_f32
     _kernels.calls["growth_distance_pairs_vjp"] += 1
     _raise(fn(*args, sigma.data_ptr(), x.data_ptr(), status.data_ptr(),
+              None if arms is None else arms.data_ptr(),
               *(None if g is None else g.data_ptr() for g in cots),
               *(None if g is None else g.data_ptr() for g in grads)))
     return grads

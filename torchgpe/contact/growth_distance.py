@@ -511,8 +511,10 @@ class _KernelPairs(torch.autograd.Function):
     @staticmethod
     def forward(ctx, X, Xj, V_i, p_i, V_j, p_j, spec, bodies):
         prepared = []
-        outs = kernel_pairs(spec, X, Xj, V_i, p_i, V_j, p_j, views=False, prepared=prepared)
-        ctx.spec, ctx.bodies, ctx.prepared = spec, bodies, prepared
+        arms = torch.empty(tuple(spec.out_shape) + (6,), dtype=X.dtype)
+        outs = kernel_pairs(spec, X, Xj, V_i, p_i, V_j, p_j, views=False, prepared=prepared,
+                            arms=arms)
+        ctx.spec, ctx.bodies, ctx.prepared, ctx.arms = spec, bodies, prepared, arms
         ctx.set_materialize_grads(False)  # unused outputs: no zero cotangents
         ctx.save_for_backward(X, Xj, V_i, p_i, V_j, p_j)
         # the solution, copied: a user may modify the outputs in place
@@ -530,7 +532,7 @@ class _KernelPairs(torch.autograd.Function):
             return _KernelPairs._differentiable_backward(ctx, (X, Xj, V_i, p_i, V_j, p_j),
                                                          cots, needs)
         grads = kernel_pairs_vjp(ctx.spec, X, Xj, V_i, p_i, V_j, p_j, sigma, x, status, cots,
-                                 needs, ctx.prepared)
+                                 needs, ctx.prepared, ctx.arms)
         return (*grads, None, None)
 
     @staticmethod
