@@ -177,24 +177,19 @@ static inline REAL FN(finite_or_zero)(REAL v) { return isfinite(v) ? v : 0; }
 /* ---- the residual in body i's frame */
 typedef struct {
     const REAL *d;   /* (3) R_i^T dhat */
-    const REAL *Rij; /* (9) R_i^T R_j */
-    FN(body_t) bi, bj;
+    FN(body_t) bi, bj; /* both in the frame of i: bj's vertices are R_i^T R_j V_j */
     REAL *a, *rp;    /* scratch (n_max) */
     REAL s_i[3], s_j[3]; /* the support points at the dogleg's current x (raw_y's) */
 } FN(pair_t);
 
-/* raw y = s_i(x) - Rij s_j(-Rij^T x) and H_i + Rij H_j Rij^T; the support points s_i(x)
- * and s_j(-Rij^T x) go to si, sj */
+/* raw y = s_i(x) - s_j(-x) and H_i + H_j (frame i); the support points s_i(x) and
+ * s_j(-x) go to si, sj */
 static void FN(raw_y)(FN(pair_t) *P, const REAL *x, REAL *y, REAL *Hs, REAL *si, REAL *sj) {
-    REAL Hi[6], xj[3], Hj[6], t[3], Hc[6];
+    REAL Hi[6], xj[3] = {-x[0], -x[1], -x[2]}, Hj[6];
     FN(support)(&P->bi, x, si, Hi, P->a, P->rp, 0, 0, 0);
-    FN(mtv)(P->Rij, x, xj);
-    xj[0] = -xj[0]; xj[1] = -xj[1]; xj[2] = -xj[2];
     FN(support)(&P->bj, xj, sj, Hj, P->a, P->rp, 0, 0, 0);
-    FN(mv)(P->Rij, sj, t);
-    for (int q = 0; q < 3; ++q) y[q] = si[q] - t[q];
-    FN(congruence)(P->Rij, Hj, Hc);
-    for (int q = 0; q < 6; ++q) Hs[q] = Hi[q] + Hc[q];
+    for (int q = 0; q < 3; ++q) y[q] = si[q] - sj[q];
+    for (int q = 0; q < 6; ++q) Hs[q] = Hi[q] + Hj[q];
 }
 
 /* y, A, F at (x, t) from raw terms (y_raw, Hs) */
@@ -338,7 +333,7 @@ static FN(outcome_t) FN(dogleg)(FN(pair_t) *P, REAL *x, int64_t max_it, REAL tol
 
 /* initial normal: exact for the bodies' second-moment ellipsoids (local frame of i) */
 static void FN(ellipsoid_guess)(FN(pair_t) *P, REAL *x) {
-    REAL Si[6] = {0, 0, 0, 0, 0, 0}, Sj[6] = {0, 0, 0, 0, 0, 0}, Sc[6], Q[6], Qinv[6];
+    REAL Si[6] = {0, 0, 0, 0, 0, 0}, Sj[6] = {0, 0, 0, 0, 0, 0}, Q[6], Qinv[6];
     static const int ia[6] = {0, 0, 0, 1, 1, 2}, ib[6] = {0, 1, 2, 1, 2, 2};
     for (int body = 0; body < 2; ++body) {
         const FN(body_t) *b = body ? &P->bj : &P->bi;
@@ -349,8 +344,7 @@ static void FN(ellipsoid_guess)(FN(pair_t) *P, REAL *x) {
         }
         for (int q = 0; q < 6; ++q) S[q] /= (REAL)b->n;
     }
-    FN(congruence)(P->Rij, Sj, Sc);
-    for (int q = 0; q < 6; ++q) Q[q] = Si[q] + Sc[q];
+    for (int q = 0; q < 6; ++q) Q[q] = Si[q] + Sj[q];
     FN(sym_inv)(Q, Qinv);
     FN(smv)(Qinv, P->d, x);
     REAL n = SQRT(FN(dot)(x, x));
@@ -362,7 +356,7 @@ static void FN(ellipsoid_guess)(FN(pair_t) *P, REAL *x) {
 }
 
 /* ---- the sharp hulls' growth distance, as a start: the normal of the Minkowski
- * difference M = A - Rij B of the two vertex sets where the ray from the origin (both
+ * difference M = A - B of the two vertex sets (frame i) where the ray from the origin (both
  * centres) towards c_j leaves it, found by portal refinement (XenoCollide / MPR) on M
  * shifted so that the ray's far point T is the origin. On a smooth body of exponent p
  * the optimal normal lies close to it; the dogleg starts there. */
@@ -381,17 +375,13 @@ static void FN(mink_support)(const FN(pair_t) *P, const REAL *n, const REAL *T, 
         REAL a = V[3 * k] * n[0] + V[3 * k + 1] * n[1] + V[3 * k + 2] * n[2];
         if (a > best) { best = a; ka = k; }
     }
-    REAL nj[3];
-    FN(mtv)(P->Rij, n, nj);
     V = P->bj.V;
     best = -INFINITY;
     for (int64_t k = 0; k < P->bj.n; ++k) {
-        REAL a = -(V[3 * k] * nj[0] + V[3 * k + 1] * nj[1] + V[3 * k + 2] * nj[2]);
+        REAL a = -(V[3 * k] * n[0] + V[3 * k + 1] * n[1] + V[3 * k + 2] * n[2]);
         if (a > best) { best = a; kb = k; }
     }
-    REAL vb[3];
-    FN(mv)(P->Rij, P->bj.V + 3 * kb, vb);
-    for (int q = 0; q < 3; ++q) out[q] = P->bi.V[3 * ka + q] - vb[q] - T[q];
+    for (int q = 0; q < 3; ++q) out[q] = P->bi.V[3 * ka + q] - V[3 * kb + q] - T[q];
 }
 
 /* x (unit, local frame of i) from the sharp hulls; returns 0 (x untouched) where the
@@ -578,7 +568,7 @@ typedef struct {
 /* Solve one pair: rotations Ri, Rj, unit world dhat, centred vertices and exponents,
  * optional world initial normal x0 (else the polytope guess, or the ellipsoid guess where
  * it finds no portal). With terms, also A_hat^-1
- * and the per-vertex terms (w, e, lu: NULL for none). scratch holds 2 n_max. */
+ * and the per-vertex terms (w, e, lu: NULL for none). scratch holds 5 n_max. */
 static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const REAL *Vi,
                           int64_t n_i, REAL p_i, const REAL *Vj, int64_t n_j, REAL p_j,
                           const REAL *x0, REAL *scratch, int64_t n_max, const double *prm,
@@ -589,12 +579,14 @@ static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const 
         for (int c = 0; c < 3; ++c)
             Rij[3 * r + c] = Ri[r] * Rj[c] + Ri[3 + r] * Rj[3 + c] + Ri[6 + r] * Rj[6 + c];
     FN(mtv)(Ri, dh, d);
+    /* body j's vertices in the frame of i, once: then no evaluation rotates */
+    REAL *Vj_i = scratch + 2 * n_max;
+    for (int64_t k = 0; k < n_j; ++k) FN(mv)(Rij, Vj + 3 * k, Vj_i + 3 * k);
     FN(pair_t) P;
     P.d = d;
-    P.Rij = Rij;
     P.bi.V = Vi;
     P.bi.n = n_i;
-    P.bj.V = Vj;
+    P.bj.V = Vj_i;
     P.bj.n = n_j;
     FN(set_p)(&P.bi, p_i);
     FN(set_p)(&P.bj, p_j);
@@ -634,9 +626,10 @@ static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const 
     for (int q = 0; q < 3; ++q) S->xl_j[q] = -S->xl_j[q];
     if (!terms) { /* the arms alone: the support points of the solve's last evaluation */
         FN(mv)(Ri, P.s_i, S->a_i);
-        FN(mv)(Rj, P.s_j, S->a_j);
+        FN(mv)(Ri, P.s_j, S->a_j); /* (frame i) */
         return;
     }
+    P.bj.V = Vj; /* the terms in body j's own frame */
     S->h_i = FN(support)(&P.bi, S->xl_i, S->s_i, S->H_i, P.a, P.rp, w_i, e_i, lu_i);
     S->h_j = FN(support)(&P.bj, S->xl_j, S->s_j, S->H_j, P.a, P.rp, w_j, e_j, lu_j);
     FN(mv)(Ri, S->s_i, S->a_i);
@@ -689,7 +682,7 @@ static int64_t FN(parallel_for)(FN(range_fn) fn, const void *ctx, int64_t B, int
 
 static void FN(run)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(job_t) *J = (const FN(job_t) *)ctx;
-    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 2 * (size_t)(J->n_max > 0 ? J->n_max : 1));
+    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(J->n_max > 0 ? J->n_max : 1));
     if (!scratch) {
         *failed = 1;
         return;
@@ -796,7 +789,7 @@ static int FN(pair_frame)(const REAL *X, const REAL *Xj, const REAL *c_i, const 
 
 static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(posed_t) *J = (const FN(posed_t) *)ctx;
-    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 2 * (size_t)(J->n_max > 0 ? J->n_max : 1));
+    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(J->n_max > 0 ? J->n_max : 1));
     if (!scratch) {
         *failed = 1;
         return;
