@@ -743,17 +743,19 @@ static void FN(quat_matrix)(const REAL *q, const REAL *dq, REAL *R, REAL *dR) {
     /* scaled by the largest component first: |q|^2 neither overflows nor underflows */
     REAL amax = 0;
     for (int i = 0; i < 4; ++i) amax = fabs(q[i]) > amax ? fabs(q[i]) : amax;
-    REAL qs[4] = {q[0] / amax, q[1] / amax, q[2] / amax, q[3] / amax};
+    const REAL inv_amax = 1 / amax;
+    REAL qs[4] = {q[0] * inv_amax, q[1] * inv_amax, q[2] * inv_amax, q[3] * inv_amax};
     REAL nq = SQRT(qs[0] * qs[0] + qs[1] * qs[1] + qs[2] * qs[2] + qs[3] * qs[3]);
-    REAL w = qs[0] / nq, x = qs[1] / nq, y = qs[2] / nq, z = qs[3] / nq;
-    nq *= amax; /* |q|, for the tangent's normalisation */
+    const REAL inv_nq = 1 / nq;
+    REAL w = qs[0] * inv_nq, x = qs[1] * inv_nq, y = qs[2] * inv_nq, z = qs[3] * inv_nq;
     R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
     R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
     R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);
     if (!dq) return;
+    const REAL inv_q = inv_nq * inv_amax; /* 1 / |q|, for the tangent's normalisation */
     REAL ud = (w * dq[0] + x * dq[1] + y * dq[2] + z * dq[3]);
-    REAL dw = (dq[0] - w * ud) / nq, dx = (dq[1] - x * ud) / nq;
-    REAL dy = (dq[2] - y * ud) / nq, dz = (dq[3] - z * ud) / nq;
+    REAL dw = (dq[0] - w * ud) * inv_q, dx = (dq[1] - x * ud) * inv_q;
+    REAL dy = (dq[2] - y * ud) * inv_q, dz = (dq[3] - z * ud) * inv_q;
     dR[0] = -4 * (y * dy + z * dz);
     dR[1] = 2 * (x * dy + dx * y - w * dz - dw * z);
     dR[2] = 2 * (x * dz + dx * z + w * dy + dw * y);
@@ -783,7 +785,8 @@ static int FN(pair_frame)(const REAL *X, const REAL *Xj, const REAL *c_i, const 
     const REAL dd = FN(dot)(dvec, dvec);
     const int degenerate = dd <= deg2;
     *dist = degenerate ? 0 : SQRT(dd);
-    for (int q = 0; q < 3; ++q) dh[q] = degenerate ? (q == 0 ? -1 : 0) : dvec[q] / *dist;
+    const REAL inv_dist = degenerate ? 0 : 1 / *dist;
+    for (int q = 0; q < 3; ++q) dh[q] = degenerate ? (q == 0 ? -1 : 0) : dvec[q] * inv_dist;
     return degenerate;
 }
 
@@ -1034,10 +1037,11 @@ int64_t FN(tg_gd_pairs)(int64_t Bo, int64_t nthreads, const double *prm, const R
 static void FN(quat_vjp)(const REAL *q, const REAL *G, REAL *gq) {
     REAL amax = 0;
     for (int i = 0; i < 4; ++i) amax = fabs(q[i]) > amax ? fabs(q[i]) : amax;
-    REAL qs[4] = {q[0] / amax, q[1] / amax, q[2] / amax, q[3] / amax};
+    const REAL inv_amax = 1 / amax;
+    REAL qs[4] = {q[0] * inv_amax, q[1] * inv_amax, q[2] * inv_amax, q[3] * inv_amax};
     REAL nq = SQRT(qs[0] * qs[0] + qs[1] * qs[1] + qs[2] * qs[2] + qs[3] * qs[3]);
-    REAL w = qs[0] / nq, x = qs[1] / nq, y = qs[2] / nq, z = qs[3] / nq;
-    nq *= amax;
+    const REAL inv_nq = 1 / nq, inv_q = inv_nq * inv_amax;
+    REAL w = qs[0] * inv_nq, x = qs[1] * inv_nq, y = qs[2] * inv_nq, z = qs[3] * inv_nq;
     REAL gw = 2 * (-z * G[1] + y * G[2] + z * G[3] - x * G[5] - y * G[6] + x * G[7]);
     REAL gx = 2 * (y * G[1] + z * G[2] + y * G[3] - 2 * x * G[4] - w * G[5] + z * G[6] +
                    w * G[7] - 2 * x * G[8]);
@@ -1046,10 +1050,10 @@ static void FN(quat_vjp)(const REAL *q, const REAL *G, REAL *gq) {
     REAL gz = 2 * (-2 * z * G[0] - w * G[1] + x * G[2] + w * G[3] - 2 * z * G[4] + y * G[5] +
                    x * G[6] + y * G[7]);
     REAL ud = w * gw + x * gx + y * gy + z * gz; /* through u = q / |q| */
-    gq[0] = (gw - w * ud) / nq;
-    gq[1] = (gx - x * ud) / nq;
-    gq[2] = (gy - y * ud) / nq;
-    gq[3] = (gz - z * ud) / nq;
+    gq[0] = (gw - w * ud) * inv_q;
+    gq[1] = (gx - x * ud) * inv_q;
+    gq[2] = (gy - y * ud) * inv_q;
+    gq[3] = (gz - z * ud) * inv_q;
 }
 
 /* the vjp of a centred body's support point s(xl; V, p) with local cotangent g
