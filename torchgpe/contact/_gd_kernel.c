@@ -23,6 +23,10 @@ enum { P_TOL, P_STEP_TOL, P_ETA, P_DELTA0, P_DELTA_MAX, P_STEP_RESIDUAL_FACTOR,
 enum { CHECK_OK, CHECK_POSE_NONFINITE, CHECK_POSE_ZERO_QUAT, CHECK_P, CHECK_VERTICES_NONFINITE,
        CHECK_CENTRE_OUTSIDE };
 
+/* the dogleg's phases (dogleg_t): the point it evaluates next is the start, -d after a
+ * stale start, or a trial point */
+enum { DOGLEG_FIRST, DOGLEG_RESTART, DOGLEG_TRIAL };
+
 #define MAX_THREADS 64
 #define MIN_PAIRS_PER_THREAD 256 /* below this a thread costs more than it saves */
 #define MAX_INT_POWER 1024       /* integral p up to this: r^p by squaring, no exp/log */
