@@ -520,13 +520,18 @@ static int FN(polytope_guess)(const FN(pair_t) *P, REAL *x, int64_t max_it) {
     return 1;
 }
 
-/* Direct solve, then continuation in p for elements that did not converge. */
-static FN(outcome_t) FN(solve_pair)(FN(pair_t) *P, REAL *x, const double *prm) {
+/* The direct solve's budget */
+static int64_t FN(direct_budget)(const double *prm) {
+    const int64_t max_it = (int64_t)prm[P_MAX_ITERATIONS];
+    return max_it < (int64_t)prm[P_DIRECT_BUDGET] ? max_it : (int64_t)prm[P_DIRECT_BUDGET];
+}
+
+/* After the direct solve (outcome out, x its normal): the continuation in p where it did
+ * not converge. */
+static FN(outcome_t) FN(continue_in_p)(FN(pair_t) *P, REAL *x, FN(outcome_t) out,
+                                       const double *prm) {
     const int64_t max_it = (int64_t)prm[P_MAX_ITERATIONS];
     const REAL tol = (REAL)prm[P_TOL];
-    const int64_t direct = max_it < (int64_t)prm[P_DIRECT_BUDGET] ? max_it
-                                                                  : (int64_t)prm[P_DIRECT_BUDGET];
-    FN(outcome_t) out = FN(dogleg)(P, x, direct, tol, prm);
     const REAL p_i = P->bi.p, p_j = P->bj.p;
     const REAL p_max = p_i > p_j ? p_i : p_j;
     if (out.status == (int64_t)prm[P_ST_CONVERGED] || !(p_max > (REAL)prm[P_P0])) return out;
@@ -624,16 +629,21 @@ typedef struct {
     REAL Ainv[6];          /* A_hat^{-1}, world (with terms) */
 } FN(sol_t);
 
-/* Solve one pair: rotations Ri, Rj, unit world dhat, centred vertices and exponents,
- * optional world initial normal x0 (else the polytope guess, or the ellipsoid guess where
- * it finds no portal). With terms, also A_hat^-1
- * and the per-vertex terms (w, e, lu: NULL for none). scratch holds 5 n_max. */
-static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const REAL *Vi,
-                          int64_t n_i, REAL p_i, const REAL *Vj, int64_t n_j, REAL p_j,
-                          const REAL *x0, REAL *scratch, int64_t n_max, const double *prm,
-                          int terms, REAL *w_i, REAL *e_i, REAL *lu_i, REAL *w_j, REAL *e_j,
-                          REAL *lu_j, FN(sol_t) *S) {
+/* A pair being solved: its residual, the rotation between the frames, the normal */
+typedef struct {
+    FN(pair_t) P;
     REAL Rij[9], d[3], x[3];
+    REAL p_i, p_j; /* the bodies' own exponents (the continuation clamps P's) */
+} FN(pairsolve_t);
+
+/* Set up one pair: rotations Ri, Rj, unit world dhat, centred vertices and exponents,
+ * optional world initial normal x0 (else the polytope guess, or the ellipsoid guess where
+ * it finds no portal). scratch holds 5 n_max and must outlive the solve. */
+static void FN(solve_begin)(FN(pairsolve_t) *PS, const REAL *Ri, const REAL *Rj,
+                            const REAL *dh, const REAL *Vi, int64_t n_i, REAL p_i,
+                            const REAL *Vj, int64_t n_j, REAL p_j, const REAL *x0,
+                            REAL *scratch, int64_t n_max) {
+    REAL *Rij = PS->Rij, *d = PS->d, *x = PS->x;
     for (int r = 0; r < 3; ++r)
         for (int c = 0; c < 3; ++c)
             Rij[3 * r + c] = Ri[r] * Rj[c] + Ri[3 + r] * Rj[3 + c] + Ri[6 + r] * Rj[6 + c];
@@ -641,16 +651,18 @@ static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const 
     /* body j's vertices in the frame of i, once: then no evaluation rotates */
     REAL *Vj_i = scratch + 2 * n_max;
     for (int64_t k = 0; k < n_j; ++k) FN(mv)(Rij, Vj + 3 * k, Vj_i + 3 * k);
-    FN(pair_t) P;
-    P.d = d;
-    P.bi.V = Vi;
-    P.bi.n = n_i;
-    P.bj.V = Vj_i;
-    P.bj.n = n_j;
-    FN(set_p)(&P.bi, p_i);
-    FN(set_p)(&P.bj, p_j);
-    P.a = scratch;
-    P.rp = scratch + n_max;
+    FN(pair_t) *P = &PS->P;
+    P->d = d;
+    P->bi.V = Vi;
+    P->bi.n = n_i;
+    P->bj.V = Vj_i;
+    P->bj.n = n_j;
+    FN(set_p)(&P->bi, p_i);
+    FN(set_p)(&P->bj, p_j);
+    PS->p_i = p_i;
+    PS->p_j = p_j;
+    P->a = scratch;
+    P->rp = scratch + n_max;
     if (x0) {
         FN(mtv)(Ri, x0, x);
         REAL n = SQRT(FN(dot)(x, x));
@@ -659,21 +671,34 @@ static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const 
         } else {
             for (int q = 0; q < 3; ++q) x[q] = -d[q];
         }
-    } else if (!FN(polytope_guess)(&P, x, POLYTOPE_ITERATIONS)) {
-        FN(ellipsoid_guess)(&P, x);
+    } else if (!FN(polytope_guess)(P, x, POLYTOPE_ITERATIONS)) {
+        FN(ellipsoid_guess)(P, x);
     }
-    FN(outcome_t) o = FN(solve_pair)(&P, x, prm);
+}
+
+/* Finish a pair from its direct solve's outcome o (PS->x its normal): the continuation in
+ * p where needed, then the solution and, with terms, the terms at it: A_hat^-1 and the
+ * per-vertex terms (w, e, lu: NULL for none). Vj: body j's own vertices. */
+static void FN(solve_end)(FN(pairsolve_t) *PS, FN(outcome_t) o, const REAL *Ri,
+                          const REAL *Rj, const REAL *dh, const REAL *Vj, const double *prm,
+                          int terms, REAL *w_i, REAL *e_i, REAL *lu_i, REAL *w_j, REAL *e_j,
+                          REAL *lu_j, FN(sol_t) *S) {
+    FN(pair_t) *P = &PS->P;
+    const REAL *Rij = PS->Rij, *x = PS->x;
+    o = FN(continue_in_p)(P, PS->x, o, prm);
     /* restore the bodies' own p (continuation clamps them) */
-    FN(set_p)(&P.bi, p_i);
-    FN(set_p)(&P.bj, p_j);
+    FN(set_p)(&P->bi, PS->p_i);
+    FN(set_p)(&P->bj, PS->p_j);
     FN(mv)(Ri, x, S->x);
 #ifdef TG_CERTIFY_IN_DOUBLE
     /* a float solution counts as converged only if eq. 7 holds in double too (float
      * rounding through a needle's or a plate's sharp faces can fake convergence) */
     if (o.status == (int64_t)prm[P_ST_CONVERGED] &&
-        !(FN(residual_in_double)(Ri, Rj, dh, Vi, n_i, p_i, Vj, n_j, p_j, S->x, o.sig) <=
-          prm[P_CERTIFY_TOL]))
+        !(FN(residual_in_double)(Ri, Rj, dh, P->bi.V, P->bi.n, PS->p_i, Vj, P->bj.n, PS->p_j,
+                                 S->x, o.sig) <= prm[P_CERTIFY_TOL]))
         o.status = (int64_t)prm[P_ST_NUMERICAL];
+#else
+    (void)dh;
 #endif
     S->sig = o.sig;
     S->res = o.res;
@@ -684,13 +709,13 @@ static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const 
     FN(mtv)(Rij, x, S->xl_j);
     for (int q = 0; q < 3; ++q) S->xl_j[q] = -S->xl_j[q];
     if (!terms) { /* the arms alone: the support points of the solve's last evaluation */
-        FN(mv)(Ri, P.s_i, S->a_i);
-        FN(mv)(Ri, P.s_j, S->a_j); /* (frame i) */
+        FN(mv)(Ri, P->s_i, S->a_i);
+        FN(mv)(Ri, P->s_j, S->a_j); /* (frame i) */
         return;
     }
-    P.bj.V = Vj; /* the terms in body j's own frame */
-    S->h_i = FN(support)(&P.bi, S->xl_i, S->s_i, S->H_i, P.a, P.rp, w_i, e_i, lu_i);
-    S->h_j = FN(support)(&P.bj, S->xl_j, S->s_j, S->H_j, P.a, P.rp, w_j, e_j, lu_j);
+    P->bj.V = Vj; /* the terms in body j's own frame */
+    S->h_i = FN(support)(&P->bi, S->xl_i, S->s_i, S->H_i, P->a, P->rp, w_i, e_i, lu_i);
+    S->h_j = FN(support)(&P->bj, S->xl_j, S->s_j, S->H_j, P->a, P->rp, w_j, e_j, lu_j);
     FN(mv)(Ri, S->s_i, S->a_i);
     FN(mv)(Rj, S->s_j, S->a_j);
     REAL Hc[6], A[6], Ainv_l[6];
@@ -698,6 +723,18 @@ static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const 
     for (int q = 0; q < 6; ++q) A[q] = o.sig * (S->H_i[q] + Hc[q]);
     FN(bordered_inverse)(A, x, Ainv_l);
     FN(congruence)(Ri, Ainv_l, S->Ainv);
+}
+
+/* Solve one pair (solve_begin's arguments, then solve_end's). */
+static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const REAL *Vi,
+                          int64_t n_i, REAL p_i, const REAL *Vj, int64_t n_j, REAL p_j,
+                          const REAL *x0, REAL *scratch, int64_t n_max, const double *prm,
+                          int terms, REAL *w_i, REAL *e_i, REAL *lu_i, REAL *w_j, REAL *e_j,
+                          REAL *lu_j, FN(sol_t) *S) {
+    FN(pairsolve_t) PS;
+    FN(solve_begin)(&PS, Ri, Rj, dh, Vi, n_i, p_i, Vj, n_j, p_j, x0, scratch, n_max);
+    FN(outcome_t) o = FN(dogleg)(&PS.P, PS.x, FN(direct_budget)(prm), (REAL)prm[P_TOL], prm);
+    FN(solve_end)(&PS, o, Ri, Rj, dh, Vj, prm, terms, w_i, e_i, lu_i, w_j, e_j, lu_j, S);
 }
 
 /* ---- threads: a range function over [lo, hi) run on up to nthreads threads */
@@ -849,6 +886,106 @@ static int FN(pair_frame)(const REAL *X, const REAL *Xj, const REAL *c_i, const 
     return degenerate;
 }
 
+/* One pair of a posed batch: its indices, its frame and its solve */
+typedef struct {
+    int64_t b, o, a, c;
+    REAL Ri[9], Rj[9], cw_i[3], cw_j[3], dh[3], dist;
+    int degenerate;
+    FN(pairsolve_t) PS;
+} FN(posed_pair_t);
+
+/* Set up pair b of a posed batch (Rj: the shared environment rotation, used where
+ * Xj_stride is 0) with its scratch (5 n_max). */
+static void FN(posed_begin)(const FN(posed_t) *J, int64_t b, const REAL *Rj, REAL *scratch,
+                            FN(posed_pair_t) *Q) {
+    const int64_t per = J->m_i * J->m_j;
+    const int64_t o = b / per, a = (b / J->m_j) % J->m_i, slot = b % J->m_j;
+    const int64_t c = J->piece_j ? J->piece_j[(o % J->map_rows) * J->m_j + slot] : slot;
+    const REAL *X = J->X + J->X_stride * o, *Xj = J->Xj + J->Xj_stride * o;
+    Q->b = b;
+    Q->o = o;
+    Q->a = a;
+    Q->c = c;
+    if (J->Xj_stride) FN(quat_matrix)(Xj + 3, 0, Q->Rj, 0);
+    else
+        for (int q = 0; q < 9; ++q) Q->Rj[q] = Rj[q];
+    Q->degenerate = FN(pair_frame)(X, Xj, J->c_i + 3 * a, J->c_j + 3 * c, Q->Rj, J->deg2,
+                                   Q->Ri, Q->cw_i, Q->cw_j, Q->dh, &Q->dist);
+    FN(solve_begin)(&Q->PS, Q->Ri, Q->Rj, Q->dh, J->V_i + 3 * J->n_i * a, J->n_i, J->p_i[a],
+                    J->V_j + 3 * J->n_j * c, J->n_j, J->p_j[c], J->x0 ? J->x0 + 3 * b : 0,
+                    scratch, J->n_max);
+}
+
+/* Finish pair Q from its direct solve's outcome: the solution, the outputs and, with k
+ * tangents, their directional derivatives. */
+static void FN(posed_end)(const FN(posed_t) *J, FN(posed_pair_t) *Q, FN(outcome_t) out) {
+    const int64_t k = J->k, b = Q->b, o = Q->o, a = Q->a;
+    const int64_t conv = (int64_t)J->prm[P_ST_CONVERGED];
+    const REAL *X = J->X + J->X_stride * o;
+    const REAL *Ri = Q->Ri, *cw_i = Q->cw_i, *cw_j = Q->cw_j, *dh = Q->dh, dist = Q->dist;
+    const int degenerate = Q->degenerate;
+    FN(sol_t) S;
+    FN(solve_end)(&Q->PS, out, Ri, Q->Rj, dh, J->V_j + 3 * J->n_j * Q->c, J->prm, k > 0, 0, 0,
+                  0, 0, 0, 0, &S);
+    const int64_t status = degenerate ? (int64_t)J->prm[P_ST_DEGENERATE] : S.status;
+    const REAL sigma = dist * S.sig;
+    J->sigma[b] = sigma;
+    J->res[b] = S.res;
+    J->iters[b] = S.it;
+    J->status[b] = status;
+    for (int q = 0; q < 3; ++q) {
+        J->x[3 * b + q] = S.x[q];
+        J->point[3 * b + q] = cw_i[q] + sigma * S.a_i[q];
+        J->wit_i[3 * b + q] = cw_i[q] + S.a_i[q];
+        J->wit_j[3 * b + q] = cw_j[q] + S.a_j[q];
+    }
+    if (J->arms)
+        for (int q = 0; q < 3; ++q) {
+            J->arms[6 * b + q] = S.a_i[q];
+            J->arms[6 * b + 3 + q] = S.a_j[q];
+        }
+    if (k == 0) return;
+    /* the implicit tangents (GrowthDistance.jvp with body j fixed), per direction */
+    REAL y[3], xy;
+    for (int q = 0; q < 3; ++q) y[q] = S.a_i[q] - S.a_j[q];
+    xy = FN(dot)(S.x, y);
+    for (int64_t t = 0; t < k; ++t) {
+        REAL *ds = J->d_sigma + k * b + t, *dx = J->d_x + 3 * (k * b + t);
+        REAL *dp = J->d_point + 3 * (k * b + t);
+        if (status != conv) {
+            *ds = 0;
+            for (int q = 0; q < 3; ++q) dx[q] = dp[q] = 0;
+            continue;
+        }
+        const REAL *dX = J->dX + 7 * (k * o + t);
+        REAL R_[9], dR[9], dcw[3], dxl[3], tmp[3], tmp2[3], da[3], r[3], dxw[3];
+        FN(quat_matrix)(X + 3, dX + 3, R_, dR);
+        FN(mv)(dR, J->c_i + 3 * a, dcw);
+        for (int q = 0; q < 3; ++q) dcw[q] += dX[q];
+        FN(mtv)(dR, S.x, dxl);        /* dR^T x */
+        FN(smv)(S.H_i, dxl, tmp);      /* H_i dR^T x */
+        FN(mv)(Ri, tmp, da);
+        FN(mv)(dR, S.s_i, tmp);
+        for (int q = 0; q < 3; ++q) da[q] += tmp[q];
+        const REAL d_dist = FN(dot)(dh, dcw);
+        for (int q = 0; q < 3; ++q)
+            r[q] = S.sig * da[q] + (degenerate ? 0 : (dcw[q] - d_dist * dh[q]) / dist);
+        const REAL dsig = -FN(dot)(S.x, r) / xy;
+        for (int q = 0; q < 3; ++q) tmp[q] = r[q] + y[q] * dsig;
+        FN(smv)(S.Ainv, tmp, dxw);
+        for (int q = 0; q < 3; ++q) dxw[q] = -dxw[q];
+        FN(mtv)(Ri, dxw, tmp);
+        FN(smv)(S.H_i, tmp, tmp2);
+        FN(mv)(Ri, tmp2, tmp); /* R_i H_i R_i^T dx */
+        const REAL dsg = d_dist * S.sig + dist * dsig;
+        *ds = dsg;
+        for (int q = 0; q < 3; ++q) {
+            dx[q] = dxw[q];
+            dp[q] = dcw[q] + dsg * S.a_i[q] + sigma * (da[q] + tmp[q]);
+        }
+    }
+}
+
 static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(posed_t) *J = (const FN(posed_t) *)ctx;
     REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(J->n_max > 0 ? J->n_max : 1));
@@ -856,79 +993,14 @@ static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) 
         *failed = 1;
         return;
     }
-    const int64_t k = J->k, per = J->m_i * J->m_j;
-    const int64_t conv = (int64_t)J->prm[P_ST_CONVERGED];
     REAL Rj[9];
     FN(quat_matrix)(J->Xj + 3, 0, Rj, 0);
     for (int64_t b = lo; b < hi; ++b) {
-        const int64_t o = b / per, a = (b / J->m_j) % J->m_i, slot = b % J->m_j;
-        const int64_t c = J->piece_j ? J->piece_j[(o % J->map_rows) * J->m_j + slot] : slot;
-        const REAL *X = J->X + J->X_stride * o, *Xj = J->Xj + J->Xj_stride * o;
-        REAL Ri[9], cw_i[3], cw_j[3], dh[3], dist;
-        if (J->Xj_stride) FN(quat_matrix)(Xj + 3, 0, Rj, 0);
-        const int degenerate = FN(pair_frame)(X, Xj, J->c_i + 3 * a, J->c_j + 3 * c, Rj,
-                                              J->deg2, Ri, cw_i, cw_j, dh, &dist);
-        FN(sol_t) S;
-        FN(solve_one)(Ri, Rj, dh, J->V_i + 3 * J->n_i * a, J->n_i, J->p_i[a],
-                      J->V_j + 3 * J->n_j * c, J->n_j, J->p_j[c], J->x0 ? J->x0 + 3 * b : 0,
-                      scratch, J->n_max, J->prm, k > 0, 0, 0, 0, 0, 0, 0, &S);
-        const int64_t status = degenerate ? (int64_t)J->prm[P_ST_DEGENERATE] : S.status;
-        const REAL sigma = dist * S.sig;
-        J->sigma[b] = sigma;
-        J->res[b] = S.res;
-        J->iters[b] = S.it;
-        J->status[b] = status;
-        for (int q = 0; q < 3; ++q) {
-            J->x[3 * b + q] = S.x[q];
-            J->point[3 * b + q] = cw_i[q] + sigma * S.a_i[q];
-            J->wit_i[3 * b + q] = cw_i[q] + S.a_i[q];
-            J->wit_j[3 * b + q] = cw_j[q] + S.a_j[q];
-        }
-        if (J->arms)
-            for (int q = 0; q < 3; ++q) {
-                J->arms[6 * b + q] = S.a_i[q];
-                J->arms[6 * b + 3 + q] = S.a_j[q];
-            }
-        if (k == 0) continue;
-        /* the implicit tangents (GrowthDistance.jvp with body j fixed), per direction */
-        REAL y[3], xy;
-        for (int q = 0; q < 3; ++q) y[q] = S.a_i[q] - S.a_j[q];
-        xy = FN(dot)(S.x, y);
-        for (int64_t t = 0; t < k; ++t) {
-            REAL *ds = J->d_sigma + k * b + t, *dx = J->d_x + 3 * (k * b + t);
-            REAL *dp = J->d_point + 3 * (k * b + t);
-            if (status != conv) {
-                *ds = 0;
-                for (int q = 0; q < 3; ++q) dx[q] = dp[q] = 0;
-                continue;
-            }
-            const REAL *dX = J->dX + 7 * (k * o + t);
-            REAL R_[9], dR[9], dcw[3], dxl[3], tmp[3], tmp2[3], da[3], r[3], dxw[3];
-            FN(quat_matrix)(X + 3, dX + 3, R_, dR);
-            FN(mv)(dR, J->c_i + 3 * a, dcw);
-            for (int q = 0; q < 3; ++q) dcw[q] += dX[q];
-            FN(mtv)(dR, S.x, dxl);        /* dR^T x */
-            FN(smv)(S.H_i, dxl, tmp);      /* H_i dR^T x */
-            FN(mv)(Ri, tmp, da);
-            FN(mv)(dR, S.s_i, tmp);
-            for (int q = 0; q < 3; ++q) da[q] += tmp[q];
-            const REAL d_dist = FN(dot)(dh, dcw);
-            for (int q = 0; q < 3; ++q)
-                r[q] = S.sig * da[q] + (degenerate ? 0 : (dcw[q] - d_dist * dh[q]) / dist);
-            const REAL dsig = -FN(dot)(S.x, r) / xy;
-            for (int q = 0; q < 3; ++q) tmp[q] = r[q] + y[q] * dsig;
-            FN(smv)(S.Ainv, tmp, dxw);
-            for (int q = 0; q < 3; ++q) dxw[q] = -dxw[q];
-            FN(mtv)(Ri, dxw, tmp);
-            FN(smv)(S.H_i, tmp, tmp2);
-            FN(mv)(Ri, tmp2, tmp); /* R_i H_i R_i^T dx */
-            const REAL dsg = d_dist * S.sig + dist * dsig;
-            *ds = dsg;
-            for (int q = 0; q < 3; ++q) {
-                dx[q] = dxw[q];
-                dp[q] = dcw[q] + dsg * S.a_i[q] + sigma * (da[q] + tmp[q]);
-            }
-        }
+        FN(posed_pair_t) Q;
+        FN(posed_begin)(J, b, Rj, scratch, &Q);
+        FN(outcome_t) o = FN(dogleg)(&Q.PS.P, Q.PS.x, FN(direct_budget)(J->prm),
+                                     (REAL)J->prm[P_TOL], J->prm);
+        FN(posed_end)(J, &Q, o);
     }
     free(scratch);
 }
