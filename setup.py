@@ -24,5 +24,5 @@ HEADERS = [f"torchgpe/{name}" for name in kernels.SOURCES if name.endswith(".h")
 setup(ext_modules=[Extension(
     "torchgpe._ckernels", sources=SOURCES, depends=HEADERS, optional=True,
     define_macros=[("TG_SOURCE_DIGEST", f'"{kernels.source_digest()}"')],
-    extra_compile_args=["-O3", "-std=c99", "-fno-math-errno"],
+    extra_compile_args=["-O3", "-std=c99", "-fno-math-errno", "-ffp-contract=off"],
     libraries=["m", "pthread"])])

@@ -89,6 +89,10 @@ typedef struct {
 
 const char *tg_source_digest(void);
 
+/* pairs per lock-step group of the growth-distance solver for a KERNEL_LANES mode (0 off,
+ * 1 16-byte vectors, 2 the widest the CPU has) and an element size (8 float64, 4 float32) */
+int64_t tg_gd_lane_width(int64_t mode, int64_t itemsize);
+
 /* the growth distance (contact/_gd_kernel.c, one body per type: _gd_kernel_impl.h) */
 int64_t tg_gd_posed_mapped_f64(int64_t Bo, int64_t nthreads, const double *prm,
                                const double *X, int64_t k, const double *dX, int64_t m_i,

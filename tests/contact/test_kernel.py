@@ -1,6 +1,7 @@
 """The compiled growth-distance kernel against its pure-PyTorch reference path, and the
 one loader (torchgpe._kernels) that both compiled solvers go through."""
 
+import contextlib
 import os
 import shutil
 
@@ -495,3 +496,87 @@ def test_pairs_kernel_float32_gradients_follow_float64():
     assert r.converged.all()
     for a, b in zip(g32, g64):
         torch.testing.assert_close(a.double(), b, rtol=0, atol=2e-3 * float(b.abs().max()))
+
+
+# ---- lock-step lanes: several pairs per vector, each bit for bit its one-pair solve
+
+
+@contextlib.contextmanager
+def _lanes(mode):
+    from torchgpe.contact import _solver
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_solver, "KERNEL_LANES", mode)
+        yield
+
+
+def _lane_case(name, gen):
+    """(geom_i, pose_i, geom_j, pose_j, kwargs): one integral p per body (what lanes take),
+    odd batch sizes (a partial last group), and pairs whose iteration counts differ."""
+    if name in ("pairs", "float32"):
+        box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0)
+        body = random_body(gen, n=9, p=16.0, elongation=(2.0, 1.0, 0.6))
+        pi, pj = random_pose((997,), gen, scale=0.05), random_pose((997,), gen, scale=0.12)
+        if name == "float32":
+            return box.to(F32), pi.float(), body.to(F32), pj.float(), {}
+        return box, pi, body, pj, {}
+    if name == "needle-high-p":  # slivers and p = 400: continuation in p for some pairs
+        needle = tg.SupportGeometry.box([0.05, 5e-4, 5e-4], p=400.0)
+        box = tg.SupportGeometry.box([0.04, 0.03, 0.01], p=400.0)
+        return (needle, random_pose((513,), gen, scale=0.02), box,
+                random_pose((513,), gen, scale=0.05), {})
+    obj = tg.SupportCompound([_piece(gen, 8, 12.0, (0.03, 0.02, 0.015), (0.0, 0.0, 0.02)),
+                              _piece(gen, 8, 12.0, (0.02, 0.03, 0.02), (0.0, 0.0, -0.03))])
+    env = tg.SupportCompound([_piece(gen, 10, 16.0, (0.05, 0.03, 0.03), (0.1 * c - 0.1, 0, 0))
+                              for c in range(3)])
+    pose_j = random_pose((), gen, scale=0.05)
+    pose_i = random_pose((7, 5), gen, scale=0.1)
+    with torch.no_grad():  # a DEGENERATE pair: object piece 0's centre on env piece 1's
+        _, _, c_i = obj.stacked()
+        _, _, c_j = env.stacked()
+        R = tg.quaternion_to_matrix(pose_i[-1, -1, 3:])
+        pose_i[-1, -1, :3] = tg.pose_apply(pose_j, c_j[1]) - R @ c_i[0]
+    kw = {"compounds": {}, "compounds-capped": {"max_iterations": 2},
+          "compounds-warm": {"initial_normal": torch.randn(7, 5, 2, 3, 3, generator=gen,
+                                                          dtype=F64)}}[name]
+    return obj, pose_i, env, pose_j, kw
+
+
+@needs_kernel
+def test_lane_widths_follow_the_mode():
+    from torchgpe.contact._kernel import lane_width
+    widths = {}
+    for mode in (0, 1, 2):
+        with _lanes(mode):
+            widths[mode] = (lane_width(F64), lane_width(F32))
+    assert widths[0] == (0, 0) and widths[1] == (2, 4)
+    assert widths[2] in ((2, 4), (4, 8))  # (4, 8) where the CPU has AVX2
+
+
+@needs_kernel
+@pytest.mark.parametrize("name", ["pairs", "float32", "needle-high-p", "compounds",
+                                  "compounds-capped", "compounds-warm"])
+def test_lanes_give_the_one_pair_results_bit_for_bit(name):
+    """Every output, status, iteration count and residual, and the posed kernel's tangents,
+    with the pairs solved in 16-byte lanes, in the widest lanes and one at a time: equal
+    bit for bit (a pair's result does not depend on the lanes beside it)."""
+    from torchgpe.contact.growth_distance import growth_distance_tangent
+    geom_i, pose_i, geom_j, pose_j, kw = _lane_case(name, make_generator(90))
+    dX = torch.randn(pose_i.shape[:-1] + (2, 7), generator=make_generator(91),
+                     dtype=pose_i.dtype)
+    runs = {}
+    for mode in (0, 1, 2):
+        with _lanes(mode), torch.no_grad():
+            r = tg.growth_distance(geom_i, pose_i, geom_j, pose_j, **kw)
+            _, *tangents = growth_distance_tangent(geom_i, pose_i, dX, geom_j, pose_j, **kw)
+        runs[mode] = [getattr(r, f) for f in FIELDS + ("status", "iterations", "residual")]
+        runs[mode] += tangents
+    for mode in (1, 2):
+        for a, b in zip(runs[0], runs[mode]):
+            assert torch.equal(a, b)
+    status, iterations = runs[0][5], runs[0][6]
+    if name == "needle-high-p":  # pairs that needed the continuation in p ran beside others
+        assert bool((iterations > 40).any()) and bool((iterations < 10).any())
+    if name == "compounds":
+        assert int((status == SolverStatus.DEGENERATE).sum()) == 1
+    if name == "compounds-capped":
+        assert bool((status == SolverStatus.MAX_ITERATIONS).any())

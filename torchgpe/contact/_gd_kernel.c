@@ -17,7 +17,7 @@
 enum { P_TOL, P_STEP_TOL, P_ETA, P_DELTA0, P_DELTA_MAX, P_STEP_RESIDUAL_FACTOR,
        P_DIRECT_BUDGET, P_STAGE_BUDGET, P_STAGE_TOL, P_P0, P_P_FACTOR, P_MAX_ITERATIONS,
        P_ST_CONVERGED, P_ST_MAX_ITERATIONS, P_ST_NUMERICAL, P_ST_DEGENERATE, P_CERTIFY_TOL,
-       P_COUNT };
+       P_LANES, P_COUNT };
 
 /* growth_distance's input checks (tg_gd_pairs): a code per failed check */
 enum { CHECK_OK, CHECK_POSE_NONFINITE, CHECK_POSE_ZERO_QUAT, CHECK_P, CHECK_VERTICES_NONFINITE,
@@ -32,7 +32,21 @@ enum { DOGLEG_FIRST, DOGLEG_RESTART, DOGLEG_TRIAL };
 #define MAX_INT_POWER 1024       /* integral p up to this: r^p by squaring, no exp/log */
 #define POLYTOPE_ITERATIONS 32   /* portal refinement of the start, each phase (_solver.py) */
 
+/* Lanes of the lock-step solves (_gd_lanes.h): 16-byte vectors everywhere, 32-byte ones
+ * where the CPU has AVX2 (checked at run time) */
+#if defined(__x86_64__) || defined(__i386__)
+#define TG_X86
+static int tg_cpu_avx2(void) {
+    static int known = -1;
+    if (known < 0) known = __builtin_cpu_supports("avx2") ? 1 : 0;
+    return known;
+}
+#endif
+
 #define REAL double
+#define IREAL int64_t
+#define LANES_BASE 2
+#define LANES_AVX2 4
 #define SUFFIX _f64
 #define EXP exp
 #define LOG log
@@ -42,6 +56,9 @@ enum { DOGLEG_FIRST, DOGLEG_RESTART, DOGLEG_TRIAL };
 #define ZMIN (-600.0) /* exponent floor: exp(-600) ~ 1e-261 is negligible, never subnormal */
 #include "_gd_kernel_impl.h"
 #undef REAL
+#undef IREAL
+#undef LANES_BASE
+#undef LANES_AVX2
 #undef SUFFIX
 #undef EXP
 #undef LOG
@@ -51,6 +68,9 @@ enum { DOGLEG_FIRST, DOGLEG_RESTART, DOGLEG_TRIAL };
 #undef ZMIN
 
 #define REAL float
+#define IREAL int32_t
+#define LANES_BASE 4
+#define LANES_AVX2 8
 #define SUFFIX _f32
 #define TG_CERTIFY_IN_DOUBLE /* float solutions are certified in double */
 #define EXP expf
@@ -60,6 +80,15 @@ enum { DOGLEG_FIRST, DOGLEG_RESTART, DOGLEG_TRIAL };
 #define TINY 1.17549435e-38f
 #define ZMIN (-80.0f)
 #include "_gd_kernel_impl.h"
+
+int64_t tg_gd_lane_width(int64_t mode, int64_t itemsize) {
+    if (mode <= 0) return 0;
+    int64_t bytes = 16;
+#ifdef TG_X86
+    if (mode > 1 && tg_cpu_avx2()) bytes = 32;
+#endif
+    return itemsize > 0 ? bytes / itemsize : 0;
+}
 
 #ifndef TG_SOURCE_DIGEST
 #define TG_SOURCE_DIGEST "unknown"

@@ -986,15 +986,77 @@ static void FN(posed_end)(const FN(posed_t) *J, FN(posed_pair_t) *Q, FN(outcome_
     }
 }
 
+/* ---- lock-step lanes (_gd_lanes.h): the vector width without and with AVX2 */
+#define LW LANES_BASE
+#define LSUF _base
+#define LTARGET
+#include "_gd_lanes.h"
+#undef LW
+#undef LSUF
+#undef LTARGET
+#ifdef TG_X86
+#define LW LANES_AVX2
+#define LSUF _avx2
+#define LTARGET __attribute__((target("avx2")))
+#include "_gd_lanes.h"
+#undef LW
+#undef LSUF
+#undef LTARGET
+#endif
+
+/* Whether a posed batch may run in lanes: asked for (prm[P_LANES] 1: 16-byte vectors, 2:
+ * the widest the CPU has), and one integral exponent (at least 3, r^p by squaring) for
+ * every piece of each body */
+static int FN(lanes_usable)(const FN(posed_t) *J) {
+    if (!(J->prm[P_LANES] > 0)) return 0;
+    const REAL *ps[2] = {J->p_i, J->p_j};
+    const int64_t ms[2] = {J->m_i, J->m_j};
+    for (int body = 0; body < 2; ++body) {
+        const REAL p = ps[body][0];
+        if (!(p >= 3 && p <= MAX_INT_POWER && p == (REAL)(int64_t)p)) return 0;
+        for (int64_t a = 1; a < ms[body]; ++a)
+            if (ps[body][a] != p) return 0;
+    }
+    return 1;
+}
+
 static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(posed_t) *J = (const FN(posed_t) *)ctx;
-    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(J->n_max > 0 ? J->n_max : 1));
+    REAL Rj[9];
+    FN(quat_matrix)(J->Xj + 3, 0, Rj, 0);
+    const size_t n_max = (size_t)(J->n_max > 0 ? J->n_max : 1);
+    if (FN(lanes_usable)(J)) {
+#ifdef TG_X86
+        const int wide = J->prm[P_LANES] > 1 && tg_cpu_avx2();
+#else
+        const int wide = 0;
+#endif
+        const size_t lw = wide ? LANES_AVX2 : LANES_BASE;
+        /* per lane: 5 n_max scratch; vectors: 3 (n_i + n_j) + 2 n_max, 64-byte aligned */
+        const size_t nvec = 3 * (size_t)(J->n_i + J->n_j) + 2 * n_max;
+        REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * n_max * lw);
+        char *raw = (char *)malloc(sizeof(REAL) * lw * nvec + 64);
+        if (!scratch || !raw) {
+            free(scratch);
+            free(raw);
+            *failed = 1;
+            return;
+        }
+        REAL *vec = (REAL *)(((uintptr_t)raw + 63) & ~(uintptr_t)63);
+#ifdef TG_X86
+        if (wide) CAT(FN(run_posed_lanes), _avx2)(J, lo, hi, Rj, scratch, vec);
+        else
+#endif
+            CAT(FN(run_posed_lanes), _base)(J, lo, hi, Rj, scratch, vec);
+        free(scratch);
+        free(raw);
+        return;
+    }
+    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * n_max);
     if (!scratch) {
         *failed = 1;
         return;
     }
-    REAL Rj[9];
-    FN(quat_matrix)(J->Xj + 3, 0, Rj, 0);
     for (int64_t b = lo; b < hi; ++b) {
         FN(posed_pair_t) Q;
         FN(posed_begin)(J, b, Rj, scratch, &Q);

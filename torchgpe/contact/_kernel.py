@@ -15,10 +15,11 @@ import torch
 
 from .. import _kernels
 from ..geometry._support import SupportTerms
+from . import _solver
 from ._solver import SolveResult, kernel_params
 
-__all__ = ["PairsCheckError", "PairsSpec", "kernel_pairs", "kernel_pairs_vjp", "kernel_posed", "kernel_solve",
-           "use_kernel"]
+__all__ = ["PairsCheckError", "PairsSpec", "kernel_pairs", "kernel_pairs_vjp", "kernel_posed",
+           "kernel_solve", "lane_width", "use_kernel"]
 
 _PARAMS: dict = {}
 
@@ -31,11 +32,20 @@ def use_kernel(*tensors: torch.Tensor) -> bool:
 
 
 def _params(dtype, max_iterations: int, tol: float):
-    key = (dtype, int(max_iterations), float(tol))
+    key = (dtype, int(max_iterations), float(tol), _solver.KERNEL_LANES)
     if key not in _PARAMS:
         values = kernel_params(dtype, int(max_iterations), float(tol))
         _PARAMS[key] = (ctypes.c_double * len(values))(*map(float, values))
     return _PARAMS[key]
+
+
+def lane_width(dtype: torch.dtype) -> int:
+    """Pairs the compiled solver advances together in ``dtype`` under
+    ``_solver.KERNEL_LANES`` on this CPU (0: one at a time, or no kernels)."""
+    if not _kernels.available():
+        return 0
+    itemsize = torch.tensor([], dtype=dtype).element_size()
+    return int(_kernels.library().tg_gd_lane_width(int(_solver.KERNEL_LANES), itemsize))
 
 
 def _body(V, p):

@@ -56,6 +56,11 @@ _COMPACT_FRACTION = 0.15  # drop finished elements once they are this share of t
 # float64 solves of at least this many pairs start with float32 iterations (below it the
 # cost is per-op overhead, which a second stage only adds to)
 _FLOAT32_PRESOLVE_MIN_BATCH = 2048
+# the compiled solver advances several pairs at once, one per vector lane, where every
+# piece of each body has one integral p (their results are the one-at-a-time path's, bit
+# for bit): 2 in the widest vectors the CPU has (AVX2: 4 float64), 1 in 16-byte vectors
+# (2 float64), 0 one pair at a time
+KERNEL_LANES = 2
 
 
 class SolveResult(NamedTuple):
@@ -77,7 +82,7 @@ def kernel_params(dtype: torch.dtype, max_iterations: int, tol: float) -> tuple[
             _DIRECT_BUDGET, _STAGE_BUDGET, _STAGE_TOL, _P0, _P_FACTOR, max_iterations,
             SolverStatus.CONVERGED, SolverStatus.MAX_ITERATIONS,
             SolverStatus.NUMERICAL_FAILURE, SolverStatus.DEGENERATE,
-            certify_tolerance(dtype))
+            certify_tolerance(dtype), float(KERNEL_LANES))
 
 
 def certify_tolerance(dtype: torch.dtype) -> float:
