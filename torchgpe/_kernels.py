@@ -37,7 +37,8 @@ __all__ = ["available", "library", "calls", "source_digest", "unavailable_reason
 _HERE = Path(__file__).parent
 #: the kernel sources (relative to the package), in digest order; setup.py builds these
 SOURCES = ("contact/_gd_kernel.c", "forces/_socp_kernel.c", "estimation/_model_kernel.c",
-           "contact/_gd_kernel_impl.h", "contact/_gd_lanes.h", "_ckernels.h")
+           "contact/_gd_kernel_impl.h", "contact/_gd_dogleg.h", "contact/_gd_lanes.h",
+           "_ckernels.h")
 _lib: ctypes.CDLL | None = None
 _reason: str | None = None  # why the library is not used (None: not tried yet / loaded)
 _tried = False

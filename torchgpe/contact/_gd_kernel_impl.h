@@ -172,7 +172,6 @@ static REAL FN(bordered_inverse)(const REAL *A, const REAL *x, REAL *inv) {
                  A[3] + lam * x[1] * x[1], A[4] + lam * x[1] * x[2], A[5] + lam * x[2] * x[2]};
     return FN(sym_inv)(S, inv);
 }
-static inline REAL FN(finite_or_zero)(REAL v) { return isfinite(v) ? v : 0; }
 
 /* ---- the residual in body i's frame */
 typedef struct {
@@ -192,201 +191,53 @@ static void FN(raw_y)(FN(pair_t) *P, const REAL *x, REAL *y, REAL *Hs, REAL *si,
     for (int q = 0; q < 6; ++q) Hs[q] = Hi[q] + Hj[q];
 }
 
-/* y, A, F at (x, t) from raw terms (y_raw, Hs) */
-static REAL FN(scaled)(const REAL *d, const REAL *y_raw, const REAL *Hs, REAL t, REAL ell,
-                       REAL *y, REAL *A, REAL *F) {
-    REAL inv_ell = 1 / ell, c = t * inv_ell;
-    for (int q = 0; q < 3; ++q) {
-        y[q] = FN(finite_or_zero)(y_raw[q] * inv_ell);
-        F[q] = t * y[q] + d[q];
-    }
-    for (int q = 0; q < 6; ++q) A[q] = Hs[q] * c;
-    return FN(dot)(F, F);
-}
-
 typedef struct {
     REAL sig, res;
     int64_t it, status;
 } FN(outcome_t);
 
-/* The trust-region dogleg on eq. 7 as a state and a step: each step consumes the residual
- * terms at the state's point xe (raw_y there) and sets the next point to evaluate, so
- * that a caller may evaluate the supports of several pairs' points together. */
-typedef struct {
-    REAL x[3];  /* the iterate (unit, frame of i) */
-    REAL xe[3]; /* the point whose raw_y the next step takes */
-    REAL t, ell, delta, fn2, tt, pred, step;
-    REAL y[3], A[6], F[3];
-    REAL tol;
-    int64_t it, max_it;
-    int phase; /* FIRST: at the start; RESTART: at -d (a stale start); TRIAL: a trial point */
-    int small_newton;
-} FN(dogleg_t);
+/* ---- the trust-region dogleg (_gd_dogleg.h), for one pair at a time */
+#define DT REAL
+#define DM int64_t
+#define DSUF _one
+#define DATTR
+#define DZERO ((REAL)0)
+#define DMZERO ((int64_t)0)
+#define DSEL(m, a, b) ((m) ? (a) : (b))
+#define DSELM(m, a, b) ((m) ? (a) : (b))
+#define DNOT(m) (!(m))
+#define DSQRT(v) SQRT(v)
+#include "_gd_dogleg.h"
+#undef DT
+#undef DM
+#undef DSUF
+#undef DATTR
+#undef DZERO
+#undef DMZERO
+#undef DSEL
+#undef DSELM
+#undef DNOT
+#undef DSQRT
+#define DOGLEG_ONE(name) CAT(FN(name), _one)
 
-static void FN(dogleg_start)(FN(dogleg_t) *D, const REAL *x, int64_t max_it, REAL tol) {
-    for (int q = 0; q < 3; ++q) D->x[q] = D->xe[q] = x[q];
-    D->max_it = max_it;
-    D->tol = tol;
-    D->it = 0;
-    D->phase = DOGLEG_FIRST;
-    D->small_newton = 0;
-}
-
-/* The stopping test at the iterate, then the dogleg step for the model |F + J p|^2 and its
- * trial point (to xe). Returns 1 (out filled) where the solve stops. */
-static int FN(dogleg_propose)(FN(dogleg_t) *D, const FN(pair_t) *P, const double *prm,
-                              FN(outcome_t) *out) {
-    (void)P;
-    const REAL *x = D->x, *y = D->y, *A = D->A, *F = D->F;
-    const REAL eps = EPS, tiny = TINY;
-    const REAL step_tol = (REAL)prm[P_STEP_TOL];
-    const REAL srf = (REAL)prm[P_STEP_RESIDUAL_FACTOR];
-    const REAL fn2 = D->fn2, t = D->t, delta = D->delta, tol = D->tol;
-    const int64_t it = D->it;
-    REAL res = SQRT(fn2);
-    int done = (res <= tol || (D->small_newton && res <= srf * tol)) && t > 0;
-    if (done || it == D->max_it || delta < 10 * eps || !isfinite(fn2)) {
-        out->sig = t / D->ell;
-        out->res = res;
-        out->it = it;
-        out->status = done ? (int64_t)prm[P_ST_CONVERGED]
-                      : (it == D->max_it && isfinite(fn2)) ? (int64_t)prm[P_ST_MAX_ITERATIONS]
-                                                           : (int64_t)prm[P_ST_NUMERICAL];
-        return 1;
-    }
-    REAL Ainv[6];
-    REAL det = FN(bordered_inverse)(A, x, Ainv);
-    REAL dtN = -FN(dot)(x, F) / FN(dot)(x, y);
-    REAL rr[3] = {F[0] + y[0] * dtN, F[1] + y[1] * dtN, F[2] + y[2] * dtN}, dxN[3];
-    FN(smv)(Ainv, rr, dxN);
-    dxN[0] = -dxN[0]; dxN[1] = -dxN[1]; dxN[2] = -dxN[2];
-    REAL gx[3], Ag[3];
-    FN(smv)(A, F, gx);
-    REAL gt = FN(dot)(y, F);
-    FN(smv)(A, gx, Ag);
-    REAL Jg[3] = {Ag[0] + y[0] * gt, Ag[1] + y[1] * gt, Ag[2] + y[2] * gt};
-    REAL Jg_b = 2 * FN(dot)(x, gx);
-    REAL g2 = FN(dot)(gx, gx) + gt * gt;
-    REAL den = FN(dot)(Jg, Jg) + Jg_b * Jg_b;
-    REAL alpha = g2 / (den >= tiny ? den : tiny);
-    REAL gnorm = SQRT(g2);
-    REAL nC = alpha * gnorm;
-    REAL nN = SQRT(FN(dot)(dxN, dxN) + dtN * dtN);
-    int newton_ok = isfinite(nN) && det > 0;
-    int use_newton = newton_ok && nN <= delta;
-    D->small_newton = use_newton && nN <= step_tol;
-    int clip = nC >= delta;
-    int use_sd = !use_newton && (clip || !newton_ok);
-    REAL px[3], pt;
-    if (use_newton) {
-        for (int q = 0; q < 3; ++q) px[q] = dxN[q];
-        pt = dtN;
-    } else if (use_sd) {
-        REAL sc = clip ? delta / (gnorm >= tiny ? gnorm : tiny) : alpha;
-        for (int q = 0; q < 3; ++q) px[q] = -sc * gx[q];
-        pt = -sc * gt;
-    } else { /* from the Cauchy point to the Newton point: |pC + tau dd| = delta */
-        REAL pCx[3] = {-alpha * gx[0], -alpha * gx[1], -alpha * gx[2]}, pCt = -alpha * gt;
-        REAL ddx[3] = {dxN[0] - pCx[0], dxN[1] - pCx[1], dxN[2] - pCx[2]}, ddt = dtN - pCt;
-        REAL qa = FN(dot)(ddx, ddx) + ddt * ddt;
-        REAL qb = 2 * (FN(dot)(pCx, ddx) + pCt * ddt);
-        REAL qc = FN(dot)(pCx, pCx) + pCt * pCt - delta * delta;
-        REAL disc = qb * qb - 4 * qa * qc;
-        if (!(disc > 0)) disc = 0;
-        REAL q2 = 2 * qa;
-        REAL tau = (-qb + SQRT(disc)) / (q2 >= tiny ? q2 : tiny);
-        tau = tau < 0 ? 0 : (tau > 1 ? 1 : tau);
-        for (int q = 0; q < 3; ++q) px[q] = pCx[q] + tau * ddx[q];
-        pt = pCt + tau * ddt;
-    }
-    for (int q = 0; q < 3; ++q) px[q] = FN(finite_or_zero)(px[q]);
-    pt = FN(finite_or_zero)(pt);
-    D->step = SQRT(FN(dot)(px, px) + pt * pt);
-    REAL Ap[3];
-    FN(smv)(A, px, Ap);
-    REAL model[3] = {F[0] + Ap[0] + y[0] * pt, F[1] + Ap[1] + y[1] * pt,
-                     F[2] + Ap[2] + y[2] * pt};
-    REAL model_b = 2 * FN(dot)(x, px);
-    D->pred = fn2 - (FN(dot)(model, model) + model_b * model_b);
-    /* trial point (projected) */
-    REAL xt[3] = {x[0] + px[0], x[1] + px[1], x[2] + px[2]};
-    REAL nx2 = FN(dot)(xt, xt);
-    REAL inv_n = 1 / SQRT(nx2 >= tiny ? nx2 : tiny);
-    for (int q = 0; q < 3; ++q) D->xe[q] = xt[q] * inv_n;
-    D->tt = t + pt;
-    D->phase = DOGLEG_TRIAL;
-    return 0;
-}
-
-/* One step: the terms at xe (raw y yr, Hs and the support points si, sj), then the next
- * point (xe) or the outcome (returns 1). The support points of the iterate go to P. */
-static int FN(dogleg_step)(FN(dogleg_t) *D, FN(pair_t) *P, const REAL *yr, const REAL *Hs,
-                           const REAL *si, const REAL *sj, const double *prm,
-                           FN(outcome_t) *out) {
-    const REAL *d = P->d;
-    const REAL eps = EPS, tiny = TINY;
-    if (D->phase != DOGLEG_TRIAL) {
-        if (D->phase == DOGLEG_FIRST && FN(dot)(yr, d) >= 0) { /* a stale warm start */
-            for (int q = 0; q < 3; ++q) D->x[q] = D->xe[q] = -d[q];
-            D->phase = DOGLEG_RESTART;
-            return 0;
-        }
-        for (int q = 0; q < 3; ++q) {
-            P->s_i[q] = si[q];
-            P->s_j[q] = sj[q];
-        }
-        REAL ell = FN(dot)(D->x, yr);
-        if (!(ell >= tiny)) ell = tiny;
-        REAL t = -FN(dot)(yr, d) * ell / FN(dot)(yr, yr);
-        if (!(t >= eps)) t = eps;
-        D->ell = ell;
-        D->t = t;
-        D->fn2 = FN(scaled)(d, yr, Hs, t, ell, D->y, D->A, D->F);
-        D->delta = (REAL)prm[P_DELTA0];
-        return FN(dogleg_propose)(D, P, prm, out);
-    }
-    const REAL eta = (REAL)prm[P_ETA], delta_max = (REAL)prm[P_DELTA_MAX];
-    const REAL tt = D->tt, pred = D->pred, step = D->step;
-    REAL yt[3], At[6], Ft[3];
-    REAL fn2t = FN(scaled)(d, yr, Hs, tt, D->ell, yt, At, Ft);
-    REAL rho = (D->fn2 - fn2t) / (pred >= tiny ? pred : tiny);
-    if (!(isfinite(fn2t) && tt > 0)) rho = -1;
-    int accept = rho > eta;
-    int grow = rho > (REAL)TG_DOGLEG_GROW_ABOVE && step >= (REAL)TG_DOGLEG_AT_BOUNDARY * D->delta;
-    if (rho < (REAL)TG_DOGLEG_SHRINK_BELOW)
-        D->delta = (REAL)TG_DOGLEG_SHRINK_BELOW * step;
-    else if (grow)
-        D->delta = 2 * D->delta < delta_max ? 2 * D->delta : delta_max;
-    if (accept) {
-        const REAL *xt = D->xe;
-        REAL nxt = 1 / SQRT(FN(dot)(xt, xt));
-        for (int q = 0; q < 3; ++q) {
-            D->x[q] = xt[q] * nxt;
-            D->y[q] = yt[q];
-            D->F[q] = Ft[q];
-            P->s_i[q] = si[q]; /* s is 0-homogeneous: s(xt) = s(x) */
-            P->s_j[q] = sj[q];
-        }
-        for (int q = 0; q < 6; ++q) D->A[q] = At[q];
-        D->t = tt;
-        D->fn2 = fn2t;
-    }
-    D->it += 1;
-    return FN(dogleg_propose)(D, P, prm, out);
-}
-
-/* Trust-region dogleg on eq. 7 from the unit x (3, updated in place). */
+/* Trust-region dogleg on eq. 7 from the unit x (3, updated in place); the support points
+ * at the solution go to P. */
 static FN(outcome_t) FN(dogleg)(FN(pair_t) *P, REAL *x, int64_t max_it, REAL tol,
                                 const double *prm) {
-    FN(dogleg_t) D;
-    FN(outcome_t) out;
-    FN(dogleg_start)(&D, x, max_it, tol);
+    DOGLEG_ONE(dogleg_t) D;
+    DOGLEG_ONE(dogleg_out_t) o = {0, 0, 0, 0};
+    DOGLEG_ONE(dogleg_start)(&D, x, P->d, max_it, tol);
     for (;;) {
         REAL yr[3], Hs[6], si[3], sj[3];
         FN(raw_y)(P, D.xe, yr, Hs, si, sj);
-        if (FN(dogleg_step)(&D, P, yr, Hs, si, sj, prm, &out)) break;
+        if (DOGLEG_ONE(dogleg_step)(&D, 1, yr, Hs, si, sj, prm, &o)) break;
     }
-    for (int q = 0; q < 3; ++q) x[q] = D.x[q];
+    for (int q = 0; q < 3; ++q) {
+        x[q] = D.x[q];
+        P->s_i[q] = D.s_i[q];
+        P->s_j[q] = D.s_j[q];
+    }
+    FN(outcome_t) out = {o.sig, o.res, o.it, (int64_t)o.status};
     return out;
 }
 

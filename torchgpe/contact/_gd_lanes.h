@@ -1,12 +1,13 @@
-/* Lock-step solves of a posed batch, LW pairs at a time: each pair runs the scalar
- * dogleg's state and step (dogleg_t), and the supports of all LW pairs' points are
- * evaluated together in vector registers, one pair per lane. A lane whose pair finishes
- * takes the next pair, so lanes stay busy however many iterations each pair needs.
+/* Lock-step solves of a posed batch, LW pairs at a time, one per lane of vector
+ * registers: the supports of all LW pairs' points are evaluated together, and the dogleg
+ * (_gd_dogleg.h, the one-pair code for a vector type) steps all lanes at once. A lane
+ * whose pair finishes takes the next pair, so lanes stay busy however many iterations
+ * each pair needs.
  *
- * Every lane does the scalar support's operations in the scalar's order (no fused
- * multiply-add: the kernels build with -ffp-contract=off), and its logarithm and
- * exponential are the scalar calls, so a pair's result is the scalar path's bit for bit
- * whatever its neighbours. The supports need one integral exponent per body across the
+ * Every lane does the one-pair path's operations in its order (no fused multiply-add: the
+ * kernels build with -ffp-contract=off), and its logarithms and exponentials are the
+ * scalar calls, so a pair's result is the one-pair path's bit for bit whatever its
+ * neighbours. The supports need one integral exponent per body across the
  * batch (lanes_usable); other batches take the scalar path.
  *
  * Included by _gd_kernel_impl.h once per lane width, with LW (lanes), LSUF (the name
@@ -108,13 +109,58 @@ LTARGET static void LFN(load_lane)(LFN(lanes_t) *L, int l, const FN(posed_pair_t
     for (int64_t t = 0; t < 3 * L->n_j; ++t) L->Vj[t][l] = Vj[t];
 }
 
-/* Pairs [lo, hi) of a posed batch; scratch: 5 n_max per lane; vec: lanes_floats(J)
- * REALs aligned to 64 bytes; Rj the shared environment rotation. */
+/* the dogleg (_gd_dogleg.h) on LW pairs, one per lane */
+LTARGET static inline VR LFN(vsqrt)(VR v) {
+    VR r;
+    for (int l = 0; l < LW; ++l) r[l] = SQRT(v[l]);
+    return r;
+}
+#define DT VR
+#define DM VM
+#define DSUF LSUF
+#define DATTR LTARGET
+#define DZERO ((VR){0})
+#define DMZERO ((VM){0})
+#define DSEL(m, a, b) LFN(vsel)((m), (a), (b))
+#define DSELM(m, a, b) (((m) & (a)) | (~(m) & (b)))
+#define DNOT(m) (~(m))
+#define DSQRT(v) LFN(vsqrt)(v)
+#include "_gd_dogleg.h"
+#undef DT
+#undef DM
+#undef DSUF
+#undef DATTR
+#undef DZERO
+#undef DMZERO
+#undef DSEL
+#undef DSELM
+#undef DNOT
+#undef DSQRT
+
+/* Start pair b in lane l */
+LTARGET static void LFN(start_lane)(const FN(posed_t) *J, LFN(lanes_t) *L, LFN(dogleg_t) *D,
+                                    int l, int64_t b, const REAL *Rj, REAL *scratch,
+                                    FN(posed_pair_t) *Q) {
+    const double *prm = J->prm;
+    FN(posed_begin)(J, b, Rj, scratch, Q);
+    for (int q = 0; q < 3; ++q) {
+        D->x[q][l] = D->xe[q][l] = Q->PS.x[q];
+        D->d[q][l] = Q->PS.d[q];
+    }
+    D->it[l] = 0;
+    D->max_it[l] = (IREAL)FN(direct_budget)(prm);
+    D->tol[l] = (REAL)prm[P_TOL];
+    D->phase[l] = DOGLEG_FIRST;
+    D->small_newton[l] = 0;
+    LFN(load_lane)(L, l, Q);
+}
+
+/* Pairs [lo, hi) of a posed batch; scratch: 5 n_max per lane; vec: 3 (n_i + n_j) + 2 n_max
+ * vectors, aligned to 64 bytes; Rj the shared environment rotation. */
 LTARGET static void LFN(run_posed_lanes)(const FN(posed_t) *J, int64_t lo, int64_t hi,
                                          const REAL *Rj, REAL *scratch, REAL *vec) {
     const double *prm = J->prm;
-    const int64_t n_max = J->n_max, direct = FN(direct_budget)(prm);
-    const REAL tol = (REAL)prm[P_TOL];
+    const int64_t n_max = J->n_max;
     LFN(lanes_t) L;
     L.n_i = J->n_i;
     L.n_j = J->n_j;
@@ -136,44 +182,42 @@ LTARGET static void LFN(run_posed_lanes)(const FN(posed_t) *J, int64_t lo, int64
         L.e2_j = b.p_int - 2;
     }
     FN(posed_pair_t) Q[LW];
-    FN(dogleg_t) D[LW];
-    int active[LW], n_active = 0;
+    LFN(dogleg_t) D;
+    LFN(dogleg_out_t) out;
+    memset(&D, 0, sizeof D);
+    memset(&out, 0, sizeof out);
+    VM live = {0};
+    int n_live = 0;
     int64_t next = lo;
-    for (int l = 0; l < LW; ++l) {
-        active[l] = next < hi;
-        if (!active[l]) continue;
-        FN(posed_begin)(J, next++, Rj, scratch + 5 * n_max * l, &Q[l]);
-        FN(dogleg_start)(&D[l], Q[l].PS.x, direct, tol);
-        LFN(load_lane)(&L, l, &Q[l]);
-        ++n_active;
+    for (int l = 0; l < LW && next < hi; ++l) {
+        LFN(start_lane)(J, &L, &D, l, next++, Rj, scratch + 5 * n_max * l, &Q[l]);
+        live[l] = -1;
+        ++n_live;
     }
-    while (n_active) {
-        VR x[3], xj[3], si[3], sj[3], Hi[6], Hj[6];
-        for (int l = 0; l < LW; ++l)
-            for (int q = 0; q < 3; ++q) x[q][l] = active[l] ? D[l].xe[q] : 0;
-        for (int q = 0; q < 3; ++q) xj[q] = -x[q];
-        LFN(support)(L.Vi, L.n_i, L.p_i, L.r_min_i, L.e2_i, x, L.A, L.RP, si, Hi);
+    while (n_live) {
+        VR xj[3], si[3], sj[3], Hi[6], Hj[6], yr[3], Hs[6];
+        for (int q = 0; q < 3; ++q) xj[q] = -D.xe[q];
+        LFN(support)(L.Vi, L.n_i, L.p_i, L.r_min_i, L.e2_i, D.xe, L.A, L.RP, si, Hi);
         LFN(support)(L.Vj, L.n_j, L.p_j, L.r_min_j, L.e2_j, xj, L.A, L.RP, sj, Hj);
+        for (int q = 0; q < 3; ++q) yr[q] = si[q] - sj[q];
+        for (int q = 0; q < 6; ++q) Hs[q] = Hi[q] + Hj[q];
+        const VM stop = LFN(dogleg_step)(&D, live, yr, Hs, si, sj, prm, &out);
         for (int l = 0; l < LW; ++l) {
-            if (!active[l]) continue;
-            REAL yr[3], Hs[6], s_i[3], s_j[3];
+            if (!stop[l]) continue;
+            FN(pairsolve_t) *PS = &Q[l].PS;
             for (int q = 0; q < 3; ++q) {
-                s_i[q] = si[q][l];
-                s_j[q] = sj[q][l];
-                yr[q] = s_i[q] - s_j[q];
+                PS->x[q] = D.x[q][l];
+                PS->P.s_i[q] = D.s_i[q][l];
+                PS->P.s_j[q] = D.s_j[q][l];
             }
-            for (int q = 0; q < 6; ++q) Hs[q] = Hi[q][l] + Hj[q][l];
-            FN(outcome_t) out;
-            if (!FN(dogleg_step)(&D[l], &Q[l].PS.P, yr, Hs, s_i, s_j, prm, &out)) continue;
-            for (int q = 0; q < 3; ++q) Q[l].PS.x[q] = D[l].x[q];
-            FN(posed_end)(J, &Q[l], out);
+            FN(outcome_t) o = {out.sig[l], out.res[l], (int64_t)out.it[l],
+                               (int64_t)out.status[l]};
+            FN(posed_end)(J, &Q[l], o);
             if (next < hi) {
-                FN(posed_begin)(J, next++, Rj, scratch + 5 * n_max * l, &Q[l]);
-                FN(dogleg_start)(&D[l], Q[l].PS.x, direct, tol);
-                LFN(load_lane)(&L, l, &Q[l]);
+                LFN(start_lane)(J, &L, &D, l, next++, Rj, scratch + 5 * n_max * l, &Q[l]);
             } else {
-                active[l] = 0;
-                --n_active;
+                live[l] = 0;
+                --n_live;
             }
         }
     }
