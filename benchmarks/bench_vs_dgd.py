@@ -35,6 +35,8 @@ from _results import write_results
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CXXFLAGS = ["-O3", "-DNDEBUG", "-std=c++17", "-fno-math-errno"]
+#: DGD is built twice: portable (as torchgpe's kernels are) and for this CPU
+NATIVE = ["-march=native"]
 
 
 def inradius(body) -> float:
@@ -67,9 +69,10 @@ def write_poses(path, box, hexa, pose_i, pose_j, p):
         fh.writelines(" ".join(repr(float(x)) for x in row) + "\n" for row in rows)
 
 
-def build_harness(dgd_include: str, eigen_include: str, out_dir: str) -> str:
-    exe = os.path.join(out_dir, "bench_vs_dgd_harness")
-    cmd = [os.environ.get("CXX", "g++"), *CXXFLAGS, f"-I{dgd_include}", f"-I{eigen_include}",
+def build_harness(dgd_include: str, eigen_include: str, out_dir: str, extra=()) -> str:
+    exe = os.path.join(out_dir, "bench_vs_dgd_harness" + "".join(extra).replace("=", "_"))
+    cmd = [os.environ.get("CXX", "g++"), *CXXFLAGS, *extra, f"-I{dgd_include}",
+           f"-I{eigen_include}",
            os.path.join(HERE, "bench_vs_dgd", "harness.cc"), "-o", exe]
     subprocess.run(cmd, check=True)
     return exe
@@ -185,6 +188,8 @@ def main():
     work = tempfile.mkdtemp()
     try:
         exe = build_harness(args.dgd_include, args.eigen_include, work) if have_dgd else None
+        exe_native = (build_harness(args.dgd_include, args.eigen_include, work, NATIVE)
+                      if have_dgd else None)
         rows = []
         for p in args.p:
             box, hexa, pose_i, pose_j = make_problem(args.batch, torch.float64, float(p))
@@ -195,32 +200,45 @@ def main():
                 poses = os.path.join(work, f"poses_p{p}.txt")
                 write_poses(poses, box, hexa, pose_i, pose_j, p)
                 times, stats, dgd_sigma = run_dgd(exe, poses, args.passes)
+                times_n, stats_n, _ = run_dgd(exe_native, poses, args.passes)
                 trn, cp = (times["trn"], times["trn_grad"]), (times["cp"], times["cp_grad"])
+                trn_n = (times_n["trn"], times_n["trn_grad"])
+                cp_n = (times_n["cp"], times_n["cp_grad"])
                 rel = np.abs(sigma - dgd_sigma) / np.abs(dgd_sigma)
-                rows.append(dict(p=p, solver="DGD trust-region Newton, identical smooth body",
-                                 forward_us=trn[0], derivatives_us=trn[1], full_us=float("nan"),
-                                 ratio_to_dgd_trn=1.0, iterations=stats["trn_iterations"],
-                                 converged=stats["trn_optimal"] / args.batch,
-                                 max_rel_diff=float("nan"), median_rel_diff=float("nan")))
-                rows.append(dict(p=p, solver="DGD cutting plane, sharp polytope",
-                                 forward_us=cp[0], derivatives_us=cp[1], full_us=float("nan"),
-                                 ratio_to_dgd_trn=cp[1] / trn[1], iterations=float("nan"),
-                                 converged=float("nan"), max_rel_diff=float("nan"),
-                                 median_rel_diff=float("nan")))
+                nan = float("nan")
+                for tag, t_trn, t_cp, st in (("", trn, cp, stats),
+                                             (", -march=native", trn_n, cp_n, stats_n)):
+                    rows.append(dict(p=p, solver="DGD trust-region Newton, identical smooth "
+                                                 "body" + tag,
+                                     forward_us=t_trn[0], derivatives_us=t_trn[1], full_us=nan,
+                                     ratio_to_dgd_trn=t_trn[1] / trn[1],
+                                     ratio_to_native=t_trn[1] / trn_n[1],
+                                     iterations=st["trn_iterations"],
+                                     converged=st["trn_optimal"] / args.batch,
+                                     max_rel_diff=nan, median_rel_diff=nan))
+                for tag, t_cp in (("", cp), (", -march=native", cp_n)):
+                    rows.append(dict(p=p, solver="DGD cutting plane, sharp polytope" + tag,
+                                     forward_us=t_cp[0], derivatives_us=t_cp[1], full_us=nan,
+                                     ratio_to_dgd_trn=t_cp[1] / trn[1],
+                                     ratio_to_native=t_cp[1] / trn_n[1], iterations=nan,
+                                     converged=nan, max_rel_diff=nan, median_rel_diff=nan))
             rows.append(dict(p=p, solver="torchgpe (batched call)", forward_us=fwd,
                              derivatives_us=pose_b, full_us=full_b,
                              ratio_to_dgd_trn=pose_b / trn[1] if trn else float("nan"),
+                             ratio_to_native=pose_b / trn_n[1] if trn else float("nan"),
                              iterations=iters, converged=conv,
                              max_rel_diff=float(rel.max()) if trn else float("nan"),
                              median_rel_diff=float(np.median(rel)) if trn else float("nan")))
-            for r in rows[-3 if trn else -1:]:
+            for r in rows[-5 if trn else -1:]:
                 print(f"p={p:4d} {r['solver']:48s} fwd {r['forward_us']:7.3f} us  "
                       f"+derivatives {r['derivatives_us']:7.3f} us  full {r['full_us']:7.3f} us  "
                       f"/ DGD TRN {r['ratio_to_dgd_trn']:.2f}  max rel diff "
                       f"{r['max_rel_diff']:.1e}", flush=True)
             if trn:
-                print(f"p={p:4d} torchgpe forward / DGD cutting plane forward: {fwd / cp[0]:.2f}; "
-                      f"with vertex and p gradients / DGD TRN: {full_b / trn[1]:.2f}")
+                print(f"p={p:4d} torchgpe forward / DGD cutting plane forward: {fwd / cp[0]:.2f} "
+                      f"({fwd / cp_n[0]:.2f} native); with vertex and p gradients / DGD TRN: "
+                      f"{full_b / trn[1]:.2f} ({full_b / trn_n[1]:.2f} native); pose "
+                      f"derivatives / DGD TRN native: {pose_b / trn_n[1]:.2f}")
     finally:
         shutil.rmtree(work, ignore_errors=True)
     triv, one, one_fwd = bench_one_pair(20.0, 3 * args.min_time)
@@ -240,12 +258,15 @@ def main():
                  "`f(pose_i, pose_j).sum().backward()` for both functions, timed in "
                  "alternating rounds in the same run (median of the rounds' medians).")
     flags = " ".join(CXXFLAGS)
+    from torchgpe.contact._kernel import lane_width
+    lanes = lane_width(torch.float64)
     write_results(
         args.out, "bench_vs_dgd" + ("_quick" if args.quick else ""), rows,
         [("p", "p", "d"), ("solver", "solver", "s"), ("forward us/pair", "forward_us", ".2f"),
          ("+ pose derivatives us/pair", "derivatives_us", ".2f"),
          ("+ vertex and p gradients us/pair", "full_us", ".2f"),
          ("/ DGD TRN (with derivatives)", "ratio_to_dgd_trn", ".2f"),
+         ("/ DGD TRN -march=native", "ratio_to_native", ".2f"),
          ("iterations", "iterations", ".1f"), ("converged", "converged", ".4f"),
          ("max rel. diff. of sigma to DGD TRN", "max_rel_diff", ".1e"),
          ("median", "median_rel_diff", ".1e")],
@@ -255,8 +276,11 @@ def main():
                  f"{args.passes} passes; its derivatives: GdGradient (sigma to both rigid-body "
                  "motions). torchgpe: one batched call; derivatives: the backward of sigma to "
                  "both poses (and, last column, to both vertex sets and p). Flags: harness "
-                 f"`{flags}` with Eigen; torchgpe's kernels `-O3 -std=c99 -fno-math-errno` "
-                 "(setup.py).")
+                 f"`{flags}` with Eigen, and again with `{' '.join(NATIVE)}` (the rows so "
+                 "marked); torchgpe's kernels `-O3 -std=c99 -fno-math-errno "
+                 "-ffp-contract=off` (setup.py), solving "
+                 + (f"{lanes} pairs at a time in vector lanes (the widest this CPU has, "
+                    "chosen at run time)." if lanes else "one pair at a time.")),
 
 
 if __name__ == "__main__":

@@ -1118,7 +1118,7 @@ static void FN(support_vjp)(const FN(body_t) *b, const REAL *xl, REAL h, const R
         if (gp) {
             const REAL wl = w[k] * lu[k];
             for (int q = 0; q < 3; ++q) m[q] += wl * v[q];
-            L += wl * EXP(lu[k]);
+            L += wl * (w[k] / e[k]); /* u = w / e */
         }
     }
     if (gp) *gp += FN(dot)(g, m) - pm1 / b->p * L * sg;
