@@ -35,6 +35,11 @@ static void FN(set_p)(FN(body_t) *b, REAL p) {
     b->p_int = (p == (REAL)(int64_t)p && p <= MAX_INT_POWER) ? (int64_t)p : 0;
 }
 
+/* set_p unless b has that p already (a body whose p is NaN has none yet) */
+static inline void FN(keep_p)(FN(body_t) *b, REAL p) {
+    if (!(b->p == p)) FN(set_p)(b, p);
+}
+
 /* Support point s (3) and ds/dx H (6: 00 01 02 11 12 22) of a centred body at direction
  * x. Optionally the per-vertex terms w = u^(p-1), e = u^(p-2) (w_out, e_out) and
  * lu = log u (lu_out; only the p gradient needs it), 0 where inactive. Returns h, or 0
@@ -508,8 +513,8 @@ static void FN(solve_begin)(FN(pairsolve_t) *PS, const REAL *Ri, const REAL *Rj,
     P->bi.n = n_i;
     P->bj.V = Vj_i;
     P->bj.n = n_j;
-    FN(set_p)(&P->bi, p_i);
-    FN(set_p)(&P->bj, p_j);
+    FN(keep_p)(&P->bi, p_i); /* (a lane or loop that solves pair after pair keeps P) */
+    FN(keep_p)(&P->bj, p_j);
     PS->p_i = p_i;
     PS->p_j = p_j;
     P->a = scratch;
@@ -538,8 +543,8 @@ static void FN(solve_end)(FN(pairsolve_t) *PS, FN(outcome_t) o, const REAL *Ri,
     const REAL *Rij = PS->Rij, *x = PS->x;
     o = FN(continue_in_p)(P, PS->x, o, prm);
     /* restore the bodies' own p (continuation clamps them) */
-    FN(set_p)(&P->bi, PS->p_i);
-    FN(set_p)(&P->bj, PS->p_j);
+    FN(keep_p)(&P->bi, PS->p_i);
+    FN(keep_p)(&P->bj, PS->p_j);
     FN(mv)(Ri, x, S->x);
 #ifdef TG_CERTIFY_IN_DOUBLE
     /* a float solution counts as converged only if eq. 7 holds in double too (float
@@ -583,6 +588,7 @@ static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const 
                           int terms, REAL *w_i, REAL *e_i, REAL *lu_i, REAL *w_j, REAL *e_j,
                           REAL *lu_j, FN(sol_t) *S) {
     FN(pairsolve_t) PS;
+    PS.P.bi.p = PS.P.bj.p = NAN;
     FN(solve_begin)(&PS, Ri, Rj, dh, Vi, n_i, p_i, Vj, n_j, p_j, x0, scratch, n_max);
     FN(outcome_t) o = FN(dogleg)(&PS.P, PS.x, FN(direct_budget)(prm), (REAL)prm[P_TOL], prm);
     FN(solve_end)(&PS, o, Ri, Rj, dh, Vj, prm, terms, w_i, e_i, lu_i, w_j, e_j, lu_j, S);
@@ -908,8 +914,9 @@ static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) 
         *failed = 1;
         return;
     }
+    FN(posed_pair_t) Q;
+    Q.PS.P.bi.p = Q.PS.P.bj.p = NAN;
     for (int64_t b = lo; b < hi; ++b) {
-        FN(posed_pair_t) Q;
         FN(posed_begin)(J, b, Rj, scratch, &Q);
         FN(outcome_t) o = FN(dogleg)(&Q.PS.P, Q.PS.x, FN(direct_budget)(J->prm),
                                      (REAL)J->prm[P_TOL], J->prm);
@@ -1162,6 +1169,8 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
     REAL *w_j = lu_i + n_i, *e_j = w_j + n_j, *lu_j = e_j + n_j;
     const int64_t conv = (int64_t)J->prm[P_ST_CONVERGED], per = m_i * m_j;
     static const REAL zero3[3] = {0, 0, 0};
+    FN(body_t) bi, bj;
+    bi.p = bj.p = NAN;
     /* With the cotangent of sigma alone the support's Hessian drops out: the adjoint of
      * the normal is then a multiple of x, and H x = 0 (s is 0-homogeneous); so with the
      * forward's arms no support is evaluated unless a body's own gradient needs its
@@ -1182,13 +1191,12 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
             REAL Ri[9], cw_i[3], cw_j[3], dh[3], dist;
             FN(pair_frame)(X, Xj, J->c_i + 3 * a, J->c_j + 3 * c, Rj, J->deg2, Ri, cw_i, cw_j,
                            dh, &dist);
-            FN(body_t) bi, bj;
             bi.V = J->V_i + 3 * n_i * a;
             bi.n = n_i;
             bj.V = J->V_j + 3 * n_j * c;
             bj.n = n_j;
-            FN(set_p)(&bi, J->p_i[a]);
-            FN(set_p)(&bj, J->p_j[c]);
+            FN(keep_p)(&bi, J->p_i[a]);
+            FN(keep_p)(&bj, J->p_j[c]);
             const REAL *x = J->x + 3 * b;
             const REAL sigma = J->sigma[b], sig = sigma / dist;
             REAL xl_i[3], xl_j[3], s_i[3], s_j[3], Hi[6], Hj[6], a_i[3], a_j[3], y[3];

@@ -182,6 +182,7 @@ LTARGET static void LFN(run_posed_lanes)(const FN(posed_t) *J, int64_t lo, int64
         L.e2_j = b.p_int - 2;
     }
     FN(posed_pair_t) Q[LW];
+    for (int l = 0; l < LW; ++l) Q[l].PS.P.bi.p = Q[l].PS.P.bj.p = NAN;
     LFN(dogleg_t) D;
     LFN(dogleg_out_t) out;
     memset(&D, 0, sizeof D);
