@@ -556,9 +556,10 @@ def test_lane_widths_follow_the_mode():
 @pytest.mark.parametrize("name", ["pairs", "float32", "needle-high-p", "compounds",
                                   "compounds-capped", "compounds-warm"])
 def test_lanes_give_the_one_pair_results_bit_for_bit(name):
-    """Every output, status, iteration count and residual, and the posed kernel's tangents,
-    with the pairs solved in 16-byte lanes, in the widest lanes and one at a time: equal
-    bit for bit (a pair's result does not depend on the lanes beside it)."""
+    """Every output, status, iteration count and residual, the posed kernel's tangents and
+    the flat solve's outputs, with the pairs solved in 16-byte lanes, in the widest lanes
+    and one at a time: equal bit for bit (a pair's result does not depend on the lanes
+    beside it)."""
     from torchgpe.contact.growth_distance import growth_distance_tangent
     geom_i, pose_i, geom_j, pose_j, kw = _lane_case(name, make_generator(90))
     dX = torch.randn(pose_i.shape[:-1] + (2, 7), generator=make_generator(91),
@@ -568,8 +569,10 @@ def test_lanes_give_the_one_pair_results_bit_for_bit(name):
         with _lanes(mode), torch.no_grad():
             r = tg.growth_distance(geom_i, pose_i, geom_j, pose_j, **kw)
             _, *tangents = growth_distance_tangent(geom_i, pose_i, dX, geom_j, pose_j, **kw)
+            with general_kernel_path():  # the flat solve (tg_gd_solve)
+                flat = tg.growth_distance(geom_i, pose_i, geom_j, pose_j, **kw)
         runs[mode] = [getattr(r, f) for f in FIELDS + ("status", "iterations", "residual")]
-        runs[mode] += tangents
+        runs[mode] += tangents + [getattr(flat, f) for f in FIELDS + ("status", "iterations")]
     for mode in (1, 2):
         for a, b in zip(runs[0], runs[mode]):
             assert torch.equal(a, b)

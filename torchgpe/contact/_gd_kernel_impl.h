@@ -581,19 +581,6 @@ static void FN(solve_end)(FN(pairsolve_t) *PS, FN(outcome_t) o, const REAL *Ri,
     FN(congruence)(Ri, Ainv_l, S->Ainv);
 }
 
-/* Solve one pair (solve_begin's arguments, then solve_end's). */
-static void FN(solve_one)(const REAL *Ri, const REAL *Rj, const REAL *dh, const REAL *Vi,
-                          int64_t n_i, REAL p_i, const REAL *Vj, int64_t n_j, REAL p_j,
-                          const REAL *x0, REAL *scratch, int64_t n_max, const double *prm,
-                          int terms, REAL *w_i, REAL *e_i, REAL *lu_i, REAL *w_j, REAL *e_j,
-                          REAL *lu_j, FN(sol_t) *S) {
-    FN(pairsolve_t) PS;
-    PS.P.bi.p = PS.P.bj.p = NAN;
-    FN(solve_begin)(&PS, Ri, Rj, dh, Vi, n_i, p_i, Vj, n_j, p_j, x0, scratch, n_max);
-    FN(outcome_t) o = FN(dogleg)(&PS.P, PS.x, FN(direct_budget)(prm), (REAL)prm[P_TOL], prm);
-    FN(solve_end)(&PS, o, Ri, Rj, dh, Vj, prm, terms, w_i, e_i, lu_i, w_j, e_j, lu_j, S);
-}
-
 /* ---- threads: a range function over [lo, hi) run on up to nthreads threads */
 typedef void (*FN(range_fn))(const void *ctx, int64_t lo, int64_t hi, int *failed);
 typedef struct {
@@ -631,49 +618,6 @@ static int64_t FN(parallel_for)(FN(range_fn) fn, const void *ctx, int64_t B, int
         failed |= tasks[k].failed;
     }
     return failed ? -1 : 0;
-}
-
-static void FN(run)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
-    const FN(job_t) *J = (const FN(job_t) *)ctx;
-    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(J->n_max > 0 ? J->n_max : 1));
-    if (!scratch) {
-        *failed = 1;
-        return;
-    }
-    for (int64_t b = lo; b < hi; ++b) {
-        const int terms = J->y != 0;
-        FN(sol_t) S;
-        FN(solve_one)(J->R_i + 9 * b, J->R_j + 9 * b, J->dhat + 3 * b,
-                      J->V_i + J->V_i_stride * b, J->n_i, J->p_i[J->p_i_stride * b],
-                      J->V_j + J->V_j_stride * b, J->n_j, J->p_j[J->p_j_stride * b],
-                      J->x0 ? J->x0 + 3 * b : 0, scratch, J->n_max, J->prm, terms,
-                      terms ? J->w_i + J->n_i * b : 0, terms ? J->e_i + J->n_i * b : 0,
-                      terms ? J->lu_i + J->n_i * b : 0, terms ? J->w_j + J->n_j * b : 0,
-                      terms ? J->e_j + J->n_j * b : 0, terms ? J->lu_j + J->n_j * b : 0, &S);
-        for (int q = 0; q < 3; ++q) {
-            J->x[3 * b + q] = S.x[q];
-            J->arm_i[3 * b + q] = S.a_i[q];
-            J->arm_j[3 * b + q] = S.a_j[q];
-        }
-        J->sig[b] = S.sig;
-        J->res[b] = S.res;
-        J->iters[b] = S.it;
-        J->status[b] = S.status;
-        if (!terms) continue;
-        for (int q = 0; q < 6; ++q) J->Ainv[6 * b + q] = S.Ainv[q];
-        for (int q = 0; q < 3; ++q) {
-            J->y[3 * b + q] = S.a_i[q] - S.a_j[q];
-            J->xl_i[3 * b + q] = S.xl_i[q];
-            J->xl_j[3 * b + q] = S.xl_j[q];
-            J->s_i[3 * b + q] = S.s_i[q];
-            J->s_j[3 * b + q] = S.s_j[q];
-        }
-        J->h_i[b] = S.h_i;
-        J->h_j[b] = S.h_j;
-        FN(sym6_to_full)(S.H_i, J->H_i + 9 * b);
-        FN(sym6_to_full)(S.H_j, J->H_j + 9 * b);
-    }
-    free(scratch);
 }
 
 /* ---- posed batches: object poses (and their tangents) against one environment pose */
@@ -843,6 +787,78 @@ static void FN(posed_end)(const FN(posed_t) *J, FN(posed_pair_t) *Q, FN(outcome_
     }
 }
 
+/* ---- flat batches (tg_gd_solve): pair b's set-up and finish */
+static void FN(run_begin)(const void *ctx, int64_t b, REAL *scratch, FN(posed_pair_t) *Q) {
+    const FN(job_t) *J = (const FN(job_t) *)ctx;
+    Q->b = b;
+    FN(solve_begin)(&Q->PS, J->R_i + 9 * b, J->R_j + 9 * b, J->dhat + 3 * b,
+                    J->V_i + J->V_i_stride * b, J->n_i, J->p_i[J->p_i_stride * b],
+                    J->V_j + J->V_j_stride * b, J->n_j, J->p_j[J->p_j_stride * b],
+                    J->x0 ? J->x0 + 3 * b : 0, scratch, J->n_max);
+}
+
+static void FN(run_end)(const void *ctx, FN(posed_pair_t) *Q, FN(outcome_t) o) {
+    const FN(job_t) *J = (const FN(job_t) *)ctx;
+    const int64_t b = Q->b;
+    const int terms = J->y != 0;
+    FN(sol_t) S;
+    FN(solve_end)(&Q->PS, o, J->R_i + 9 * b, J->R_j + 9 * b, J->dhat + 3 * b,
+                  J->V_j + J->V_j_stride * b, J->prm, terms,
+                  terms ? J->w_i + J->n_i * b : 0, terms ? J->e_i + J->n_i * b : 0,
+                  terms ? J->lu_i + J->n_i * b : 0, terms ? J->w_j + J->n_j * b : 0,
+                  terms ? J->e_j + J->n_j * b : 0, terms ? J->lu_j + J->n_j * b : 0, &S);
+    for (int q = 0; q < 3; ++q) {
+        J->x[3 * b + q] = S.x[q];
+        J->arm_i[3 * b + q] = S.a_i[q];
+        J->arm_j[3 * b + q] = S.a_j[q];
+    }
+    J->sig[b] = S.sig;
+    J->res[b] = S.res;
+    J->iters[b] = S.it;
+    J->status[b] = S.status;
+    if (!terms) return;
+    for (int q = 0; q < 6; ++q) J->Ainv[6 * b + q] = S.Ainv[q];
+    for (int q = 0; q < 3; ++q) {
+        J->y[3 * b + q] = S.a_i[q] - S.a_j[q];
+        J->xl_i[3 * b + q] = S.xl_i[q];
+        J->xl_j[3 * b + q] = S.xl_j[q];
+        J->s_i[3 * b + q] = S.s_i[q];
+        J->s_j[3 * b + q] = S.s_j[q];
+    }
+    J->h_i[b] = S.h_i;
+    J->h_j[b] = S.h_j;
+    FN(sym6_to_full)(S.H_i, J->H_i + 9 * b);
+    FN(sym6_to_full)(S.H_j, J->H_j + 9 * b);
+}
+
+/* a posed batch as the lanes' pair source: the job and the shared environment rotation */
+typedef struct {
+    const FN(posed_t) *J;
+    REAL Rj[9];
+} FN(posed_src_t);
+
+static void FN(posed_begin_src)(const void *ctx, int64_t b, REAL *scratch,
+                                FN(posed_pair_t) *Q) {
+    const FN(posed_src_t) *src = (const FN(posed_src_t) *)ctx;
+    FN(posed_begin)(src->J, b, src->Rj, scratch, Q);
+}
+
+static void FN(posed_end_src)(const void *ctx, FN(posed_pair_t) *Q, FN(outcome_t) o) {
+    FN(posed_end)(((const FN(posed_src_t) *)ctx)->J, Q, o);
+}
+
+/* A batch for the lanes: pairs [0, B) of a job, each set up by begin (its solve state to
+ * Q->PS) and finished by end, with n_i, n_j vertices (n_max the larger) and one exponent
+ * per body; prm the solver's parameters */
+typedef struct {
+    const void *job;
+    void (*begin)(const void *job, int64_t b, REAL *scratch, FN(posed_pair_t) *Q);
+    void (*end)(const void *job, FN(posed_pair_t) *Q, FN(outcome_t) o);
+    const double *prm;
+    int64_t n_i, n_j, n_max;
+    REAL p_i, p_j;
+} FN(lane_batch_t);
+
 /* ---- lock-step lanes (_gd_lanes.h): the vector width without and with AVX2 */
 #define LW LANES_BASE
 #define LSUF _base
@@ -861,13 +877,14 @@ static void FN(posed_end)(const FN(posed_t) *J, FN(posed_pair_t) *Q, FN(outcome_
 #undef LTARGET
 #endif
 
-/* Whether a posed batch may run in lanes: asked for (prm[P_LANES] 1: 16-byte vectors, 2:
- * the widest the CPU has), and one integral exponent (at least 3, r^p by squaring) for
- * every piece of each body */
-static int FN(lanes_usable)(const FN(posed_t) *J) {
-    if (!(J->prm[P_LANES] > 0)) return 0;
-    const REAL *ps[2] = {J->p_i, J->p_j};
-    const int64_t ms[2] = {J->m_i, J->m_j};
+/* Whether a batch may run in lanes: asked for (prm[P_LANES] 1: 16-byte vectors, 2: the
+ * widest the CPU has), and one integral exponent (at least 3, r^p by squaring) for every
+ * piece of each body (p_i, m_i values; likewise j) */
+static int FN(lanes_usable)(const double *prm, const REAL *p_i, int64_t m_i, const REAL *p_j,
+                            int64_t m_j) {
+    if (!(prm[P_LANES] > 0)) return 0;
+    const REAL *ps[2] = {p_i, p_j};
+    const int64_t ms[2] = {m_i, m_j};
     for (int body = 0; body < 2; ++body) {
         const REAL p = ps[body][0];
         if (!(p >= 3 && p <= MAX_INT_POWER && p == (REAL)(int64_t)p)) return 0;
@@ -877,39 +894,48 @@ static int FN(lanes_usable)(const FN(posed_t) *J) {
     return 1;
 }
 
-static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
-    const FN(posed_t) *J = (const FN(posed_t) *)ctx;
-    REAL Rj[9];
-    FN(quat_matrix)(J->Xj + 3, 0, Rj, 0);
-    const size_t n_max = (size_t)(J->n_max > 0 ? J->n_max : 1);
-    if (FN(lanes_usable)(J)) {
+/* Pairs [lo, hi) of a batch in lanes; returns 0, or -1 if a workspace could not be
+ * allocated */
+static int FN(run_lanes)(const FN(lane_batch_t) *B, int64_t lo, int64_t hi) {
 #ifdef TG_X86
-        const int wide = J->prm[P_LANES] > 1 && tg_cpu_avx2();
+    const int wide = B->prm[P_LANES] > 1 && tg_cpu_avx2();
 #else
-        const int wide = 0;
+    const int wide = 0;
 #endif
-        const size_t lw = wide ? LANES_AVX2 : LANES_BASE;
-        /* per lane: 5 n_max scratch; vectors: 3 (n_i + n_j) + 2 n_max, 64-byte aligned */
-        const size_t nvec = 3 * (size_t)(J->n_i + J->n_j) + 2 * n_max;
-        REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * n_max * lw);
-        char *raw = (char *)malloc(sizeof(REAL) * lw * nvec + 64);
-        if (!scratch || !raw) {
-            free(scratch);
-            free(raw);
-            *failed = 1;
-            return;
-        }
-        REAL *vec = (REAL *)(((uintptr_t)raw + 63) & ~(uintptr_t)63);
-#ifdef TG_X86
-        if (wide) CAT(FN(run_posed_lanes), _avx2)(J, lo, hi, Rj, scratch, vec);
-        else
-#endif
-            CAT(FN(run_posed_lanes), _base)(J, lo, hi, Rj, scratch, vec);
+    const size_t lw = wide ? LANES_AVX2 : LANES_BASE;
+    const size_t n_max = (size_t)(B->n_max > 0 ? B->n_max : 1);
+    /* per lane: 5 n_max scratch; vectors: 3 (n_i + n_j) + 2 n_max, 64-byte aligned */
+    const size_t nvec = 3 * (size_t)(B->n_i + B->n_j) + 2 * n_max;
+    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * n_max * lw);
+    char *raw = (char *)malloc(sizeof(REAL) * lw * nvec + 64);
+    if (!scratch || !raw) {
         free(scratch);
         free(raw);
+        return -1;
+    }
+    REAL *vec = (REAL *)(((uintptr_t)raw + 63) & ~(uintptr_t)63);
+#ifdef TG_X86
+    if (wide) CAT(FN(run_lanes), _avx2)(B, lo, hi, scratch, vec);
+    else
+#endif
+        CAT(FN(run_lanes), _base)(B, lo, hi, scratch, vec);
+    free(scratch);
+    free(raw);
+    return 0;
+}
+
+static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
+    const FN(posed_t) *J = (const FN(posed_t) *)ctx;
+    FN(posed_src_t) src;
+    src.J = J;
+    FN(quat_matrix)(J->Xj + 3, 0, src.Rj, 0);
+    if (FN(lanes_usable)(J->prm, J->p_i, J->m_i, J->p_j, J->m_j)) {
+        FN(lane_batch_t) B = {&src, FN(posed_begin_src), FN(posed_end_src), J->prm,
+                              J->n_i, J->n_j, J->n_max, J->p_i[0], J->p_j[0]};
+        if (FN(run_lanes)(&B, lo, hi)) *failed = 1;
         return;
     }
-    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * n_max);
+    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(J->n_max > 0 ? J->n_max : 1));
     if (!scratch) {
         *failed = 1;
         return;
@@ -917,10 +943,36 @@ static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) 
     FN(posed_pair_t) Q;
     Q.PS.P.bi.p = Q.PS.P.bj.p = NAN;
     for (int64_t b = lo; b < hi; ++b) {
-        FN(posed_begin)(J, b, Rj, scratch, &Q);
+        FN(posed_begin)(J, b, src.Rj, scratch, &Q);
         FN(outcome_t) o = FN(dogleg)(&Q.PS.P, Q.PS.x, FN(direct_budget)(J->prm),
                                      (REAL)J->prm[P_TOL], J->prm);
         FN(posed_end)(J, &Q, o);
+    }
+    free(scratch);
+}
+
+/* flat batches: per-pair exponents (p_stride 1) must all be one integral p for lanes */
+static void FN(run)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
+    const FN(job_t) *J = (const FN(job_t) *)ctx;
+    const int64_t m_i = J->p_i_stride ? hi : 1, m_j = J->p_j_stride ? hi : 1;
+    if (FN(lanes_usable)(J->prm, J->p_i, m_i, J->p_j, m_j)) {
+        FN(lane_batch_t) B = {J, FN(run_begin), FN(run_end), J->prm, J->n_i, J->n_j, J->n_max,
+                              J->p_i[0], J->p_j[0]};
+        if (FN(run_lanes)(&B, lo, hi)) *failed = 1;
+        return;
+    }
+    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(J->n_max > 0 ? J->n_max : 1));
+    if (!scratch) {
+        *failed = 1;
+        return;
+    }
+    FN(posed_pair_t) Q;
+    Q.PS.P.bi.p = Q.PS.P.bj.p = NAN;
+    for (int64_t b = lo; b < hi; ++b) {
+        FN(run_begin)(J, b, scratch, &Q);
+        FN(outcome_t) o = FN(dogleg)(&Q.PS.P, Q.PS.x, FN(direct_budget)(J->prm),
+                                     (REAL)J->prm[P_TOL], J->prm);
+        FN(run_end)(J, &Q, o);
     }
     free(scratch);
 }

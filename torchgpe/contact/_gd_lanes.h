@@ -1,4 +1,4 @@
-/* Lock-step solves of a posed batch, LW pairs at a time, one per lane of vector
+/* Lock-step solves of a batch of pairs, LW at a time, one per lane of vector
  * registers: the supports of all LW pairs' points are evaluated together, and the dogleg
  * (_gd_dogleg.h, the one-pair code for a vector type) steps all lanes at once. A lane
  * whose pair finishes takes the next pair, so lanes stay busy however many iterations
@@ -138,11 +138,11 @@ LTARGET static inline VR LFN(vsqrt)(VR v) {
 #undef DSQRT
 
 /* Start pair b in lane l */
-LTARGET static void LFN(start_lane)(const FN(posed_t) *J, LFN(lanes_t) *L, LFN(dogleg_t) *D,
-                                    int l, int64_t b, const REAL *Rj, REAL *scratch,
+LTARGET static void LFN(start_lane)(const FN(lane_batch_t) *B, LFN(lanes_t) *L,
+                                    LFN(dogleg_t) *D, int l, int64_t b, REAL *scratch,
                                     FN(posed_pair_t) *Q) {
-    const double *prm = J->prm;
-    FN(posed_begin)(J, b, Rj, scratch, Q);
+    const double *prm = B->prm;
+    B->begin(B->job, b, scratch, Q);
     for (int q = 0; q < 3; ++q) {
         D->x[q][l] = D->xe[q][l] = Q->PS.x[q];
         D->d[q][l] = Q->PS.d[q];
@@ -155,15 +155,15 @@ LTARGET static void LFN(start_lane)(const FN(posed_t) *J, LFN(lanes_t) *L, LFN(d
     LFN(load_lane)(L, l, Q);
 }
 
-/* Pairs [lo, hi) of a posed batch; scratch: 5 n_max per lane; vec: 3 (n_i + n_j) + 2 n_max
- * vectors, aligned to 64 bytes; Rj the shared environment rotation. */
-LTARGET static void LFN(run_posed_lanes)(const FN(posed_t) *J, int64_t lo, int64_t hi,
-                                         const REAL *Rj, REAL *scratch, REAL *vec) {
-    const double *prm = J->prm;
-    const int64_t n_max = J->n_max;
+/* Pairs [lo, hi) of a batch (FN(lane_batch_t)); scratch: 5 n_max per lane; vec: 3 (n_i +
+ * n_j) + 2 n_max vectors, aligned to 64 bytes. */
+LTARGET static void LFN(run_lanes)(const FN(lane_batch_t) *B, int64_t lo, int64_t hi,
+                                   REAL *scratch, REAL *vec) {
+    const double *prm = B->prm;
+    const int64_t n_max = B->n_max;
     LFN(lanes_t) L;
-    L.n_i = J->n_i;
-    L.n_j = J->n_j;
+    L.n_i = B->n_i;
+    L.n_j = B->n_j;
     L.Vi = (VR *)vec;
     L.Vj = L.Vi + 3 * L.n_i;
     L.A = L.Vj + 3 * L.n_j;
@@ -172,11 +172,11 @@ LTARGET static void LFN(run_posed_lanes)(const FN(posed_t) *J, int64_t lo, int64
     for (int64_t t = 0; t < 3 * (L.n_i + L.n_j); ++t) L.Vi[t] = zero; /* lanes never filled */
     {
         FN(body_t) b;
-        FN(set_p)(&b, J->p_i[0]);
+        FN(set_p)(&b, B->p_i);
         L.p_i = b.p;
         L.r_min_i = b.r_min;
         L.e2_i = b.p_int - 2;
-        FN(set_p)(&b, J->p_j[0]);
+        FN(set_p)(&b, B->p_j);
         L.p_j = b.p;
         L.r_min_j = b.r_min;
         L.e2_j = b.p_int - 2;
@@ -191,7 +191,7 @@ LTARGET static void LFN(run_posed_lanes)(const FN(posed_t) *J, int64_t lo, int64
     int n_live = 0;
     int64_t next = lo;
     for (int l = 0; l < LW && next < hi; ++l) {
-        LFN(start_lane)(J, &L, &D, l, next++, Rj, scratch + 5 * n_max * l, &Q[l]);
+        LFN(start_lane)(B, &L, &D, l, next++, scratch + 5 * n_max * l, &Q[l]);
         live[l] = -1;
         ++n_live;
     }
@@ -213,9 +213,9 @@ LTARGET static void LFN(run_posed_lanes)(const FN(posed_t) *J, int64_t lo, int64
             }
             FN(outcome_t) o = {out.sig[l], out.res[l], (int64_t)out.it[l],
                                (int64_t)out.status[l]};
-            FN(posed_end)(J, &Q[l], o);
+            B->end(B->job, &Q[l], o);
             if (next < hi) {
-                LFN(start_lane)(J, &L, &D, l, next++, Rj, scratch + 5 * n_max * l, &Q[l]);
+                LFN(start_lane)(B, &L, &D, l, next++, scratch + 5 * n_max * l, &Q[l]);
             } else {
                 live[l] = 0;
                 --n_live;
