@@ -5,7 +5,8 @@
  * pairs' points together. Every branch of the scalar algorithm is computed and selected
  * per element, so that a lane does exactly what one pair alone does, bit for bit.
  *
- * Included by _gd_kernel_impl.h with these set: DT (value type), DM (mask type: the
+ * Included by _gd_kernel_impl.h and _gd_lanes.h with these set (and undefined at the
+ * end): DT (value type), DM (mask type: the
  * integer type or vector of a comparison of DTs), DSUF (name suffix), DATTR (function
  * attributes), DZERO / DMZERO (zero DT / DM), DSEL(m, a, b) and DSELM(m, a, b) (a
  * where m, else b, for DT and for DM), DNOT(m), DSQRT(v).
@@ -41,14 +42,9 @@ DATTR static inline void DFN(smv)(const DT *S, const DT *x, DT *y) {
     y[2] = S[2] * x[0] + S[4] * x[1] + S[5] * x[2];
 }
 
-/* (A + lam x x^T)^-1, lam = max(trace(A)/3, tiny) (FN(bordered_inverse)); returns the
+/* inverse of a symmetric 3x3 S (00 01 02 11 12 22) by its adjugate; returns the
  * determinant */
-DATTR static inline DT DFN(bordered_inverse)(const DT *A, const DT *x, DT *inv) {
-    const DT tiny = DZERO + TINY;
-    DT lam = (A[0] + A[3] + A[5]) / 3;
-    lam = DSEL(lam >= tiny, lam, tiny);
-    DT S[6] = {A[0] + lam * x[0] * x[0], A[1] + lam * x[0] * x[1], A[2] + lam * x[0] * x[2],
-               A[3] + lam * x[1] * x[1], A[4] + lam * x[1] * x[2], A[5] + lam * x[2] * x[2]};
+DATTR static inline DT DFN(sym_inv)(const DT *S, DT *inv) {
     DT c[6];
     c[0] = S[3] * S[5] - S[4] * S[4];
     c[1] = S[2] * S[4] - S[1] * S[5];
@@ -59,6 +55,16 @@ DATTR static inline DT DFN(bordered_inverse)(const DT *A, const DT *x, DT *inv) 
     DT det = S[0] * c[0] + S[1] * c[1] + S[2] * c[2];
     for (int q = 0; q < 6; ++q) inv[q] = c[q] / det;
     return det;
+}
+
+/* (A + lam x x^T)^-1, lam = max(trace(A)/3, tiny); returns the determinant */
+DATTR static inline DT DFN(bordered_inverse)(const DT *A, const DT *x, DT *inv) {
+    const DT tiny = DZERO + TINY;
+    DT lam = (A[0] + A[3] + A[5]) / 3;
+    lam = DSEL(lam >= tiny, lam, tiny);
+    DT S[6] = {A[0] + lam * x[0] * x[0], A[1] + lam * x[0] * x[1], A[2] + lam * x[0] * x[2],
+               A[3] + lam * x[1] * x[1], A[4] + lam * x[1] * x[2], A[5] + lam * x[2] * x[2]};
+    return DFN(sym_inv)(S, inv);
 }
 
 /* y, A, F at (x, t) from raw terms (y_raw, Hs); returns |F|^2 */
@@ -239,3 +245,13 @@ DATTR static DM DFN(dogleg_step)(DFN(dogleg_t) *D, DM live, const DT *yr, const 
 
 #undef DFN
 #undef DFIN
+#undef DT
+#undef DM
+#undef DSUF
+#undef DATTR
+#undef DZERO
+#undef DMZERO
+#undef DSEL
+#undef DSELM
+#undef DNOT
+#undef DSQRT

@@ -156,28 +156,6 @@ static void FN(congruence)(const REAL *R, const REAL *S, REAL *out) {
         out[q] = Ta[0] * Rb[0] + Ta[1] * Rb[1] + Ta[2] * Rb[2];
     }
 }
-/* inverse of a symmetric 3x3 (adjugate); returns the determinant */
-static REAL FN(sym_inv)(const REAL *S, REAL *inv) {
-    REAL c[6];
-    c[0] = S[3] * S[5] - S[4] * S[4];
-    c[1] = S[2] * S[4] - S[1] * S[5];
-    c[2] = S[1] * S[4] - S[2] * S[3];
-    c[3] = S[0] * S[5] - S[2] * S[2];
-    c[4] = S[1] * S[2] - S[0] * S[4];
-    c[5] = S[0] * S[3] - S[1] * S[1];
-    REAL det = S[0] * c[0] + S[1] * c[1] + S[2] * c[2];
-    for (int q = 0; q < 6; ++q) inv[q] = c[q] / det;
-    return det;
-}
-/* (A + lam x x^T)^-1, lam = max(trace(A)/3, tiny); returns the determinant */
-static REAL FN(bordered_inverse)(const REAL *A, const REAL *x, REAL *inv) {
-    REAL lam = (A[0] + A[3] + A[5]) / 3;
-    if (!(lam >= TINY)) lam = TINY;
-    REAL S[6] = {A[0] + lam * x[0] * x[0], A[1] + lam * x[0] * x[1], A[2] + lam * x[0] * x[2],
-                 A[3] + lam * x[1] * x[1], A[4] + lam * x[1] * x[2], A[5] + lam * x[2] * x[2]};
-    return FN(sym_inv)(S, inv);
-}
-
 /* ---- the residual in body i's frame */
 typedef struct {
     const REAL *d;   /* (3) R_i^T dhat */
@@ -213,16 +191,6 @@ typedef struct {
 #define DNOT(m) (!(m))
 #define DSQRT(v) SQRT(v)
 #include "_gd_dogleg.h"
-#undef DT
-#undef DM
-#undef DSUF
-#undef DATTR
-#undef DZERO
-#undef DMZERO
-#undef DSEL
-#undef DSELM
-#undef DNOT
-#undef DSQRT
 #define DOGLEG_ONE(name) CAT(FN(name), _one)
 
 /* Trust-region dogleg on eq. 7 from the unit x (3, updated in place); the support points
@@ -260,7 +228,7 @@ static void FN(ellipsoid_guess)(FN(pair_t) *P, REAL *x) {
         for (int q = 0; q < 6; ++q) S[q] /= (REAL)b->n;
     }
     for (int q = 0; q < 6; ++q) Q[q] = Si[q] + Sj[q];
-    FN(sym_inv)(Q, Qinv);
+    DOGLEG_ONE(sym_inv)(Q, Qinv);
     FN(smv)(Qinv, P->d, x);
     REAL n = SQRT(FN(dot)(x, x));
     if (isfinite(n) && n > 0) {
@@ -577,7 +545,7 @@ static void FN(solve_end)(FN(pairsolve_t) *PS, FN(outcome_t) o, const REAL *Ri,
     REAL Hc[6], A[6], Ainv_l[6];
     FN(congruence)(Rij, S->H_j, Hc);
     for (int q = 0; q < 6; ++q) A[q] = o.sig * (S->H_i[q] + Hc[q]);
-    FN(bordered_inverse)(A, x, Ainv_l);
+    DOGLEG_ONE(bordered_inverse)(A, x, Ainv_l);
     FN(congruence)(Ri, Ainv_l, S->Ainv);
 }
 
@@ -924,57 +892,43 @@ static int FN(run_lanes)(const FN(lane_batch_t) *B, int64_t lo, int64_t hi) {
     return 0;
 }
 
+/* Pairs [lo, hi) of a batch: in lanes where they may run so, else one at a time; returns
+ * 0, or -1 if a workspace could not be allocated */
+static int FN(run_batch)(const FN(lane_batch_t) *B, int64_t lo, int64_t hi, int lanes) {
+    if (lanes) return FN(run_lanes)(B, lo, hi);
+    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(B->n_max > 0 ? B->n_max : 1));
+    if (!scratch) return -1;
+    FN(posed_pair_t) Q;
+    Q.PS.P.bi.p = Q.PS.P.bj.p = NAN;
+    for (int64_t b = lo; b < hi; ++b) {
+        B->begin(B->job, b, scratch, &Q);
+        FN(outcome_t) o = FN(dogleg)(&Q.PS.P, Q.PS.x, FN(direct_budget)(B->prm),
+                                     (REAL)B->prm[P_TOL], B->prm);
+        B->end(B->job, &Q, o);
+    }
+    free(scratch);
+    return 0;
+}
+
 static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(posed_t) *J = (const FN(posed_t) *)ctx;
     FN(posed_src_t) src;
     src.J = J;
     FN(quat_matrix)(J->Xj + 3, 0, src.Rj, 0);
-    if (FN(lanes_usable)(J->prm, J->p_i, J->m_i, J->p_j, J->m_j)) {
-        FN(lane_batch_t) B = {&src, FN(posed_begin_src), FN(posed_end_src), J->prm,
-                              J->n_i, J->n_j, J->n_max, J->p_i[0], J->p_j[0]};
-        if (FN(run_lanes)(&B, lo, hi)) *failed = 1;
-        return;
-    }
-    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(J->n_max > 0 ? J->n_max : 1));
-    if (!scratch) {
+    FN(lane_batch_t) B = {&src, FN(posed_begin_src), FN(posed_end_src), J->prm,
+                          J->n_i, J->n_j, J->n_max, J->p_i[0], J->p_j[0]};
+    if (FN(run_batch)(&B, lo, hi, FN(lanes_usable)(J->prm, J->p_i, J->m_i, J->p_j, J->m_j)))
         *failed = 1;
-        return;
-    }
-    FN(posed_pair_t) Q;
-    Q.PS.P.bi.p = Q.PS.P.bj.p = NAN;
-    for (int64_t b = lo; b < hi; ++b) {
-        FN(posed_begin)(J, b, src.Rj, scratch, &Q);
-        FN(outcome_t) o = FN(dogleg)(&Q.PS.P, Q.PS.x, FN(direct_budget)(J->prm),
-                                     (REAL)J->prm[P_TOL], J->prm);
-        FN(posed_end)(J, &Q, o);
-    }
-    free(scratch);
 }
 
 /* flat batches: per-pair exponents (p_stride 1) must all be one integral p for lanes */
 static void FN(run)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(job_t) *J = (const FN(job_t) *)ctx;
     const int64_t m_i = J->p_i_stride ? hi : 1, m_j = J->p_j_stride ? hi : 1;
-    if (FN(lanes_usable)(J->prm, J->p_i, m_i, J->p_j, m_j)) {
-        FN(lane_batch_t) B = {J, FN(run_begin), FN(run_end), J->prm, J->n_i, J->n_j, J->n_max,
-                              J->p_i[0], J->p_j[0]};
-        if (FN(run_lanes)(&B, lo, hi)) *failed = 1;
-        return;
-    }
-    REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(J->n_max > 0 ? J->n_max : 1));
-    if (!scratch) {
+    FN(lane_batch_t) B = {J, FN(run_begin), FN(run_end), J->prm, J->n_i, J->n_j, J->n_max,
+                          J->p_i[0], J->p_j[0]};
+    if (FN(run_batch)(&B, lo, hi, FN(lanes_usable)(J->prm, J->p_i, m_i, J->p_j, m_j)))
         *failed = 1;
-        return;
-    }
-    FN(posed_pair_t) Q;
-    Q.PS.P.bi.p = Q.PS.P.bj.p = NAN;
-    for (int64_t b = lo; b < hi; ++b) {
-        FN(run_begin)(J, b, scratch, &Q);
-        FN(outcome_t) o = FN(dogleg)(&Q.PS.P, Q.PS.x, FN(direct_budget)(J->prm),
-                                     (REAL)J->prm[P_TOL], J->prm);
-        FN(run_end)(J, &Q, o);
-    }
-    free(scratch);
 }
 
 /* tg_gd_posed over m_j slots per object pose, slot c of pose o being the environment piece
@@ -1284,7 +1238,7 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
                             Ri[r] * Rj[cc] + Ri[3 + r] * Rj[3 + cc] + Ri[6 + r] * Rj[6 + cc];
                 FN(congruence)(Rij, Hj, Hc);
                 for (int q = 0; q < 6; ++q) A[q] = sig * (Hi[q] + Hc[q]);
-                FN(bordered_inverse)(A, xl_i, Ainv_l);
+                DOGLEG_ONE(bordered_inverse)(A, xl_i, Ainv_l);
                 FN(congruence)(Ri, Ainv_l, Ainv);
             }
             /* output cotangents -> those of (x, sig, a_i, a_j) and of the centres */

@@ -126,16 +126,6 @@ LTARGET static inline VR LFN(vsqrt)(VR v) {
 #define DNOT(m) (~(m))
 #define DSQRT(v) LFN(vsqrt)(v)
 #include "_gd_dogleg.h"
-#undef DT
-#undef DM
-#undef DSUF
-#undef DATTR
-#undef DZERO
-#undef DMZERO
-#undef DSEL
-#undef DSELM
-#undef DNOT
-#undef DSQRT
 
 /* Start pair b in lane l */
 LTARGET static void LFN(start_lane)(const FN(lane_batch_t) *B, LFN(lanes_t) *L,
