@@ -12,6 +12,7 @@ says so with a warning). The library embeds a digest of its sources, so that a s
 import importlib.util
 
 from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
 
 # the loader itself (standard library only) names the sources and computes their digest,
 # so the build and the load-time check cannot disagree
@@ -21,8 +22,24 @@ _spec.loader.exec_module(kernels)
 SOURCES = [f"torchgpe/{name}" for name in kernels.SOURCES if name.endswith(".c")]
 HEADERS = [f"torchgpe/{name}" for name in kernels.SOURCES if name.endswith(".h")]
 
-setup(ext_modules=[Extension(
+
+
+class BuildWithOpenMP(build_ext):
+    """With OpenMP where the compiler has it: the growth-distance kernel's threads are then
+    the process's OpenMP threads (PyTorch's libgomp, already loaded), which would otherwise
+    spin beside them after every PyTorch operation. Without it, POSIX threads."""
+
+    def build_extension(self, ext):
+        try:
+            super().build_extension(ext)
+        except Exception:  # no OpenMP here: build again without it
+            ext.extra_compile_args = [a for a in ext.extra_compile_args if a != "-fopenmp"]
+            ext.extra_link_args = [a for a in ext.extra_link_args if a != "-fopenmp"]
+            super().build_extension(ext)
+
+
+setup(cmdclass={"build_ext": BuildWithOpenMP}, ext_modules=[Extension(
     "torchgpe._ckernels", sources=SOURCES, depends=HEADERS, optional=True,
     define_macros=[("TG_SOURCE_DIGEST", f'"{kernels.source_digest()}"')],
-    extra_compile_args=["-O3", "-std=c99", "-fno-math-errno", "-ffp-contract=off"],
-    libraries=["m", "pthread"])])
+    extra_compile_args=["-O3", "-std=c99", "-fno-math-errno", "-ffp-contract=off", "-fopenmp"],
+    extra_link_args=["-fopenmp"], libraries=["m", "pthread"])])

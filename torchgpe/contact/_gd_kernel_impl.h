@@ -564,27 +564,43 @@ static void *FN(task_main)(void *arg) {
     return 0;
 }
 
-/* Returns 0, or -1 if a workspace could not be allocated (a thread that does not start
- * has its share run on the calling thread). */
+/* [0, B) as nthreads ranges (fixed by B and nthreads alone, so that results do not depend
+ * on which thread runs which). With OpenMP the ranges run on the OpenMP threads of the
+ * process (PyTorch's, which then do not spin beside the kernel's own), each thread taking
+ * ranges t, t + team, ...; without it, on POSIX threads started here (a thread that does
+ * not start has its share run on the calling thread). Returns 0, or -1 if a workspace
+ * could not be allocated. */
 static int64_t FN(parallel_for)(FN(range_fn) fn, const void *ctx, int64_t B, int64_t nthreads) {
     if (nthreads > B / MIN_PAIRS_PER_THREAD) nthreads = B / MIN_PAIRS_PER_THREAD;
     if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
     if (nthreads < 1) nthreads = 1;
     FN(task_t) tasks[MAX_THREADS];
-    pthread_t th[MAX_THREADS];
-    int started[MAX_THREADS];
     for (int64_t k = 0; k < nthreads; ++k) {
         FN(task_t) t = {fn, ctx, B * k / nthreads, B * (k + 1) / nthreads, 0};
         tasks[k] = t;
-        started[k] = k > 0 && pthread_create(&th[k], 0, FN(task_main), &tasks[k]) == 0;
     }
+#ifdef _OPENMP
+    if (nthreads > 1) {
+#pragma omp parallel num_threads((int)nthreads)
+        {
+            const int64_t team = omp_get_num_threads(), t = omp_get_thread_num();
+            for (int64_t k = t; k < nthreads; k += team) FN(task_main)(&tasks[k]);
+        }
+    } else {
+        FN(task_main)(&tasks[0]);
+    }
+#else
+    pthread_t th[MAX_THREADS];
+    int started[MAX_THREADS];
+    for (int64_t k = 0; k < nthreads; ++k)
+        started[k] = k > 0 && pthread_create(&th[k], 0, FN(task_main), &tasks[k]) == 0;
     for (int64_t k = 0; k < nthreads; ++k)
         if (!started[k]) FN(task_main)(&tasks[k]);
-    int failed = 0;
-    for (int64_t k = 0; k < nthreads; ++k) {
+    for (int64_t k = 0; k < nthreads; ++k)
         if (started[k]) pthread_join(th[k], 0);
-        failed |= tasks[k].failed;
-    }
+#endif
+    int failed = 0;
+    for (int64_t k = 0; k < nthreads; ++k) failed |= tasks[k].failed;
     return failed ? -1 : 0;
 }
 
@@ -1186,6 +1202,10 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
     for (int64_t o = lo; o < hi; ++o) {
         const REAL *X = J->X + J->X_stride * o, *Xj = J->Xj + J->Xj_stride * o;
         REAL *gX = J->X_stride ? J->gX + 7 * o : aX, *gXj = J->Xj_stride ? J->gXj + 7 * o : aXj;
+        if (J->X_stride) /* each object's rows are zeroed by the thread that owns them */
+            for (int q = 0; q < 7; ++q) gX[q] = 0;
+        if (J->Xj_stride)
+            for (int q = 0; q < 7; ++q) gXj[q] = 0;
         REAL GRi[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0}, GRj[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
         REAL Rj[9];
         FN(quat_matrix)(Xj + 3, 0, Rj, 0);
@@ -1336,8 +1356,8 @@ int64_t FN(tg_gd_pairs_vjp)(int64_t Bo, int64_t nthreads, const double *prm, con
     int64_t rc = FN(pairs_setup)(Bo, X, X_stride, Xj, Xj_stride, m_i, n_i, V_i, o_i, p_i, m_j,
                                  n_j, V_j, o_j, p_j, deg_rel, &Vc, &deg2);
     if (rc) return rc;
-    if (gX) memset(gX, 0, sizeof(REAL) * 7 * (size_t)(X_stride ? Bo : 1));
-    if (gXj) memset(gXj, 0, sizeof(REAL) * 7 * (size_t)(Xj_stride ? Bo : 1));
+    if (gX && !X_stride) memset(gX, 0, sizeof(REAL) * 7); /* per-object rows: in the threads */
+    if (gXj && !Xj_stride) memset(gXj, 0, sizeof(REAL) * 7);
     if (gV_i) memset(gV_i, 0, sizeof(REAL) * 3 * (size_t)(m_i * n_i));
     if (gp_i) memset(gp_i, 0, sizeof(REAL) * (size_t)m_i);
     if (gV_j) memset(gV_j, 0, sizeof(REAL) * 3 * (size_t)(m_j * n_j));
@@ -1351,8 +1371,6 @@ int64_t FN(tg_gd_pairs_vjp)(int64_t Bo, int64_t nthreads, const double *prm, con
         free(Vc); free(tmpX); free(tmpXj);
         return -1;
     }
-    if (tmpX) memset(tmpX, 0, sizeof(REAL) * 7 * (size_t)Bo);
-    if (tmpXj) memset(tmpXj, 0, sizeof(REAL) * 7 * (size_t)Bo);
     /* the thread count parallel_for will use (it clamps the same way) */
     if (nthreads > Bo / MIN_PAIRS_PER_THREAD) nthreads = Bo / MIN_PAIRS_PER_THREAD;
     if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
