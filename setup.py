@@ -23,7 +23,6 @@ SOURCES = [f"torchgpe/{name}" for name in kernels.SOURCES if name.endswith(".c")
 HEADERS = [f"torchgpe/{name}" for name in kernels.SOURCES if name.endswith(".h")]
 
 
-
 class BuildWithOpenMP(build_ext):
     """With OpenMP where the compiler has it: the growth-distance kernel's threads are then
     the process's OpenMP threads (PyTorch's libgomp, already loaded), which would otherwise

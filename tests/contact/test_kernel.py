@@ -583,3 +583,29 @@ def test_lanes_give_the_one_pair_results_bit_for_bit(name):
         assert int((status == SolverStatus.DEGENERATE).sum()) == 1
     if name == "compounds-capped":
         assert bool((status == SolverStatus.MAX_ITERATIONS).any())
+
+
+@pytest.mark.parametrize("dtype", [F64, F32])
+def test_an_empty_batch_gives_empty_results_on_every_path(dtype):
+    """No pairs: empty values, empty gradients and tangents, on the one-call kernel and its
+    backward, the posed kernel and the general path (forward mode), with a compound too."""
+    from torchgpe.contact.growth_distance import growth_distance_tangent
+    box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0, learnable=True).to(dtype)
+    pair = tg.SupportCompound([tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0),
+                               tg.SupportGeometry.box([0.02, 0.03, 0.02], p=20.0)]).to(dtype)
+    none = torch.zeros(0, 7, dtype=dtype)
+    one = torch.tensor([0, 0, 0.2, 1, 0, 0, 0], dtype=dtype)
+    with torch.no_grad():
+        assert tg.growth_distance(box, none, box, none).sigma.shape == (0,)
+        assert tg.growth_distance(pair, none, box, one).point.shape == (0, 2, 3)
+    pose = none.clone().requires_grad_()
+    r = tg.growth_distance(box, pose, box, one)
+    (r.sigma.sum() + r.point.sum()).backward()
+    assert pose.grad.shape == (0, 7) and float(box.vertices.grad.abs().sum()) == 0
+    res, d_sigma, d_x, d_point = growth_distance_tangent(box, none, torch.zeros(0, 2, 7,
+                                                                              dtype=dtype),
+                                                         box, one)
+    assert res.sigma.shape == (0,) and d_sigma.shape == (0, 2) and d_point.shape == (0, 2, 3)
+    with torch.autograd.forward_ad.dual_level():
+        dual = torch.autograd.forward_ad.make_dual(none, torch.zeros_like(none))
+        assert tg.growth_distance(box, dual, box, one).sigma.shape == (0,)

@@ -571,6 +571,7 @@ static void *FN(task_main)(void *arg) {
  * not start has its share run on the calling thread). Returns 0, or -1 if a workspace
  * could not be allocated. */
 static int64_t FN(parallel_for)(FN(range_fn) fn, const void *ctx, int64_t B, int64_t nthreads) {
+    if (B <= 0) return 0; /* an empty batch: nothing to read or write */
     if (nthreads > B / MIN_PAIRS_PER_THREAD) nthreads = B / MIN_PAIRS_PER_THREAD;
     if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
     if (nthreads < 1) nthreads = 1;
@@ -671,18 +672,18 @@ static int FN(pair_frame)(const REAL *X, const REAL *Xj, const REAL *c_i, const 
     return degenerate;
 }
 
-/* One pair of a posed batch: its indices, its frame and its solve */
+/* One pair of a batch: its solve and, for a posed batch, its indices and frame */
 typedef struct {
     int64_t b, o, a, c;
     REAL Ri[9], Rj[9], cw_i[3], cw_j[3], dh[3], dist;
     int degenerate;
     FN(pairsolve_t) PS;
-} FN(posed_pair_t);
+} FN(batch_pair_t);
 
 /* Set up pair b of a posed batch (Rj: the shared environment rotation, used where
  * Xj_stride is 0) with its scratch (5 n_max). */
 static void FN(posed_begin)(const FN(posed_t) *J, int64_t b, const REAL *Rj, REAL *scratch,
-                            FN(posed_pair_t) *Q) {
+                            FN(batch_pair_t) *Q) {
     const int64_t per = J->m_i * J->m_j;
     const int64_t o = b / per, a = (b / J->m_j) % J->m_i, slot = b % J->m_j;
     const int64_t c = J->piece_j ? J->piece_j[(o % J->map_rows) * J->m_j + slot] : slot;
@@ -703,7 +704,7 @@ static void FN(posed_begin)(const FN(posed_t) *J, int64_t b, const REAL *Rj, REA
 
 /* Finish pair Q from its direct solve's outcome: the solution, the outputs and, with k
  * tangents, their directional derivatives. */
-static void FN(posed_end)(const FN(posed_t) *J, FN(posed_pair_t) *Q, FN(outcome_t) out) {
+static void FN(posed_end)(const FN(posed_t) *J, FN(batch_pair_t) *Q, FN(outcome_t) out) {
     const int64_t k = J->k, b = Q->b, o = Q->o, a = Q->a;
     const int64_t conv = (int64_t)J->prm[P_ST_CONVERGED];
     const REAL *X = J->X + J->X_stride * o;
@@ -772,7 +773,7 @@ static void FN(posed_end)(const FN(posed_t) *J, FN(posed_pair_t) *Q, FN(outcome_
 }
 
 /* ---- flat batches (tg_gd_solve): pair b's set-up and finish */
-static void FN(run_begin)(const void *ctx, int64_t b, REAL *scratch, FN(posed_pair_t) *Q) {
+static void FN(run_begin)(const void *ctx, int64_t b, REAL *scratch, FN(batch_pair_t) *Q) {
     const FN(job_t) *J = (const FN(job_t) *)ctx;
     Q->b = b;
     FN(solve_begin)(&Q->PS, J->R_i + 9 * b, J->R_j + 9 * b, J->dhat + 3 * b,
@@ -781,7 +782,7 @@ static void FN(run_begin)(const void *ctx, int64_t b, REAL *scratch, FN(posed_pa
                     J->x0 ? J->x0 + 3 * b : 0, scratch, J->n_max);
 }
 
-static void FN(run_end)(const void *ctx, FN(posed_pair_t) *Q, FN(outcome_t) o) {
+static void FN(run_end)(const void *ctx, FN(batch_pair_t) *Q, FN(outcome_t) o) {
     const FN(job_t) *J = (const FN(job_t) *)ctx;
     const int64_t b = Q->b;
     const int terms = J->y != 0;
@@ -822,12 +823,12 @@ typedef struct {
 } FN(posed_src_t);
 
 static void FN(posed_begin_src)(const void *ctx, int64_t b, REAL *scratch,
-                                FN(posed_pair_t) *Q) {
+                                FN(batch_pair_t) *Q) {
     const FN(posed_src_t) *src = (const FN(posed_src_t) *)ctx;
     FN(posed_begin)(src->J, b, src->Rj, scratch, Q);
 }
 
-static void FN(posed_end_src)(const void *ctx, FN(posed_pair_t) *Q, FN(outcome_t) o) {
+static void FN(posed_end_src)(const void *ctx, FN(batch_pair_t) *Q, FN(outcome_t) o) {
     FN(posed_end)(((const FN(posed_src_t) *)ctx)->J, Q, o);
 }
 
@@ -836,8 +837,8 @@ static void FN(posed_end_src)(const void *ctx, FN(posed_pair_t) *Q, FN(outcome_t
  * per body; prm the solver's parameters */
 typedef struct {
     const void *job;
-    void (*begin)(const void *job, int64_t b, REAL *scratch, FN(posed_pair_t) *Q);
-    void (*end)(const void *job, FN(posed_pair_t) *Q, FN(outcome_t) o);
+    void (*begin)(const void *job, int64_t b, REAL *scratch, FN(batch_pair_t) *Q);
+    void (*end)(const void *job, FN(batch_pair_t) *Q, FN(outcome_t) o);
     const double *prm;
     int64_t n_i, n_j, n_max;
     REAL p_i, p_j;
@@ -914,7 +915,7 @@ static int FN(run_batch)(const FN(lane_batch_t) *B, int64_t lo, int64_t hi, int 
     if (lanes) return FN(run_lanes)(B, lo, hi);
     REAL *scratch = (REAL *)malloc(sizeof(REAL) * 5 * (size_t)(B->n_max > 0 ? B->n_max : 1));
     if (!scratch) return -1;
-    FN(posed_pair_t) Q;
+    FN(batch_pair_t) Q;
     Q.PS.P.bi.p = Q.PS.P.bj.p = NAN;
     for (int64_t b = lo; b < hi; ++b) {
         B->begin(B->job, b, scratch, &Q);
@@ -937,14 +938,14 @@ static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) 
         *failed = 1;
 }
 
-/* flat batches: per-pair exponents (p_stride 1) must all be one integral p for lanes */
+/* flat batches: lanes where the range's pairs have one integral p per body */
 static void FN(run)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(job_t) *J = (const FN(job_t) *)ctx;
-    const int64_t m_i = J->p_i_stride ? hi : 1, m_j = J->p_j_stride ? hi : 1;
+    const REAL *p_i = J->p_i + J->p_i_stride * lo, *p_j = J->p_j + J->p_j_stride * lo;
+    const int64_t m_i = J->p_i_stride ? hi - lo : 1, m_j = J->p_j_stride ? hi - lo : 1;
     FN(lane_batch_t) B = {J, FN(run_begin), FN(run_end), J->prm, J->n_i, J->n_j, J->n_max,
-                          J->p_i[0], J->p_j[0]};
-    if (FN(run_batch)(&B, lo, hi, FN(lanes_usable)(J->prm, J->p_i, m_i, J->p_j, m_j)))
-        *failed = 1;
+                          p_i[0], p_j[0]};
+    if (FN(run_batch)(&B, lo, hi, FN(lanes_usable)(J->prm, p_i, m_i, p_j, m_j))) *failed = 1;
 }
 
 /* tg_gd_posed over m_j slots per object pose, slot c of pose o being the environment piece
@@ -1365,8 +1366,8 @@ int64_t FN(tg_gd_pairs_vjp)(int64_t Bo, int64_t nthreads, const double *prm, con
     /* per-object pose gradients that are not wanted go to a scrap row per object: keep
      * them real buffers so that the range function needs no tests */
     REAL *tmpX = 0, *tmpXj = 0;
-    if (!gX && X_stride) tmpX = (REAL *)malloc(sizeof(REAL) * 7 * (size_t)Bo);
-    if (!gXj && Xj_stride) tmpXj = (REAL *)malloc(sizeof(REAL) * 7 * (size_t)Bo);
+    if (!gX && X_stride) tmpX = (REAL *)malloc(sizeof(REAL) * 7 * (size_t)(Bo > 0 ? Bo : 1));
+    if (!gXj && Xj_stride) tmpXj = (REAL *)malloc(sizeof(REAL) * 7 * (size_t)(Bo > 0 ? Bo : 1));
     if ((!gX && X_stride && !tmpX) || (!gXj && Xj_stride && !tmpXj)) {
         free(Vc); free(tmpX); free(tmpXj);
         return -1;

@@ -103,7 +103,7 @@ typedef struct {
 } LFN(lanes_t);
 
 /* Put pair Q's vertices (body j's in the frame of i) in lane l */
-LTARGET static void LFN(load_lane)(LFN(lanes_t) *L, int l, const FN(posed_pair_t) *Q) {
+LTARGET static void LFN(load_lane)(LFN(lanes_t) *L, int l, const FN(batch_pair_t) *Q) {
     const REAL *Vi = Q->PS.P.bi.V, *Vj = Q->PS.P.bj.V;
     for (int64_t t = 0; t < 3 * L->n_i; ++t) L->Vi[t][l] = Vi[t];
     for (int64_t t = 0; t < 3 * L->n_j; ++t) L->Vj[t][l] = Vj[t];
@@ -130,7 +130,7 @@ LTARGET static inline VR LFN(vsqrt)(VR v) {
 /* Start pair b in lane l */
 LTARGET static void LFN(start_lane)(const FN(lane_batch_t) *B, LFN(lanes_t) *L,
                                     LFN(dogleg_t) *D, int l, int64_t b, REAL *scratch,
-                                    FN(posed_pair_t) *Q) {
+                                    FN(batch_pair_t) *Q) {
     const double *prm = B->prm;
     B->begin(B->job, b, scratch, Q);
     for (int q = 0; q < 3; ++q) {
@@ -171,7 +171,7 @@ LTARGET static void LFN(run_lanes)(const FN(lane_batch_t) *B, int64_t lo, int64_
         L.r_min_j = b.r_min;
         L.e2_j = b.p_int - 2;
     }
-    FN(posed_pair_t) Q[LW];
+    FN(batch_pair_t) Q[LW];
     for (int l = 0; l < LW; ++l) Q[l].PS.P.bi.p = Q[l].PS.P.bj.p = NAN;
     LFN(dogleg_t) D;
     LFN(dogleg_out_t) out;
