@@ -161,7 +161,7 @@ typedef struct {
     const REAL *d;   /* (3) R_i^T dhat */
     FN(body_t) bi, bj; /* both in the frame of i: bj's vertices are R_i^T R_j V_j */
     REAL *a, *rp;    /* scratch (n_max) */
-    REAL s_i[3], s_j[3]; /* the support points at the dogleg's current x (raw_y's) */
+    REAL s_i[3], s_j[3]; /* the support points at the solve's normal (set by its end) */
 } FN(pair_t);
 
 /* raw y = s_i(x) - s_j(-x) and H_i + H_j (frame i); the support points s_i(x) and
@@ -618,6 +618,7 @@ typedef struct {
     const int64_t *piece_j;
     int64_t map_rows;
     REAL *arms; /* (B, 6) the world arms a_i, a_j at the solution, or NULL */
+    REAL Rj[9]; /* the rotation of Xj's first pose (every pair's where Xj_stride is 0) */
 } FN(posed_t);
 
 /* R of the quaternion q (w, x, y, z; any nonzero norm) and, with dq, its tangent dR */
@@ -680,10 +681,9 @@ typedef struct {
     FN(pairsolve_t) PS;
 } FN(batch_pair_t);
 
-/* Set up pair b of a posed batch (Rj: the shared environment rotation, used where
- * Xj_stride is 0) with its scratch (5 n_max). */
-static void FN(posed_begin)(const FN(posed_t) *J, int64_t b, const REAL *Rj, REAL *scratch,
-                            FN(batch_pair_t) *Q) {
+/* Set up pair b of a posed batch (a FN(posed_t)) with its scratch (5 n_max). */
+static void FN(posed_begin)(const void *ctx, int64_t b, REAL *scratch, FN(batch_pair_t) *Q) {
+    const FN(posed_t) *J = (const FN(posed_t) *)ctx;
     const int64_t per = J->m_i * J->m_j;
     const int64_t o = b / per, a = (b / J->m_j) % J->m_i, slot = b % J->m_j;
     const int64_t c = J->piece_j ? J->piece_j[(o % J->map_rows) * J->m_j + slot] : slot;
@@ -694,7 +694,7 @@ static void FN(posed_begin)(const FN(posed_t) *J, int64_t b, const REAL *Rj, REA
     Q->c = c;
     if (J->Xj_stride) FN(quat_matrix)(Xj + 3, 0, Q->Rj, 0);
     else
-        for (int q = 0; q < 9; ++q) Q->Rj[q] = Rj[q];
+        for (int q = 0; q < 9; ++q) Q->Rj[q] = J->Rj[q];
     Q->degenerate = FN(pair_frame)(X, Xj, J->c_i + 3 * a, J->c_j + 3 * c, Q->Rj, J->deg2,
                                    Q->Ri, Q->cw_i, Q->cw_j, Q->dh, &Q->dist);
     FN(solve_begin)(&Q->PS, Q->Ri, Q->Rj, Q->dh, J->V_i + 3 * J->n_i * a, J->n_i, J->p_i[a],
@@ -704,7 +704,8 @@ static void FN(posed_begin)(const FN(posed_t) *J, int64_t b, const REAL *Rj, REA
 
 /* Finish pair Q from its direct solve's outcome: the solution, the outputs and, with k
  * tangents, their directional derivatives. */
-static void FN(posed_end)(const FN(posed_t) *J, FN(batch_pair_t) *Q, FN(outcome_t) out) {
+static void FN(posed_end)(const void *ctx, FN(batch_pair_t) *Q, FN(outcome_t) out) {
+    const FN(posed_t) *J = (const FN(posed_t) *)ctx;
     const int64_t k = J->k, b = Q->b, o = Q->o, a = Q->a;
     const int64_t conv = (int64_t)J->prm[P_ST_CONVERGED];
     const REAL *X = J->X + J->X_stride * o;
@@ -816,22 +817,6 @@ static void FN(run_end)(const void *ctx, FN(batch_pair_t) *Q, FN(outcome_t) o) {
     FN(sym6_to_full)(S.H_j, J->H_j + 9 * b);
 }
 
-/* a posed batch as the lanes' pair source: the job and the shared environment rotation */
-typedef struct {
-    const FN(posed_t) *J;
-    REAL Rj[9];
-} FN(posed_src_t);
-
-static void FN(posed_begin_src)(const void *ctx, int64_t b, REAL *scratch,
-                                FN(batch_pair_t) *Q) {
-    const FN(posed_src_t) *src = (const FN(posed_src_t) *)ctx;
-    FN(posed_begin)(src->J, b, src->Rj, scratch, Q);
-}
-
-static void FN(posed_end_src)(const void *ctx, FN(batch_pair_t) *Q, FN(outcome_t) o) {
-    FN(posed_end)(((const FN(posed_src_t) *)ctx)->J, Q, o);
-}
-
 /* A batch for the lanes: pairs [0, B) of a job, each set up by begin (its solve state to
  * Q->PS) and finished by end, with n_i, n_j vertices (n_max the larger) and one exponent
  * per body; prm the solver's parameters */
@@ -929,10 +914,7 @@ static int FN(run_batch)(const FN(lane_batch_t) *B, int64_t lo, int64_t hi, int 
 
 static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(posed_t) *J = (const FN(posed_t) *)ctx;
-    FN(posed_src_t) src;
-    src.J = J;
-    FN(quat_matrix)(J->Xj + 3, 0, src.Rj, 0);
-    FN(lane_batch_t) B = {&src, FN(posed_begin_src), FN(posed_end_src), J->prm,
+    FN(lane_batch_t) B = {J, FN(posed_begin), FN(posed_end), J->prm,
                           J->n_i, J->n_j, J->n_max, J->p_i[0], J->p_j[0]};
     if (FN(run_batch)(&B, lo, hi, FN(lanes_usable)(J->prm, J->p_i, J->m_i, J->p_j, J->m_j)))
         *failed = 1;
@@ -964,6 +946,7 @@ int64_t FN(tg_gd_posed_mapped)(int64_t Bo, int64_t nthreads, const double *prm, 
                        c_i, Xj, V_j, p_j, c_j, x0, 7, 0, (REAL)deg2, sigma, x, point, wit_i,
                        wit_j, res, d_sigma, d_x, d_point, iters, status, piece_j,
                        map_rows > 0 ? map_rows : 1, 0};
+    FN(quat_matrix)(Xj + 3, 0, job.Rj, 0); /* (Xj: one pose) */
     return FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
 }
 
@@ -1102,6 +1085,7 @@ int64_t FN(tg_gd_pairs)(int64_t Bo, int64_t nthreads, const double *prm, const R
                        c_i, Xj, Vc + 3 * m_i * n_i, p_j, c_j, x0, X_stride, Xj_stride, deg2,
                        sigma, x, point, wit_i, wit_j, res, 0, 0, 0, iters, status, 0, 1,
                        arms};
+    if (Bo > 0) FN(quat_matrix)(Xj + 3, 0, job.Rj, 0); /* (no pose to read in an empty batch) */
     rc = FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
     free(Vc);
     return rc;
