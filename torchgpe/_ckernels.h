@@ -20,6 +20,8 @@
 
 /* the Levenberg-Marquardt estimator (estimation/estimator.py) */
 #define TG_LM_MAX_PARAMETERS 16 /* xi's length on the compiled path */
+#define TG_LM_OUT_OF_MEMORY -1  /* tg_lm_solve: a workspace could not be allocated */
+#define TG_LM_BAD_SIZE -2       /* tg_lm_solve: a buffer's size disagrees with num_parameters */
 #define TG_LM_LAMBDA_MIN 1e-12
 #define TG_LM_LAMBDA_MAX 1e10
 #define TG_LM_MIN_SHRINK 0.3333333333333333 /* Nielsen's damping update */
@@ -69,16 +71,22 @@ typedef struct {
     int64_t *gd_status, *force_status;
 } tg_model_out_t;
 
-/* A PoseOffset (estimation/parameterization.py) and the estimator's options. */
+/* A PoseOffset (estimation/parameterization.py) and the estimator's options. Every
+ * buffer comes with its number of elements (0 for NULL), which tg_lm_solve checks against
+ * num_parameters (n): nominal 7, basis 6 n, factors num_factors >= 1, max_step, lower and
+ * upper n or 0, prior_mean P n or 0, prior_sqrt_precision n n or 0 (with prior_mean). */
 typedef struct {
     int64_t num_parameters;
     const double *nominal, *basis;
+    int64_t nominal_size, basis_size;
     int64_t max_iterations;
     double tol, step_tol, damping;
     int64_t num_factors;
     const double *factors, *max_step, *lower, *upper;
+    int64_t max_step_size, lower_size, upper_size;
     int64_t drop_starts;
     const double *prior_mean, *prior_sqrt_precision;
+    int64_t prior_mean_size, prior_sqrt_precision_size;
 } tg_lm_options_t;
 
 /* The outputs of tg_lm_solve (per start). */

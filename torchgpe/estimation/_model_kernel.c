@@ -702,12 +702,29 @@ static int64_t complete_step(const lm_t *L, int64_t e, const double *t_cost,
  * prior_mean (P, n) and prior_sqrt_precision (n, n), or NULL: a PriorTerm, whose cost,
  * J^T J and J^T r join the model's (the residuals written out are the model's only).
  * out->jacobian, or NULL: the model's residual Jacobian at every start's final xi.
- * Returns 0, or -1 where a workspace could not be allocated (or n is out of range). */
+ * Returns 0, TG_LM_OUT_OF_MEMORY where a workspace could not be allocated, or
+ * TG_LM_BAD_SIZE, before anything is read, where n is out of range or a buffer's size
+ * (tg_lm_options_t) disagrees with it. */
+static int lm_sizes_ok(const tg_lm_options_t *opt, int64_t P) {
+    const int64_t n = opt->num_parameters;
+    if (n < 1 || n > TG_LM_MAX_PARAMETERS) return 0;
+    if (!opt->nominal || opt->nominal_size != 7 || !opt->basis || opt->basis_size != 6 * n)
+        return 0;
+    if (!opt->factors || opt->num_factors < 1) return 0;
+    if (opt->max_step_size != (opt->max_step ? n : 0)) return 0;
+    if (opt->lower_size != (opt->lower ? n : 0) || opt->upper_size != (opt->upper ? n : 0))
+        return 0;
+    if (!opt->lower != !opt->upper) return 0;
+    if (opt->prior_mean_size != (opt->prior_mean ? P * n : 0)) return 0;
+    if (opt->prior_sqrt_precision_size != (opt->prior_mean ? n * n : 0)) return 0;
+    return !opt->prior_mean || opt->prior_sqrt_precision;
+}
+
 int64_t tg_lm_solve(const tg_model_t *M, const tg_lm_options_t *opt, int64_t P, int64_t S,
                     int64_t T, const double *F, const tg_steps_t *steps, double *xi,
                     const tg_lm_out_t *out) {
+    if (!lm_sizes_ok(opt, P)) return TG_LM_BAD_SIZE;
     const int n = (int)opt->num_parameters;
-    if (n < 1 || n > TG_LM_MAX_PARAMETERS) return -1;
     const int64_t C = opt->num_factors, nr = M->num_readings;
     const int64_t E = P * S, m = M->m_i * M->m_j, R = T * (nr + m), EC = E * C;
     const double *prior_mean = opt->prior_mean, *prior_U = opt->prior_sqrt_precision;
@@ -726,7 +743,7 @@ int64_t tg_lm_solve(const tg_model_t *M, const tg_lm_options_t *opt, int64_t P, 
     if (!work || !iw) {
         free(work);
         free(iw);
-        return -1;
+        return TG_LM_OUT_OF_MEMORY;
     }
     double *J = work, *lam = J + E * R * n, *nu = lam + E, *gain = nu + E, *cost = gain + E;
     double *Jtr_all = cost + E, *JtJs = Jtr_all + E * n;

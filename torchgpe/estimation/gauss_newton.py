@@ -103,7 +103,7 @@ class GaussNewtonEstimator(nn.Module):
         check_int("max_iterations", max_iterations, 1)
         if not (tol > 0 and step_tol > 0 and damping > 0):
             raise ValueError("tol, step_tol and damping must be positive")
-        self.model, self.prior = model, check_prior(prior, model.num_parameters)
+        self.model, self.prior = model, check_prior(prior, model.num_parameters, model.dtype)
         self.num_starts, self.max_iterations = int(num_starts), int(max_iterations)
         self.tol, self.step_tol, self.damping = float(tol), float(step_tol), float(damping)
         self.include_center = bool(include_center)
@@ -230,19 +230,35 @@ class GaussNewtonEstimator(nn.Module):
                                  f"{tuple(term.sqrt_precision.shape)}")
             prior_mean = term.mean.detach().to(f64).expand(P, n).contiguous()
             prior_U = term.sqrt_precision.to(f64).contiguous()
+        if xi.shape[-1] != param.num_parameters:
+            raise ValueError(f"xi0 has {xi.shape[-1]} parameters, the model's "
+                             f"parameterization {param.num_parameters}")
+
+        def size(t):
+            return 0 if t is None else t.numel()
+
         options = _kernels.STRUCTS["tg_lm_options_t"](
             num_parameters=n, nominal=nominal.data_ptr(), basis=basis.data_ptr(),
+            nominal_size=nominal.numel(), basis_size=basis.numel(),
             max_iterations=self.max_iterations, tol=self.tol, step_tol=self.step_tol,
             damping=self.damping, num_factors=factors.numel(), factors=factors.data_ptr(),
             max_step=_ptr(max_step), lower=_ptr(lower), upper=_ptr(upper),
+            max_step_size=size(max_step), lower_size=size(lower), upper_size=size(upper),
             drop_starts=int(self.drop_starts), prior_mean=_ptr(prior_mean),
-            prior_sqrt_precision=_ptr(prior_U))
+            prior_sqrt_precision=_ptr(prior_U), prior_mean_size=size(prior_mean),
+            prior_sqrt_precision_size=size(prior_U))
         out = _kernels.STRUCTS["tg_lm_out_t"](*(_ptr(t) for t in (
             res, cost, forces, pred, gaps, normals, J, conv, iters, done)))
         _kernels.calls["lm_solve"] += 1
         rc = _kernels.library().tg_lm_solve(ctypes.byref(a["struct"]), ctypes.byref(options),
                                             P, S, T, F.data_ptr(), ctypes.byref(steps),
                                             xi.data_ptr(), ctypes.byref(out))
+        if rc == _kernels.CONSTANTS["TG_LM_BAD_SIZE"]:
+            raise ValueError(
+                f"the compiled estimator's buffers disagree with its {n} parameters: "
+                f"nominal {size(nominal)}, basis {tuple(basis.shape)}, max_step "
+                f"{size(max_step)}, bounds {size(lower)} and {size(upper)}, prior mean "
+                f"{size(prior_mean)} (expected 7, (6, {n}), {n} or 0 each, {P * n} or 0)")
         if rc != 0:
             raise MemoryError("the compiled estimator could not allocate its workspace")
         lead = batch + (S,)

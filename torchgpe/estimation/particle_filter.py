@@ -53,7 +53,7 @@ class ParticleFilterEstimator(nn.Module):
         self.broad_phase = bool(broad_phase)
         check_covariance_option(covariance)
         self.covariance = covariance
-        check_prior(prior, model.num_parameters)
+        check_prior(prior, model.num_parameters, model.dtype)
         check_int("num_particles", num_particles, 2)
         check_int("num_rounds", num_rounds, 1)
         if not (temperature > 0 and 0 < final_fraction <= 1):

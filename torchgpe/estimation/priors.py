@@ -20,14 +20,34 @@ def _as_box(name: str, value, dtype=torch.float64) -> torch.Tensor:
     return t
 
 
-def check_prior(prior, num_parameters: int):
-    """``prior``, a sampler ``(shape, generator, dtype) -> (..., n_xi)``, or a
-    ``TypeError`` (a ``(low, high)`` pair is not one: use ``uniform_prior(low, high)``)."""
+def check_prior(prior, num_parameters: int, dtype=torch.float64):
+    """``prior``, a sampler ``(shape, generator, dtype) -> (..., n_xi)`` that draws
+    ``num_parameters`` per sample, or a ``TypeError`` (a ``(low, high)`` pair is not one:
+    use ``uniform_prior(low, high)``) or a ``ValueError`` that names both sizes. It is
+    probed once, with a generator of its own (the global one is left as it was); a prior
+    with ``low`` / ``high`` bounds must have ``num_parameters`` of each too."""
     if not callable(prior):
         hint = (" (for a box, pass uniform_prior(low, high))"
                 if isinstance(prior, (tuple, list)) else "")
         raise TypeError(f"prior must be a callable sampler (shape, generator, dtype) -> "
                         f"(..., {num_parameters}), got {type(prior).__name__}{hint}")
+    try:
+        sample = prior((1,), torch.Generator().manual_seed(0), dtype)
+    except (RuntimeError, TypeError, ValueError) as err:
+        raise TypeError(f"prior must be a sampler (shape, generator, dtype) -> (..., "
+                        f"{num_parameters}); prior((1,), generator, {dtype}) raised "
+                        f"{type(err).__name__}: {err}") from err
+    if not torch.is_tensor(sample) or tuple(sample.shape) != (1, num_parameters):
+        got = (f"shape {tuple(sample.shape)}" if torch.is_tensor(sample)
+               else type(sample).__name__)
+        raise ValueError(f"prior must draw {num_parameters} parameters per sample (the "
+                         f"model's num_parameters): prior((1,), ...) gave {got}, expected "
+                         f"(1, {num_parameters})")
+    for name in ("low", "high"):
+        bound = getattr(prior, name, None)
+        if bound is not None and tuple(torch.as_tensor(bound).shape) != (num_parameters,):
+            raise ValueError(f"prior.{name} must have {num_parameters} entries (the model's "
+                             f"num_parameters), got shape {tuple(torch.as_tensor(bound).shape)}")
     return prior
 
 
