@@ -55,3 +55,51 @@ def test_the_compiled_estimator_checks_every_buffer_size(buffer):
     with pytest.raises(ValueError, match="disagree with its 3 parameters"):
         est(fp, gamma)
 
+
+
+# ------------------------------------------------------------ the remembered culled model
+def _estimate(model, fp, gamma, broad_phase, backend):
+    prior, bounds = tg.offset_prior([0.003, 0.003, 0.05])
+    est = tg.make_estimator(model, prior, bounds=bounds, broad_phase=broad_phase,
+                            backend=backend)
+    return est(fp, gamma, generator=torch.Generator().manual_seed(0)).xi
+
+
+def _grid_case():
+    from estimation.test_broad_phase import _data, _grid_model
+
+    model = _grid_model()
+    raised = _grid_model(environment_pose=torch.tensor([0, 0, 0.002, 1, 0, 0, 0], dtype=F64))
+    _, fp, gamma = _data(raised, batch=1)
+    return model, raised, fp, gamma
+
+
+@pytest.mark.parametrize("backend", ["auto", "torch"])
+@pytest.mark.parametrize("change", ["environment_pose", "parameterization", "sensor"])
+def test_the_culled_model_follows_the_live_model(backend, change):
+    model, raised, fp, gamma = _grid_case()
+    _estimate(model, fp, gamma, True, backend)  # remembers a culled model
+    if change == "environment_pose":
+        model.environment_pose = raised.environment_pose.clone()
+    elif change == "parameterization":
+        model.parameterization = tg.PlanarGraspOffset(
+            torch.tensor([0, 0, -0.052, 1, 0, 0, 0], dtype=F64))
+    else:
+        model.sensor = tg.WristForceTorqueSensor(
+            torch.tensor([0.0, 0.0, 0.003, 1.0, 0.0, 0.0, 0.0], dtype=F64))
+    culled = _estimate(model, fp, gamma, True, backend)
+    full = _estimate(model, fp, gamma, False, backend)
+    torch.testing.assert_close(culled, full, rtol=0, atol=1e-9)
+    if change == "environment_pose":  # and a fresh model agrees
+        torch.testing.assert_close(culled, _estimate(raised, fp, gamma, True, backend),
+                                   rtol=0, atol=1e-9)
+
+
+def test_the_culled_model_follows_a_dtype_change():
+    model, _, fp, gamma = _grid_case()
+    _estimate(model, fp, gamma, True, "auto")
+    model.float()
+    fresh = _grid_case()[0].float()
+    fp32, g32 = fp.float(), gamma.float()
+    torch.testing.assert_close(_estimate(model, fp32, g32, True, "torch"),
+                               _estimate(fresh, fp32, g32, True, "torch"), rtol=0, atol=0)

@@ -31,15 +31,19 @@ def _same_args(a, b):
 
 # --------------------------------------------------------------- the kernel-argument cache
 def _edit(model, route: str, factor: float):
-    """Scale one environment piece's vertices by ``factor`` along ``route``."""
+    """Scale one environment piece's vertices by ``factor`` about its growth centre (so
+    that the centre stays inside, however many edits) along ``route``."""
     piece = model.environment_geometry.pieces[0]
+    c = piece.center.detach().clone()
     if route == "data_mul":
-        piece.vertices.data.mul_(factor)
+        piece.vertices.data.sub_(c).mul_(factor).add_(c)
     elif route == "data_assign":
-        piece.vertices.data = piece.vertices.data * factor
+        piece.vertices.data = (piece.vertices.data - c) * factor + c
     elif route == "numpy_view":
         view = piece.vertices.numpy()
+        view -= c.numpy()
         view *= factor
+        view += c.numpy()
     elif route == "friction":
         model.force_layer.friction.data.mul_(factor)
     elif route == "center":

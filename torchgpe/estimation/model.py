@@ -421,33 +421,29 @@ class ContactModel(nn.Module):
         # each step: its kept pieces, then the first pieces it drops
         order = torch.argsort((~near).to(torch.int8), dim=-1, stable=True)
         piece_map = order[:, :slots].contiguous()
-        key = (tuple(piece_map.flatten().tolist()), piece_map.shape, _numbers(self), id(layer),
-               layer.on_failure, layer.solver, tuple(mu.tolist()), id(self.terms),
-               id(self.environment_geometry))
+        uniform = bool((mu == mu[0]).all())
+        key = (tuple(piece_map.flatten().tolist()), piece_map.shape, id(layer),
+               layer.on_failure, layer.solver, layer.smoothing, layer.regularization,
+               layer.max_iterations, layer.cone_solver, tuple(mu.tolist()), mu.dtype,
+               mu.device)
         cache = _CULLED.setdefault(self, {})
-        if key in cache:
-            return cache[key]
-        import copy
-
-        m_i = len(self.object_geometry)
-        new = copy.copy(self)
-        new._modules = dict(self._modules)
-        new._buffers = dict(self._buffers)
-        new._parameters = dict(self._parameters)
-        new.num_contacts = m_i * slots
-        sub = ContactForceLayer(
-            new.num_contacts, layer.n, float(mu[0]) if bool((mu == mu[0]).all())
-            else mu.reshape(m_i, n_env)[:, piece_map[0]].flatten().tolist(),
-            solver=layer.solver, smoothing=layer.smoothing,
-            regularization=layer.regularization, cone_solver=layer.cone_solver,
-            cone_solver_args=layer.cone_solver_args or None,
-            max_iterations=layer.max_iterations, on_failure=layer.on_failure)
-        sub.whitener = layer.whitener
-        new.force_layer = sub
-        new.piece_map = piece_map
-        cache.clear()  # one culled model per model at a time
-        cache[key] = new
-        return new
+        new = cache.get(key)
+        if new is None:
+            m_i = len(self.object_geometry)
+            sub = ContactForceLayer(
+                m_i * slots, layer.n, float(mu[0]) if uniform
+                else mu.reshape(m_i, n_env)[:, piece_map[0]].flatten().tolist(),
+                solver=layer.solver, smoothing=layer.smoothing,
+                regularization=layer.regularization, cone_solver=layer.cone_solver,
+                cone_solver_args=layer.cone_solver_args or None,
+                max_iterations=layer.max_iterations, on_failure=layer.on_failure)
+            sub.to(dtype=mu.dtype, device=mu.device)
+            new = nn.Module.__new__(type(self))
+            new.__dict__["_culled_layer"] = sub
+            new.__dict__["_culled_map"] = piece_map
+            cache.clear()  # one culled model per model at a time
+            cache[key] = new
+        return _follow(new, self)
 
     def check_data(self, frame_poses: torch.Tensor, gamma: torch.Tensor) -> None:
         """Validate ``frame_poses (..., T, d)`` and ``gamma (..., T, n)``.
@@ -813,6 +809,25 @@ def _as_box_pair(low, high, n: int, dtype):
 
 #: model -> {settings: its culled model}; weakly keyed
 _CULLED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _follow(culled: "ContactModel", live: "ContactModel") -> "ContactModel":
+    """``culled`` (one object per live model and piece map, so that what is remembered per
+    model, as the compiled arguments, is reused) made the live model's view again: every
+    attribute, body, buffer, sensor and parameterization as ``live`` holds them now, with
+    the culled force layer and piece map (:meth:`ContactModel.culled`)."""
+    sub, piece_map = culled.__dict__["_culled_layer"], culled.__dict__["_culled_map"]
+    state = dict(live.__dict__)
+    state["_modules"] = dict(live._modules, force_layer=sub)
+    state["_buffers"] = dict(live._buffers)
+    state["_parameters"] = dict(live._parameters)
+    state["_culled_layer"], state["_culled_map"] = sub, piece_map
+    state["piece_map"] = piece_map
+    state["num_contacts"] = sub.m
+    culled.__dict__.update(state)  # one C call: a thread using it sees old or new
+    layer = live.force_layer
+    sub.whitener = layer.whitener
+    return culled
 
 
 def _sources(model: ContactModel) -> list[torch.Tensor]:
