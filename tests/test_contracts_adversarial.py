@@ -103,3 +103,21 @@ def test_the_culled_model_follows_a_dtype_change():
     fp32, g32 = fp.float(), gamma.float()
     torch.testing.assert_close(_estimate(model, fp32, g32, True, "torch"),
                                _estimate(fresh, fp32, g32, True, "torch"), rtol=0, atol=0)
+
+
+# ------------------------------------------------------------------ guarded moves
+@pytest.mark.parametrize("start", [0.25, 0.2, 0.1234])
+def test_a_guarded_move_cannot_step_over_a_thin_part(start):
+    # a 1 mm pin moved up to 0.3 m onto a 2 mm plate: a scan of the travel steps over it
+    pin = tg.SupportGeometry.box([0.0005, 0.0005, 0.0005], p=100.0)
+    plate = tg.SupportGeometry.box([0.1, 0.1, 0.001], p=100.0)
+    grasp = tg.PlanarGraspOffset(torch.tensor([0, 0, -0.02, 1, 0, 0, 0], dtype=F64))
+    model = tg.ContactModel(pin, plate, grasp, tg.WristForceTorqueSensor())
+    fp = torch.tensor([[0.0, 0.0, start, 1, 0, 0, 0], [0.01, 0.0, start, 1, 0, 0, 0],
+                       [0.2, 0.0, start, 1, 0, 0, 0]], dtype=F64)  # the last one misses
+    sim = tg.simulate_readings(model, torch.zeros(3, dtype=F64), fp, approach=[0, 0, -1.0],
+                               travel=0.3, generator=torch.Generator().manual_seed(0))
+    assert sim.contacts[:, 0].tolist() == [True, True, False]
+    assert float(sim.gaps[:2].abs().max()) < 1e-9
+    assert bool((sim.gamma[:2].norm(dim=-1) > 0).all()) and float(sim.gamma[2].abs().max()) == 0
+    torch.testing.assert_close(sim.frame_poses[2], fp[2])  # no touch: where it was

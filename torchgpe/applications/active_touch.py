@@ -32,6 +32,7 @@ import torch
 from .._validation import as_tensor, check_float_tensor
 from ..estimation.derivatives import model_jacobian
 from ..estimation.model import ContactModel
+from ..estimation.readings import _first_contact
 from ..estimation.result import EstimationResult
 
 __all__ = ["TouchPlan", "plan_next_touch", "gaussian_belief"]
@@ -194,55 +195,6 @@ def _noise_rows(model: ContactModel, noise_std, dtype):
         raise ValueError(f"noise_std must be a number or {n} standard deviations > 0, got "
                          f"{std.tolist()}")
     return std.expand(n)
-
-
-@torch.no_grad()
-def _first_contact(model: ContactModel, xi, frames, direction, travel: float,
-                   iterations: int = 40, gap_tol: float = 1e-10):
-    """The guarded moves' stops: ``s (B,)`` along ``direction`` (B, 3) from ``frames``
-    (B, 7) to the first touch at ``xi`` (B, n), ``hit (B,)``, the touching pair (B,),
-    every pair's contact point and normal there (B, m, 3), and whether every growth
-    distance of the last evaluation converged (B,).
-
-    Conservative advancement: along a straight move a pair's ``sigma`` is the gauge of the
-    bodies' Minkowski difference at an affine function of ``s``, so it is convex in ``s``,
-    and each pair's Newton step from the left stops at or before its own first root. The
-    smallest step over the pairs therefore never passes the first touch, and converges to
-    it quadratically; a pair whose ``sigma`` does not fall never touches further on."""
-    B = frames.shape[0]
-    X0 = model._object_poses(xi, frames.unsqueeze(-2))  # (B, 1, 7)
-    dX = torch.cat((direction, torch.zeros(B, 4, dtype=frames.dtype)), -1)[:, None, None, :]
-    s = torch.zeros(B, dtype=frames.dtype)
-    live = torch.ones(B, dtype=torch.bool)
-    hit = torch.zeros(B, dtype=torch.bool)
-    pair = torch.zeros(B, dtype=torch.int64)
-    m = model.num_contacts
-    point = torch.zeros(B, m, 3, dtype=frames.dtype)
-    normal = torch.zeros(B, m, 3, dtype=frames.dtype)
-    ok = torch.ones(B, dtype=torch.bool)
-    for _ in range(iterations):
-        X = X0.clone()
-        X[..., :3] = X0[..., :3] + s[:, None, None] * direction[:, None, :]
-        feats, d_sigma, _, _ = model._features_tangent(X, dX)
-        g = feats.sigma.reshape(B, -1) - 1.0  # (B, m)
-        dg = d_sigma.reshape(B, -1)
-        ok = torch.where(live, feats.converged.reshape(B, -1).all(-1), ok)
-        gmin, k = g.min(-1)
-        touch = live & (gmin <= gap_tol)
-        hit = hit | touch
-        pair = torch.where(touch, k, pair)
-        point = torch.where(touch[:, None, None], feats.point.reshape(B, m, 3), point)
-        normal = torch.where(touch[:, None, None], feats.normal.reshape(B, m, 3), normal)
-        steps = torch.where(dg < 0, -g / torch.where(dg < 0, dg, -torch.ones_like(dg)),
-                            torch.full_like(g, math.inf))
-        step = steps.min(-1).values
-        live = live & ~touch & torch.isfinite(step) & (s + step <= travel)
-        if not bool(live.any()):
-            break
-        s = torch.where(live, s + step, s)
-    # a move that touches nothing: any unit normal (its reading is zero, its force none)
-    normal = torch.where(hit[:, None, None], normal, direction[:, None, :].expand(B, m, 3))
-    return torch.where(hit, s, torch.zeros_like(s)), hit, pair, point, normal, ok
 
 
 def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force: float = 10.0,

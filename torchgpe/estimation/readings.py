@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import math
+
 import torch
 
 from .._validation import as_tensor, check_float_tensor
@@ -46,34 +48,72 @@ def _moved(frame_poses, direction, s):
 @torch.no_grad()
 def _guarded_move(model, xi, frame_poses, direction, travel: float):
     """Each step moved along ``direction`` to where its smallest gap is 0 (a guarded
-    move), by a scan of 64 points over ``[0, travel]`` and bisection of the first
-    crossing; ``hit (..., T)`` says where one was found."""
+    move) by conservative advancement (:func:`_first_contact`), which cannot step over a
+    body however thin; ``hit (..., T)`` says where one was found within ``travel``."""
     lead = frame_poses.shape[:-1]
     start = model.gaps(xi, frame_poses).amin(-1)
     if bool((start <= 0).any()):
         raise ValueError("frame_poses already penetrate the environment at some step: "
                          "start the approach outside it")
-    grid = torch.linspace(0.0, travel, 65, dtype=frame_poses.dtype)[1:]
-    lo = torch.zeros(lead, dtype=frame_poses.dtype)
-    hi = torch.full(lead, float("nan"), dtype=frame_poses.dtype)
-    for s in grid:  # the first grid point in contact brackets the touch
-        g = model.gaps(xi, _moved(frame_poses, direction, torch.full(lead, float(s),
-                                                                     dtype=lo.dtype))).amin(-1)
-        found = torch.isnan(hi) & (g <= 0)
-        hi = torch.where(found, torch.full_like(hi, float(s)), hi)
-        lo = torch.where(torch.isnan(hi), torch.full_like(lo, float(s)), lo)
-        if not bool(torch.isnan(hi).any()):
+    B = 1
+    for d in lead:
+        B *= d
+    xi_b = xi.unsqueeze(-2).expand(lead + xi.shape[-1:]).reshape(B, -1)
+    s, hit = _first_contact(model, xi_b, frame_poses.reshape(B, -1),
+                            direction.reshape(B, 3), travel)[:2]
+    return _moved(frame_poses, direction, s.reshape(lead)), hit.reshape(lead)
+
+
+@torch.no_grad()
+def _first_contact(model, xi, frames, direction, travel: float,
+                   iterations: int = 60, gap_tol: float = 1e-10):
+    """The guarded moves' stops: ``s (B,)`` along ``direction`` (B, 3) from ``frames``
+    (B, 7) to the first touch at ``xi`` (B, n), ``hit (B,)``, the touching pair (B,),
+    every pair's contact point and normal there (B, m, 3), and whether every growth
+    distance of the last evaluation converged (B,).
+
+    Conservative advancement: along a straight move a pair's ``sigma`` is the gauge of the
+    bodies' Minkowski difference at an affine function of ``s``, so it is convex in ``s``,
+    and each pair's Newton step from the left stops at or before its own first root. The
+    smallest step over the pairs therefore never passes the first touch, and converges to
+    it quadratically; a pair whose ``sigma`` does not fall never touches further on."""
+    B = frames.shape[0]
+    X0 = model._object_poses(xi, frames.unsqueeze(-2))  # (B, 1, 7)
+    dX = torch.cat((direction, torch.zeros(B, 4, dtype=frames.dtype)), -1)[:, None, None, :]
+    s = torch.zeros(B, dtype=frames.dtype)
+    live = torch.ones(B, dtype=torch.bool)
+    hit = torch.zeros(B, dtype=torch.bool)
+    pair = torch.zeros(B, dtype=torch.int64)
+    m = model.num_contacts
+    point = torch.zeros(B, m, 3, dtype=frames.dtype)
+    normal = torch.zeros(B, m, 3, dtype=frames.dtype)
+    ok = torch.ones(B, dtype=torch.bool)
+    scale = float(X0[..., :3].detach().abs().max()) + travel if B else travel
+    resolution = 16 * torch.finfo(frames.dtype).eps * scale
+    for _ in range(iterations):
+        X = X0.clone()
+        X[..., :3] = X0[..., :3] + s[:, None, None] * direction[:, None, :]
+        feats, d_sigma, _, _ = model._features_tangent(X, dX)
+        g = feats.sigma.reshape(B, -1) - 1.0  # (B, m)
+        dg = d_sigma.reshape(B, -1)
+        ok = torch.where(live, feats.converged.reshape(B, -1).all(-1), ok)
+        gmin, k = g.min(-1)
+        steps = torch.where(dg < 0, -g / torch.where(dg < 0, dg, -torch.ones_like(dg)),
+                            torch.full_like(g, math.inf))
+        step = steps.min(-1).values
+        # at the touch: the gap is below gap_tol, or the step below the poses' rounding
+        touch = live & ((gmin <= gap_tol) | (step <= resolution))
+        hit = hit | touch
+        pair = torch.where(touch, k, pair)
+        point = torch.where(touch[:, None, None], feats.point.reshape(B, m, 3), point)
+        normal = torch.where(touch[:, None, None], feats.normal.reshape(B, m, 3), normal)
+        live = live & ~touch & torch.isfinite(step) & (s + step <= travel)
+        if not bool(live.any()):
             break
-    hit = ~torch.isnan(hi)
-    hi = torch.where(hit, hi, lo)
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        g = model.gaps(xi, _moved(frame_poses, direction, mid)).amin(-1)
-        inside = g <= 0
-        hi = torch.where(hit & inside, mid, hi)
-        lo = torch.where(hit & ~inside, mid, lo)
-    # the last point outside: the touch at a gap of at most the bisection's resolution
-    return _moved(frame_poses, direction, torch.where(hit, lo, torch.zeros_like(lo))), hit
+        s = torch.where(live, s + step, s)
+    # a move that touches nothing: any unit normal (its reading is zero, its force none)
+    normal = torch.where(hit[:, None, None], normal, direction[:, None, :].expand(B, m, 3))
+    return torch.where(hit, s, torch.zeros_like(s)), hit, pair, point, normal, ok
 
 
 def simulate_readings(model, xi, frame_poses, forces=None, noise_std=0.0, generator=None, *,
