@@ -4,6 +4,7 @@ fix)."""
 
 from __future__ import annotations
 
+import contextlib
 import copy
 
 import pytest
@@ -121,3 +122,35 @@ def test_a_guarded_move_cannot_step_over_a_thin_part(start):
     assert float(sim.gaps[:2].abs().max()) < 1e-9
     assert bool((sim.gamma[:2].norm(dim=-1) > 0).all()) and float(sim.gamma[2].abs().max()) == 0
     torch.testing.assert_close(sim.frame_poses[2], fp[2])  # no touch: where it was
+
+
+# ------------------------------------------------------- float32 needles, certified
+@pytest.mark.parametrize("kernels", ["auto", "torch"])
+def test_a_float32_needle_is_converged_only_where_its_witnesses_meet(kernels):
+    # a 1000:1 needle against itself: float32 rotations move its support points further
+    # than the certificate allows, so a converged float32 solve must still meet in float64
+    from torchgpe.contact.growth_distance import _misses, growth_distance_tangent
+    from torchgpe.contact._solver import certify_tolerance
+
+    from _helpers import reference_path
+
+    needle = tg.SupportGeometry.box([0.05, 5e-5, 5e-5], p=10.0)
+    n32 = copy.deepcopy(needle).float()
+    gen = torch.Generator().manual_seed(9)
+    pa, pb = (torch.cat((0.05 * torch.randn(200, 3, generator=gen, dtype=F64),
+                         tg.random_quaternion((200,), generator=gen, dtype=F64)), -1)
+              for _ in range(2))
+    pa, pb = pa.float(), pb.float()
+    ctx = reference_path() if kernels == "torch" else contextlib.nullcontext()
+    with ctx:
+        r = tg.growth_distance(n32, pa, n32, pb)
+        rt, d_sigma, _, _ = growth_distance_tangent(
+            n32, pa, torch.eye(7)[:3].expand(200, 3, 7).contiguous(), n32, pb)
+    for res in (r, rt):
+        miss = _misses(res, n32, pa, n32, pb)
+        assert bool((miss[res.converged] <= certify_tolerance(torch.float32)).all())
+    assert float(d_sigma[~rt.converged].abs().max()) == 0
+    assert int(r.converged.sum()) >= 1  # the certificate does not refuse everything
+    r64 = tg.growth_distance(needle, pa.double(), needle, pb.double())
+    assert int(r64.converged.sum()) >= 180  # float64 solves most, and they meet
+    assert float(_misses(r64, needle, pa, needle, pb)[r64.converged].max()) < 1e-8

@@ -647,9 +647,74 @@ def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, 
     """
     fast = _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal)
     if fast is not None:  # the CPU: one kernel call from the poses (and one for backward)
-        return fast
+        return _certified(fast, geom_i, pose_i, geom_j, pose_j)
     body_i, body_j, tol = _check_args(geom_i, pose_i, geom_j, pose_j, max_iterations, tol)
-    return _general(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial_normal)
+    return _certified(_general(body_i, pose_i, body_j, pose_j, max_iterations, tol,
+                               initial_normal), geom_i, pose_i, geom_j, pose_j)
+
+
+@torch.no_grad()
+def _misses(result, geom_i, pose_i, geom_j, pose_j) -> torch.Tensor:
+    """``|c_i + sigma a_i - c_j - sigma a_j| / |c_i - c_j|`` in float64 (``result``'s
+    shape): how far the grown bodies' support points at the reported normal and
+    ``sigma`` miss each other, with the centres, rotations and supports computed in
+    float64 from the poses and vertices as given (not from their float32 rotations)."""
+    from ..geometry._support import support_terms
+
+    d = torch.float64
+    shape = result.sigma.shape
+    compounds = (isinstance(geom_i, SupportCompound), isinstance(geom_j, SupportCompound))
+    n_tail = sum(compounds)
+    batch = shape[:len(shape) - n_tail]
+    sides = []
+    for geom, pose, compound, axis, sign in ((geom_i, pose_i, compounds[0], 0, 1.0),
+                                             (geom_j, pose_j, compounds[1], n_tail - 1, -1.0)):
+        V, p, c, _ = _pieces("geometry", geom)
+        V, p, c = V.detach().to(d), p.detach().to(d), c.detach().to(d)
+        pose = pose.detach().to(d).expand(batch + (7,))
+        R = quaternion_to_matrix(pose[..., 3:] / pose[..., 3:].norm(dim=-1, keepdim=True))
+        pad = [1] * n_tail
+        if compound:  # this body's piece axis in the result
+            pad[axis] = V.shape[0]
+        piece = torch.arange(V.shape[0]).reshape(pad).expand(shape[len(batch):])
+        piece = piece.expand(shape)
+        R = R.reshape(batch + (1,) * n_tail + (3, 3)).expand(shape + (3, 3))
+        t = pose[..., :3].reshape(batch + (1,) * n_tail + (3,)).expand(shape + (3,))
+        sides.append((V, p, c, piece.reshape(-1), R.reshape(-1, 3, 3), t.reshape(-1, 3), sign))
+    x = result.normal.detach().to(d).reshape(-1, 3)
+    x = x / x.norm(dim=-1, keepdim=True)
+    arms, centres = [], []
+    for V, p, c, piece, R, t, sign in sides:
+        xl = sign * (x.unsqueeze(-2) @ R).squeeze(-2)
+        s = support_terms(V[piece], p[piece], xl).s
+        arms.append((R @ s.unsqueeze(-1)).squeeze(-1))
+        centres.append(t + (R @ c[piece].unsqueeze(-1)).squeeze(-1))
+    sigma = result.sigma.detach().to(d).reshape(-1, 1)
+    gap = centres[0] - centres[1]
+    miss = (sigma * (arms[0] - arms[1]) + gap).norm(dim=-1) / gap.norm(dim=-1)
+    return miss.reshape(shape)
+
+
+def _certified(result, geom_i, pose_i, geom_j, pose_j):
+    """``result`` with a float32 solution marked ``NUMERICAL_FAILURE`` where its support
+    points miss by more than the float32 certificate's tolerance (:func:`_misses`):
+    float32 rotations of a needle or a plate move its support points further than that,
+    so the solve of the rounded problem can converge to a wrong normal."""
+    if result.sigma.dtype != torch.float32 or not result.sigma.numel():
+        return result
+    conv = result.status == SolverStatus.CONVERGED
+    if not bool(conv.any()):
+        return result
+    from ._solver import certify_tolerance
+
+    miss = _misses(result, geom_i, pose_i, geom_j, pose_j)
+    bad = conv & ~(miss <= certify_tolerance(torch.float32))
+    if not bool(bad.any()):
+        return result
+    from dataclasses import replace
+
+    return replace(result, status=torch.where(bad, int(SolverStatus.NUMERICAL_FAILURE),
+                                              result.status))
 
 
 def _general(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial_normal):
@@ -726,7 +791,8 @@ def growth_distance_tangent(geom_i, pose_i: torch.Tensor, dpose_i: torch.Tensor,
                                     pose_j.detach(), max_iterations, tol, initial_normal)
         if compiled is not None:  # the CPU kernel does it all, tangents included
             result, (d_sigma, d_normal, d_point) = compiled
-            return result, d_sigma, d_normal, d_point
+            return _certified_tangent(result, d_sigma, d_normal, d_point, geom_i, pose_i,
+                                      geom_j, pose_j)
         pairs = _prepare(geom_i, pose_i.detach(), geom_j, pose_j.detach(), max_iterations, tol,
                          initial_normal, dpose_i=dpose_i.detach())
         dhat, R_i, V_i, p_i, R_j, V_j, p_j = pairs.inputs
@@ -769,5 +835,19 @@ def growth_distance_tangent(geom_i, pose_i: torch.Tensor, dpose_i: torch.Tensor,
     result = GrowthDistanceResult(*(t.reshape(shape + t.shape[1:]) for t in (
         result.sigma, result.normal, result.point, result.witness_i, result.witness_j,
         result.status, result.iterations, result.residual)))
-    return (result, d_sigma.reshape(shape + d_sigma.shape[1:]),
-            dx.reshape(shape + dx.shape[1:]), d_point.reshape(shape + d_point.shape[1:]))
+    return _certified_tangent(result, d_sigma.reshape(shape + d_sigma.shape[1:]),
+                              dx.reshape(shape + dx.shape[1:]),
+                              d_point.reshape(shape + d_point.shape[1:]), geom_i, pose_i,
+                              geom_j, pose_j)
+
+
+def _certified_tangent(result, d_sigma, d_normal, d_point, geom_i, pose_i, geom_j, pose_j):
+    """:func:`_certified` for :func:`growth_distance_tangent`'s outputs: an element it
+    marks failed has zero tangents, as every unconverged element has."""
+    out = _certified(result, geom_i, pose_i, geom_j, pose_j)
+    if out is not result:
+        lost = (result.status == SolverStatus.CONVERGED) & ~out.converged
+        d_sigma = d_sigma.masked_fill(lost.unsqueeze(-1), 0.0)
+        d_normal = d_normal.masked_fill(lost[..., None, None], 0.0)
+        d_point = d_point.masked_fill(lost[..., None, None], 0.0)
+    return out, d_sigma, d_normal, d_point
