@@ -5,6 +5,7 @@ fix)."""
 from __future__ import annotations
 
 import contextlib
+import math
 import copy
 
 import pytest
@@ -154,3 +155,47 @@ def test_a_float32_needle_is_converged_only_where_its_witnesses_meet(kernels):
     r64 = tg.growth_distance(needle, pa.double(), needle, pb.double())
     assert int(r64.converged.sum()) >= 180  # float64 solves most, and they meet
     assert float(_misses(r64, needle, pa, needle, pb)[r64.converged].max()) < 1e-8
+
+
+# ------------------------------------------------------------------------ robots
+_AXES_URDF = """<robot name="r">
+  <link name="base"/><link name="a"/><link name="b"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="a"/>
+    <origin xyz="0.1 0.2 0.3" rpy="0.3 -0.2 0.1"/><axis xyz="0 0.6 0.8"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="a"/><child link="b"/>
+    <origin xyz="0.05 0 0.4"/><axis xyz="1 1 1"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <transmission name="t1"><type>transmission_interface/SimpleTransmission</type>
+    <joint name="j1"><hardwareInterface>EffortJointInterface</hardwareInterface></joint>
+    <actuator name="m1"><mechanicalReduction>1</mechanicalReduction></actuator></transmission>
+  <gazebo reference="a"><material>Gazebo/Grey</material></gazebo>
+</robot>"""
+
+
+def _rodrigues(axis, angle):
+    k = torch.tensor(axis, dtype=F64)
+    k = k / k.norm()
+    K = torch.tensor([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]], dtype=F64)
+    return torch.eye(3, dtype=F64) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def test_serial_chain_from_urdf_is_exact_in_float64_and_quiet(capfd):
+    from torchgpe.forces.robots import _rpy_matrix, serial_chain_from_urdf
+
+    chain = serial_chain_from_urdf(_AXES_URDF, "b")
+    assert capfd.readouterr().err == ""  # no "Unknown tag" lines
+    q = (0.7, -1.1)
+    T = chain.forward_kinematics(torch.tensor([q], dtype=F64)).get_matrix()[0]
+
+    def frame(xyz, rpy, axis, angle):
+        M = torch.eye(4, dtype=F64)
+        M[:3, :3] = torch.tensor(_rpy_matrix(rpy), dtype=F64) @ _rodrigues(axis, angle)
+        M[:3, 3] = torch.tensor(xyz, dtype=F64)
+        return M
+
+    expected = (frame([0.1, 0.2, 0.3], [0.3, -0.2, 0.1], [0, 0.6, 0.8], q[0])
+                @ frame([0.05, 0, 0.4], [0, 0, 0], [1, 1, 1], q[1]))
+    torch.testing.assert_close(T, expected, rtol=0, atol=1e-14)
+    R = T[:3, :3]
+    torch.testing.assert_close(R.T @ R, torch.eye(3, dtype=F64), rtol=0, atol=1e-14)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 
 __all__ = ["PANDA_DH", "PANDA_GRASPTARGET", "PANDA_GRIPPER", "dh_to_urdf", "panda_urdf",
            "serial_chain_from_urdf"]
@@ -84,6 +85,23 @@ def _rpy_matrix(rpy) -> list[list[float]]:
             [-sp, cp * sr, cp * cr]]
 
 
+_PARSER_LOCK = threading.Lock()  # the parser's error hook is a module global
+
+
+def _quietly(build, urdf):
+    """``build(urdf)`` without the URDF parser's "Unknown tag" lines on stderr (tags such
+    as ``<transmission>`` that pytorch-kinematics does not read, harmless for a chain)."""
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core
+
+    with _PARSER_LOCK:
+        saved = core.on_error
+        core.on_error = lambda message: None
+        try:
+            return build(urdf)
+        finally:
+            core.on_error = saved
+
+
 def _urdf_text(urdf) -> str:
     """The URDF text of ``urdf``: the text itself, or a path to a file holding it."""
     import os
@@ -110,7 +128,9 @@ def serial_chain_from_urdf(urdf, end_link: str, dtype=None):
     ``urdf`` is the URDF text or a path to a URDF file. pytorch-kinematics parses a joint's
     ``rpy`` in float32, so a float64 chain built by
     ``build_serial_chain_from_urdf(...).to(float64)`` has rotations off orthonormal by
-    about 3e-8. Here every joint origin is set again from the URDF text in float64.
+    about 3e-8, and its joint axes are float32 too. Here every joint origin and axis is
+    set again from the URDF text in float64. The parser's "Unknown tag" lines (for tags a
+    chain does not need, such as ``<transmission>``) are not printed.
     """
     import xml.etree.ElementTree as ET
 
@@ -123,16 +143,19 @@ def serial_chain_from_urdf(urdf, end_link: str, dtype=None):
         root = ET.fromstring(urdf)
     except ET.ParseError as err:
         raise ValueError(f"urdf is not valid XML ({err})") from None
-    links = [link.get("name") for link in root.iter("link")]
+    links = [link.get("name") for link in root.findall("link")]
     if end_link not in links:
         raise ValueError(f"end_link {end_link!r} is not a link of the URDF (links: {links})")
-    chain = pk.build_chain_from_urdf(urdf)
-    origins = {}
-    for joint in root.iter("joint"):
+    chain = _quietly(pk.build_chain_from_urdf, urdf)
+    origins, axes = {}, {}
+    for joint in root.findall("joint"):  # (a <transmission> names joints too)
         o = joint.find("origin")
         xyz = [float(v) for v in (o.get("xyz", "0 0 0") if o is not None else "0 0 0").split()]
         rpy = [float(v) for v in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()]
         origins[joint.get("name")] = (xyz, rpy)
+        a = joint.find("axis")
+        if a is not None and a.get("xyz") is not None:
+            axes[joint.get("name")] = [float(v) for v in a.get("xyz").split()]
 
     def visit(frame):
         name = frame.joint.name
@@ -142,6 +165,10 @@ def serial_chain_from_urdf(urdf, end_link: str, dtype=None):
             M[:3, :3] = torch.tensor(_rpy_matrix(rpy), dtype=torch.float64)
             M[:3, 3] = torch.tensor(xyz, dtype=torch.float64)
             frame.joint.offset = pk.Transform3d(matrix=M.unsqueeze(0), dtype=torch.float64)
+        # the axis too: pytorch-kinematics parsed and normalised it in float32
+        axis = (torch.tensor(axes[name], dtype=torch.float64) if name in axes
+                else frame.joint.axis.to(torch.float64))
+        frame.joint.axis = axis / axis.norm()
         if frame.link.offset is not None:
             frame.link.offset = frame.link.offset.to("cpu", dtype=torch.float64)
         for child in frame.children:
