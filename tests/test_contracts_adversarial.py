@@ -199,3 +199,16 @@ def test_serial_chain_from_urdf_is_exact_in_float64_and_quiet(capfd):
     torch.testing.assert_close(T, expected, rtol=0, atol=1e-14)
     R = T[:3, :3]
     torch.testing.assert_close(R.T @ R, torch.eye(3, dtype=F64), rtol=0, atol=1e-14)
+
+
+# ------------------------------------------------------------ errors that name things
+@pytest.mark.parametrize("build", [
+    lambda n: tg.PoseOffset(n, torch.eye(6, dtype=F64)[:, :2]),
+    lambda n: tg.PoseOffset.full(n),
+    lambda n: tg.PlanarGraspOffset(n),
+])
+@pytest.mark.parametrize("nominal", [[0, 0, -0.05, 0, 0, 0, 0],
+                                     [0, 0, float("nan"), 1, 0, 0, 0]])
+def test_a_nominal_without_a_rotation_is_named(build, nominal):
+    with pytest.raises(ValueError, match="nominal"):
+        build(torch.tensor(nominal, dtype=F64))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .._validation import as_tensor, check_float_tensor
+from .._validation import as_tensor, check_float_tensor, check_quaternions
 from ..geometry.pose import pose_apply, pose_compose, pose_compose_tangent
 
 __all__ = ["PoseOffset", "PlanarGraspOffset"]
@@ -68,6 +68,9 @@ class PoseOffset(nn.Module):
         check_float_tensor("nominal", nominal, last_dims=(7,))
         if nominal.ndim != 1:
             raise ValueError(f"nominal must have shape (7,), got {tuple(nominal.shape)}")
+        if not bool(torch.isfinite(nominal).all()):
+            raise ValueError(f"nominal must be finite, got {nominal.tolist()}")
+        check_quaternions("nominal", nominal)
         check_float_tensor("basis", basis)
         if basis.ndim != 2 or basis.shape[0] != 6 or not 1 <= basis.shape[1] <= 6:
             raise ValueError(f"basis must have shape (6, n) with 1 <= n <= 6, got "
