@@ -212,3 +212,18 @@ def test_serial_chain_from_urdf_is_exact_in_float64_and_quiet(capfd):
 def test_a_nominal_without_a_rotation_is_named(build, nominal):
     with pytest.raises(ValueError, match="nominal"):
         build(torch.tensor(nominal, dtype=F64))
+
+
+@pytest.mark.parametrize("thickness", [0.0, 1e-12, 1e-10])
+def test_a_nearly_flat_mesh_is_told_it_is_flat(thickness):
+    import trimesh
+
+    verts = trimesh.creation.box([0.1, 0.1, 1.0]).vertices * [1.0, 1.0, thickness]
+    mesh = trimesh.Trimesh(verts, trimesh.creation.box().faces, process=False)
+    for build in (lambda: tg.SupportGeometry.from_mesh(mesh),
+                  lambda: tg.ContactModel.from_meshes(mesh, "floor", tg.PlanarGraspOffset(
+                      torch.tensor([0, 0, -0.05, 1, 0, 0, 0], dtype=F64)))):
+        with pytest.raises(ValueError, match="flat|coplanar|3-D convex hull") as err:
+            build()
+        assert "center='centroid'" not in str(err.value)
+    tg.SupportGeometry.from_mesh(trimesh.creation.box([0.1, 0.1, 1e-4]))  # thin is fine

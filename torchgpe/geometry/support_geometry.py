@@ -55,6 +55,16 @@ def _interior_margin(vertices: np.ndarray, center: np.ndarray) -> float:
     return float(-(normals @ center + offsets).max())
 
 
+def _hull_width(vertices: np.ndarray) -> float:
+    """The hull's least extent along its facets' normals (at least its width): about 0
+    for a flat sheet."""
+    from scipy.spatial import ConvexHull
+
+    normals = ConvexHull(vertices).equations[:, :3]
+    heights = vertices @ normals.T  # (n, facets)
+    return float((heights.max(0) - heights.min(0)).min())
+
+
 def _max_facet_vertices(v: np.ndarray) -> int:
     """The most vertices of ``v`` on one facet plane of their hull."""
     from scipy.spatial import ConvexHull
@@ -345,10 +355,19 @@ class SupportGeometry(nn.Module):
         scale = float(np.abs(verts_np - c.cpu().double().numpy()).max())
         margin = _interior_margin(verts_np, c.cpu().double().numpy())
         if not margin > 1e-9 * scale:
+            width = _hull_width(verts_np)
+            if width <= 1e-8 * scale:
+                raise ValueError(
+                    f"vertices span a flat hull: {width:.3g} thick across {scale:.3g}, so no "
+                    "growth centre lies inside it. A body needs volume: give the sheet a "
+                    "thickness (e.g. extrude the mesh).")
+            advice = ("Pass a (3,) interior point, or re-centre the vertices" if isinstance(
+                center, str) else "Pass center='centroid', a (3,) interior point, or "
+                "re-centre the vertices")
             raise ValueError(
-                "the growth centre (center=None means the body-frame origin) must lie strictly "
-                f"inside the convex hull of vertices; its distance inside is {margin:.3g}. "
-                "Pass center='centroid', a (3,) interior point, or re-centre the vertices.")
+                "the growth centre (center=None means the body-frame origin, 'centroid' the "
+                "vertices' mean) must lie strictly inside the convex hull of vertices; its "
+                f"distance inside is {margin:.3g}. {advice}.")
         vertices = vertices.detach().clone()
         if learnable:
             self.vertices = nn.Parameter(vertices)
