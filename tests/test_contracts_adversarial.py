@@ -227,3 +227,25 @@ def test_a_nearly_flat_mesh_is_told_it_is_flat(thickness):
             build()
         assert "center='centroid'" not in str(err.value)
     tg.SupportGeometry.from_mesh(trimesh.creation.box([0.1, 0.1, 1e-4]))  # thin is fine
+
+
+def test_a_one_piece_compound_reads_as_its_body():
+    import pickle
+
+    import trimesh
+
+    model = tg.ContactModel.from_meshes(trimesh.creation.box([0.02, 0.02, 0.08]), "floor",
+                                        tg.PlanarGraspOffset(torch.tensor(
+                                            [0, 0, -0.06, 1, 0, 0, 0], dtype=F64)))
+    body = model.object_geometry
+    piece = body.pieces[0]
+    assert body.num_vertices == piece.num_vertices
+    assert body.p is piece.p and body.center is piece.center
+    assert body.support_bounds == piece.support_bounds is not None
+    assert pickle.loads(pickle.dumps(body)).num_vertices == piece.num_vertices
+    two = tg.SupportCompound([tg.SupportGeometry.box([1, 1, 1]),
+                              tg.SupportGeometry.box([1, 1, 2])])
+    with pytest.raises(AttributeError, match=r"2 pieces.*pieces\[k\]\.p"):
+        two.p
+    with pytest.raises(AttributeError, match="no attribute 'unknown'"):
+        body.unknown

@@ -625,6 +625,11 @@ class SupportGeometry(nn.Module):
                 f"learnable={any(q.requires_grad for q in self.parameters())}")
 
 
+#: what a one-piece SupportCompound reads from its piece
+_PIECE_ATTRIBUTES = frozenset(("num_vertices", "p", "vertices", "center", "centered_vertices",
+                               "support_bounds"))
+
+
 class SupportCompound(nn.Module):
     """A union of convex ``SupportGeometry`` pieces in one body frame (paper Sec. IV-A).
 
@@ -690,6 +695,21 @@ class SupportCompound(nn.Module):
 
     def __len__(self) -> int:
         return len(self.pieces)
+
+    def __getattr__(self, name: str):
+        """A one-piece compound reads as its piece: ``num_vertices``, ``p``, ``vertices``,
+        ``center``, ``centered_vertices`` and ``support_bounds`` are the piece's (read
+        them from ``pieces[k]`` where there are several)."""
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            if name not in _PIECE_ATTRIBUTES:
+                raise
+        pieces = self._modules.get("pieces") if "_modules" in self.__dict__ else None
+        if pieces is not None and len(pieces) == 1:
+            return getattr(pieces[0], name)
+        raise AttributeError(f"this SupportCompound has {0 if pieces is None else len(pieces)} "
+                             f"pieces, each with its own {name}: read pieces[k].{name}")
 
     @property
     def num_pieces(self) -> int:
