@@ -249,3 +249,15 @@ def test_a_one_piece_compound_reads_as_its_body():
         two.p
     with pytest.raises(AttributeError, match="no attribute 'unknown'"):
         body.unknown
+
+
+@pytest.mark.parametrize("sections", [32, 96])
+def test_the_dish_model_meets_its_own_tolerance_by_default(sections, recwarn):
+    from torchgpe.datasets import dishes
+
+    profile = [(0.0, 0.003), (0.058, 0.003), (0.060, 0.0), (0.072, 0.0), (0.074, 0.003),
+               (0.130, 0.020), (0.085, 0.007), (0.0, 0.007)]
+    spec = dishes.dish_from_mesh(dishes.revolve_profile(profile, sections=sections))
+    lo, hi = dishes.nominal_model(spec).object_geometry.support_bounds
+    assert 1 - dishes.DISH_TOLERANCE <= lo and hi <= 1 + dishes.DISH_TOLERANCE
+    assert not [w for w in recwarn if "tolerance" in str(w.message)]

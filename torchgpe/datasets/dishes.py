@@ -450,10 +450,12 @@ def floor_geometry(p: float = 300.0, dtype=torch.float64):
     return geom, torch.tensor([0.0, 0.0, -top, 1.0, 0.0, 0.0, 0.0], dtype=dtype)
 
 
-def dish_geometry(spec: DishSpec, p: float = 300.0, max_vertices: int = 64,
+def dish_geometry(spec: DishSpec, p: float = 300.0, max_vertices: int | None = None,
                   dtype=torch.float64, learnable: bool = False):
-    """The dish for the estimator: its hull, at most ``max_vertices`` vertices, fitted at
-    ``p`` (:meth:`SupportGeometry.from_mesh`; ``support_bounds`` says how close)."""
+    """The dish for the estimator: its hull fitted at ``p`` within ``DISH_TOLERANCE``
+    (:meth:`SupportGeometry.from_mesh`; ``support_bounds`` says how close), with as many
+    vertices as the tolerance needs (64 for the built-in dishes), or at most
+    ``max_vertices`` (which warns where that many cannot meet the tolerance)."""
     from ..geometry import SupportGeometry
 
     return SupportGeometry.from_mesh(spec.mesh, p, max_vertices=max_vertices,
@@ -461,11 +463,11 @@ def dish_geometry(spec: DishSpec, p: float = 300.0, max_vertices: int = 64,
                                      learnable=learnable)
 
 
-def nominal_model(spec: DishSpec, *, p: float = 300.0, max_vertices: int = 64,
+def nominal_model(spec: DishSpec, *, p: float = 300.0, max_vertices: int | None = None,
                   k1: float = 1e3, k2: float = 3e2, smoothing: float = 1e-3, covariance=None,
                   dtype=torch.float64):
     """The estimator's :class:`~torchgpe.estimation.ContactModel`: the dish's smoothed hull
-    against the floor, a wrist sensor, the planar grasp offset."""
+    (:func:`dish_geometry`) against the floor, a wrist sensor, the planar grasp offset."""
     from ..estimation import ContactModel, WristForceTorqueSensor
 
     floor, floor_pose = floor_geometry(p, dtype)
