@@ -253,17 +253,45 @@ def _approximation(hull: np.ndarray, c: np.ndarray, p, tolerance, max_vertices):
         bulge = _bulge_bound(kept, pv, 0.1 * tolerance, 200_000)
         return (pv,) + _balanced(gauge, bulge)
 
+    def within(out):
+        return max(1.0 - out[2], out[3] - 1.0) <= tolerance
+
     if p is not None:
         out = attempt(float(p))
     else:
         k_max = _max_facet_vertices(kept)
+        probes = _bulge_probes(kept)
         pv = max(10.0, math.log(max(k_max, 2)) / (2.0 * tolerance))
         while True:  # (integral exponents: eq. 4's powers take the kernels' fast path)
-            out = attempt(float(math.ceil(min(pv, _MAX_AUTO_P))))
-            if max(1.0 - out[2], out[3] - 1.0) <= tolerance or pv >= _MAX_AUTO_P:
-                break
+            pk = float(math.ceil(min(pv, _MAX_AUTO_P)))
+            last = pv >= _MAX_AUTO_P
+            # a rung whose bulge at the probes already breaks the tolerance fails its
+            # certified bound too (bound >= supremum >= probe): it is skipped unbounded
+            if last or within((pk,) + _balanced(gauge, _probed_bulge(kept, probes, pk))):
+                out = attempt(pk)
+                if within(out) or last:
+                    break
             pv *= 1.25
     return (kept,) + out
+
+
+def _bulge_probes(V: np.ndarray) -> np.ndarray:
+    """Unit directions where eq. 4's bulge over the sharp support peaks: the normals of
+    the hull's facets, where a facet's vertices tie."""
+    from scipy.spatial import ConvexHull
+
+    D = ConvexHull(V).equations[:, :3]
+    return D / np.linalg.norm(D, axis=1, keepdims=True)
+
+
+def _probed_bulge(V: np.ndarray, D: np.ndarray, p: float) -> float:
+    """The largest ``eq4(V, d) / max(V d)`` over the probe directions ``D``: a lower
+    bound of the bulge's supremum."""
+    out = 1.0
+    for i in range(0, len(D), 4096):
+        part = D[i:i + 4096]
+        out = max(out, float((_eq4(V, part, p) / np.maximum((part @ V.T).max(1), 1e-300)).max()))
+    return out
 
 
 def load_mesh(mesh, name: str = "mesh"):
