@@ -713,8 +713,15 @@ def _certified(result, geom_i, pose_i, geom_j, pose_j):
         return result
     from dataclasses import replace
 
-    return replace(result, status=torch.where(bad, int(SolverStatus.NUMERICAL_FAILURE),
-                                              result.status))
+    def cut(t):  # a failed element carries no derivative (as every unconverged one)
+        keep = bad.reshape(bad.shape + (1,) * (t.ndim - bad.ndim))
+        return torch.where(keep, t.detach(), t) if t.requires_grad else t
+
+    return replace(result, sigma=cut(result.sigma), normal=cut(result.normal),
+                   point=cut(result.point), witness_i=cut(result.witness_i),
+                   witness_j=cut(result.witness_j),
+                   status=torch.where(bad, int(SolverStatus.NUMERICAL_FAILURE),
+                                      result.status))
 
 
 def _general(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial_normal):
