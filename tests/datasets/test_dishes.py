@@ -50,7 +50,8 @@ def test_from_mesh_reads_a_user_file_and_names_bad_input(tmp_path):
     mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
     path = tmp_path / "user_dish.stl"
     mesh.export(path)
-    g = tg.SupportGeometry.from_mesh(str(path), 50.0, max_vertices=20, center="centroid")
+    with pytest.warns(UserWarning, match="outside the tolerance"):  # 20 vertices, p = 50
+        g = tg.SupportGeometry.from_mesh(str(path), 50.0, max_vertices=20, center="centroid")
     assert g.num_vertices == 20 and g.support_bounds[0] > 0.8
     with pytest.raises(ValueError, match="mesh"):
         tg.SupportGeometry.from_mesh(str(tmp_path / "missing.stl"), 50.0)
@@ -98,7 +99,8 @@ def test_user_mesh_file_makes_a_dish(tmp_path):
     mesh.export(path)
     spec = dishes.dish_from_mesh(str(path), "user bowl")
     assert spec.radius == pytest.approx(0.1) and len(spec.touches) == 4
-    model = dishes.nominal_model(spec, p=100.0)
+    with pytest.warns(UserWarning, match="outside the tolerance"):  # p = 100 is too smooth
+        model = dishes.nominal_model(spec, p=100.0)
     assert model.num_contacts == 1 and model.num_measurements == 6
 
 

@@ -543,7 +543,7 @@ def test_cvxpylayers_backends_are_accurate_with_heavily_weighted_contacts(solver
     native = ContactForceLayer(m, n, mu)(P, gamma, w)
     out = ContactForceLayer(m, n, mu, solver=solver)(P, gamma, w)
     rel = (out - native).abs().amax(-1) / native.abs().amax(-1)
-    assert float(rel.max()) < 5e-5
+    assert float(rel.detach().max()) < 5e-5
 
 
 @pytest.mark.parametrize("smoothing", [0.0, 1e-2])
