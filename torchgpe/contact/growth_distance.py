@@ -676,8 +676,7 @@ def _misses(result, geom_i, pose_i, geom_j, pose_j) -> torch.Tensor:
         pad = [1] * n_tail
         if compound:  # this body's piece axis in the result
             pad[axis] = V.shape[0]
-        piece = torch.arange(V.shape[0]).reshape(pad).expand(shape[len(batch):])
-        piece = piece.expand(shape)
+        piece = torch.arange(V.shape[0]).reshape(pad).expand(shape)
         R = R.reshape(batch + (1,) * n_tail + (3, 3)).expand(shape + (3, 3))
         t = pose[..., :3].reshape(batch + (1,) * n_tail + (3,)).expand(shape + (3,))
         sides.append((V, p, c, piece.reshape(-1), R.reshape(-1, 3, 3), t.reshape(-1, 3), sign))

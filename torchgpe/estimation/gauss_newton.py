@@ -230,10 +230,6 @@ class GaussNewtonEstimator(nn.Module):
                                  f"{tuple(term.sqrt_precision.shape)}")
             prior_mean = term.mean.detach().to(f64).expand(P, n).contiguous()
             prior_U = term.sqrt_precision.to(f64).contiguous()
-        if xi.shape[-1] != param.num_parameters:
-            raise ValueError(f"xi0 has {xi.shape[-1]} parameters, the model's "
-                             f"parameterization {param.num_parameters}")
-
         def size(t):
             return 0 if t is None else t.numel()
 

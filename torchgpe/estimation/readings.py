@@ -8,9 +8,8 @@ noise-free readings back to ``xi``) before any hardware or simulator is involved
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import math
+from typing import NamedTuple
 
 import torch
 

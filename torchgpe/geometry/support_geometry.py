@@ -65,19 +65,24 @@ def _hull_width(vertices: np.ndarray) -> float:
     return float((heights.max(0) - heights.min(0)).min())
 
 
-def _max_facet_vertices(v: np.ndarray) -> int:
-    """The most vertices of ``v`` on one facet plane of their hull."""
+def _facets(v: np.ndarray) -> np.ndarray:
+    """(facets, 4) the hull's facet planes ``n . x + b <= 0`` inside, ``n`` unit."""
     from scipy.spatial import ConvexHull
 
+    return ConvexHull(v).equations
+
+
+def _max_facet_vertices(v: np.ndarray, facets: np.ndarray | None = None) -> int:
+    """The most vertices of ``v`` on one facet plane of their hull (``facets``, default
+    :func:`_facets` of ``v``)."""
     tol = 1e-9 * (1 + np.abs(v).max())
-    return max(int((np.abs(v @ eq[:3] + eq[3]) <= tol).sum()) for eq in ConvexHull(v).equations)
+    facets = _facets(v) if facets is None else facets
+    return max(int((np.abs(v @ eq[:3] + eq[3]) <= tol).sum()) for eq in facets)
 
 
-def _gauge(kept: np.ndarray, c: np.ndarray, points: np.ndarray) -> float:
-    """The smallest ``g >= 1`` with ``points`` inside ``c + g (hull(kept) - c)``."""
-    from scipy.spatial import ConvexHull
-
-    eq = ConvexHull(kept).equations  # n . x + b <= 0 inside
+def _gauge(eq: np.ndarray, c: np.ndarray, points: np.ndarray) -> float:
+    """The smallest ``g >= 1`` with ``points`` inside ``c + g (hull - c)``, the hull given
+    by its facet planes ``eq`` (:func:`_facets`)."""
     depth = -(eq[:, :3] @ c + eq[:, 3])  # > 0: c is inside
     ratio = ((points - c) @ eq[:, :3].T) / depth
     return max(1.0, float(ratio.max()))
@@ -247,7 +252,8 @@ def _approximation(hull: np.ndarray, c: np.ndarray, p, tolerance, max_vertices):
         kept = _select_vertices(d, np.zeros(3), len(d), slack=0.5 * tolerance)
     else:
         kept = _select_vertices(d, np.zeros(3), int(max_vertices))
-    gauge = _gauge(kept, np.zeros(3), d)
+    facets = _facets(kept)
+    gauge = _gauge(facets, np.zeros(3), d)
 
     def attempt(pv):
         bulge = _bulge_bound(kept, pv, 0.1 * tolerance, 200_000)
@@ -259,8 +265,8 @@ def _approximation(hull: np.ndarray, c: np.ndarray, p, tolerance, max_vertices):
     if p is not None:
         out = attempt(float(p))
     else:
-        k_max = _max_facet_vertices(kept)
-        probes = _bulge_probes(kept)
+        k_max = _max_facet_vertices(kept, facets)
+        probes = facets[:, :3]  # where eq. 4's bulge peaks: a facet's vertices tie there
         pv = max(10.0, math.log(max(k_max, 2)) / (2.0 * tolerance))
         while True:  # (integral exponents: eq. 4's powers take the kernels' fast path)
             pk = float(math.ceil(min(pv, _MAX_AUTO_P)))
@@ -273,15 +279,6 @@ def _approximation(hull: np.ndarray, c: np.ndarray, p, tolerance, max_vertices):
                     break
             pv *= 1.25
     return (kept,) + out
-
-
-def _bulge_probes(V: np.ndarray) -> np.ndarray:
-    """Unit directions where eq. 4's bulge over the sharp support peaks: the normals of
-    the hull's facets, where a facet's vertices tie."""
-    from scipy.spatial import ConvexHull
-
-    D = ConvexHull(V).equations[:, :3]
-    return D / np.linalg.norm(D, axis=1, keepdims=True)
 
 
 def _probed_bulge(V: np.ndarray, D: np.ndarray, p: float) -> float:
