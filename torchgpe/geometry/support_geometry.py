@@ -120,7 +120,8 @@ def _cell_corners(cells: np.ndarray) -> np.ndarray:
     return out
 
 
-def _bulge_bound(V: np.ndarray, p: float, rtol: float, max_cells: int) -> float:
+def _bulge_bound(V: np.ndarray, p: float, rtol: float, max_cells: int,
+                 give_up: float = float("inf")) -> float:
     """A certified upper bound of ``sup_d ||(V d)^+||_p / max(V d)`` (eq. 4 over the
     vertices' own sharp support), by branch and bound over cells of the cube's faces.
 
@@ -129,41 +130,72 @@ def _bulge_bound(V: np.ndarray, p: float, rtol: float, max_cells: int) -> float:
     ``v_k.d > 0`` on the corners; with ``v_k`` the vertex that is maximal at the cell's
     centre, ``t_i <= max_corners t_i`` and ``max(V d) >= v_k.d`` give the cell's bound
     ``(sum_i max(0, max_corners t_i)^p)^(1/p)``. Cells whose bound exceeds the largest
-    value found by more than ``rtol`` are split."""
-    def evaluate(cells):  # (the value at each cell's centre, the cell's bound)
-        X = _cell_corners(cells)  # (k, 4, 3)
-        c = X.mean(1)
-        c = c / np.linalg.norm(c, axis=1, keepdims=True)
-        Ac = c @ V.T
-        value = _eq4(V, c, p) / Ac.max(1)
-        A = X @ V.T  # (k, 4, n)
-        ak = np.take_along_axis(A, Ac.argmax(1)[:, None, None].repeat(4, 1), 2)  # (k, 4, 1)
-        ok = (ak[:, :, 0] > 0).all(1)
-        t = np.maximum((A / np.where(ak > 0, ak, 1.0)).max(1), 0.0)  # (k, n)
-        top = t.max(1, keepdims=True)
-        upper = top[:, 0] * ((t / top) ** p).sum(1) ** (1.0 / p)
-        return value, np.where(ok, upper, np.inf)
+    value found by more than ``rtol`` are split.
 
-    chunk = max(1, 2 ** 22 // (4 * len(V)))  # about 32 MB of corner products at a time
+    A vertex whose ``max_corners t_i`` is below ``thr`` (``thr^p = 1e-12 / n``) has
+    ``v_i.d <= thr max(V d)`` on the whole cell, so on every cell split from it: the cell's
+    children leave it out of their candidates and count it as ``thr^p`` in their sums,
+    which keeps the bound an upper bound (within 1e-12) and makes a small cell's work
+    follow the few vertices near its maximum rather than all of them.
+
+    Where a value found exceeds ``give_up``, that value is returned at once: not a bound,
+    but proof that the bound exceeds ``give_up`` too."""
+    n = len(V)
+    Vpad = np.concatenate((np.asarray(V, float), np.zeros((1, 3))))  # row n: no vertex
+    thr = (1e-12 / n) ** (1.0 / p)
+
+    def evaluate(cells, cand, count):
+        """(the value at each cell's centre, the cell's bound, the candidates that stay
+        for its children: a mask over ``cand``)."""
+        X = _cell_corners(cells)  # (k, 4, 3)
+        A = np.einsum("kwj,kcj->kcw", Vpad[cand], X)  # (k, 4, w); pads give 0
+        Ac = A.sum(1)  # v.c at the cell's centre c (the corners' mean), up to a scale
+        best = Ac.argmax(1)
+        amax = np.take_along_axis(Ac, best[:, None], 1)  # (k, 1)
+        value = (np.maximum(Ac, 0.0) / amax) ** p
+        value = value.sum(1) ** (1.0 / p)  # (the left-out vertices only lower it)
+        ak = np.take_along_axis(A, best[:, None, None].repeat(4, 1), 2)  # (k, 4, 1)
+        ok = (ak[:, :, 0] > 0).all(1)
+        t = np.maximum((A / np.where(ak > 0, ak, 1.0)).max(1), 0.0)  # (k, w)
+        top = t.max(1, keepdims=True)
+        rest = (n - count)[:, None] * (thr / top) ** p  # the left-out vertices' share
+        upper = top[:, 0] * (((t / top) ** p).sum(1) + rest[:, 0]) ** (1.0 / p)
+        real = np.arange(cand.shape[1])[None, :] < count[:, None]
+        keep = real & ((t >= thr) | ~ok[:, None])
+        return value, np.where(ok, upper, np.inf), keep
+
     cells = _cube_cells(2)
+    cand = np.broadcast_to(np.arange(n), (len(cells), n))
+    count = np.full(len(cells), n)
     best, bound = 1.0, 1.0
     while len(cells):
-        parts = [evaluate(cells[i:i + chunk]) for i in range(0, len(cells), chunk)]
-        value = np.concatenate([a for a, _ in parts])
-        upper = np.concatenate([b for _, b in parts])
+        chunk = max(1, 2 ** 22 // (4 * cand.shape[1]))  # about 32 MB of products at a time
+        parts = [evaluate(cells[i:i + chunk], cand[i:i + chunk], count[i:i + chunk])
+                 for i in range(0, len(cells), chunk)]
+        value = np.concatenate([a for a, _, _ in parts])
+        upper = np.concatenate([b for _, b, _ in parts])
+        keep = np.concatenate([k for _, _, k in parts])
         best = max(best, float(value.max()))
+        if best > give_up:
+            return best
         split = upper > best * (1.0 + rtol)
         if (~split).any():
             bound = max(bound, float(upper[~split].max()))
         if 4 * int(split.sum()) > max_cells:  # the budget is spent: bound what is left
             bound = max(bound, float(upper[split].max()))
             break
-        cells = cells[split]
+        cells, cand, keep = cells[split], cand[split], keep[split]
+        # the children's candidates: the kept ones first, the rest padded with row n
+        count = keep.sum(1)
+        order = np.argsort(~keep, axis=1, kind="stable")[:, :max(1, int(count.max(initial=0)))]
+        cand = np.where(np.arange(order.shape[1])[None, :] < count[:, None],
+                        np.take_along_axis(cand, order, 1), n)
         um, vm = 0.5 * (cells[:, 1] + cells[:, 2]), 0.5 * (cells[:, 3] + cells[:, 4])
         cells = np.concatenate([
             np.stack((cells[:, 0], a0, a1, b0, b1), 1)
             for a0, a1 in ((cells[:, 1], um), (um, cells[:, 2]))
             for b0, b1 in ((cells[:, 3], vm), (vm, cells[:, 4]))])
+        cand, count = np.concatenate([cand] * 4), np.concatenate([count] * 4)
     return float(bound)
 
 
@@ -255,8 +287,12 @@ def _approximation(hull: np.ndarray, c: np.ndarray, p, tolerance, max_vertices):
     facets = _facets(kept)
     gauge = _gauge(facets, np.zeros(3), d)
 
-    def attempt(pv):
-        bulge = _bulge_bound(kept, pv, 0.1 * tolerance, 200_000)
+    # the largest bulge the tolerance admits (_balanced: hi - 1 = 1 - lo <= tolerance); a
+    # rung whose bulge has a lower bound above it fails, so its bound need not be finished
+    admit = (1.0 + tolerance) / ((1.0 - tolerance) * gauge) * (1.0 + 1e-9)
+
+    def attempt(pv, give_up=float("inf")):
+        bulge = _bulge_bound(kept, pv, 0.1 * tolerance, 200_000, give_up)
         return (pv,) + _balanced(gauge, bulge)
 
     def within(out):
@@ -266,29 +302,40 @@ def _approximation(hull: np.ndarray, c: np.ndarray, p, tolerance, max_vertices):
         out = attempt(float(p))
     else:
         k_max = _max_facet_vertices(kept, facets)
-        probes = facets[:, :3]  # where eq. 4's bulge peaks: a facet's vertices tie there
+        # where eq. 4's bulge peaks: at the facets' normals, where their vertices tie
+        probes = _probe_ratios(kept, facets[:, :3])
         pv = max(10.0, math.log(max(k_max, 2)) / (2.0 * tolerance))
         while True:  # (integral exponents: eq. 4's powers take the kernels' fast path)
             pk = float(math.ceil(min(pv, _MAX_AUTO_P)))
             last = pv >= _MAX_AUTO_P
-            # a rung whose bulge at the probes already breaks the tolerance fails its
-            # certified bound too (bound >= supremum >= probe): it is skipped unbounded
-            if last or within((pk,) + _balanced(gauge, _probed_bulge(kept, probes, pk))):
-                out = attempt(pk)
+            if last or _probed_bulge(probes, pk) <= admit:
+                out = attempt(pk, float("inf") if last else admit)
                 if within(out) or last:
                     break
             pv *= 1.25
     return (kept,) + out
 
 
-def _probed_bulge(V: np.ndarray, D: np.ndarray, p: float) -> float:
-    """The largest ``eq4(V, d) / max(V d)`` over the probe directions ``D``: a lower
-    bound of the bulge's supremum."""
-    out = 1.0
+def _probe_ratios(V: np.ndarray, D: np.ndarray, floor: float = 0.9):
+    """``(probe, ratio)``: the ratios ``v.d / max(V d) >= floor`` of the vertices ``V`` at
+    the unit directions ``D``, flat, with the probe each belongs to (what
+    :func:`_probed_bulge` raises to a power; the ratios below ``floor`` are left out)."""
+    rows, vals = [], []
     for i in range(0, len(D), 4096):
-        part = D[i:i + 4096]
-        out = max(out, float((_eq4(V, part, p) / np.maximum((part @ V.T).max(1), 1e-300)).max()))
-    return out
+        A = D[i:i + 4096] @ V.T
+        r = A / A.max(1, keepdims=True)
+        k, j = np.nonzero(r >= floor)
+        rows.append(k + i)
+        vals.append(r[k, j])
+    return np.concatenate(rows), np.concatenate(vals), len(D)
+
+
+def _probed_bulge(probes, p: float) -> float:
+    """The largest ``eq4(V, d) / max(V d)`` over the probe directions of ``probes``
+    (:func:`_probe_ratios`), without the terms it left out: a lower bound of the bulge's
+    supremum."""
+    rows, vals, count = probes
+    return float(np.bincount(rows, vals ** p, minlength=count).max()) ** (1.0 / p)
 
 
 def load_mesh(mesh, name: str = "mesh"):
