@@ -120,6 +120,16 @@ def test_kernel_mechanisms_benchmark_quick(tmp_path):
     assert len(rows) == 5
 
 
+def test_mesh_bodies_benchmark_quick(tmp_path):
+    """Bodies from fine meshes: each row within the default tolerance, its bounds kept."""
+    run("benchmarks/bench_mesh_bodies.py", "--quick", "--out", str(tmp_path))
+    rows = (tmp_path / "bench_mesh_bodies_quick.csv").read_text().splitlines()
+    assert len(rows) == 3
+    for row in rows[1:]:
+        lo, hi = (float(v) for v in row.split(",")[4:6])
+        assert 1 - 5e-3 <= lo <= 1 <= hi <= 1 + 5e-3
+
+
 def test_dish_placing_quick(tmp_path):
     """The dish-placing experiment's short form: 2 grasps per dish, ATI noise; the true
     offset (the placement controller's own check) places every dish."""

@@ -297,3 +297,61 @@ def test_fit_polytope_scale_is_k_max_to_minus_one_over_2p(unit):
     half = torch.tensor([0.02, 0.015, 0.05], dtype=torch.float64) * unit
     body = tg.SupportGeometry.fit_polytope(tg.SupportGeometry.box(half).vertices, 40.0)
     torch.testing.assert_close(body.vertices.abs().amax(0), half * 4 ** (-1 / 80))
+
+
+def _exhaustive_bulge_bound(V, p, rtol, max_cells=200_000):
+    """The branch and bound of ``_bulge_bound`` with every vertex in every cell (no
+    candidate lists, no early exit): the reference the pruned one must match."""
+    from torchgpe.geometry.support_geometry import _cell_corners, _cube_cells
+
+    def evaluate(cells):
+        X = _cell_corners(cells)
+        c = X.mean(1)
+        c = c / np.linalg.norm(c, axis=1, keepdims=True)
+        Ac = c @ V.T
+        r = np.maximum(Ac, 0) / Ac.max(1, keepdims=True)
+        value = (r ** p).sum(1) ** (1 / p)
+        A = X @ V.T
+        ak = np.take_along_axis(A, Ac.argmax(1)[:, None, None].repeat(4, 1), 2)
+        ok = (ak[:, :, 0] > 0).all(1)
+        t = np.maximum((A / np.where(ak > 0, ak, 1.0)).max(1), 0.0)
+        top = t.max(1, keepdims=True)
+        return value, np.where(ok, top[:, 0] * ((t / top) ** p).sum(1) ** (1 / p), np.inf)
+
+    cells, best, bound = _cube_cells(2), 1.0, 1.0
+    while len(cells):
+        value, upper = evaluate(cells)
+        best = max(best, float(value.max()))
+        split = upper > best * (1 + rtol)
+        if (~split).any():
+            bound = max(bound, float(upper[~split].max()))
+        if 4 * int(split.sum()) > max_cells:
+            return max(bound, float(upper[split].max()))
+        cells = cells[split]
+        um, vm = 0.5 * (cells[:, 1] + cells[:, 2]), 0.5 * (cells[:, 3] + cells[:, 4])
+        cells = np.concatenate([np.stack((cells[:, 0], a0, a1, b0, b1), 1)
+                                for a0, a1 in ((cells[:, 1], um), (um, cells[:, 2]))
+                                for b0, b1 in ((cells[:, 3], vm), (vm, cells[:, 4]))])
+    return bound
+
+
+@pytest.mark.parametrize("body", ["box", "icosphere", "random"])
+@pytest.mark.parametrize("p", [20.0, 139.0, 400.0])
+def test_the_pruned_bulge_bound_matches_every_vertex_in_every_cell(body, p):
+    import trimesh
+
+    from torchgpe.geometry.support_geometry import _bulge_bound, _eq4
+
+    rng = np.random.default_rng(0)
+    V = {"box": trimesh.creation.box([1, 2, 3]).vertices,
+         "icosphere": trimesh.creation.icosphere(2).vertices,
+         "random": trimesh.Trimesh(rng.normal(size=(300, 3)) * [1, 2, 0.5]).convex_hull.vertices
+         }[body]
+    V = np.asarray(V, float) - np.asarray(V, float).mean(0)
+    bound = _bulge_bound(V, p, 5e-4, 200_000)
+    assert bound == pytest.approx(_exhaustive_bulge_bound(V, p, 5e-4), rel=1e-9)
+    D = rng.normal(size=(20000, 3))
+    D /= np.linalg.norm(D, axis=1, keepdims=True)
+    assert bound >= float((_eq4(V, D, p) / (D @ V.T).max(1)).max())  # an upper bound
+    # giving up: a value above the threshold, returned as soon as one is found
+    assert _bulge_bound(V, p, 5e-4, 200_000, give_up=1.0) > 1.0
