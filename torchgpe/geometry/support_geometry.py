@@ -138,8 +138,8 @@ def _bulge_bound(V: np.ndarray, p: float, rtol: float, max_cells: int,
     which keeps the bound an upper bound (within 1e-12) and makes a small cell's work
     follow the few vertices near its maximum rather than all of them.
 
-    Where a value found exceeds ``give_up``, that value is returned at once: not a bound,
-    but proof that the bound exceeds ``give_up`` too."""
+    Where a value found, or a finished cell's bound, exceeds ``give_up``, it is returned
+    at once: not the bound, but proof that the bound exceeds ``give_up`` too."""
     n = len(V)
     Vpad = np.concatenate((np.asarray(V, float), np.zeros((1, 3))))  # row n: no vertex
     thr = (1e-12 / n) ** (1.0 / p)
@@ -181,6 +181,8 @@ def _bulge_bound(V: np.ndarray, p: float, rtol: float, max_cells: int,
         split = upper > best * (1.0 + rtol)
         if (~split).any():
             bound = max(bound, float(upper[~split].max()))
+            if bound > give_up:  # a finished cell's bound: the final one is no smaller
+                return bound
         if 4 * int(split.sum()) > max_cells:  # the budget is spent: bound what is left
             bound = max(bound, float(upper[split].max()))
             break
