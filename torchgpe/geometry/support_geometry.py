@@ -319,8 +319,8 @@ def _approximation(hull: np.ndarray, c: np.ndarray, p, tolerance, max_vertices):
 
 
 def _probe_ratios(V: np.ndarray, D: np.ndarray, floor: float = 0.9):
-    """``(probe, ratio)``: the ratios ``v.d / max(V d) >= floor`` of the vertices ``V`` at
-    the unit directions ``D``, flat, with the probe each belongs to (what
+    """``(probe, ratio, len(D))``: the ratios ``v.d / max(V d) >= floor`` of the vertices
+    ``V`` at the unit directions ``D``, flat, with the probe each belongs to (what
     :func:`_probed_bulge` raises to a power; the ratios below ``floor`` are left out)."""
     rows, vals = [], []
     for i in range(0, len(D), 4096):
