@@ -17,6 +17,8 @@
 #define TG_MAX_ITERATIONS 1
 #define TG_NUMERICAL_FAILURE 2
 #define TG_DEGENERATE 3
+#define TG_INCONSISTENT 4 /* the estimators' fit test (Python only) */
+#define TG_NO_CONTACT 5   /* the estimators' no-contact test (Python only) */
 
 /* the Levenberg-Marquardt estimator (estimation/estimator.py) */
 #define TG_LM_MAX_PARAMETERS 16 /* xi's length on the compiled path */

@@ -21,3 +21,11 @@ class SolverStatus(enum.IntEnum):
     NUMERICAL_FAILURE = 2
     #: the problem has no well-defined answer (e.g. coincident growth centres)
     DEGENERATE = 3
+    #: an estimate that met its stopping test, but whose residual the known reading noise
+    #: cannot explain (its fit test's p-value is below the estimator's ``fit_level``):
+    #: a wrong minimum, or a model that does not match the readings
+    INCONSISTENT = 4
+    #: the readings show no contact: every step's readings are within the noise of zero,
+    #: or no pair comes within the model's horizon at the estimate, so they say nothing
+    #: of the pose
+    NO_CONTACT = 5

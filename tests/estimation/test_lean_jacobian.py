@@ -232,7 +232,8 @@ def test_compiled_estimator_matches_the_python_loop(peg, options, monkeypatch):
             before = _kernels.calls["lm_solve"]
             batch = est(fp, gamma, generator=torch.Generator().manual_seed(3))
             one = est(fp[2], gamma[2], generator=torch.Generator().manual_seed(4))
-            assert _kernels.calls["lm_solve"] - before == (2 if mode == "compiled" else 0)
+            # one compiled call per stage and escalation that ran; none on the PyTorch loop
+            assert (_kernels.calls["lm_solve"] - before >= 2) == (mode == "compiled")
         runs[mode] = (batch, one)
     for a, b in zip(runs["compiled"], runs["python"]):
         torch.testing.assert_close(a.xi, b.xi, rtol=0, atol=1e-9)
@@ -240,6 +241,7 @@ def test_compiled_estimator_matches_the_python_loop(peg, options, monkeypatch):
         torch.testing.assert_close(a.start_costs, b.start_costs, rtol=1e-9, atol=1e-14)
         torch.testing.assert_close(a.forces, b.forces, rtol=1e-7, atol=1e-9)
         assert torch.equal(a.iterations, b.iterations) and torch.equal(a.converged, b.converged)
+        assert torch.equal(a.stage, b.stage) and torch.equal(a.status, b.status)
 
 
 def test_compiled_inference_matches_the_model_forward(gen, monkeypatch):

@@ -40,10 +40,13 @@ def test_both_estimators_follow_a_strong_prior_and_ignore_a_weak_one(problem):
     spec, model, fp, gamma = problem
     prior, bounds = pih.offset_prior()
     mu = XI_TRUE[0] + torch.tensor([1.5e-3, -1e-3, 0.02], dtype=F64)
-    base = tg.make_estimator(model, prior, bounds=bounds)(fp, gamma).xi.detach()
+    base = tg.make_estimator(model, prior, bounds=bounds)(fp, gamma)
     weak = model.with_terms([PriorTerm(mu, std=torch.tensor([1e3, 1e3, 1e5], dtype=F64))])
-    xi_w = tg.make_estimator(weak, prior, bounds=bounds)(fp, gamma).xi.detach()
-    torch.testing.assert_close(xi_w, base, rtol=0, atol=1e-6)
+    xi_w = tg.make_estimator(weak, prior, bounds=bounds)(fp, gamma)
+    # (the sharpened stage's optimum is flatter: its LM stops within 1e-5 of it)
+    assert torch.equal(xi_w.stage, base.stage)
+    torch.testing.assert_close(xi_w.xi.detach(), base.xi.detach(), rtol=0, atol=1e-5)
+    base = base.xi.detach()
     strong = model.with_terms([PriorTerm(mu, std=torch.tensor([1e-6, 1e-6, 1e-5], dtype=F64))])
     for method, kw in (("gauss-newton", {}), ("particle-filter", {"num_particles": 50})):
         xi_s = tg.make_estimator(strong, prior, method, bounds=bounds, **kw)(
@@ -117,9 +120,12 @@ def test_compiled_estimator_with_a_prior_takes_the_python_loops_steps(peg, monke
 
     before = _kernels.calls["lm_solve"]
     r_c = run()
-    assert _kernels.calls["lm_solve"] == before + 1
+    assert _kernels.calls["lm_solve"] > before  # (one call per stage that ran)
+    before = _kernels.calls["lm_solve"]
     r_p = run("torch")
+    assert _kernels.calls["lm_solve"] == before
     assert torch.equal(r_c.iterations, r_p.iterations) and torch.equal(r_c.status, r_p.status)
+    assert torch.equal(r_c.stage, r_p.stage)
     torch.testing.assert_close(r_c.xi, r_p.xi, rtol=0, atol=1e-9)
     torch.testing.assert_close(r_c.cost, r_p.cost, rtol=1e-9, atol=0)
     two = ContactModel(model.object_geometry, model.environment_geometry,

@@ -108,13 +108,13 @@ class _ImplicitEstimate(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(xi_star, frame_poses, gamma, model, step, *params):
+    def forward(xi_star, frame_poses, gamma, model, step, rebuild, *params):
         return xi_star.clone()
 
     @staticmethod
     def setup_context(ctx, inputs, output):
-        xi_star, frame_poses, gamma, model, step = inputs[:5]
-        ctx.model, ctx.step = model, step  # a module and a float, no tensors on ctx
+        xi_star, frame_poses, gamma, model, step, rebuild = inputs[:6]
+        ctx.model, ctx.step, ctx.rebuild = model, step, rebuild  # no tensors on ctx
         ctx.save_for_backward(xi_star, frame_poses, gamma)
 
     @staticmethod
@@ -130,20 +130,23 @@ class _ImplicitEstimate(torch.autograd.Function):
         g = gamma.detach().requires_grad_(ctx.needs_input_grad[2])
         wanted = [t for t, need in ((fp, ctx.needs_input_grad[1]), (g, ctx.needs_input_grad[2]))
                   if need]
-        # the inputs after ``step``: the model's parameters that require grad, in order
-        params = [p for p in model.parameters() if p.requires_grad]
+        # the inputs after ``rebuild``: the parameters that require grad, in order
+        source = model if ctx.rebuild is None else ctx.rebuild[0]
+        params = [p for p in source.parameters() if p.requires_grad]
         with torch.enable_grad():
-            out = model(pts, fp.unsqueeze(-3), g.unsqueeze(-3))
+            differentiated = model if ctx.rebuild is None else ctx.rebuild[1]()
+            out = differentiated(pts, fp.unsqueeze(-3), g.unsqueeze(-3))
             directional = ((out.cost[..., 0] - out.cost[..., 1]) * (scale.squeeze(-1) / (2 * h)))
             grads = torch.autograd.grad(directional.sum(), wanted + params, allow_unused=True)
         grads = [None if gr is None else -gr for gr in grads]
         it = iter(grads)
         d_fp = next(it) if ctx.needs_input_grad[1] else None
         d_g = next(it) if ctx.needs_input_grad[2] else None
-        return (None, d_fp, d_g, None, None) + tuple(it)
+        return (None, d_fp, d_g, None, None, None) + tuple(it)
 
 
-def implicit_estimate(model: ContactModel, xi_star, frame_poses, gamma, *, step: float = 1e-7):
+def implicit_estimate(model: ContactModel, xi_star, frame_poses, gamma, *, step: float = 1e-7,
+                      source: ContactModel | None = None, rebuild=None):
     """``xi_star`` (value unchanged) carrying the implicit derivative of the optimum.
 
     Gradients flow to ``frame_poses``, ``gamma`` and the model's parameters that require
@@ -157,9 +160,17 @@ def implicit_estimate(model: ContactModel, xi_star, frame_poses, gamma, *, step:
     mixes two Hessians. Measured on 10 MuJoCo peg datasets (``d xi* / d`` geometry scale
     against re-estimation): off by up to 10x at ``step=1e-6``, equal to 2-3 digits at
     1e-7, 1e-8 and 1e-9.
+
+    ``source`` and ``rebuild``: for a model derived from another (a sharpened model,
+    :meth:`ContactModel.sharpened`), the model whose parameters the derivative is taken
+    for, and a function that builds ``model`` from it differentiably (called in the
+    backward); default: ``model`` itself.
     """
-    params = [p for p in model.parameters() if p.requires_grad]
+    params = [p for p in (model if source is None else source).parameters()
+              if p.requires_grad]
     if not torch.is_grad_enabled() or not (params or frame_poses.requires_grad
                                           or gamma.requires_grad):
         return xi_star
-    return _ImplicitEstimate.apply(xi_star.detach(), frame_poses, gamma, model, step, *params)
+    pair = None if source is None else (source, rebuild)
+    return _ImplicitEstimate.apply(xi_star.detach(), frame_poses, gamma, model, step, pair,
+                                   *params)

@@ -3,14 +3,20 @@ multi-start on eq. 11 (paper Sec. IV), on the compiled LM or the PyTorch one."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import NamedTuple
+
 import torch
 from torch import nn
 
+from .._status import SolverStatus
 from .._validation import as_tensor, check_float_tensor, check_int
 from ..backend import check_backend, select
 from . import _lm
 from .derivatives import cost_gradient, cost_hessian, implicit_estimate, model_jacobian
-from .model import ContactModel, ModelOutput
+from .fit import (FitTest, check_noise, fit_test, noise_known, out_of_reach,
+                  readings_at_zero)
+from .model import ContactModel, ModelOutput, _follow, _same_values
 from .priors import check_prior, register_bounds
 from .result import EstimationResult, broad_phase_model, estimation_status, full_forces
 from .uncertainty import (_force_dof, check_covariance_option, covariance_from_jacobian,
@@ -92,8 +98,22 @@ class GaussNewtonEstimator(nn.Module):
                  newton_polish: int = 0, max_step=None, drop_starts: bool = True,
                  damping_factors="auto", covariance: bool = False,
                  covariance_from_last_step: bool = False, broad_phase: bool = True,
-                 backend: str | None = None):
+                 backend: str | None = None, sharpen="auto", sharpen_ratio: float = 0.5,
+                 sharpen_damping: float = 1e-2, noise=None, fit_level: float = 1e-3,
+                 escalation_draws: int = 32):
         super().__init__()
+        self._stages = _check_stages(sharpen)
+        self.sharpen = sharpen
+        for name, v, lo, hi in (("sharpen_ratio", sharpen_ratio, 0.0, 1.0),
+                                ("sharpen_damping", sharpen_damping, 0.0, float("inf")),
+                                ("fit_level", fit_level, 0.0, 1.0)):
+            if not (isinstance(v, (int, float)) and lo < v < hi):
+                raise ValueError(f"{name} must be a number in ({lo}, {hi}), got {v!r}")
+        self.sharpen_ratio, self.sharpen_damping = float(sharpen_ratio), float(sharpen_damping)
+        self.fit_level = float(fit_level)
+        check_int("escalation_draws", escalation_draws, 0)
+        self.escalation_draws = int(escalation_draws)
+        self.noise = check_noise(noise, model)
         self.backend = None if backend is None else check_backend(backend)
         self.broad_phase = bool(broad_phase)
         self.calibration = check_covariance_option(covariance)
@@ -148,17 +168,22 @@ class GaussNewtonEstimator(nn.Module):
         return xi0
 
     @torch.no_grad()
-    def solve(self, frame_poses, gamma, xi0, *, return_jacobian: bool = False, model=None):
+    def solve(self, frame_poses, gamma, xi0, *, return_jacobian: bool = False, model=None,
+              damping: float | None = None, max_iterations: int | None = None):
         """Run LM from ``xi0 (..., S, n_xi)``; returns per-start xi, output, iterations and
         done, and with ``return_jacobian`` the residual Jacobian at each start's last
         iterate (..., S, R, n_xi), terms' rows included. ``model``: the estimator's own
-        (default) or its culled form (:func:`broad_phase_model`)."""
+        (default) or its culled form (:func:`broad_phase_model`); ``damping`` and
+        ``max_iterations``: the initial damping and the iteration cap (default: the
+        estimator's)."""
         model = self.model if model is None else model
+        damping = self.damping if damping is None else float(damping)
+        cap = self.max_iterations if max_iterations is None else int(max_iterations)
         fp, g = frame_poses.unsqueeze(-3), gamma.unsqueeze(-3)
         xi = xi0.clone()
         if self.path(model)[0] == "compiled":
             res = self._solve_compiled(frame_poses, gamma, xi, self._factors(xi),
-                                       return_jacobian, model)
+                                       return_jacobian, model, damping, cap)
             return res if return_jacobian else res[:4]
         out, J = model_jacobian(model, xi, fp, g)
         opts = _lm.Options(self.tol, self.step_tol, self._factors(xi), self.max_step,
@@ -168,8 +193,8 @@ class GaussNewtonEstimator(nn.Module):
         def evaluate(trials, out_c, J_c, active):
             return self._trial(model, trials, fp_c, g_c, out_c, J_c, active)
 
-        state = _lm.init(xi, out, J, self.damping)
-        for _ in range(self.max_iterations):
+        state = _lm.init(xi, out, J, damping)
+        for _ in range(cap):
             state = _lm.step(state, evaluate, opts)
             if bool(state.done.all()):
                 break
@@ -187,7 +212,7 @@ class GaussNewtonEstimator(nn.Module):
         return torch.as_tensor(factors, dtype=torch.float64, device=xi.device).reshape(-1)
 
     def _solve_compiled(self, frame_poses, gamma, xi, factors, return_jacobian=False,
-                        model=None):
+                        model=None, damping=None, max_iterations=None):
         """:meth:`solve` as one call of the compiled estimator (``_model_kernel.c``,
         ``tg_lm_solve``): the same iteration, step for step, on the compiled model with a
         :class:`PoseOffset` (tested against the loop in :meth:`solve`)."""
@@ -236,8 +261,10 @@ class GaussNewtonEstimator(nn.Module):
         options = _kernels.STRUCTS["tg_lm_options_t"](
             num_parameters=n, nominal=nominal.data_ptr(), basis=basis.data_ptr(),
             nominal_size=nominal.numel(), basis_size=basis.numel(),
-            max_iterations=self.max_iterations, tol=self.tol, step_tol=self.step_tol,
-            damping=self.damping, num_factors=factors.numel(), factors=factors.data_ptr(),
+            max_iterations=self.max_iterations if max_iterations is None else max_iterations,
+            tol=self.tol, step_tol=self.step_tol,
+            damping=self.damping if damping is None else damping,
+            num_factors=factors.numel(), factors=factors.data_ptr(),
             max_step=_ptr(max_step), lower=_ptr(lower), upper=_ptr(upper),
             max_step_size=size(max_step), lower_size=size(lower), upper_size=size(upper),
             drop_starts=int(self.drop_starts), prior_mean=_ptr(prior_mean),
@@ -267,6 +294,225 @@ class GaussNewtonEstimator(nn.Module):
             J = J.reshape(lead + (R, n)).to(model.dtype)
         out, J = model._with_terms(xi, out, J)  # the terms' rows, and the cost with them
         return xi, out, iters.reshape(lead), done.bool().reshape(lead), J
+
+
+    # ------------------------------------------------------------------ the stages
+    def schedule(self) -> tuple:
+        """The stages an estimate goes through: ``((1.0, 1.0),)`` for the model itself, then
+        each sharpening stage's ``(p_factor, smoothing_factor)`` (:attr:`sharpen`)."""
+        return ((1.0, 1.0),) + tuple(self._stages)
+
+    def _stage_model(self, k: int) -> ContactModel:
+        """The full model of stage ``k``: the estimator's own (0), or it sharpened
+        (:meth:`ContactModel.sharpened`). Remembered while the bodies' values and the force
+        layer's settings are unchanged, and made a view of the live model at each call
+        (as its culled models are)."""
+        live = self.model
+        if k == 0:
+            return live
+        p_factor, smoothing_factor = self._stages[k - 1]
+        geometry = [t for compound in (live.object_geometry, live.environment_geometry)
+                    for pc in compound.pieces for t in (pc.vertices, pc.p, pc.center)]
+        if torch.is_grad_enabled() and any(t.requires_grad for t in geometry):
+            return live.sharpened(p_factor, smoothing_factor)  # differentiable: built anew
+        layer = live.force_layer
+        key = (id(layer), layer.smoothing, layer.solver, layer.regularization,
+               layer.max_iterations, layer.on_failure, tuple(layer.friction.tolist()),
+               live.object_geometry, live.environment_geometry)
+        cache = self.__dict__.setdefault("_sharp_cache", {})
+        hit = cache.get(k)
+        if hit is None or hit[0] != key or not _same_values(hit[1], geometry):
+            sharp = live.sharpened(p_factor, smoothing_factor)
+            cache[k] = hit = (key, [t.detach().clone() for t in geometry], sharp)
+        sharp = hit[2]
+        modules = dict(live._modules, object_geometry=sharp._modules["object_geometry"],
+                       environment_geometry=sharp._modules["environment_geometry"],
+                       force_layer=sharp._modules["force_layer"])
+        state = dict(live.__dict__, _modules=modules, _buffers=dict(live._buffers),
+                     _parameters=dict(live._parameters))
+        sharp.__dict__.update(state)
+        if sharp.force_layer is not layer:
+            sharp.force_layer.whitener = layer.whitener
+        return sharp
+
+    def _rebuild(self, rec: "_Record"):
+        """A function that builds the record's model anew from the estimator's model,
+        differentiably (for the implicit derivative at a sharpened stage)."""
+        def build():
+            sharp = self.model.sharpened(*self._stages[rec.stage - 1])
+            return sharp if rec.model.piece_map is None else _follow(rec.model, sharp)
+        return build
+
+    def _solve_stage(self, k: int, fp, g, xi0, damping: float,
+                     max_iterations: int | None = None) -> "_Record":
+        """LM at stage ``k`` from the starts ``xi0 (b, S, n)`` of problems with data ``fp
+        (b, T, d)``, ``g (b, T, n)``: each problem's best start."""
+        full = self._stage_model(k)
+        model = full
+        if self.broad_phase:
+            model = broad_phase_model(full, self.lower, self.upper, fp, xi0)
+        J = None
+        if self.covariance and self.covariance_from_last_step and not self.newton_polish:
+            xi, out, iters, done, J = self.solve(fp, g, xi0, return_jacobian=True,
+                                                 model=model, damping=damping,
+                                                 max_iterations=max_iterations)
+        else:
+            xi, out, iters, done = self.solve(fp, g, xi0, model=model, damping=damping,
+                                              max_iterations=max_iterations)
+        trusted = out.trusted_cost
+        best = torch.where(torch.isfinite(trusted.amin(-1)), trusted.argmin(-1),
+                           out.cost.argmin(-1))  # (b,)
+        rows = torch.arange(best.shape[0], device=best.device)
+        return _Record(
+            stage=k, model=model, full=full, xi=xi[rows, best], cost=out.cost[rows, best],
+            forces=full_forces(full, model, out.forces[rows, best]), done=done[rows, best],
+            converged=out.converged[rows, best], iterations=iters[rows, best],
+            residual=out.residual[rows, best], gaps=out.gaps[rows, best],
+            J=None if J is None else J[rows, best], start_costs=out.cost,
+            start_done=done)
+
+    def _estimate(self, fp, g, xi0) -> "_Run":
+        """The estimate of problems ``(B, ...)`` from the starts ``xi0 (B, S, n)``: LM at
+        the model's own bodies, then each sharpening stage from the last kept estimate,
+        kept where it lowers the cost to at most ``sharpen_ratio`` of the last."""
+        base = self._solve_stage(0, fp, g, xi0, self.damping)
+        B = xi0.shape[0]
+        run = _Run(records=[base], record=torch.zeros(B, dtype=torch.int64),
+                   rows=[torch.arange(B)], xi=base.xi.clone(), cost=base.cost.clone(),
+                   forces=base.forces.clone(), done=base.done.clone(),
+                   converged=base.converged.clone(), iterations=base.iterations.clone(),
+                   stage=torch.zeros(B, dtype=torch.int64), start_costs=base.start_costs,
+                   start_done=base.start_done, base_cost=base.cost.clone())
+        active = run.done & run.converged
+        if noise_known(self.model, self.noise):  # consistent with the noise already: stop
+            T, n = g.shape[-2], self.model.num_measurements
+            stat = _whitened_statistic(self.model, base.residual, T, n, self.noise)
+            active = active & (stat > T * n - self.model.num_parameters)
+        for k in range(1, len(self._stages) + 1):
+            if not bool(active.any()):
+                break
+            idx = active.nonzero().squeeze(-1)
+            rec = self._solve_stage(k, fp[idx], g[idx], run.xi[idx].unsqueeze(-2),
+                                    self.sharpen_damping)
+            run.iterations[idx] += rec.iterations
+            accept = rec.done & rec.converged & (rec.cost <= self.sharpen_ratio * run.cost[idx])
+            run.records.append(rec)
+            run.rows.append(idx)
+            a = idx[accept]
+            for name in ("xi", "cost", "forces", "done", "converged"):
+                getattr(run, name)[a] = getattr(rec, name)[accept]
+            run.stage[a] = k
+            run.record[a] = len(run.records) - 1
+        return run
+
+    @staticmethod
+    def _final(run: "_Run"):
+        """Per record: ``(record, problems, at)``: the problems whose estimate it holds and
+        their rows in it."""
+        B = int(run.record.shape[0])
+        for r, (rec, rows) in enumerate(zip(run.records, run.rows)):
+            mine = (run.record == r).nonzero().squeeze(-1)
+            if mine.numel():
+                pos = torch.full((B,), -1, dtype=torch.int64)
+                pos[rows] = torch.arange(rows.numel())
+                yield rec, mine, pos[mine]
+
+    def _out_of_reach(self, run: "_Run") -> torch.Tensor:
+        far = torch.zeros(run.record.shape, dtype=torch.bool)
+        for rec, mine, at in self._final(run):
+            far[mine] = out_of_reach(rec.model, rec.gaps[at])
+        return far
+
+    def _fit_test(self, run: "_Run", fp, g) -> FitTest:
+        """The fit test of every problem's estimate, on the model of its stage."""
+        B = run.record.shape[0]
+        stat, dof, p = (torch.full((B,), float("nan"), dtype=run.cost.dtype) for _ in range(3))
+        for rec, mine, at in self._final(run):
+            t = fit_test(rec.model, run.xi[mine], fp[mine], g[mine], rec.residual[at],
+                         self.noise)
+            stat[mine], dof[mine], p[mine] = t.statistic, t.dof, t.p_value
+        return FitTest(stat, dof, p)
+
+    def _suspect(self, run: "_Run", test: FitTest | None) -> torch.Tensor:
+        """(B,) bool: the estimates to escalate. With a known noise, those the fit test
+        rejects; without, those whose best start no other start confirms (another start
+        that finished within ``1e-2`` of its cost at the model's own bodies)."""
+        ok = run.done & run.converged
+        if test is not None:
+            return ok & (test.p_value < self.fit_level)
+        costs, done = run.start_costs, run.start_done
+        if costs.shape[-1] < 2:
+            return torch.zeros_like(ok)
+        best = run.base_cost.unsqueeze(-1)
+        agree = done & torch.isfinite(costs) & (costs <= best * (1 + 1e-2) + 1e-300)
+        return ok & (agree.sum(-1) < 2)
+
+    @torch.no_grad()
+    def _escalate(self, run: "_Run", test, suspect, fp, g, generator):
+        """More starts for the ``suspect`` problems: ``escalation_draws`` draws from the
+        prior, screened by their cost in one batched model call, LM (and the sharpening)
+        from the best ``num_starts`` of them; a problem keeps the better estimate (by its
+        cost at the model's own bodies)."""
+        idx = suspect.nonzero().squeeze(-1)
+        b, K, model = idx.numel(), self.escalation_draws, self.model
+        draws = self.prior((b, K), generator, model.dtype).to(fp.device)
+        screen = model
+        if self.broad_phase:
+            screen = broad_phase_model(model, self.lower, self.upper, fp[idx], draws)
+        out = screen(draws, fp[idx].unsqueeze(-3), g[idx].unsqueeze(-3))
+        keep = out.trusted_cost.topk(min(self.num_starts, K), -1, largest=False).indices
+        starts = draws.gather(-2, keep.unsqueeze(-1).expand(keep.shape + (draws.shape[-1],)))
+        more = self._estimate(fp[idx], g[idx], starts)
+        better = more.converged & more.done & (more.base_cost < run.base_cost[idx])
+        if not bool(better.any()):
+            return run, test
+        won, lose = idx[better], better.nonzero().squeeze(-1)
+        offset = len(run.records)
+        for rec, rows in zip(more.records, more.rows):
+            run.records.append(rec)
+            run.rows.append(idx[rows])
+        for name in ("xi", "cost", "forces", "done", "converged", "stage", "base_cost"):
+            getattr(run, name)[won] = getattr(more, name)[lose]
+        run.iterations[won] = run.iterations[won] + more.iterations[lose]
+        run.record[won] = more.record[lose] + offset
+        if more.start_costs.shape == run.start_costs[idx].shape:
+            run.start_costs = run.start_costs.clone()
+            run.start_costs[won] = more.start_costs[lose]
+        if test is not None:
+            test = self._fit_test(run, fp, g)
+        return run, test
+
+    def _finish(self, run: "_Run", fp, g):
+        """The Newton polish, the covariance and the implicit derivative of every estimate,
+        each on the model of its stage."""
+        xi, cost, forces = run.xi.clone(), run.cost.clone(), run.forces.clone()
+        n = xi.shape[-1]
+        cov = None
+        if self.covariance:
+            cov = xi.new_full(xi.shape + (n,), float("nan"))
+        out = xi
+        for rec, mine, at in self._final(run):
+            x, c, f = xi[mine], cost[mine], forces[mine]
+            if self.newton_polish:
+                x, c, f = self._polish(rec, x, c, f, fp[mine], g[mine])
+                cost[mine], forces[mine] = c, f
+            if self.covariance:
+                if rec.J is None or self.newton_polish:
+                    cv = laplace_covariance(rec.model, x, fp[mine], g[mine])
+                else:
+                    cv = covariance_from_jacobian(
+                        rec.model, rec.J[at], rec.residual[at], g.shape[-2],
+                        _force_dof(rec.model, x, fp[mine], g[mine]))
+                if self.calibration is not None:
+                    cv = self.calibration.apply(cv)
+                cov[mine] = cv
+            if rec.stage == 0:
+                x = implicit_estimate(rec.model, x, fp[mine], g[mine])
+            else:  # the derivative at the stage's bodies, for the estimator's parameters
+                x = implicit_estimate(rec.model, x, fp[mine], g[mine], source=self.model,
+                                      rebuild=self._rebuild(rec))
+            out = out.index_put((mine,), x)
+        return out, cost, forces, cov
 
     @staticmethod
     def _trial(model, xi, fp, g, out, J, active):
@@ -299,7 +545,9 @@ class GaussNewtonEstimator(nn.Module):
         return (ModelOutput(*(scatter(a, b) for a, b in zip(out, t_act))), scatter(J, J_act))
 
     @torch.no_grad()
-    def _polish(self, model, xi, cost, forces, frame_poses, gamma):
+    def _polish(self, rec, xi, cost, forces, frame_poses, gamma):
+        """Newton steps at the record's model; ``forces`` in the full model's layout."""
+        model = rec.model
         for _ in range(self.newton_polish):
             g, _, _ = cost_gradient(model, xi, frame_poses, gamma)
             H = cost_hessian(model, xi, frame_poses, gamma)
@@ -309,7 +557,8 @@ class GaussNewtonEstimator(nn.Module):
             ok = (trial.cost <= cost * (1 + 1e-10)) & torch.isfinite(trial.cost)
             xi = torch.where(ok.unsqueeze(-1), xi + step, xi)
             cost = torch.where(ok, trial.cost, cost)
-            forces = torch.where(ok[..., None, None], trial.forces, forces)
+            forces = torch.where(ok[..., None, None],
+                                 full_forces(rec.full, model, trial.forces), forces)
         return xi, cost, forces
 
     def forward(self, frame_poses: torch.Tensor, gamma: torch.Tensor, *,
@@ -322,7 +571,7 @@ class GaussNewtonEstimator(nn.Module):
             gamma: (..., T, n) readings per step.
             initial_xi: optional (..., S, n_xi) starts (default: ``num_starts`` from the
                 prior).
-            generator: for the prior's samples.
+            generator: for the prior's samples (the starts, and the escalation's draws).
         """
         model = self.model
         frame_poses, gamma, initial_xi = (as_tensor(t) for t in (frame_poses, gamma, initial_xi))
@@ -339,44 +588,117 @@ class GaussNewtonEstimator(nn.Module):
                 raise ValueError(f"initial_xi of shape {tuple(initial_xi.shape)} does not "
                                  f"broadcast to the batch {tuple(batch)} + (S, "
                                  f"{model.num_parameters})") from None
-        full = model
-        if self.broad_phase:
-            model = broad_phase_model(model, self.lower, self.upper, frame_poses, xi0)
-        J = None
-        if self.covariance and self.covariance_from_last_step and not self.newton_polish:
-            xi, out, iters, done, J = self.solve(frame_poses, gamma, xi0, return_jacobian=True,
-                                                 model=model)
-        else:
-            xi, out, iters, done = self.solve(frame_poses, gamma, xi0, model=model)
-        trusted = out.trusted_cost
-        best = torch.where(torch.isfinite(trusted.amin(-1)), trusted.argmin(-1),
-                           out.cost.argmin(-1))  # (...)
+        # every problem on one flat batch dimension (B, ...)
+        B = batch.numel()
+        fp = frame_poses.expand(batch + frame_poses.shape[-2:]).reshape(
+            (B,) + frame_poses.shape[-2:])
+        g = gamma.expand(batch + gamma.shape[-2:]).reshape((B,) + gamma.shape[-2:])
+        xi0 = xi0.reshape((B,) + xi0.shape[-2:])
+        noise = self.noise
+        silent = readings_at_zero(model, g, noise, self.fit_level)
+        run = self._estimate(fp, g, xi0)
+        test = None
+        if noise_known(model, noise):
+            test = self._fit_test(run, fp, g)
+        suspect = self._suspect(run, test) & ~silent
+        if self.escalation_draws and bool(suspect.any()):
+            run, test = self._escalate(run, test, suspect, fp, g, generator)
+        status = estimation_status(run.done, run.converged)
+        if test is not None:
+            bad = (status == int(SolverStatus.CONVERGED)) & (test.p_value < self.fit_level)
+            status = torch.where(bad, int(SolverStatus.INCONSISTENT), status)
+        no_contact = silent | self._out_of_reach(run)
+        status = torch.where(no_contact & (status != int(SolverStatus.NUMERICAL_FAILURE)),
+                             int(SolverStatus.NO_CONTACT), status)
+        xi, cost, forces, cov = self._finish(run, fp, g)
 
-        def pick(t):
-            idx = best.reshape(best.shape + (1,) * (t.ndim - best.ndim))
-            idx = idx.expand(best.shape + (1,) + t.shape[best.ndim + 1:])
-            return t.gather(best.ndim, idx).squeeze(best.ndim)
+        def shaped(t):
+            return None if t is None else t.reshape(batch + t.shape[1:])
 
-        xi_best, cost, forces = pick(xi), pick(out.cost), pick(out.forces)
-        if self.newton_polish:
-            xi_best, cost, forces = self._polish(model, xi_best, cost, forces, frame_poses,
-                                                 gamma)
-        cov = None
-        if self.covariance:
-            if J is None:
-                cov = laplace_covariance(model, xi_best, frame_poses, gamma)
-            else:
-                cov = covariance_from_jacobian(model, pick(J), pick(out.residual),
-                                               gamma.shape[-2],
-                                               _force_dof(model, xi_best, frame_poses, gamma))
-        if cov is not None and self.calibration is not None:
-            cov = self.calibration.apply(cov)
-        xi_best = implicit_estimate(model, xi_best, frame_poses, gamma)
-        return EstimationResult(xi=xi_best, forces=full_forces(full, model, forces), cost=cost,
-                                status=estimation_status(pick(done), pick(out.converged)),
-                                iterations=pick(iters), start_costs=out.cost, covariance=cov,
-                                contact_pairs=model.num_contacts, backend=self.path(model)[0])
+        return EstimationResult(
+            xi=shaped(xi), forces=shaped(forces), cost=shaped(cost), status=shaped(status),
+            iterations=shaped(run.iterations), start_costs=shaped(run.start_costs),
+            covariance=shaped(cov), contact_pairs=run.records[0].model.num_contacts,
+            backend=self.path(run.records[0].model)[0], stage=shaped(run.stage),
+            schedule=self.schedule(),
+            fit=None if test is None else FitTest(*(shaped(t) for t in (
+                test.statistic, test.dof, test.p_value))))
+
+
+#: ``sharpen="auto"``: one stage, the bodies at 20/3 of their p (p = 150 -> 1000, capped at
+#: :data:`~torchgpe.estimation.model.MAX_SHARP_P`) and the cones' smoothing at 1e-4 of its
+#: value
+SHARPEN_AUTO = ((1.0, 1e-4), (20.0 / 3.0, 1e-4))
+
+
+def _check_stages(sharpen) -> tuple:
+    """``sharpen`` as a tuple of ``(p_factor, smoothing_factor)`` stages."""
+    if sharpen is None or sharpen is False:
+        return ()
+    if isinstance(sharpen, str):
+        if sharpen != "auto":
+            raise ValueError(f"sharpen must be 'auto', None or (p_factor, smoothing_factor) "
+                             f"pairs, got {sharpen!r}")
+        return SHARPEN_AUTO
+    try:
+        stages = tuple((float(a), float(b)) for a, b in sharpen)
+    except (TypeError, ValueError):
+        raise ValueError(f"sharpen must be 'auto', None or (p_factor, smoothing_factor) "
+                         f"pairs, got {sharpen!r}") from None
+    for a, b in stages:
+        if not (1.0 <= a < float("inf") and 0.0 <= b <= 1.0):
+            raise ValueError(f"each sharpen stage needs p_factor >= 1 and smoothing_factor in "
+                             f"[0, 1], got {(a, b)}")
+    return stages
 
 
 _SMALL_BATCH = 16  # starts in all, up to which damping_factors="auto" tries candidates
 _SMALL_BATCH_FACTORS = (0.125, 1.0, 8.0)
+
+
+class _Record(NamedTuple):
+    """One stage's solve on some problems (``b`` rows): its model (culled, and the full
+    one), each problem's best start and the start costs."""
+
+    stage: int
+    model: ContactModel
+    full: ContactModel
+    xi: torch.Tensor
+    cost: torch.Tensor
+    forces: torch.Tensor  # in the full model's layout
+    done: torch.Tensor
+    converged: torch.Tensor
+    iterations: torch.Tensor
+    residual: torch.Tensor
+    gaps: torch.Tensor
+    J: torch.Tensor | None
+    start_costs: torch.Tensor
+    start_done: torch.Tensor
+
+
+@dataclass
+class _Run:
+    """Every problem's estimate over the stages: the records of the solves (``rows``: the
+    problems each ran on), the record that holds each problem's estimate, and that
+    estimate; ``base_cost``: its cost at the model's own bodies."""
+
+    records: list
+    record: torch.Tensor
+    rows: list
+    xi: torch.Tensor
+    cost: torch.Tensor
+    forces: torch.Tensor
+    done: torch.Tensor
+    converged: torch.Tensor
+    iterations: torch.Tensor
+    stage: torch.Tensor
+    start_costs: torch.Tensor
+    start_done: torch.Tensor
+    base_cost: torch.Tensor
+
+
+def _whitened_statistic(model, residual, T: int, n: int, noise):
+    """``||r_meas||^2`` in units of the noise (the fit test's statistic, without its
+    degrees of freedom)."""
+    rows = residual[..., :T * n].reshape(residual.shape[:-1] + (T, n))
+    return (rows if noise is None else rows / noise).square().sum((-1, -2))

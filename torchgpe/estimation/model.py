@@ -36,6 +36,10 @@ from ..geometry.support_geometry import SupportCompound, SupportGeometry
 
 __all__ = ["ContactModel", "ModelOutput", "contact_activity"]
 
+#: the largest exponent :meth:`ContactModel.sharpened` goes to (eq. 4 is evaluated stably
+#: there; the growth distance converges at it on the peg-in-hole bodies)
+MAX_SHARP_P = 1000.0
+
 
 def contact_activity(gap: torch.Tensor, horizon: float):
     """``(a, da/dgap)``: the weight with which a contact of gap ``g = sigma - 1`` enters
@@ -333,6 +337,52 @@ class ContactModel(nn.Module):
         new._buffers = dict(self._buffers)
         new._parameters = dict(self._parameters)
         new.terms = _check_terms(terms, self.num_parameters, self.dtype)
+        return new
+
+    def sharpened(self, p_factor: float, smoothing_factor: float = 1.0, *,
+                  max_p: float = MAX_SHARP_P) -> "ContactModel":
+        """This model with sharper bodies and cones: every body at ``min(p * p_factor,
+        max_p)`` (never below its own ``p``; :meth:`SupportGeometry.at_p`, which refits
+        the bodies that a constructor fitted to a polytope or a mesh) and the friction
+        cones' smoothing times ``smoothing_factor``. It shares the sensor, the
+        parameterization, the terms, the whitener and every other setting; the bodies'
+        vertices and exponents are functions of this model's (differentiable where they
+        are learnable). The estimators' continuation (``sharpen``) runs on it."""
+        import copy
+
+        for name, v in (("p_factor", p_factor), ("smoothing_factor", smoothing_factor),
+                        ("max_p", max_p)):
+            if not (isinstance(v, (int, float)) and 0 <= v < float("inf")):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not p_factor >= 1.0:
+            raise ValueError(f"p_factor must be >= 1 (a sharper body), got {p_factor!r}")
+        if self.piece_map is not None:
+            raise ValueError("this model is culled: sharpen the model it came from")
+
+        def sharp(compound):
+            pieces = []
+            for pc in compound.pieces:
+                p = float(pc.p.detach())
+                pieces.append(pc.at_p(max(p, min(p * p_factor, max_p))) if p < max_p else pc)
+            return SupportCompound(pieces)
+
+        new = copy.copy(self)
+        new._modules = dict(self._modules)
+        new._buffers = dict(self._buffers)
+        new._parameters = dict(self._parameters)
+        new.object_geometry = sharp(self.object_geometry)
+        new.environment_geometry = sharp(self.environment_geometry)
+        layer = self.force_layer
+        if smoothing_factor != 1.0 and layer.smoothing > 0:
+            sub = ContactForceLayer(
+                layer.m, layer.n, layer.friction.tolist(), solver=layer.solver,
+                smoothing=layer.smoothing * smoothing_factor,
+                regularization=layer.regularization, cone_solver=layer.cone_solver,
+                cone_solver_args=layer.cone_solver_args or None,
+                max_iterations=layer.max_iterations, on_failure=layer.on_failure)
+            sub.to(dtype=layer.friction.dtype, device=layer.friction.device)
+            sub.whitener = layer.whitener
+            new.force_layer = sub
         return new
 
     @torch.no_grad()

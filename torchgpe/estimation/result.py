@@ -59,6 +59,9 @@ class EstimationResult:
     covariance: torch.Tensor | None = None
     contact_pairs: int | None = None
     backend: str | None = None
+    stage: torch.Tensor | None = None
+    schedule: tuple | None = None
+    fit: "FitTest | None" = None
 
     @property
     def converged(self) -> torch.Tensor:

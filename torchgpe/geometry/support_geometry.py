@@ -451,6 +451,7 @@ class SupportGeometry(nn.Module):
             self.register_buffer("p", p_t.detach().clone())
         self.register_buffer("center", c.clone())
         self._bounds_source = None  # (lo, source hull about the centre): see support_bounds
+        self._fit = None  # how a constructor's fit depends on p: see at_p
 
     @property
     def support_bounds(self) -> tuple[float, float] | None:
@@ -552,6 +553,7 @@ class SupportGeometry(nn.Module):
         kwargs["center"] = c
         out = cls(fitted, p, **kwargs)
         out._set_source(scale, v - c.detach().cpu().double().numpy())
+        out._fit = ("polytope", float(k_max))
         return out
 
     @classmethod
@@ -605,6 +607,8 @@ class SupportGeometry(nn.Module):
         verts = torch.as_tensor(kept * scale + c, dtype=dtype)
         out = cls(verts, pv, center=body.center, learnable=learnable)
         out._set_source(lo, hull - c, hi)
+        out._fit = ("approximate", float(scale), float(_gauge(_facets(kept), np.zeros(3),
+                                                              hull - c)))
         return out
 
     @classmethod
@@ -619,6 +623,44 @@ class SupportGeometry(nn.Module):
         return cls.approximate(torch.as_tensor(pts, dtype=dtype), p, tolerance=tolerance,
                                max_vertices=max_vertices, center=center,
                                learnable=learnable, dtype=dtype)
+
+    def at_p(self, p) -> "SupportGeometry":
+        """This body at the exponent ``p``: the same vertices, refitted about the same
+        centre where the constructor's fit depends on ``p`` (:meth:`fit_polytope` scales
+        them by ``k_max^(-1/(2p))``; :meth:`approximate` balances the support error at
+        the new ``p``), so that a larger ``p`` gives a sharper body of the same source.
+
+        The new body's vertices and ``p`` are functions of this one's (differentiable,
+        for learnable bodies; buffers, not parameters, of the new body), and
+        ``support_bounds`` holds the new fit's bounds. This is how the estimators
+        sharpen a model (:meth:`ContactModel.sharpened`)."""
+        p_t = _as_float_tensor("p", p)
+        if p_t.numel() != 1 or not bool(torch.isfinite(p_t).all()) or not float(p_t) > 2.0:
+            raise ValueError(f"p must be a finite number > 2, got {p!r}")
+        p_new, p_old = float(p_t), float(self.p.detach())
+        ratio, bounds = 1.0, None
+        if self._fit is not None and self._fit[0] == "polytope":
+            k_max = self._fit[1]
+            ratio = k_max ** (-1.0 / (2.0 * p_new)) / k_max ** (-1.0 / (2.0 * p_old))
+            lo, source, _ = self._bounds_source
+            bounds = (lo * ratio, source, None)
+        elif self._fit is not None:  # approximate: the kept vertices, balanced at p_new
+            scale, gauge = self._fit[1], self._fit[2]
+            kept = (self.centered_vertices.detach().cpu().double().numpy()) / scale
+            bulge = _bulge_bound(kept, p_new, 5e-4, 200_000)
+            new_scale, lo, hi = _balanced(gauge, bulge)
+            ratio = new_scale / scale
+            bounds = (lo, self._bounds_source[1], hi)
+        out = SupportGeometry.__new__(SupportGeometry)
+        nn.Module.__init__(out)
+        out.register_buffer("vertices", self.center + self.centered_vertices * ratio)
+        out.register_buffer("p", self.p + (p_new - p_old))  # exactly p_new
+        out.register_buffer("center", self.center.detach().clone())
+        out._bounds_source = bounds
+        out._fit = None if self._fit is None else (
+            self._fit if self._fit[0] == "polytope" else ("approximate", self._fit[1] * ratio,
+                                                          self._fit[2]))
+        return out
 
     # ------------------------------------------------------------------ evaluation
     @property

@@ -1,0 +1,122 @@
+"""Whether an estimate explains its readings: the fit test against a known reading noise,
+and the no-contact test. Both estimators report them in their status
+(:class:`~torchgpe.SolverStatus` ``INCONSISTENT`` and ``NO_CONTACT``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .._validation import as_tensor
+from .model import ContactModel
+
+__all__ = ["FitTest", "fit_test"]
+
+
+@dataclass
+class FitTest:
+    """The chi-square test of an estimate's readings residual, shaped ``batch (...)``.
+
+    Attributes:
+        statistic: ``||r||^2`` of the readings' residual rows in units of the reading noise
+            (whitened by the model's ``covariance``, or divided by the estimator's
+            ``noise``); the penalty and prior rows are not part of it.
+        dof: ``T n - n_xi - force_dof``: the readings, less the parameters and the degrees
+            of freedom the force fits take (:meth:`ContactModel.force_dof`).
+        p_value: ``P(chi2(dof) >= statistic)``: small where the noise cannot explain the
+            residual; NaN where ``dof <= 0`` (nothing left to test).
+    """
+
+    statistic: torch.Tensor
+    dof: torch.Tensor
+    p_value: torch.Tensor
+
+
+def check_noise(noise, model: ContactModel) -> torch.Tensor | None:
+    """``noise`` as an (n,) tensor of the readings' standard deviations (a number, or one
+    per reading channel), or None."""
+    if noise is None:
+        return None
+    n = model.num_measurements
+    t = as_tensor(noise)
+    t = torch.as_tensor(t, dtype=model.dtype).reshape(-1) if not torch.is_tensor(t) else (
+        t.detach().to(model.dtype).reshape(-1))
+    if t.numel() == 1:
+        t = t.expand(n).clone()
+    if t.numel() != n or not bool((torch.isfinite(t) & (t > 0)).all()):
+        raise ValueError(f"noise must be a positive number or {n} positive numbers (the "
+                         f"readings' standard deviations), got {noise!r}")
+    if model.whitener is not None:
+        raise ValueError("noise is given twice: the model whitens its readings with its "
+                         "covariance already; leave noise=None")
+    return t.to(model.environment_pose.device)
+
+
+def noise_known(model: ContactModel, noise) -> bool:
+    """Whether the reading noise is known: the model's ``covariance`` or a ``noise``."""
+    return model.whitener is not None or noise is not None
+
+
+def _whitened(model: ContactModel, rows: torch.Tensor, noise) -> torch.Tensor:
+    """Readings-shaped ``rows (..., T, n)`` in units of the noise (the model's whitened
+    residual rows are already)."""
+    return rows if noise is None else rows / noise
+
+
+@torch.no_grad()
+def fit_test(model: ContactModel, xi, frame_poses, gamma, residual, noise=None) -> FitTest:
+    """The chi-square test of the readings' residual at ``xi`` (:class:`FitTest`).
+
+    Args:
+        model: the model the estimate was solved on (its whitener, if any, gives the
+            noise).
+        xi, frame_poses, gamma: the estimate and its data, ``(B, n_xi)``, ``(B, T, d)``,
+            ``(B, T, n)``.
+        residual: ``(B, R)`` the model's residual at ``xi`` (its first ``T n`` rows are
+            the readings').
+        noise: (n,) reading standard deviations where the model does not whiten.
+    """
+    T, n = gamma.shape[-2], model.num_measurements
+    rows = _whitened(model, residual[..., :T * n].reshape(residual.shape[:-1] + (T, n)),
+                     noise)
+    statistic = rows.square().sum((-1, -2))
+    dof = T * n - model.num_parameters - model.force_dof(xi, frame_poses, gamma)
+    return FitTest(statistic, dof, chi2_sf(statistic, dof))
+
+
+def chi2_sf(statistic: torch.Tensor, dof: torch.Tensor) -> torch.Tensor:
+    """``P(chi2(dof) >= statistic)`` elementwise (NaN where ``dof <= 0``)."""
+    from scipy.stats import chi2
+
+    s = statistic.detach().cpu().double().numpy()
+    d = dof.detach().cpu().double().numpy()
+    with_dof = d > 0
+    p = chi2.sf(s, d.clip(min=1e-12))
+    p[~with_dof] = float("nan")
+    return torch.as_tensor(p, dtype=statistic.dtype, device=statistic.device)
+
+
+@torch.no_grad()
+def readings_at_zero(model: ContactModel, gamma: torch.Tensor, noise=None, level=1e-3):
+    """(...) bool: every step's readings ``gamma (..., T, n)`` are within the noise of zero
+    (``||L^-1 gamma_t||^2`` at most the chi-square quantile ``1 - level``), or, with no
+    known noise, zero to the last digit."""
+    if model.whitener is None and noise is None:
+        return (gamma == 0).all(-1).all(-1)
+    from scipy.stats import chi2
+
+    if model.whitener is not None:
+        z = (model.whitener.to(gamma.dtype) @ gamma.unsqueeze(-1)).squeeze(-1)
+    else:
+        z = gamma / noise
+    q = float(chi2.ppf(1.0 - level, model.num_measurements))
+    return (z.square().sum(-1) <= q).all(-1)
+
+
+def out_of_reach(model: ContactModel, gaps: torch.Tensor) -> torch.Tensor:
+    """(...) bool: no pair comes within the model's horizon at any step (``gaps (..., T,
+    m)`` all beyond it); never for an infinite horizon."""
+    if model.horizon == float("inf"):
+        return torch.zeros(gaps.shape[:-2], dtype=torch.bool, device=gaps.device)
+    return (gaps >= model.horizon).all(-1).all(-1)
