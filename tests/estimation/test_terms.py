@@ -40,13 +40,12 @@ def test_both_estimators_follow_a_strong_prior_and_ignore_a_weak_one(problem):
     spec, model, fp, gamma = problem
     prior, bounds = pih.offset_prior()
     mu = XI_TRUE[0] + torch.tensor([1.5e-3, -1e-3, 0.02], dtype=F64)
-    base = tg.make_estimator(model, prior, bounds=bounds)(fp, gamma)
+    # on the model's own bodies (a sharpening stage is kept or not by a threshold on the
+    # cost, which a weak prior may tip)
+    base = tg.make_estimator(model, prior, bounds=bounds, sharpen=None)(fp, gamma).xi.detach()
     weak = model.with_terms([PriorTerm(mu, std=torch.tensor([1e3, 1e3, 1e5], dtype=F64))])
-    xi_w = tg.make_estimator(weak, prior, bounds=bounds)(fp, gamma)
-    # (the sharpened stage's optimum is flatter: its LM stops within 1e-5 of it)
-    assert torch.equal(xi_w.stage, base.stage)
-    torch.testing.assert_close(xi_w.xi.detach(), base.xi.detach(), rtol=0, atol=1e-5)
-    base = base.xi.detach()
+    xi_w = tg.make_estimator(weak, prior, bounds=bounds, sharpen=None)(fp, gamma).xi.detach()
+    torch.testing.assert_close(xi_w, base, rtol=0, atol=1e-6)
     strong = model.with_terms([PriorTerm(mu, std=torch.tensor([1e-6, 1e-6, 1e-5], dtype=F64))])
     for method, kw in (("gauss-newton", {}), ("particle-filter", {"num_particles": 50})):
         xi_s = tg.make_estimator(strong, prior, method, bounds=bounds, **kw)(

@@ -180,8 +180,10 @@ def _check_candidates(candidates, approach, dtype):
 
 def _noise_rows(model: ContactModel, noise_std, dtype):
     """(n,) standard deviations that whiten the reading rows (ones for a whitened model)."""
+    from ..estimation.fit import whitens_noise
+
     n = model.num_measurements
-    if model.whitener is not None:
+    if whitens_noise(model):
         if noise_std is not None:
             raise ValueError("noise_std: the model already whitens its readings (it has a "
                              "covariance); leave noise_std out")

@@ -252,4 +252,5 @@ def learnable_noise(model: nn.Module, std=None) -> nn.Module:
     del model._buffers["whitener"]
     model.whitener = nn.Parameter(W.detach().clone().to(dtype))
     parametrize.register_parametrization(model, "whitener", DiagonalWhitener())
+    model.whitens_noise = True  # (the learned standard deviations are the noise's)
     return model

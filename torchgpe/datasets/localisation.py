@@ -223,11 +223,11 @@ def localisation_model(spec: PostSpec, *, p: float = 60.0, k1: float = 1e3, k2: 
     post = SupportGeometry.fit_polytope(torch.as_tensor(spec.vertices(), dtype=dtype), p)
     hand = hand_geometry(dtype)
     hand_pose = torch.tensor(HAND_CENTRE + (1.0, 0.0, 0.0, 0.0), dtype=dtype)
-    cov = None if reading_scale == 1.0 else reading_scale ** 2 * torch.eye(7, dtype=dtype)
     return ContactModel(post, hand, spec.parameterization(dtype),
                         LinkContactJointTorqueSensor(panda_chain(dtype), "tool"),
                         friction=spec.friction, k1=k1, k2=k2, smoothing=smoothing,
-                        covariance=cov, environment_pose=hand_pose, terms=list(terms))
+                        reading_scale=None if reading_scale == 1.0 else reading_scale,
+                        environment_pose=hand_pose, terms=list(terms))
 
 
 def hand_surface(num_points: int = 4000, dtype=torch.float64):

@@ -355,8 +355,8 @@ def panda_models(spec: PegInHoleSpec, *, p: float = 150.0, reading_scale: float 
     arm's joint torques (per-step data: ``q``) and by the gripper F/T sensor (per-step
     data: the gripper poses), both with the hole at :data:`HOLE_POSE`.
 
-    ``reading_scale`` (m) divides the joint torques (the model's ``covariance`` is
-    ``reading_scale^2 I``): a torque is a force times a lever arm of 0.3-0.6 m here, so
+    ``reading_scale`` (m) divides the joint torques (the model's ``reading_scale``,
+    which makes no claim on the noise): a torque is a force times a lever arm of 0.3-0.6 m here, so
     at 1 the readings weigh less against eq. 11's penalties than a wrist sensor's forces
     do. It trades the penalties' bias against the noise, so it is chosen per noise level
     on a validation split (``experiments/joint_torque.py``). ``terms`` (e.g. a
@@ -374,8 +374,8 @@ def panda_models(spec: PegInHoleSpec, *, p: float = 150.0, reading_scale: float 
                   terms=list(terms))
     wrist = ContactModel(wrist.object_geometry, wrist.environment_geometry,
                          wrist.parameterization, wrist.sensor, **common)
-    cov = None if reading_scale == 1.0 else reading_scale ** 2 * torch.eye(7, dtype=dtype)
     joint = ContactModel(wrist.object_geometry, wrist.environment_geometry,
                          wrist.parameterization, JointTorqueSensor(panda_chain(dtype), "tool"),
-                         covariance=cov, **common)
+                         reading_scale=None if reading_scale == 1.0 else reading_scale,
+                         **common)
     return joint, wrist

@@ -47,21 +47,32 @@ def check_noise(noise, model: ContactModel) -> torch.Tensor | None:
     if t.numel() != n or not bool((torch.isfinite(t) & (t > 0)).all()):
         raise ValueError(f"noise must be a positive number or {n} positive numbers (the "
                          f"readings' standard deviations), got {noise!r}")
-    if model.whitener is not None:
+    if whitens_noise(model):
         raise ValueError("noise is given twice: the model whitens its readings with its "
                          "covariance already; leave noise=None")
     return t.to(model.environment_pose.device)
 
 
+def whitens_noise(model: ContactModel) -> bool:
+    """Whether the model's whitener is the readings' noise (a ``covariance``), rather than
+    their units (``reading_scale``) or nothing."""
+    return model.whitener is not None and getattr(model, "whitens_noise", True)
+
+
 def noise_known(model: ContactModel, noise) -> bool:
     """Whether the reading noise is known: the model's ``covariance`` or a ``noise``."""
-    return model.whitener is not None or noise is not None
+    return whitens_noise(model) or noise is not None
 
 
 def _whitened(model: ContactModel, rows: torch.Tensor, noise) -> torch.Tensor:
-    """Readings-shaped ``rows (..., T, n)`` in units of the noise (the model's whitened
-    residual rows are already)."""
-    return rows if noise is None else rows / noise
+    """Readings-shaped ``rows (..., T, n)`` (the model's residual rows, whitened where it
+    whitens) in units of the noise ``noise (n,)`` (None: they are already)."""
+    if noise is None:
+        return rows
+    if model.whitener is not None:  # reading_scale units: back to the readings' own
+        rows = torch.linalg.solve_triangular(model.whitener.to(rows.dtype),
+                                             rows.unsqueeze(-1), upper=False).squeeze(-1)
+    return rows / noise
 
 
 @torch.no_grad()
@@ -102,11 +113,11 @@ def readings_at_zero(model: ContactModel, gamma: torch.Tensor, noise=None, level
     """(...) bool: every step's readings ``gamma (..., T, n)`` are within the noise of zero
     (``||L^-1 gamma_t||^2`` at most the chi-square quantile ``1 - level``), or, with no
     known noise, zero to the last digit."""
-    if model.whitener is None and noise is None:
+    if not noise_known(model, noise):
         return (gamma == 0).all(-1).all(-1)
     from scipy.stats import chi2
 
-    if model.whitener is not None:
+    if noise is None:
         z = (model.whitener.to(gamma.dtype) @ gamma.unsqueeze(-1)).squeeze(-1)
     else:
         z = gamma / noise
@@ -120,3 +131,18 @@ def out_of_reach(model: ContactModel, gaps: torch.Tensor) -> torch.Tensor:
     if model.horizon == float("inf"):
         return torch.zeros(gaps.shape[:-2], dtype=torch.bool, device=gaps.device)
     return (gaps >= model.horizon).all(-1).all(-1)
+
+
+def tested_status(status: torch.Tensor, no_contact: torch.Tensor,
+                  test: FitTest | None, level: float) -> torch.Tensor:
+    """``status`` with the two tests applied: ``INCONSISTENT`` where a converged estimate's
+    fit test has a p-value below ``level``, and ``NO_CONTACT`` where ``no_contact``
+    (over every status but ``NUMERICAL_FAILURE``)."""
+    from .._status import SolverStatus
+
+    if test is not None:
+        bad = (status == int(SolverStatus.CONVERGED)) & (test.p_value.to(status.device) < level)
+        status = torch.where(bad, int(SolverStatus.INCONSISTENT), status)
+    return torch.where(no_contact.to(status.device)
+                       & (status != int(SolverStatus.NUMERICAL_FAILURE)),
+                       int(SolverStatus.NO_CONTACT), status)

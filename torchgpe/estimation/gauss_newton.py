@@ -9,13 +9,12 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from .._status import SolverStatus
 from .._validation import as_tensor, check_float_tensor, check_int
 from ..backend import check_backend, select
 from . import _lm
 from .derivatives import cost_gradient, cost_hessian, implicit_estimate, model_jacobian
 from .fit import (FitTest, check_noise, fit_test, noise_known, out_of_reach,
-                  readings_at_zero)
+                  readings_at_zero, tested_status)
 from .model import ContactModel, ModelOutput, _follow, _same_values
 from .priors import check_prior, register_bounds
 from .result import EstimationResult, broad_phase_model, estimation_status, full_forces
@@ -603,13 +602,8 @@ class GaussNewtonEstimator(nn.Module):
         suspect = self._suspect(run, test) & ~silent
         if self.escalation_draws and bool(suspect.any()):
             run, test = self._escalate(run, test, suspect, fp, g, generator)
-        status = estimation_status(run.done, run.converged)
-        if test is not None:
-            bad = (status == int(SolverStatus.CONVERGED)) & (test.p_value < self.fit_level)
-            status = torch.where(bad, int(SolverStatus.INCONSISTENT), status)
-        no_contact = silent | self._out_of_reach(run)
-        status = torch.where(no_contact & (status != int(SolverStatus.NUMERICAL_FAILURE)),
-                             int(SolverStatus.NO_CONTACT), status)
+        status = tested_status(estimation_status(run.done, run.converged),
+                               silent | self._out_of_reach(run), test, self.fit_level)
         xi, cost, forces, cov = self._finish(run, fp, g)
 
         def shaped(t):
@@ -700,5 +694,7 @@ class _Run:
 def _whitened_statistic(model, residual, T: int, n: int, noise):
     """``||r_meas||^2`` in units of the noise (the fit test's statistic, without its
     degrees of freedom)."""
+    from .fit import _whitened
+
     rows = residual[..., :T * n].reshape(residual.shape[:-1] + (T, n))
-    return (rows if noise is None else rows / noise).square().sum((-1, -2))
+    return _whitened(model, rows, noise).square().sum((-1, -2))

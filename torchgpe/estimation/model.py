@@ -162,7 +162,16 @@ class ContactModel(nn.Module):
             in time that follows the pieces near the touches rather than the whole
             environment. ``inf`` (the default): every pair counts at every gap, as in
             eq. 10, and nothing is dropped. :meth:`from_meshes` takes 0.25.
-        covariance: optional (n x n) ``Sigma`` of one step's reading.
+        covariance: optional (n x n) ``Sigma`` of one step's reading noise: the readings'
+            residuals are whitened by it (then ``smoothing`` and the penalties weigh
+            against residuals in units of the noise), and the estimators take the noise as
+            known (their fit test, ``s^2 = 1`` in the covariance).
+        reading_scale: optional number or (n,) numbers, the readings' own units: their
+            residuals are divided by it (``W = diag(1 / reading_scale)``) before they meet
+            the penalties and the cone ``smoothing``, without a claim on the noise. Two
+            sensors of the same contacts carry the same bias when each reading's scale is
+            its gain per newton of contact force: 1 for a wrist F/T sensor's forces, the
+            lever arm (m) for joint torques. Not with ``covariance``.
         environment_pose: (7,) pose of the environment frame; default identity.
         force_layer: optional prebuilt ``ContactForceLayer`` (default: native backend,
             which has forward-mode derivatives for Gauss-Newton Jacobians).
@@ -180,7 +189,7 @@ class ContactModel(nn.Module):
                  k2: float = 3e2, smoothing: float = 1e-3, horizon: float = float("inf"),
                  covariance=None, environment_pose: torch.Tensor | None = None,
                  force_layer: ContactForceLayer | None = None, num_parameters: int | None = None,
-                 terms=(), backend: str = "auto"):
+                 terms=(), backend: str = "auto", reading_scale=None):
         super().__init__()
         self.backend = check_backend(backend)
         self.object_geometry = _as_compound("object_geometry", object_geometry)
@@ -228,6 +237,21 @@ class ContactModel(nn.Module):
         environment_pose = as_tensor(environment_pose)
         check_float_tensor("environment_pose", environment_pose, last_dims=(7,))
         self.register_buffer("environment_pose", environment_pose.detach().to(dtype).clone())
+        if reading_scale is not None:
+            if covariance is not None:
+                raise ValueError("give covariance (the readings' noise) or reading_scale "
+                                 "(their units), not both")
+            rs = as_tensor(reading_scale)
+            rs = (rs.detach() if torch.is_tensor(rs) else torch.as_tensor(rs)).to(dtype)
+            rs = rs.reshape(-1).expand(self.num_measurements) if rs.numel() == 1 else rs
+            if rs.shape != (self.num_measurements,) or not bool(
+                    (torch.isfinite(rs) & (rs > 0)).all()):
+                raise ValueError(f"reading_scale must be a positive number or "
+                                 f"{self.num_measurements} positive numbers, got "
+                                 f"{reading_scale!r}")
+            covariance = torch.diag(rs * rs)
+        #: whether the whitener is the readings' noise (a ``covariance``), not their units
+        self.whitens_noise = reading_scale is None and covariance is not None
         self.register_buffer("whitener",
                              covariance_whitener(covariance, self.num_measurements, dtype))
 

@@ -12,6 +12,8 @@ import torch
 from torch import nn
 
 from .._validation import as_tensor, check_float_tensor, check_int
+from .fit import (FitTest, check_noise, fit_test, noise_known, out_of_reach,
+                  readings_at_zero, tested_status)
 from .model import ContactModel
 from .priors import check_prior, register_bounds
 from .result import EstimationResult, broad_phase_model, estimation_status, full_forces
@@ -44,12 +46,21 @@ class ParticleFilterEstimator(nn.Module):
         broad_phase: with ``bounds`` and a model with a finite ``horizon``, weigh the
             particles on the pairs that can come within it (as
             :class:`~torchgpe.estimation.GaussNewtonEstimator`).
+        noise, fit_level: the reading noise and the fit test's level, as for
+            :class:`~torchgpe.estimation.GaussNewtonEstimator`: the best particle gets
+            ``INCONSISTENT`` where the noise cannot explain its residual, and any
+            estimate ``NO_CONTACT`` where the readings show none.
     """
 
     def __init__(self, model: ContactModel, prior, *, num_particles: int = 50,
                  num_rounds: int = 12, temperature: float = 1.0, final_fraction: float = 0.02,
-                 bounds=None, covariance=True, broad_phase: bool = True):
+                 bounds=None, covariance=True, broad_phase: bool = True, noise=None,
+                 fit_level: float = 1e-3):
         super().__init__()
+        if not (isinstance(fit_level, (int, float)) and 0 < fit_level < 1):
+            raise ValueError(f"fit_level must be a number in (0, 1), got {fit_level!r}")
+        self.fit_level = float(fit_level)
+        self.noise = check_noise(noise, model)
         self.broad_phase = bool(broad_phase)
         check_covariance_option(covariance)
         self.covariance = covariance
@@ -157,10 +168,30 @@ class ParticleFilterEstimator(nn.Module):
             cov = None
         elif self.covariance is not True:
             cov = self.covariance.apply(cov)
+        status = estimation_status(torch.ones_like(best_cost, dtype=torch.bool),
+                                   torch.isfinite(best_cost))
+        status, test = self._tested(model, status, best_xi, frame_poses, gamma, batch)
         return EstimationResult(xi=best_xi, forces=full_forces(full, model, best_forces),
                                 cost=best_cost, contact_pairs=model.num_contacts,
-                                status=estimation_status(
-                                    torch.ones_like(best_cost, dtype=torch.bool),
-                                    torch.isfinite(best_cost)),
-                                iterations=iters, start_costs=cost, covariance=cov,
-                                backend=model.path()[0])
+                                status=status, iterations=iters, start_costs=cost,
+                                covariance=cov, backend=model.path()[0], fit=test)
+
+    def _tested(self, model, status, xi, frame_poses, gamma, batch):
+        """The status with the no-contact test and, where the noise is known, the fit
+        test at the best particle (:mod:`torchgpe.estimation.fit`); and the fit test."""
+        B = batch.numel()
+        fp = frame_poses.expand(batch + frame_poses.shape[-2:]).reshape(
+            (B,) + frame_poses.shape[-2:])
+        g = gamma.expand(batch + gamma.shape[-2:]).reshape((B,) + gamma.shape[-2:])
+        x = xi.reshape(B, xi.shape[-1])
+        out = model(x, fp, g)  # values only: one batched call
+        no_contact = readings_at_zero(model, g, self.noise, self.fit_level) | out_of_reach(
+            model, out.gaps)
+        test = None
+        if noise_known(model, self.noise):
+            test = fit_test(model, x, fp, g, out.residual, self.noise)
+        status = tested_status(status.reshape(B), no_contact, test, self.fit_level)
+        if test is not None:
+            test = FitTest(*(t.reshape(batch) for t in (test.statistic, test.dof,
+                                                       test.p_value)))
+        return status.reshape(batch), test

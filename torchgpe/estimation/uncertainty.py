@@ -216,8 +216,9 @@ def laplace_covariance(model, xi: torch.Tensor, frame_poses: torch.Tensor,
 def _force_dof(model, xi, frame_poses, gamma):
     """:meth:`ContactModel.force_dof` where the covariance needs it (a model that does not
     whiten its readings), else None."""
-    return None if model.whitener is not None else model.force_dof(xi.detach(), frame_poses,
-                                                                   gamma)
+    from .fit import whitens_noise
+
+    return None if whitens_noise(model) else model.force_dof(xi.detach(), frame_poses, gamma)
 
 
 def covariance_from_jacobian(model, J: torch.Tensor, residual: torch.Tensor,
@@ -246,7 +247,9 @@ def covariance_from_jacobian(model, J: torch.Tensor, residual: torch.Tensor,
         cond_ok = ((info == 0) & torch.isfinite(inv).all(-1).all(-1) & (d > 0).all(-1)
                    & (evals[..., 0] > evals[..., -1] * floor))
         inv = torch.where(cond_ok[..., None, None], inv, torch.full_like(inv, float("inf")))
-        if model.whitener is None:
+        from .fit import whitens_noise
+
+        if not whitens_noise(model):
             T, m = num_steps, model.num_measurements
             r_meas = residual[..., :T * m].to(torch.float64)
             dof = torch.as_tensor(float(T * m - n), dtype=torch.float64)
