@@ -76,7 +76,9 @@ typedef struct {
 /* A PoseOffset (estimation/parameterization.py) and the estimator's options. Every
  * buffer comes with its number of elements (0 for NULL), which tg_lm_solve checks against
  * num_parameters (n): nominal 7, basis 6 n, factors num_factors >= 1, max_step, lower and
- * upper n or 0, prior_mean P n or 0, prior_sqrt_precision n n or 0 (with prior_mean). */
+ * upper n or 0, prior_mean P n or 0, prior_sqrt_precision n n or 0 (with prior_mean),
+ * target P or 0: per problem, a start stops (dropped) once its cost less all its
+ * Gauss-Newton model can still gain is above it (a sharpening stage that cannot pay). */
 typedef struct {
     int64_t num_parameters;
     const double *nominal, *basis;
@@ -89,6 +91,8 @@ typedef struct {
     int64_t drop_starts;
     const double *prior_mean, *prior_sqrt_precision;
     int64_t prior_mean_size, prior_sqrt_precision_size;
+    const double *target;
+    int64_t target_size;
 } tg_lm_options_t;
 
 /* The outputs of tg_lm_solve (per start). */

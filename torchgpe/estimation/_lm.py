@@ -37,6 +37,7 @@ class Options(NamedTuple):
     lower: torch.Tensor | None
     upper: torch.Tensor | None
     drop_starts: bool
+    target: torch.Tensor | None = None  # (..., 1) per problem: see stop_and_drop
 
 
 class State(NamedTuple):
@@ -88,10 +89,15 @@ def stop_and_drop(state: State, ne: NormalEquations, opts: Options) -> State:
     """A start is done once its Gauss-Newton model can gain at most ``tol`` relative; with
     ``drop_starts``, one whose cost less all it can still gain is above a converged start's
     cost cannot win, and is dropped. A start whose contact features did not all converge
-    has an untrusted cost: it may not stop, win or be dropped on it."""
+    has an untrusted cost: it may not stop, win or be dropped on it. With a ``target`` (per
+    problem), a start whose cost less all it can still gain is above it is dropped too:
+    it cannot reach it (a sharpening stage that cannot pay)."""
     out = state.out
     done = state.done | ((ne.gain <= opts.tol * out.cost) & out.converged)
     dropped = state.dropped
+    if opts.target is not None:
+        short = ~done & out.converged & (out.cost - ne.gain > opts.target)
+        dropped, done = dropped | short, done | short
     xi = state.xi
     if opts.drop_starts and xi.ndim >= 2 and xi.shape[-2] > 1:
         conv_cost = torch.where(done & ~dropped, out.trusted_cost,

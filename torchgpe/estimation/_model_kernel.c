@@ -585,6 +585,12 @@ static void stop_and_drop(const lm_t *L, int64_t P) {
     const int64_t S = L->S;
     for (int64_t e = 0; e < P * S; ++e)
         if (!L->done[e] && L->gain[e] <= L->opt->tol * L->cost[e] && L->conv[e]) L->done[e] = 1;
+    if (L->opt->target)
+        for (int64_t e = 0; e < P * S; ++e)
+            if (!L->done[e] && L->conv[e] && L->cost[e] - L->gain[e] > L->opt->target[e / S]) {
+                L->dropped[e] = 1;
+                L->done[e] = 1;
+            }
     if (!L->opt->drop_starts || S <= 1) return;
     for (int64_t p = 0; p < P; ++p) {
         double best = INFINITY;
@@ -717,6 +723,7 @@ static int lm_sizes_ok(const tg_lm_options_t *opt, int64_t P) {
     if (!opt->lower != !opt->upper) return 0;
     if (opt->prior_mean_size != (opt->prior_mean ? P * n : 0)) return 0;
     if (opt->prior_sqrt_precision_size != (opt->prior_mean ? n * n : 0)) return 0;
+    if (opt->target_size != (opt->target ? P : 0)) return 0;
     return !opt->prior_mean || opt->prior_sqrt_precision;
 }
 

@@ -168,13 +168,15 @@ class GaussNewtonEstimator(nn.Module):
 
     @torch.no_grad()
     def solve(self, frame_poses, gamma, xi0, *, return_jacobian: bool = False, model=None,
-              damping: float | None = None, max_iterations: int | None = None):
+              damping: float | None = None, max_iterations: int | None = None,
+              target: torch.Tensor | None = None):
         """Run LM from ``xi0 (..., S, n_xi)``; returns per-start xi, output, iterations and
         done, and with ``return_jacobian`` the residual Jacobian at each start's last
         iterate (..., S, R, n_xi), terms' rows included. ``model``: the estimator's own
         (default) or its culled form (:func:`broad_phase_model`); ``damping`` and
         ``max_iterations``: the initial damping and the iteration cap (default: the
-        estimator's)."""
+        estimator's); ``target (...)``: per problem, the cost a start must be able to reach
+        (its cost less its Gauss-Newton gain), or it is dropped."""
         model = self.model if model is None else model
         damping = self.damping if damping is None else float(damping)
         cap = self.max_iterations if max_iterations is None else int(max_iterations)
@@ -182,11 +184,12 @@ class GaussNewtonEstimator(nn.Module):
         xi = xi0.clone()
         if self.path(model)[0] == "compiled":
             res = self._solve_compiled(frame_poses, gamma, xi, self._factors(xi),
-                                       return_jacobian, model, damping, cap)
+                                       return_jacobian, model, damping, cap, target)
             return res if return_jacobian else res[:4]
         out, J = model_jacobian(model, xi, fp, g)
         opts = _lm.Options(self.tol, self.step_tol, self._factors(xi), self.max_step,
-                           self.lower, self.upper, self.drop_starts)
+                           self.lower, self.upper, self.drop_starts,
+                           None if target is None else target.to(xi.dtype).unsqueeze(-1))
         fp_c, g_c = fp.unsqueeze(-3), g.unsqueeze(-3)  # against (..., S, C) trials
 
         def evaluate(trials, out_c, J_c, active):
@@ -211,7 +214,7 @@ class GaussNewtonEstimator(nn.Module):
         return torch.as_tensor(factors, dtype=torch.float64, device=xi.device).reshape(-1)
 
     def _solve_compiled(self, frame_poses, gamma, xi, factors, return_jacobian=False,
-                        model=None, damping=None, max_iterations=None):
+                        model=None, damping=None, max_iterations=None, target=None):
         """:meth:`solve` as one call of the compiled estimator (``_model_kernel.c``,
         ``tg_lm_solve``): the same iteration, step for step, on the compiled model with a
         :class:`PoseOffset` (tested against the loop in :meth:`solve`)."""
@@ -245,6 +248,8 @@ class GaussNewtonEstimator(nn.Module):
         lower = None if self.lower is None else self.lower.to(f64).contiguous()
         upper = None if self.upper is None else self.upper.to(f64).contiguous()
         factors = factors.to(f64).contiguous()
+        if target is not None:
+            target = target.to(f64).expand(batch).reshape(P).contiguous()
         prior_mean = prior_U = None
         if len(model.terms):  # one PriorTerm (torchgpe.backend)
             term = model.terms[0]
@@ -268,7 +273,8 @@ class GaussNewtonEstimator(nn.Module):
             max_step_size=size(max_step), lower_size=size(lower), upper_size=size(upper),
             drop_starts=int(self.drop_starts), prior_mean=_ptr(prior_mean),
             prior_sqrt_precision=_ptr(prior_U), prior_mean_size=size(prior_mean),
-            prior_sqrt_precision_size=size(prior_U))
+            prior_sqrt_precision_size=size(prior_U), target=_ptr(target),
+            target_size=size(target))
         out = _kernels.STRUCTS["tg_lm_out_t"](*(_ptr(t) for t in (
             res, cost, forces, pred, gaps, normals, J, conv, iters, done)))
         _kernels.calls["lm_solve"] += 1
@@ -343,9 +349,10 @@ class GaussNewtonEstimator(nn.Module):
         return build
 
     def _solve_stage(self, k: int, fp, g, xi0, damping: float,
-                     max_iterations: int | None = None) -> "_Record":
+                     target: torch.Tensor | None = None) -> "_Record":
         """LM at stage ``k`` from the starts ``xi0 (b, S, n)`` of problems with data ``fp
-        (b, T, d)``, ``g (b, T, n)``: each problem's best start."""
+        (b, T, d)``, ``g (b, T, n)``: each problem's best start (``target``: see
+        :meth:`solve`)."""
         full = self._stage_model(k)
         model = full
         if self.broad_phase:
@@ -353,11 +360,10 @@ class GaussNewtonEstimator(nn.Module):
         J = None
         if self.covariance and self.covariance_from_last_step and not self.newton_polish:
             xi, out, iters, done, J = self.solve(fp, g, xi0, return_jacobian=True,
-                                                 model=model, damping=damping,
-                                                 max_iterations=max_iterations)
+                                                 model=model, damping=damping, target=target)
         else:
             xi, out, iters, done = self.solve(fp, g, xi0, model=model, damping=damping,
-                                              max_iterations=max_iterations)
+                                              target=target)
         trusted = out.trusted_cost
         best = torch.where(torch.isfinite(trusted.amin(-1)), trusted.argmin(-1),
                            out.cost.argmin(-1))  # (b,)
@@ -391,8 +397,9 @@ class GaussNewtonEstimator(nn.Module):
             if not bool(active.any()):
                 break
             idx = active.nonzero().squeeze(-1)
+            # (a start that cannot reach the cost the stage must pay stops there)
             rec = self._solve_stage(k, fp[idx], g[idx], run.xi[idx].unsqueeze(-2),
-                                    self.sharpen_damping)
+                                    self.sharpen_damping, self.sharpen_ratio * run.cost[idx])
             run.iterations[idx] += rec.iterations
             accept = rec.done & rec.converged & (rec.cost <= self.sharpen_ratio * run.cost[idx])
             run.records.append(rec)
