@@ -13,7 +13,11 @@ on the rim of its own hole in MuJoCo, which collides the pieces themselves. Per 
   own data, interleaved dataset by dataset;
 - the culled estimate against the unculled one, on every dataset;
 - the median errors of the all-default model and of the peg-in-hole recipe
-  (``ContactModel.from_polytopes`` at p = 150) on the same data.
+  (``ContactModel.from_polytopes`` at p = 150) on the same data;
+- whether a wrong estimate (more than 1 mm or 1 deg off) comes back ``CONVERGED``: the
+  all-default model with every estimator default (no noise level), and with the readings'
+  noise given (``noise=``), each with and without the escalation (``escalation_draws=0``),
+  written to ``bench_mesh_scene_status.{md,csv}``.
 
     python benchmarks/bench_mesh_scene.py            # 3 pegs x 10 datasets
     python benchmarks/bench_mesh_scene.py --quick    # 1 peg x 3 datasets
@@ -125,7 +129,7 @@ def main():
     t1_model = pih.nominal_model(table1)
     t1_data = pih.generate_datasets(table1, args.datasets, seed=0)
     t1_gamma = t1_data.noisy_gamma(args.std, torch.Generator().manual_seed(1))
-    rows = []
+    rows, status_rows = [], []
     for name in args.pegs:
         import trimesh
 
@@ -186,6 +190,7 @@ def main():
                   f"{row['pf50_ms']:7.1f} ms ({row['pf50_over_table1']:5.2f}x)  err "
                   f"{row['median_pos_err_mm']:.3f} mm {row['median_rot_err_deg']:.3f} deg")
         print(f"{name:8s} culled against unculled: max |dxi| {diff:.2e}")
+        status_rows.extend(_status_rows(name, defaults, data, gamma, prior, bounds, args.std))
     write_results(args.out, "bench_mesh_scene", rows, [
         ("peg", "peg", "s"), ("model", "model", "s"), ("pieces", "pieces", "d"),
         ("pairs/step", "pairs", "d"), ("GN ms", "gn_ms", ".1f"),
@@ -197,6 +202,44 @@ def main():
         preamble=f"Mesh scene ({len(pieces)} CoACD pieces) against the Table I rect hole, "
                  f"{args.datasets} datasets per peg, noise {args.std}, one thread, medians "
                  "per estimate (one problem per call).")
+    write_results(args.out, "bench_mesh_scene_status", status_rows, [
+        ("peg", "peg", "s"), ("estimator", "estimator", "s"), ("estimates", "n", "d"),
+        ("wrong (> 1 mm or 1 deg)", "wrong", "d"), ("wrong and CONVERGED", "wrong_converged", "d"),
+        ("flagged (not CONVERGED)", "flagged", "d"), ("statuses", "statuses", "s"),
+        ("median ms", "ms", ".1f")],
+        preamble=f"Mesh scene ({len(pieces)} CoACD pieces), the all-default model "
+                 f"(`ContactModel.from_meshes`), Gauss-Newton with 3 starts, {args.datasets} "
+                 f"datasets per peg at noise {args.std}: does a wrong estimate come back "
+                 "CONVERGED?")
+
+
+def _status_rows(name, model, data, gamma, prior, bounds, std):
+    """Wrong estimates and their statuses, per estimator configuration."""
+    out = []
+    configs = (("every default", {}), ("every default, no escalation", {"escalation_draws": 0}),
+               ("noise given", {"noise": std}),
+               ("noise given, no escalation", {"noise": std, "escalation_draws": 0}))
+    for label, kw in configs:
+        est = tg.make_estimator(model, prior, bounds=bounds, **kw)
+        wrong = wrong_conv = flagged = 0
+        statuses, times = {}, []
+        for i in range(len(data.xi)):
+            r, dt = _estimate(est, data.gripper_poses[i], gamma[i])
+            times.append(dt)
+            pos, rot = _errors(r, data.xi[i])
+            bad = pos > 1.0 or rot > 1.0
+            st = tg.SolverStatus(int(r.status)).name
+            statuses[st] = statuses.get(st, 0) + 1
+            wrong += bad
+            wrong_conv += bad and st == "CONVERGED"
+            flagged += st != "CONVERGED"
+        out.append(dict(peg=name, estimator=label, n=len(data.xi), wrong=wrong,
+                        wrong_converged=wrong_conv, flagged=flagged,
+                        statuses=", ".join(f"{k} {v}" for k, v in sorted(statuses.items())),
+                        ms=1e3 * statistics.median(times)))
+        print(f"{name:8s} {label:30s} wrong {wrong}, wrong and CONVERGED {wrong_conv}, "
+              f"flagged {flagged} ({out[-1]['statuses']})")
+    return out
 
 
 if __name__ == "__main__":

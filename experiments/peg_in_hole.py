@@ -17,10 +17,16 @@ Metrics per (peg, noise, method):
                  calibrated on a calibration split (30 datasets of seed 1, see
                  experiments/covariance_calibration.py), the PF's particle covariance
 
-    python experiments/peg_in_hole.py            # full: 10 datasets per peg
-    python experiments/peg_in_hole.py --quick    # CI: 2 datasets per peg
+A second table repeats the comparison on 50 datasets per peg (seed 100, so that it is not
+the luck of 10 draws): APE, ARE and the median errors of one batched call per method.
+Ours' rows also say how many estimates kept each stage of its continuation (the model's
+bodies, sharp cones, sharp bodies and cones).
 
-Writes experiments/results/peg_in_hole.{csv,md} and peg_in_hole.png.
+    python experiments/peg_in_hole.py            # full: 10 datasets per peg, and 50
+    python experiments/peg_in_hole.py --quick    # CI: 2 datasets per peg (no second table)
+
+Writes experiments/results/peg_in_hole.{csv,md}, peg_in_hole_50.{csv,md} and
+peg_in_hole.png.
 """
 
 from __future__ import annotations
@@ -115,6 +121,8 @@ def run(num_datasets: int, seed: int, cal_datasets: int = 30, cal_copies: int = 
                     cost.append(r.cost)
                 xi, cost = torch.stack(xi), torch.stack(cost)
                 pos, rot = errors(xi, data.xi)
+                stages = "" if rc.stage is None else "/".join(
+                    str(int((rc.stage == k).sum())) for k in range(len(rc.schedule)))
                 rows.append(dict(
                     shape=spec.name, noise=noise_name, method=label,
                     at_ms=1e3 * float(np.mean(times)), at_batched_ms=1e3 * at_batched,
@@ -123,12 +131,42 @@ def run(num_datasets: int, seed: int, cal_datasets: int = 30, cal_copies: int = 
                     pos_err_mm=1e3 * float(pos.median()),
                     rot_err_deg=math.degrees(float(rot.median())),
                     coverage68=coverage(e, rc.covariance, 0.68),
-                    coverage95=coverage(e, rc.covariance, 0.95)))
+                    coverage95=coverage(e, rc.covariance, 0.95), stages=stages))
                 if noise_name == "low" and label == "Ours":
                     figure_data[spec.name] = (spec, data, xi)
                 bar.update(1)
     bar.close()
     return rows, figure_data
+
+
+def run_wide(num_datasets: int, seed: int):
+    """APE/ARE and median errors on ``num_datasets`` per peg, one batched call per method."""
+    torch.set_num_threads(1)
+    rows = []
+    prior, bounds = pih.offset_prior()
+    specs = (pih.rect_peg(), pih.hex_peg())
+    bar = tqdm(total=len(specs) * len(NOISES) * len(METHODS), desc="peg-in-hole, 50", unit="row")
+    for spec in specs:
+        data = pih.generate_datasets(spec, num_datasets, seed=seed, progress=True)
+        model = pih.nominal_model(spec)
+        for noise_name, std in NOISES:
+            gamma = data.noisy_gamma(std, torch.Generator().manual_seed(seed + 17))
+            for label, method, kwargs in METHODS:
+                est = tg.make_estimator(model, prior, method, bounds=bounds, **kwargs)
+                r = est(data.gripper_poses, gamma,
+                        generator=torch.Generator().manual_seed(3000 + seed))
+                pos, rot = errors(r.xi.detach(), data.xi)
+                stages = "" if r.stage is None else "/".join(
+                    str(int((r.stage == k).sum())) for k in range(len(r.schedule)))
+                rows.append(dict(shape=spec.name, noise=noise_name, method=label,
+                                 ape=float((-pos.log()).mean()),
+                                 are=float((-rot.log()).mean()),
+                                 pos_err_mm=1e3 * float(pos.median()),
+                                 rot_err_deg=math.degrees(float(rot.median())),
+                                 converged=float(r.converged.double().mean()), stages=stages))
+                bar.update(1)
+    bar.close()
+    return rows
 
 
 def table_markdown(rows, num_datasets: int, quick: bool) -> str:
@@ -233,6 +271,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="2 datasets per peg (CI)")
     ap.add_argument("--datasets", type=int, default=None, help="datasets per peg (default 10)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--wide", type=int, default=50,
+                    help="datasets per peg of the second table (0: none)")
     ap.add_argument("--out", default=OUT)
     args = ap.parse_args(argv)
     n = args.datasets or (2 if args.quick else 10)
@@ -242,12 +282,24 @@ def main(argv=None):
                ("at_ms", "at_ms", ".1f"), ("at_batched_ms", "at_batched_ms", ".1f"),
                ("ape", "ape", ".2f"), ("are", "are", ".2f"), ("ac", "ac", ".2f"),
                ("pos_err_mm", "pos_err_mm", ".2f"), ("rot_err_deg", "rot_err_deg", ".2f"),
-               ("coverage68", "coverage68", ".2f"), ("coverage95", "coverage95", ".2f")]
+               ("coverage68", "coverage68", ".2f"), ("coverage95", "coverage95", ".2f"),
+               ("stages kept (base/cones/bodies)", "stages", "s")]
     write_results(args.out, name, rows, columns)
     with open(os.path.join(args.out, name + ".md"), "a") as fh:
         fh.write("\n" + table_markdown(rows, n, args.quick))
     figure(figure_data, os.path.join(args.out, name + ".png"))
     print(table_markdown(rows, n, args.quick))
+    if not args.quick and args.wide:
+        wide = run_wide(args.wide, args.seed + 100)
+        write_results(args.out, "peg_in_hole_50", wide, [
+            ("shape", "shape", "s"), ("noise", "noise", "s"), ("method", "method", "s"),
+            ("ape", "ape", ".2f"), ("are", "are", ".2f"), ("pos_err_mm", "pos_err_mm", ".3f"),
+            ("rot_err_deg", "rot_err_deg", ".3f"), ("converged", "converged", ".2f"),
+            ("stages kept (base/cones/bodies)", "stages", "s")])
+        with open(os.path.join(args.out, "peg_in_hole_50.md"), "a") as fh:
+            fh.write(f"\nPeg-in-hole, {args.wide} MuJoCo datasets per peg (seed "
+                     f"{args.seed + 100}), one batched call per method; noise std: low 0.001, "
+                     "high 0.1. APE/ARE = mean of -log(error in m / rad), bigger is better.\n")
     return rows
 
 

@@ -90,7 +90,8 @@ def sequence(spec, rate, seed, quick):
 
 
 def belief(rate):
-    prior, bounds = pih.offset_prior()
+    # bounds three times the initial prior's support: the grasp slips beyond it
+    prior, bounds = pih.offset_prior(bounds_factor=3.0)
     cov0 = torch.diag(((prior.high - prior.low) ** 2 / 12.0))
     Q = torch.diag((WALK_PER_10MS * math.sqrt(100.0 / rate)) ** 2)
     return cov0, Q, bounds

@@ -295,13 +295,17 @@ def test_peg_in_hole_quick(tmp_path):
         rows = list(csv.DictReader(fh))
     assert list(rows[0]) == ["shape", "noise", "method", "at_ms", "at_batched_ms", "ape",
                              "are", "ac", "pos_err_mm", "rot_err_deg", "coverage68",
-                             "coverage95"]
+                             "coverage95", "stages"]
     assert all(0.0 <= float(r["coverage95"]) <= 1.0 for r in rows)
     assert len(rows) == 12 and {r["method"] for r in rows} == {"Ours", "PF25", "PF50"}
     for r in rows:
         assert all(float(r[k]) == float(r[k]) for k in ("ape", "are", "ac"))  # not NaN
         if r["method"] == "Ours" and r["noise"] == "low":
-            assert float(r["pos_err_mm"]) < 2.0 and float(r["rot_err_deg"]) < 1.0
+            # the continuation keeps the sharp bodies: well under a tenth of a millimetre
+            assert float(r["pos_err_mm"]) < 0.2 and float(r["rot_err_deg"]) < 0.2
+            assert r["stages"].split("/")[-1] == "2"  # both datasets at the sharp bodies
+        if r["method"] != "Ours":
+            assert r["stages"] == ""
     assert (tmp_path / "peg_in_hole_quick.png").stat().st_size > 10_000
     assert (tmp_path / "peg_in_hole_quick.md").exists()
 

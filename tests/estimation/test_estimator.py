@@ -132,7 +132,8 @@ def test_cost_gradient_and_hessian(problem):
 
 
 def _estimate(model, fp, gamma, xi0):
-    prior, bounds = pih.offset_prior()
+    # bounds wider than the prior: an interior optimum (the bound's case is tested apart)
+    prior, bounds = pih.offset_prior(bounds_factor=3.0)
     est = tg.GaussNewtonEstimator(model, prior, bounds=bounds, max_iterations=80, tol=1e-12,
                                   step_tol=1e-12, newton_polish=3)
     return est(fp, gamma, initial_xi=xi0.unsqueeze(-2))
@@ -404,3 +405,31 @@ def test_a_buffer_that_requires_grad_takes_the_differentiable_path():
     expected = ((V0 - c) * Vl.grad).sum(0)  # the chain rule through the scaling
     assert float(scale.grad.abs().max()) > 0
     torch.testing.assert_close(scale.grad, expected, rtol=1e-8, atol=1e-12)
+
+
+def test_implicit_derivative_at_a_bound_holds_the_bound():
+    """An estimate held at a bound (a box constraint that binds): that coordinate's
+    derivative is 0, and the others' match re-estimation (the reduced system)."""
+    spec, model = make_model(learnable=True)
+    xi_true = torch.tensor([1.2e-3, -0.8e-3, math.radians(2.9)], dtype=F64)
+    fp, gamma = synthetic_problem(model, spec, xi_true)
+    prior = tg.uniform_prior(-torch.tensor([3e-3, 3e-3, math.radians(2.0)], dtype=F64),
+                             torch.tensor([3e-3, 3e-3, math.radians(2.0)], dtype=F64))
+    est = tg.GaussNewtonEstimator(model, prior, bounds=(prior.low, prior.high), tol=1e-12,
+                                  step_tol=1e-12, newton_polish=0, max_iterations=80,
+                                  sharpen=None)
+    start = torch.tensor([[1e-3, -1e-3, 0.0]], dtype=F64)
+    g = gamma.clone().requires_grad_()
+    r = est(fp, g, initial_xi=start)
+    assert float(r.xi[2]) == pytest.approx(math.radians(2.0), abs=1e-15)  # held at the bound
+    d = torch.autograd.grad(r.xi, g, torch.tensor([1.0, 0.0, 0.0], dtype=F64))[0]
+    d_theta = torch.autograd.grad(est(fp, g, initial_xi=start).xi[2], g)[0]
+    assert float(d_theta.abs().max()) == 0.0
+    direction = torch.randn(gamma.shape, generator=torch.Generator().manual_seed(2), dtype=F64)
+    h = 1e-4
+    with torch.no_grad():
+        up = est(fp, gamma + h * direction, initial_xi=start).xi
+        down = est(fp, gamma - h * direction, initial_xi=start).xi
+    assert float(up[2]) == float(down[2]) == pytest.approx(math.radians(2.0), abs=1e-15)
+    assert float((d * direction).sum()) == pytest.approx(float((up[0] - down[0]) / (2 * h)),
+                                                         rel=1e-3, abs=1e-9)

@@ -93,7 +93,7 @@ def test_a_wrong_minimum_is_escalated_to_the_right_one():
     assert int(fixed.iterations[2]) > int(stuck.iterations[2])  # the escalation's work
     # no noise level: starts that end at different costs call for the escalation (which
     # the iterations show), and the best minimum wins
-    two = torch.tensor([[0.0, 0.0, 0.0], [8e-3, -8e-3, 0.15]], dtype=F64)
+    two = torch.tensor([[0.0, 0.0, 0.0], [2.9e-3, -2.9e-3, 0.05]], dtype=F64)
     runs = [_estimator(model, num_starts=2, sharpen=None, escalation_draws=k)(
         s.frame_poses, s.gamma, initial_xi=two, generator=torch.Generator().manual_seed(3))
         for k in (0, 32)]

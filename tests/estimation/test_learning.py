@@ -63,7 +63,8 @@ def test_implicit_derivative_on_simulated_contact_data(make):
     gamma = data.noisy_gamma(1e-3, torch.Generator().manual_seed(0))
     model = pih.nominal_model(nominal)
     learnable_geometry(model.object_geometry.pieces[0], p=False)
-    prior, bounds = pih.offset_prior()
+    # (bounds wider than the prior: the longer peg's optimum lies beyond the prior's box)
+    prior, bounds = pih.offset_prior(bounds_factor=3.0)
     est = tg.make_estimator(model, prior, num_starts=1, newton_polish=3, bounds=bounds,
                             tol=1e-10, step_tol=1e-12)
     with torch.no_grad():

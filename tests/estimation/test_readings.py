@@ -119,9 +119,9 @@ def test_offset_prior_in_estimation():
     assert bool((s.abs() <= torch.tensor([0.003, 0.003, 0.05], dtype=F64)).all())
     from torchgpe.datasets import peg_in_hole as pih
 
-    p2, b2 = pih.offset_prior()
-    torch.testing.assert_close(b2[1], 3 * torch.tensor([0.003, 0.003, math.radians(3)],
-                                                       dtype=F64))
+    p2, b2 = pih.offset_prior()  # the bounds: the prior's support (the MAP under it)
+    torch.testing.assert_close(b2[1], torch.tensor([0.003, 0.003, math.radians(3)], dtype=F64))
+    torch.testing.assert_close(b2[1], p2.high)
     for bad in ([0.0, 1.0], [[1.0]], [float("nan")]):
         with pytest.raises(ValueError, match="limits"):
             tg.offset_prior(bad)

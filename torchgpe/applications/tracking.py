@@ -101,7 +101,9 @@ class GaussNewtonTracker(nn.Module):
                                               num_starts=1, max_iterations=max_iterations,
                                               bounds=bounds, covariance=True,
                                               covariance_from_last_step=True,
-                                              max_step=torch.full((n,), 1e3, dtype=dtype))
+                                              max_step=torch.full((n,), 1e3, dtype=dtype),
+                                              sharpen=None, fit_test=False,
+                                              escalation_draws=0)
 
     def _precision(self):
         P = self.covariance + self.process_noise

@@ -478,7 +478,7 @@ def nominal_model(spec: DishSpec, *, p: float = 300.0, max_vertices: int | None 
 
 
 def offset_prior(dtype=torch.float64, *, max_shift: float = MAX_SHIFT,
-                 max_angle_deg: float = MAX_ANGLE_DEG, bounds_factor: float = 1.5):
+                 max_angle_deg: float = MAX_ANGLE_DEG, bounds_factor: float = 1.0):
     """``(prior, bounds)`` over the grasp offsets (see ``peg_in_hole.offset_prior``)."""
     from .peg_in_hole import offset_prior as planar_prior
 

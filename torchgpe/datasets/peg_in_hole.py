@@ -505,12 +505,13 @@ def nominal_model(spec: PegInHoleSpec, *, p: float = 150.0, k1: float = 1e3, k2:
 
 
 def offset_prior(dtype=torch.float64, *, max_shift: float = MAX_SHIFT,
-                 max_angle_deg: float = MAX_ANGLE_DEG, bounds_factor: float = 3.0):
+                 max_angle_deg: float = MAX_ANGLE_DEG, bounds_factor: float = 1.0):
     """``(prior, bounds)`` for a planar grasp offset ``(t_a, t_b, theta)``.
 
     The prior is uniform over ``±max_shift`` (m) and ``±max_angle_deg`` (default: the
     datasets' support, 3 mm and 3 deg); the bounds, for the estimators' ``bounds``, are
-    ``bounds_factor`` times wider (default 3, the experiments' value).
+    ``bounds_factor`` times wider (default 1: the prior's support, the experiments' value;
+    see :func:`torchgpe.estimation.offset_prior`).
     """
     from ..estimation import offset_prior as prior_and_bounds
 

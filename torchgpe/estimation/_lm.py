@@ -72,17 +72,42 @@ def init(xi: torch.Tensor, out: ModelOutput, J: torch.Tensor, damping: float) ->
                  torch.zeros(xi.shape[:-1], dtype=torch.int64, device=xi.device))
 
 
-def normal_equations(state: State) -> NormalEquations:
+def normal_equations(state: State, opts: "Options | None" = None) -> NormalEquations:
     """In float64 whatever the model's dtype: ``J^T J`` squares the condition number of
-    ``J``, whose columns mix units (N/m and N/rad)."""
+    ``J``, whose columns mix units (N/m and N/rad). The gain is over the coordinates that
+    the bounds do not hold (at a bound, with the descent direction out of the box): what
+    a projected step can still gain."""
     f64 = torch.float64
     J64, r64 = state.J.to(f64), state.out.residual.to(f64)
     JtJ = J64.transpose(-1, -2) @ J64
     Jtr = (J64.transpose(-1, -2) @ r64.unsqueeze(-1)).squeeze(-1)
     D = JtJ.diagonal(dim1=-2, dim2=-1).clamp_min(1e-30)
-    gn = torch.linalg.lstsq(JtJ + RIDGE * torch.diag_embed(D), Jtr.unsqueeze(-1)).solution
-    gain = (0.5 * (Jtr * gn.squeeze(-1)).sum(-1)).to(state.xi.dtype)
+    A, g = _free(JtJ + RIDGE * torch.diag_embed(D), Jtr, _held(state.xi, Jtr, opts))
+    gn = torch.linalg.lstsq(A, g.unsqueeze(-1)).solution
+    gain = (0.5 * (g * gn.squeeze(-1)).sum(-1)).to(state.xi.dtype)
     return NormalEquations(JtJ, Jtr, D, gain)
+
+
+def _held(xi, Jtr, opts) -> torch.Tensor | None:
+    """(..., S, n) the coordinates a bound holds: at it, with the descent direction
+    ``-J^T r`` out of the box (the projected LM solves on the others only); None without
+    bounds."""
+    if opts is None or opts.lower is None:
+        return None
+    x, f64 = xi.to(torch.float64), torch.float64
+    return ((x <= opts.lower.to(f64)) & (Jtr > 0)) | ((x >= opts.upper.to(f64)) & (Jtr < 0))
+
+
+def _free(A, g, held):
+    """``(A, g)`` with the held coordinates' rows and columns those of the identity and
+    their right-hand side 0 (their step is 0)."""
+    if held is None:
+        return A, g
+    while held.ndim < g.ndim:
+        held = held.unsqueeze(-2)
+    pair = held.unsqueeze(-1) | held.unsqueeze(-2)
+    eye = torch.eye(g.shape[-1], dtype=A.dtype, device=A.device).expand(A.shape)
+    return torch.where(pair, eye, A), torch.where(held, torch.zeros_like(g), g)
 
 
 def stop_and_drop(state: State, ne: NormalEquations, opts: Options) -> State:
@@ -119,8 +144,10 @@ def candidate_steps(state: State, ne: NormalEquations, opts: Options) -> torch.T
     lam_c = state.lam.to(f64).unsqueeze(-1) * opts.factors  # (..., S, C)
     A = (ne.JtJ.unsqueeze(-3) + lam_c[..., None, None] * torch.diag_embed(ne.D).unsqueeze(-3)
          + (RIDGE * ne.D.amax(-1))[..., None, None, None] * eye)
-    step = -torch.linalg.solve(A, ne.Jtr[..., None, :, None].expand(
-        A.shape[:-1] + (1,))).squeeze(-1)
+    held = _held(state.xi, ne.Jtr, opts)
+    A, g = _free(A, ne.Jtr.unsqueeze(-2).expand(A.shape[:-1]),
+                 None if held is None else held.unsqueeze(-2))
+    step = -torch.linalg.solve(A, g.unsqueeze(-1)).squeeze(-1)
     step = step.to(state.xi.dtype)
     step = torch.where(state.done[..., None, None], torch.zeros_like(step), step)
     if opts.max_step is not None:  # a trust region on top of the damping
@@ -179,7 +206,7 @@ def complete_step(state: State, ne: NormalEquations, step: torch.Tensor, trial: 
 def step(state: State, evaluate: Callable, opts: Options) -> State:
     """One iteration: ``evaluate(xi_trials (..., S, C, n), out_c, J_c, active (..., S, C))``
     returns the model and Jacobian at the trials (``out_c``, ``J_c`` where not active)."""
-    ne = normal_equations(state)
+    ne = normal_equations(state, opts)
     state = stop_and_drop(state, ne, opts)
     steps = candidate_steps(state, ne, opts)
     xi, out, J = state.xi, state.out, state.J

@@ -545,6 +545,14 @@ typedef struct {
 } lm_t;
 
 /* J^T J, J^T r (the prior's rows joined), D = diag(J^T J) and the Gauss-Newton gain */
+/* the coordinates of element e that a bound holds: at it, with the descent direction
+ * -J^T r out of the box (the projected LM solves on the others only) */
+static void held_coordinates(const lm_t *L, int64_t e, const double *Jtr, int *held) {
+    const double *x = L->xi + L->n * e, *lo = L->opt->lower, *hi = L->opt->upper;
+    for (int a = 0; a < L->n; ++a)
+        held[a] = lo && ((x[a] <= lo[a] && Jtr[a] > 0) || (x[a] >= hi[a] && Jtr[a] < 0));
+}
+
 static void normal_equations(const lm_t *L, int64_t e) {
     const int n = L->n;
     const int64_t R = L->R;
@@ -570,12 +578,22 @@ static void normal_equations(const lm_t *L, int64_t e) {
         }
     }
     for (int a = 0; a < n; ++a) D[a] = JtJ[a * n + a] > 1e-30 ? JtJ[a * n + a] : 1e-30;
+    /* the gain over the coordinates a bound does not hold (at a bound, with the descent
+     * direction out of the box): what a projected step can still gain */
     double A[TG_LM_MAX_PARAMETERS * TG_LM_MAX_PARAMETERS], gn[TG_LM_MAX_PARAMETERS];
-    for (int a = 0; a < n * n; ++a) A[a] = JtJ[a];
-    for (int a = 0; a < n; ++a) A[a * n + a] += TG_LM_RIDGE * D[a];
-    small_solve(A, Jtr, n, gn);
+    double g[TG_LM_MAX_PARAMETERS];
+    int held[TG_LM_MAX_PARAMETERS];
+    held_coordinates(L, e, Jtr, held);
+    for (int a = 0; a < n; ++a)
+        for (int b = 0; b < n; ++b)
+            A[a * n + b] = (held[a] || held[b]) ? (a == b ? 1.0 : 0.0) : JtJ[a * n + b];
+    for (int a = 0; a < n; ++a) {
+        if (!held[a]) A[a * n + a] += TG_LM_RIDGE * D[a];
+        g[a] = held[a] ? 0.0 : Jtr[a];
+    }
+    small_solve(A, g, n, gn);
     double gsum = 0;
-    for (int a = 0; a < n; ++a) gsum += Jtr[a] * gn[a];
+    for (int a = 0; a < n; ++a) gsum += g[a] * gn[a];
     L->gain[e] = 0.5 * gsum;
 }
 
@@ -618,12 +636,18 @@ static void candidate_steps(const lm_t *L, int64_t e) {
     double Dmax = 0;
     for (int a = 0; a < n; ++a) if (D[a] > Dmax) Dmax = D[a];
     double A[TG_LM_MAX_PARAMETERS * TG_LM_MAX_PARAMETERS], st[TG_LM_MAX_PARAMETERS];
+    double g[TG_LM_MAX_PARAMETERS];
+    int held[TG_LM_MAX_PARAMETERS];
+    held_coordinates(L, e, Jtr, held);
+    for (int a = 0; a < n; ++a) g[a] = held[a] ? 0.0 : Jtr[a];
     for (int64_t c = 0; c < L->C; ++c) {
         double *out = L->steps + (e * L->C + c) * n;
-        for (int a = 0; a < n * n; ++a) A[a] = JtJ[a];
         for (int a = 0; a < n; ++a)
-            A[a * n + a] += L->lam[e] * opt->factors[c] * D[a] + TG_LM_RIDGE * Dmax;
-        small_solve(A, Jtr, n, st);
+            for (int b = 0; b < n; ++b)
+                A[a * n + b] = (held[a] || held[b]) ? (a == b ? 1.0 : 0.0) : JtJ[a * n + b];
+        for (int a = 0; a < n; ++a)
+            if (!held[a]) A[a * n + a] += L->lam[e] * opt->factors[c] * D[a] + TG_LM_RIDGE * Dmax;
+        small_solve(A, g, n, st);
         for (int a = 0; a < n; ++a) out[a] = L->done[e] ? 0.0 : -st[a];
         if (opt->max_step) {
             double ratio = 0;

@@ -108,21 +108,27 @@ class _ImplicitEstimate(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(xi_star, frame_poses, gamma, model, step, rebuild, *params):
+    def forward(xi_star, frame_poses, gamma, active, model, step, rebuild, *params):
         return xi_star.clone()
 
     @staticmethod
     def setup_context(ctx, inputs, output):
-        xi_star, frame_poses, gamma, model, step, rebuild = inputs[:6]
+        xi_star, frame_poses, gamma, active, model, step, rebuild = inputs[:7]
         ctx.model, ctx.step, ctx.rebuild = model, step, rebuild  # no tensors on ctx
-        ctx.save_for_backward(xi_star, frame_poses, gamma)
+        ctx.save_for_backward(xi_star, frame_poses, gamma, active)
 
     @staticmethod
     def backward(ctx, v):
-        xi, frame_poses, gamma = ctx.saved_tensors
+        # at a bound: the active coordinates are fixed (their derivative is 0), the free
+        # ones solve the reduced system H_ff u_f = v_f (the constrained optimum's IFT)
+        xi, frame_poses, gamma, active = ctx.saved_tensors
         model, h = ctx.model, ctx.step
         with torch.no_grad():
             H = cost_hessian(model, xi, frame_poses, gamma, step=h)
+            fixed = active.unsqueeze(-1) | active.unsqueeze(-2)
+            eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device).expand(H.shape)
+            H = torch.where(fixed, eye, H)
+            v = torch.where(active, torch.zeros_like(v), v)
             u = torch.linalg.solve(H, v.unsqueeze(-1)).squeeze(-1)
             scale = u.abs().amax(-1, keepdim=True).clamp_min(1e-300)
             pts = xi.unsqueeze(-2) + torch.stack((u, -u), -2) * (h / scale).unsqueeze(-1)
@@ -142,11 +148,11 @@ class _ImplicitEstimate(torch.autograd.Function):
         it = iter(grads)
         d_fp = next(it) if ctx.needs_input_grad[1] else None
         d_g = next(it) if ctx.needs_input_grad[2] else None
-        return (None, d_fp, d_g, None, None, None) + tuple(it)
+        return (None, d_fp, d_g, None, None, None, None) + tuple(it)
 
 
 def implicit_estimate(model: ContactModel, xi_star, frame_poses, gamma, *, step: float = 1e-7,
-                      source: ContactModel | None = None, rebuild=None):
+                      source: ContactModel | None = None, rebuild=None, active=None):
     """``xi_star`` (value unchanged) carrying the implicit derivative of the optimum.
 
     Gradients flow to ``frame_poses``, ``gamma`` and the model's parameters that require
@@ -165,6 +171,10 @@ def implicit_estimate(model: ContactModel, xi_star, frame_poses, gamma, *, step:
     :meth:`ContactModel.sharpened`), the model whose parameters the derivative is taken
     for, and a function that builds ``model`` from it differentiably (called in the
     backward); default: ``model`` itself.
+
+    ``active``: an optional (..., n_xi) bool mask of the coordinates at a bound of the
+    estimator (a box constraint that binds): they are held fixed, with derivative 0, and
+    the others follow the reduced Hessian, as the constrained optimum does.
     """
     params = [p for p in (model if source is None else source).parameters()
               if p.requires_grad]
@@ -172,5 +182,7 @@ def implicit_estimate(model: ContactModel, xi_star, frame_poses, gamma, *, step:
                                           or gamma.requires_grad):
         return xi_star
     pair = None if source is None else (source, rebuild)
-    return _ImplicitEstimate.apply(xi_star.detach(), frame_poses, gamma, model, step, pair,
-                                   *params)
+    if active is None:
+        active = torch.zeros(xi_star.shape, dtype=torch.bool, device=xi_star.device)
+    return _ImplicitEstimate.apply(xi_star.detach(), frame_poses, gamma,
+                                   active.expand(xi_star.shape), model, step, pair, *params)

@@ -89,6 +89,52 @@ class GaussNewtonEstimator(nn.Module):
             ``backend``. The compiled estimate is one call for every start of every
             problem; the ``"torch"`` loop below is its specification, step for step.
             ``EstimationResult.backend`` says which ran.
+        sharpen: the continuation after the estimate at the model's own bodies: stages
+            ``(p_factor, smoothing_factor)``, each a model with every body at ``p *
+            p_factor`` (capped at 1000, :meth:`ContactModel.sharpened`; refitted where the
+            body was fitted to a polytope or a mesh) and the cones' smoothing times
+            ``smoothing_factor``. Each stage starts from the last kept estimate (one start,
+            damping ``sharpen_damping``) and is kept where its cost is at most
+            ``sharpen_ratio`` of the last kept one: the readings are explained much better
+            by the sharper model, as where the real bodies are sharp and the noise is low.
+            Where the noise dominates the residual the cost hardly changes, and the
+            smoother model, which regularises, is kept; with a known noise a stage is not
+            tried once the residual is within what the noise explains. A stage's start
+            stops as soon as its Gauss-Newton model cannot reach that cost.
+            ``"auto"``: the sharp cones at the model's bodies (smoothing times 1e-4), then
+            the sharp bodies with them (``p`` times 20/3: 150 becomes 1000). On Table I's
+            data the low-noise median error falls from 0.36 mm / 0.40 deg to 0.03 mm /
+            0.01 deg (rect), at about twice the time (``experiments/peg_in_hole.py``);
+            readings made by the model itself keep its bodies. ``None``: no continuation.
+            ``EstimationResult.stage`` and ``.schedule`` say which stage each estimate is
+            from; its covariance and implicit derivative are taken at that stage's model.
+        sharpen_ratio: see ``sharpen`` (0.5: a stage must halve the cost).
+        sharpen_damping: the initial LM damping of a stage (its start is near).
+        noise: the readings' standard deviation (a number, or one per reading channel)
+            where the model has no ``covariance``. With either, the noise is known and the
+            result carries its fit test (``EstimationResult.fit``,
+            :class:`~torchgpe.estimation.FitTest`): the chi-square of the readings'
+            residual in units of the noise, with ``T n - n_xi - force_dof`` degrees of
+            freedom, and its p-value. An estimate whose p-value is below ``fit_level`` is
+            escalated, and where it stays below, it is ``INCONSISTENT``
+            (:class:`~torchgpe.SolverStatus`): the noise cannot explain it (a wrong
+            minimum, or a model that does not match the readings). The test costs a
+            force-dof computation (about 3 ms per call); ``fit_test=False`` skips it.
+            Readings within the noise of zero at every step are ``NO_CONTACT``.
+        fit_level: the fit test's level, and the no-contact test's (a step's readings are
+            zero where their chi-square is below the ``1 - fit_level`` quantile).
+        fit_test: run the fit test where the noise is known.
+        escalation_draws: where an estimate is suspect (its fit test fails; without a
+            known noise, where no other start ends within 1% of the best start's cost),
+            this many draws from the prior are screened by their cost in one batched
+            model call, the ``num_starts`` best are solved (with the continuation), and
+            the problem keeps the better estimate by its cost at the model's bodies. 0:
+            never.
+
+    Whatever the noise, an estimate with no pair within the model's ``horizon`` at any
+    step, or with readings that are exactly zero, is ``NO_CONTACT``: the readings say
+    nothing of the pose. Where ``bounds`` bind at the estimate, the implicit derivative
+    holds those coordinates fixed (the constrained optimum's).
     """
 
     def __init__(self, model: ContactModel, prior, *, num_starts: int = 3,
@@ -99,7 +145,7 @@ class GaussNewtonEstimator(nn.Module):
                  covariance_from_last_step: bool = False, broad_phase: bool = True,
                  backend: str | None = None, sharpen="auto", sharpen_ratio: float = 0.5,
                  sharpen_damping: float = 1e-2, noise=None, fit_level: float = 1e-3,
-                 escalation_draws: int = 32):
+                 fit_test: bool = True, escalation_draws: int = 32):
         super().__init__()
         self._stages = _check_stages(sharpen)
         self.sharpen = sharpen
@@ -109,7 +155,7 @@ class GaussNewtonEstimator(nn.Module):
             if not (isinstance(v, (int, float)) and lo < v < hi):
                 raise ValueError(f"{name} must be a number in ({lo}, {hi}), got {v!r}")
         self.sharpen_ratio, self.sharpen_damping = float(sharpen_ratio), float(sharpen_damping)
-        self.fit_level = float(fit_level)
+        self.fit_level, self.fit_test = float(fit_level), bool(fit_test)
         check_int("escalation_draws", escalation_draws, 0)
         self.escalation_draws = int(escalation_draws)
         self.noise = check_noise(noise, model)
@@ -512,11 +558,14 @@ class GaussNewtonEstimator(nn.Module):
                 if self.calibration is not None:
                     cv = self.calibration.apply(cv)
                 cov[mine] = cv
+            active = None  # the coordinates at a bound: fixed (the constrained optimum)
+            if self.lower is not None:
+                active = (x <= self.lower) | (x >= self.upper)
             if rec.stage == 0:
-                x = implicit_estimate(rec.model, x, fp[mine], g[mine])
+                x = implicit_estimate(rec.model, x, fp[mine], g[mine], active=active)
             else:  # the derivative at the stage's bodies, for the estimator's parameters
                 x = implicit_estimate(rec.model, x, fp[mine], g[mine], source=self.model,
-                                      rebuild=self._rebuild(rec))
+                                      rebuild=self._rebuild(rec), active=active)
             out = out.index_put((mine,), x)
         return out, cost, forces, cov
 
@@ -558,6 +607,8 @@ class GaussNewtonEstimator(nn.Module):
             g, _, _ = cost_gradient(model, xi, frame_poses, gamma)
             H = cost_hessian(model, xi, frame_poses, gamma)
             step = -torch.linalg.solve(H, g.unsqueeze(-1)).squeeze(-1)
+            if self.lower is not None:  # a projected Newton step: the bounds hold
+                step = (xi + step).clamp(self.lower, self.upper) - xi
             trial = model(xi + step, frame_poses, gamma)
             # at the optimum the cost changes below its rounding: allow that much
             ok = (trial.cost <= cost * (1 + 1e-10)) & torch.isfinite(trial.cost)
@@ -604,7 +655,7 @@ class GaussNewtonEstimator(nn.Module):
         silent = readings_at_zero(model, g, noise, self.fit_level)
         run = self._estimate(fp, g, xi0)
         test = None
-        if noise_known(model, noise):
+        if self.fit_test and noise_known(model, noise):
             test = self._fit_test(run, fp, g)
         suspect = self._suspect(run, test) & ~silent
         if self.escalation_draws and bool(suspect.any()):

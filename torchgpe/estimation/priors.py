@@ -65,11 +65,17 @@ def uniform_prior(low, high):
     return sample
 
 
-def offset_prior(limits, *, bounds_factor: float = 3.0):
+def offset_prior(limits, *, bounds_factor: float = 1.0):
     """``(prior, bounds)`` for an offset known to within ``±limits (n_xi,)``: the prior
     uniform over the box (:func:`uniform_prior`), and the estimators' ``bounds``
     ``bounds_factor`` (>= 1) times wider. For a planar grasp offset known to 3 mm and
-    3 deg: ``offset_prior([0.003, 0.003, math.radians(3)])``."""
+    3 deg: ``offset_prior([0.003, 0.003, math.radians(3)])``.
+
+    The default bounds are the prior's support, so that an estimate is the MAP under the
+    uniform prior: where the readings say little (high noise), an estimate without them
+    leaves the box in which the truth lies (on Table I's pegs at noise 0.1, 18 and 29 of
+    50 estimates with bounds 3 times wider), while a particle filter's particles never
+    do. Wider bounds suit a prior that is a guess rather than a known support."""
     lim = _as_box("limits", limits)
     if lim.ndim != 1 or not lim.numel() or not bool((lim > 0).all()):
         raise ValueError(f"limits must be positive numbers, one per parameter, got "
