@@ -421,7 +421,7 @@ def test_implicit_derivative_at_a_bound_holds_the_bound():
     start = torch.tensor([[1e-3, -1e-3, 0.0]], dtype=F64)
     g = gamma.clone().requires_grad_()
     r = est(fp, g, initial_xi=start)
-    assert float(r.xi[2]) == pytest.approx(math.radians(2.0), abs=1e-15)  # held at the bound
+    assert float(r.xi[2].detach()) == pytest.approx(math.radians(2.0), abs=1e-15)  # at the bound
     d = torch.autograd.grad(r.xi, g, torch.tensor([1.0, 0.0, 0.0], dtype=F64))[0]
     d_theta = torch.autograd.grad(est(fp, g, initial_xi=start).xi[2], g)[0]
     assert float(d_theta.abs().max()) == 0.0
