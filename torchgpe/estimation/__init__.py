@@ -9,13 +9,14 @@ Data flow: a parameterization ``xi -> object pose`` and a measurement model (a
 
 Modules: ``parameterization``, ``sensors``, ``model``, ``readings`` (simulated readings),
 ``terms`` (extra cost terms), ``priors``, ``derivatives`` (Jacobians and the implicit
-derivative of ``xi*``), ``gauss_newton``, ``particle_filter``, ``result``, ``uncertainty``
-and ``estimator`` (:func:`make_estimator`). Tracking, contact localisation and learning are
+derivative of ``xi*``), ``gauss_newton``, ``particle_filter``, ``result``, ``fit`` (the fit and no-contact
+tests), ``uncertainty`` and ``estimator`` (:func:`make_estimator`). Tracking, contact localisation and learning are
 in :mod:`torchgpe.applications`.
 """
 
 from .derivatives import cost_gradient, cost_hessian, implicit_estimate, model_jacobian
 from .estimator import make_estimator
+from .fit import FitTest
 from .gauss_newton import GaussNewtonEstimator
 from .model import ContactModel, ModelOutput, contact_activity
 from .parameterization import PlanarGraspOffset, PoseOffset
@@ -32,6 +33,7 @@ from .uncertainty import (CovarianceCalibration, calibrate_covariance, chi2_quan
 __all__ = ["PoseOffset", "PlanarGraspOffset", "Sensor", "WristForceTorqueSensor",
            "JointTorqueSensor", "LinkContactJointTorqueSensor", "ContactModel",
            "ModelOutput", "contact_activity", "simulate_readings", "SimulatedReadings",
+           "FitTest",
            "offset_prior", "uniform_prior",
            "GaussNewtonEstimator", "ParticleFilterEstimator", "EstimationResult",
            "make_estimator", "model_jacobian", "cost_gradient",

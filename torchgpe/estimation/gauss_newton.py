@@ -332,7 +332,8 @@ class GaussNewtonEstimator(nn.Module):
                 f"the compiled estimator's buffers disagree with its {n} parameters: "
                 f"nominal {size(nominal)}, basis {tuple(basis.shape)}, max_step "
                 f"{size(max_step)}, bounds {size(lower)} and {size(upper)}, prior mean "
-                f"{size(prior_mean)} (expected 7, (6, {n}), {n} or 0 each, {P * n} or 0)")
+                f"{size(prior_mean)}, target {size(target)} (expected 7, (6, {n}), {n} or 0 "
+                f"each, {P * n} or 0, {P} or 0)")
         if rc != 0:
             raise MemoryError("the compiled estimator could not allocate its workspace")
         lead = batch + (S,)
@@ -345,7 +346,6 @@ class GaussNewtonEstimator(nn.Module):
             J = J.reshape(lead + (R, n)).to(model.dtype)
         out, J = model._with_terms(xi, out, J)  # the terms' rows, and the cost with them
         return xi, out, iters.reshape(lead), done.bool().reshape(lead), J
-
 
     # ------------------------------------------------------------------ the stages
     def schedule(self) -> tuple:

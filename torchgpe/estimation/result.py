@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import torch
 
 from .._status import SolverStatus
+from .fit import FitTest
 from .model import ContactModel
 
 __all__ = ["EstimationResult"]
@@ -48,6 +49,14 @@ class EstimationResult:
             ``forces`` always has every pair, zero for those dropped.
         backend: the path the estimate took, ``"compiled"`` or ``"torch"``
             (:func:`torchgpe.backend.select`; the particle filter's model evaluations).
+        stage: (...) int64, the stage of Gauss-Newton's continuation the estimate comes
+            from (0: the model's own bodies; see ``sharpen``), or None.
+        schedule: the stages, ``((1.0, 1.0), (p_factor, smoothing_factor), ...)``, or None.
+        fit: the fit test of the estimate (:class:`~torchgpe.estimation.FitTest`) where the
+            reading noise is known, else None.
+
+    ``status`` may also be ``INCONSISTENT`` (the known noise cannot explain the
+    estimate's residual) or ``NO_CONTACT`` (the readings show no contact).
     """
 
     xi: torch.Tensor
@@ -61,7 +70,7 @@ class EstimationResult:
     backend: str | None = None
     stage: torch.Tensor | None = None
     schedule: tuple | None = None
-    fit: "FitTest | None" = None
+    fit: FitTest | None = None
 
     @property
     def converged(self) -> torch.Tensor:
