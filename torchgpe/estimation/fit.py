@@ -4,6 +4,7 @@ and the no-contact test. Both estimators report them in their status
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -115,14 +116,18 @@ def readings_at_zero(model: ContactModel, gamma: torch.Tensor, noise=None, level
     known noise, zero to the last digit."""
     if not noise_known(model, noise):
         return (gamma == 0).all(-1).all(-1)
-    from scipy.stats import chi2
-
     if noise is None:
         z = (model.whitener.to(gamma.dtype) @ gamma.unsqueeze(-1)).squeeze(-1)
     else:
         z = gamma / noise
-    q = float(chi2.ppf(1.0 - level, model.num_measurements))
-    return (z.square().sum(-1) <= q).all(-1)
+    return (z.square().sum(-1) <= _chi2_quantile(1.0 - level, model.num_measurements)).all(-1)
+
+
+@functools.lru_cache(maxsize=64)
+def _chi2_quantile(level: float, dof: int) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(level, dof))
 
 
 def out_of_reach(model: ContactModel, gaps: torch.Tensor) -> torch.Tensor:

@@ -434,6 +434,8 @@ class GaussNewtonEstimator(nn.Module):
                    converged=base.converged.clone(), iterations=base.iterations.clone(),
                    stage=torch.zeros(B, dtype=torch.int64), start_costs=base.start_costs,
                    start_done=base.start_done, base_cost=base.cost.clone())
+        if not self._stages:
+            return run
         active = run.done & run.converged
         if noise_known(self.model, self.noise):  # consistent with the noise already: stop
             T, n = g.shape[-2], self.model.num_measurements
@@ -657,9 +659,10 @@ class GaussNewtonEstimator(nn.Module):
         test = None
         if self.fit_test and noise_known(model, noise):
             test = self._fit_test(run, fp, g)
-        suspect = self._suspect(run, test) & ~silent
-        if self.escalation_draws and bool(suspect.any()):
-            run, test = self._escalate(run, test, suspect, fp, g, generator)
+        if self.escalation_draws:
+            suspect = self._suspect(run, test) & ~silent
+            if bool(suspect.any()):
+                run, test = self._escalate(run, test, suspect, fp, g, generator)
         status = tested_status(estimation_status(run.done, run.converged),
                                silent | self._out_of_reach(run), test, self.fit_level)
         xi, cost, forces, cov = self._finish(run, fp, g)
