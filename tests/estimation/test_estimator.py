@@ -424,7 +424,7 @@ def test_implicit_derivative_at_a_bound_holds_the_bound():
     assert float(r.xi[2].detach()) == pytest.approx(math.radians(2.0), abs=1e-15)  # at the bound
     d = torch.autograd.grad(r.xi, g, torch.tensor([1.0, 0.0, 0.0], dtype=F64))[0]
     d_theta = torch.autograd.grad(est(fp, g, initial_xi=start).xi[2], g)[0]
-    assert float(d_theta.abs().max()) == 0.0
+    assert float(d_theta.abs().max()) <= 1e-200  # (zero, to the rounding of a zero step)
     direction = torch.randn(gamma.shape, generator=torch.Generator().manual_seed(2), dtype=F64)
     h = 1e-4
     with torch.no_grad():

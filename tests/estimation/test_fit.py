@@ -80,7 +80,8 @@ def test_a_wrong_minimum_is_escalated_to_the_right_one():
     model = pih.nominal_model(spec, smoothing=1e-7)
     s = tg.simulate_readings(model, data.xi, data.gripper_poses, noise_std=1e-3,
                              generator=torch.Generator().manual_seed(7))
-    kw = dict(num_starts=1, noise=1e-3, sharpen=None)
+    # (classic LM on both paths: the same iterations, compiled or not)
+    kw = dict(num_starts=1, noise=1e-3, sharpen=None, damping_factors=(1.0,))
     stuck = _estimator(model, escalation_draws=0, **kw)(
         s.frame_poses, s.gamma, generator=torch.Generator().manual_seed(3))
     fixed = _estimator(model, **kw)(s.frame_poses, s.gamma,
@@ -94,7 +95,8 @@ def test_a_wrong_minimum_is_escalated_to_the_right_one():
     # no noise level: starts that end at different costs call for the escalation (which
     # the iterations show), and the best minimum wins
     two = torch.tensor([[0.0, 0.0, 0.0], [2.9e-3, -2.9e-3, 0.05]], dtype=F64)
-    runs = [_estimator(model, num_starts=2, sharpen=None, escalation_draws=k)(
+    runs = [_estimator(model, num_starts=2, sharpen=None, escalation_draws=k,
+                       damping_factors=(1.0,))(
         s.frame_poses, s.gamma, initial_xi=two, generator=torch.Generator().manual_seed(3))
         for k in (0, 32)]
     assert int(runs[1].iterations[2]) > int(runs[0].iterations[2])
@@ -104,6 +106,10 @@ def test_a_wrong_minimum_is_escalated_to_the_right_one():
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("method", ["gauss-newton", "particle-filter"])
 def test_readings_without_contact_give_no_contact(sim, backend, method, monkeypatch):
+    from torchgpe import _kernels
+
+    if backend == "compiled" and not _kernels.available():
+        pytest.skip("kernels disabled")
     spec, _, data, s = sim
     model = pih.nominal_model(spec)
     if backend == "torch":
