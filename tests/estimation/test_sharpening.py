@@ -1,9 +1,6 @@
 """Continuation in p and in the cone smoothing: bodies at another p, sharpened models, and
 the estimator's stages (both paths, the implicit derivative at the final stage)."""
 
-import math
-
-import numpy as np
 import pytest
 import torch
 
@@ -186,4 +183,3 @@ def test_sharpen_options_are_checked(rect):
     est = tg.make_estimator(model, prior, bounds=bounds, sharpen=[(2, 0.5)])
     assert est.schedule() == ((1.0, 1.0), (2.0, 0.5))
     assert tg.make_estimator(model, prior, sharpen=None).schedule() == ((1.0, 1.0),)
-    assert math.isfinite(float(np.float64(1.0)))
