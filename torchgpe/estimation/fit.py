@@ -11,6 +11,7 @@ import torch
 
 from .._validation import as_tensor
 from .model import ContactModel
+from .uncertainty import chi2_quantile
 
 __all__ = ["FitTest", "fit_test"]
 
@@ -76,6 +77,14 @@ def _whitened(model: ContactModel, rows: torch.Tensor, noise) -> torch.Tensor:
     return rows / noise
 
 
+def readings_statistic(model: ContactModel, residual: torch.Tensor, T: int, noise=None):
+    """(...) ``||r_meas||^2`` of the readings' rows of ``residual (..., R)`` (its first
+    ``T n``) in units of the noise: the fit test's statistic."""
+    n = model.num_measurements
+    rows = residual[..., :T * n].reshape(residual.shape[:-1] + (T, n))
+    return _whitened(model, rows, noise).square().sum((-1, -2))
+
+
 @torch.no_grad()
 def fit_test(model: ContactModel, xi, frame_poses, gamma, residual, noise=None) -> FitTest:
     """The chi-square test of the readings' residual at ``xi`` (:class:`FitTest`).
@@ -90,9 +99,7 @@ def fit_test(model: ContactModel, xi, frame_poses, gamma, residual, noise=None) 
         noise: (n,) reading standard deviations where the model does not whiten.
     """
     T, n = gamma.shape[-2], model.num_measurements
-    rows = _whitened(model, residual[..., :T * n].reshape(residual.shape[:-1] + (T, n)),
-                     noise)
-    statistic = rows.square().sum((-1, -2))
+    statistic = readings_statistic(model, residual, T, noise)
     dof = T * n - model.num_parameters - model.force_dof(xi, frame_poses, gamma)
     return FitTest(statistic, dof, chi2_sf(statistic, dof))
 
@@ -123,11 +130,9 @@ def readings_at_zero(model: ContactModel, gamma: torch.Tensor, noise=None, level
     return (z.square().sum(-1) <= _chi2_quantile(1.0 - level, model.num_measurements)).all(-1)
 
 
-@functools.lru_cache(maxsize=64)
-def _chi2_quantile(level: float, dof: int) -> float:
-    from scipy.stats import chi2
-
-    return float(chi2.ppf(level, dof))
+#: :func:`~torchgpe.estimation.chi2_quantile`, remembered (the no-contact test asks for
+#: the same one at every call)
+_chi2_quantile = functools.lru_cache(maxsize=64)(chi2_quantile)
 
 
 def out_of_reach(model: ContactModel, gaps: torch.Tensor) -> torch.Tensor:

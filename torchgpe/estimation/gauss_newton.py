@@ -14,7 +14,7 @@ from ..backend import check_backend, select
 from . import _lm
 from .derivatives import cost_gradient, cost_hessian, implicit_estimate, model_jacobian
 from .fit import (FitTest, check_noise, fit_test, noise_known, out_of_reach,
-                  readings_at_zero, tested_status)
+                  readings_at_zero, readings_statistic, tested_status)
 from .model import ContactModel, ModelOutput, _follow, _same_values
 from .priors import check_prior, register_bounds
 from .result import EstimationResult, broad_phase_model, estimation_status, full_forces
@@ -439,7 +439,7 @@ class GaussNewtonEstimator(nn.Module):
         active = run.done & run.converged
         if noise_known(self.model, self.noise):  # consistent with the noise already: stop
             T, n = g.shape[-2], self.model.num_measurements
-            stat = _whitened_statistic(self.model, base.residual, T, n, self.noise)
+            stat = readings_statistic(self.model, base.residual, T, self.noise)
             active = active & (stat > T * n - self.model.num_parameters)
         for k in range(1, len(self._stages) + 1):
             if not bool(active.any()):
@@ -750,12 +750,3 @@ class _Run:
     start_costs: torch.Tensor
     start_done: torch.Tensor
     base_cost: torch.Tensor
-
-
-def _whitened_statistic(model, residual, T: int, n: int, noise):
-    """``||r_meas||^2`` in units of the noise (the fit test's statistic, without its
-    degrees of freedom)."""
-    from .fit import _whitened
-
-    rows = residual[..., :T * n].reshape(residual.shape[:-1] + (T, n))
-    return _whitened(model, rows, noise).square().sum((-1, -2))
