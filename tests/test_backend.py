@@ -83,7 +83,7 @@ def test_select_names_the_path_and_why(wrist_model):
 
     custom = _rebuilt(wrist_model, sensor=MySensor())
     path, reason = backend.select(custom)
-    assert path == "torch" and "MySensor" in reason
+    assert path == "torch" and "MySensor overrides forward but not readout" in reason
     with pytest.raises(ValueError, match="MySensor"):
         backend.select(custom, backend="compiled")
     subclass = _rebuilt(wrist_model, sensor=type("Plain", (WristForceTorqueSensor,), {})())
@@ -99,7 +99,7 @@ def test_select_names_the_path_and_why(wrist_model):
     user = _rebuilt(wrist_model, parameterization=shifted, num_parameters=3)
     assert backend.select(user)[0] == "compiled"  # the model: any parameterization
     path, reason = backend.select(user, task="estimate")
-    assert path == "torch" and "PoseOffset" in reason
+    assert path == "torch" and "no pose_basis()" in reason
     two = wrist_model.with_terms([PriorTerm(torch.zeros(3, dtype=F64), std=torch.ones(3, dtype=F64))] * 2)
     assert "PriorTerm" in backend.select(two, task="estimate")[1]
     with pytest.raises(ValueError, match="backend"):
@@ -185,7 +185,7 @@ def test_a_readout_that_does_not_match_the_readings_is_named(wrist_model):
             return pose, torch.zeros(pose.shape[:-1] + (5, 6), dtype=pose.dtype), None
 
     model = _rebuilt(wrist_model, sensor=Wide())
-    assert backend.select(model)[0] == "torch"  # an overridden readout: not compiled
+    assert backend.select(model)[0] == "compiled"  # its own readout: compiled, and checked
     from torchgpe.estimation.model import compiled_steps
 
     frames = torch.tensor([[0, 0, 0.1, 1.0, 0, 0, 0]], dtype=F64)
@@ -221,3 +221,48 @@ def test_a_missing_optional_dependency_names_its_extra(monkeypatch):
         require("mujoco", "simulating touches")
     with pytest.raises(ValueError, match="not an optional dependency"):
         require("torch", "x")
+
+
+class WrenchInNmm:
+    """A sensor written from scratch (no torchgpe base class): a wrist F/T sensor that
+    reports its torques in N mm, given as a linear readout of the wrench."""
+
+    num_measurements = 6
+    frame_dim = 7
+    units = torch.tensor([1.0, 1.0, 1.0, 1e3, 1e3, 1e3], dtype=F64)
+
+    def frame_pose(self, frames):
+        return frames
+
+    def __call__(self, point, force_normal, frames):
+        from torchgpe.forces import wrench_map
+
+        pose = frames.unsqueeze(-2).expand(point.shape[:-1] + (7,))
+        Pk = wrench_map(point, force_normal, pose)  # (..., m, 6, 3)
+        P = Pk.transpose(-3, -2).reshape(Pk.shape[:-3] + (6, 3 * Pk.shape[-3]))
+        return self.units.to(P.dtype).unsqueeze(-1) * P
+
+    def readout(self, frames):
+        A = torch.diag(self.units.to(frames.dtype)).expand(frames.shape[:-1] + (6, 6))
+        return frames, A, None
+
+
+@needs_kernels
+def test_a_sensor_of_your_own_runs_compiled(wrist_model, gen):
+    """Dispatch by capability: a user's sensor class with a readout() takes the compiled
+    path for the model and the estimate, and agrees with the PyTorch path to 1e-10."""
+    model = _rebuilt(wrist_model, sensor=WrenchInNmm())
+    assert backend.select(model) == ("compiled", "every part of the model has a compiled form")
+    assert backend.select(model, task="estimate")[0] == "compiled"
+    data = pih.generate_datasets(pih.rect_peg(), 1, seed=2)
+    frames, truth = data.gripper_poses[0], data.xi[0]
+    gamma = data.gamma[0] * WrenchInNmm.units
+    xi = truth + 1e-3 * torch.randn(3, 3, generator=gen, dtype=F64)
+    _agree(model, xi, frames, gamma)
+    prior, bounds = pih.offset_prior()
+    runs = [tg.make_estimator(model, prior, bounds=bounds, damping_factors=(1.0,), backend=b)(
+        frames, gamma, generator=torch.Generator().manual_seed(0)) for b in ("auto", "torch")]
+    assert [r.backend for r in runs] == ["compiled", "torch"]
+    torch.testing.assert_close(runs[0].xi, runs[1].xi, rtol=0, atol=1e-10)
+    assert runs[0].status == tg.SolverStatus.CONVERGED
+    assert float((runs[0].xi - truth).abs().max()) < 1e-3

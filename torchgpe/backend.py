@@ -4,14 +4,18 @@ Two paths compute the same numbers:
 
 - ``"compiled"``: torchgpe's C kernels (built at install time, see ``_kernels.py``). The
   contact model's values and Jacobian (:meth:`ContactModel.linearize`, and its values-only
-  forward) are one call, and so is the whole Gauss-Newton estimate. It covers the
-  built-in parts: a float64 CPU model with a :class:`~torchgpe.WristForceTorqueSensor`,
-  :class:`~torchgpe.JointTorqueSensor` or
-  :class:`~torchgpe.estimation.LinkContactJointTorqueSensor`, the native force layer and,
-  for the estimate, a :class:`~torchgpe.PoseOffset` (any basis, ``PlanarGraspOffset``
-  included) with at most one :class:`~torchgpe.PriorTerm`.
+  forward) are one call, and so is the whole Gauss-Newton estimate. It is chosen by what
+  the parts can do, not by their classes: a float64 CPU model whose sensor is a
+  :class:`~torchgpe.estimation.WrenchReadout` (its reading a linear map of the contact
+  wrench: every built-in sensor, and a user's own with a ``readout()``) and whose force
+  layer is the native one; for the estimate, also a parameterization that is a
+  :class:`~torchgpe.estimation.PoseBasis` (:class:`~torchgpe.PoseOffset`, any basis,
+  ``PlanarGraspOffset`` included) and at most one :class:`~torchgpe.PriorTerm`. A
+  subclass that overrides a sensor's ``forward`` or ``linearize`` without its
+  ``readout`` (or a parameterization's without its ``pose_basis``) takes PyTorch, since
+  the two might no longer agree.
 - ``"torch"``: PyTorch operations, for everything else: other devices and dtypes,
-  user-defined sensors and parameterizations (the Protocols), autograd through the model.
+  sensors and parameterizations without those capabilities, autograd through the model.
   It is also the reference the compiled path is tested against.
 
 :func:`select` names the path and says why. ``backend="auto"`` (the default of
@@ -40,20 +44,29 @@ def check_backend(backend) -> str:
     return backend
 
 
-def _builtin(obj, classes, methods) -> bool:
-    """Whether ``obj`` is one of ``classes`` (a subclass included) that keeps their
-    computation: none of the ``methods`` the compiled path replaces is overridden."""
-    for cls in classes:
-        if isinstance(obj, cls):
-            return all(getattr(type(obj), name) is getattr(cls, name) for name in methods)
-    return False
+def _capability_reason(obj, capability: str, computation: tuple, what: str,
+                       needs: str) -> str | None:
+    """Why ``obj`` cannot take the compiled path through its ``capability`` method, or
+    None: it has none, or a class of its own overrides one of the ``computation`` methods
+    (what the compiled path replaces) below the class that defines ``capability``, so the
+    two might no longer agree."""
+    cls = type(obj)
+    if not callable(getattr(obj, capability, None)):
+        return (f"the {what} is a {cls.__name__}, which has no {capability}() ({needs})")
+    owner = next((k for k in cls.__mro__ if capability in vars(k)), cls)
+    for k in cls.__mro__:
+        if k is owner:
+            break
+        over = [name for name in computation if name in vars(k)]
+        if over:
+            return (f"the {what}'s class {k.__name__} overrides {', '.join(over)} but not "
+                    f"{capability}(), which the compiled path would read instead")
+    return None
 
 
 def _model_reason(model) -> str | None:
     """Why the compiled model cannot evaluate ``model``, or None."""
     from . import _kernels
-    from .estimation.sensors import (JointTorqueSensor, LinkContactJointTorqueSensor,
-                                     WristForceTorqueSensor)
 
     if not _kernels.available():
         return f"the compiled kernels are not available ({_kernels.unavailable_reason()})"
@@ -61,11 +74,12 @@ def _model_reason(model) -> str | None:
         return f"the model is on {model.environment_pose.device} (compiled: CPU only)"
     if model.dtype != torch.float64:
         return f"the model is {model.dtype} (compiled: float64 only)"
-    sensors = (WristForceTorqueSensor, JointTorqueSensor, LinkContactJointTorqueSensor)
-    if not _builtin(model.sensor, sensors, ("forward", "linearize", "readout", "frame_pose")):
-        return (f"the sensor is a {type(model.sensor).__name__}; the compiled path reads "
-                f"the built-in sensors ({', '.join(c.__name__ for c in sensors)}) whose "
-                "forward, linearize, readout and frame_pose are not overridden")
+    reason = _capability_reason(model.sensor, "readout",
+                                ("forward", "__call__", "linearize", "frame_pose"), "sensor",
+                                "the compiled path reads a WrenchReadout: a linear map of "
+                                "the contact wrench")
+    if reason is not None:
+        return reason
     chain = getattr(getattr(model.sensor, "torques", model.sensor), "chain", None)
     if chain is not None and chain.dtype != torch.float64:
         return f"the sensor's kinematic chain is {chain.dtype} (compiled: float64 only)"
@@ -84,17 +98,16 @@ def _model_reason(model) -> str | None:
 def _estimate_reason(model) -> str | None:
     """Why the compiled estimate cannot run on ``model``, or None."""
     from . import _kernels
-    from .estimation.parameterization import PoseOffset
     from .estimation.terms import PriorTerm
 
     reason = _model_reason(model)
     if reason is not None:
         return reason
-    param = model.parameterization
-    if not _builtin(param, (PoseOffset,), ("forward", "linearize")):
-        return (f"the parameterization is a {type(param).__name__}; the compiled estimate "
-                "takes a PoseOffset (PlanarGraspOffset included) whose forward and "
-                "linearize are not overridden")
+    reason = _capability_reason(model.parameterization, "pose_basis",
+                                ("forward", "__call__", "linearize"), "parameterization",
+                                "the compiled estimate reads a PoseBasis, as PoseOffset is")
+    if reason is not None:
+        return reason
     cap = _kernels.CONSTANTS["TG_LM_MAX_PARAMETERS"]
     if model.num_parameters > cap:
         return f"the model has {model.num_parameters} parameters (compiled estimate: at most {cap})"

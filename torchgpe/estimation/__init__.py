@@ -19,18 +19,19 @@ from .estimator import make_estimator
 from .fit import FitTest
 from .gauss_newton import GaussNewtonEstimator
 from .model import ContactModel, ModelOutput, contact_activity
-from .parameterization import PlanarGraspOffset, PoseOffset
+from .parameterization import PlanarGraspOffset, PoseBasis, PoseOffset
 from .particle_filter import ParticleFilterEstimator
 from .priors import offset_prior, uniform_prior
 from .readings import SimulatedReadings, simulate_readings
 from .result import EstimationResult
 from .sensors import (JointTorqueSensor, LinkContactJointTorqueSensor, Sensor,
-                      WristForceTorqueSensor)
+                      WrenchReadout, WristForceTorqueSensor)
 from .terms import PriorTerm
 from .uncertainty import (CovarianceCalibration, calibrate_covariance, chi2_quantile, coverage,
                           mahalanobis2)
 
-__all__ = ["PoseOffset", "PlanarGraspOffset", "Sensor", "WristForceTorqueSensor",
+__all__ = ["PoseOffset", "PlanarGraspOffset", "PoseBasis", "Sensor", "WrenchReadout",
+           "WristForceTorqueSensor",
            "JointTorqueSensor", "LinkContactJointTorqueSensor", "ContactModel",
            "ModelOutput", "contact_activity", "simulate_readings", "SimulatedReadings",
            "FitTest",

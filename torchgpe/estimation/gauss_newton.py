@@ -281,9 +281,8 @@ class GaussNewtonEstimator(nn.Module):
         a = compiled_model_args(model)
         m, E = a["m_i"] * a["m_j"], P * S
         R = T * (nr + m)
-        param = model.parameterization
-        nominal = param.nominal.to(f64).contiguous()
-        basis = param.basis.to(f64).contiguous()
+        nominal, basis = model.parameterization.pose_basis()
+        nominal, basis = nominal.to(f64).contiguous(), basis.to(f64).contiguous()
         xi = xi.to(f64).reshape(E, n).contiguous().clone()
         new = xi.new_empty
         res, cost, forces = new(E, R), new(E), new(E, T, 3 * m)

@@ -7,13 +7,15 @@ world pose at step ``t`` is then ``pose_compose(frame_pose[t], parameterization(
 
 from __future__ import annotations
 
+from typing import Protocol, runtime_checkable
+
 import torch
 from torch import nn
 
 from .._validation import as_tensor, check_float_tensor, check_quaternions
 from ..geometry.pose import pose_apply, pose_compose, pose_compose_tangent
 
-__all__ = ["PoseOffset", "PlanarGraspOffset"]
+__all__ = ["PoseBasis", "PoseOffset", "PlanarGraspOffset"]
 
 # below this rotation angle (rad) the exponential map's coefficients take their Taylor
 # series (exact to rounding in float64 and float32)
@@ -40,6 +42,20 @@ def exp_quaternion(w: torch.Tensor) -> torch.Tensor:
     """The unit quaternion (..., 4) (w-x-y-z) of the rotation vector ``w (..., 3)``."""
     c, s, _ = _exp_terms(w)
     return torch.cat((c.unsqueeze(-1), s.unsqueeze(-1) * w), -1)
+
+
+@runtime_checkable
+class PoseBasis(Protocol):
+    """A parameterization that is an affine pose basis: the capability the compiled
+    estimate reads (:mod:`torchgpe.backend`).
+
+    ``pose_basis()`` returns ``(nominal (7,), basis (6, n))`` such that the
+    parameterization maps ``xi (..., n)`` to ``nominal ∘ Trans(t) ∘ Rot(exp(w))`` with
+    ``[t; w] = basis @ xi``: what :class:`PoseOffset` computes, and what the compiled
+    Levenberg-Marquardt loop evaluates in C.
+    """
+
+    def pose_basis(self) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
 class PoseOffset(nn.Module):
@@ -97,6 +113,11 @@ class PoseOffset(nn.Module):
     def planar(cls, nominal: torch.Tensor, closing_axis: int = 1) -> "PlanarGraspOffset":
         """The 3-DoF grasp offset of a parallel gripper (:class:`PlanarGraspOffset`)."""
         return PlanarGraspOffset(nominal, closing_axis)
+
+    def pose_basis(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(nominal (7,), basis (6, n))``: this offset as an affine pose basis
+        (:class:`PoseBasis`)."""
+        return self.nominal, self.basis
 
     def _offset(self, xi: torch.Tensor) -> torch.Tensor:
         tw = xi @ self.basis.to(xi.dtype).T

@@ -12,7 +12,8 @@ from .._validation import as_tensor, check_float_tensor
 from ..forces.maps import joint_torque_map, wrench_map, wrench_map_tangent
 from ..geometry.pose import pose_compose, pose_inverse, quaternion_to_matrix
 
-__all__ = ["Sensor", "WristForceTorqueSensor", "JointTorqueSensor", "LinkContactJointTorqueSensor"]
+__all__ = ["Sensor", "WrenchReadout", "WristForceTorqueSensor", "JointTorqueSensor",
+           "LinkContactJointTorqueSensor"]
 
 
 @runtime_checkable
@@ -35,6 +36,8 @@ class Sensor(Protocol):
         linearize(point, force_normal, frames, d_point, d_normal) (optional): ``P`` and its
             tangents (..., k, n, 3m); without it the estimator's Jacobian takes forward-mode
             AD through ``__call__``.
+        readout(frames) (optional, :class:`WrenchReadout`): the reading as a linear map of
+            the contact wrench at one frame. A sensor that has it runs on the compiled path.
     """
 
     num_measurements: int
@@ -44,6 +47,30 @@ class Sensor(Protocol):
 
     def __call__(self, point: torch.Tensor, force_normal: torch.Tensor,
                  frames: torch.Tensor) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class WrenchReadout(Protocol):
+    """A :class:`Sensor` whose reading is a linear map of the contact wrench at one frame:
+    the capability the compiled path reads (:mod:`torchgpe.backend`).
+
+    ``readout(frames)`` returns ``(wrench_pose, A, feature_pose)`` for the per-step data
+    ``frames (..., frame_dim)``:
+
+    - ``wrench_pose (..., 7)``: the frame whose wrench ``w = (force, torque)`` the sensor
+      reads, in MuJoCo's sign (:func:`torchgpe.forces.wrench_map`);
+    - ``A (..., n, 6)``, or None for the wrench itself (``n = 6``): ``reading = A w``;
+    - ``feature_pose (..., 7)``, or None: the frame the contact points and normals are
+      expressed in (None: the world).
+
+    The compiled model then computes ``A w`` in C, so ``readout`` must describe what the
+    sensor's ``__call__`` computes: ``P(point, normal, frames) f == A (wrench of f at
+    wrench_pose)``. The suite checks this for every built-in sensor, and the tutorial
+    "A sensor of your own" shows one written from scratch.
+    """
+
+    def readout(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None,
+                                                      torch.Tensor | None]: ...
 
 
 class WristForceTorqueSensor(nn.Module):
