@@ -26,7 +26,8 @@ import numpy as np
 import torch
 
 from _results import write_results
-from torchgpe.forces import ContactForceLayer, _ckernel
+from torchgpe.forces import ContactForceLayer
+from torchgpe.forces import _native as _ckernel
 
 
 def problem(batch, m, n, seed=0):

@@ -59,14 +59,14 @@ def test_header_parser_reads_structures_and_prototypes():
 
 @needs_kernels
 def test_the_socp_kernel_reports_solver_status():
-    from torchgpe.forces import _ckernel
+    from torchgpe.forces._native import kernel_solve
 
     Q = torch.eye(3, dtype=F64).expand(2, 3, 3).contiguous()
     c = torch.tensor([[1.0, 0.1, 0.0], [1.0, 0.0, 0.2]], dtype=F64)
     tau = torch.full((2,), 1e-3, dtype=F64)
-    _, _, _, _, status = _ckernel.socp_solve(Q, c, tau, max_iter=50, warm_budget=5)
+    _, _, _, _, status = kernel_solve(Q, c, tau, max_iter=50, warm_budget=5)
     assert status.tolist() == [int(tg.SolverStatus.CONVERGED)] * 2
-    _, _, _, _, status = _ckernel.socp_solve(Q, c, tau, max_iter=1, warm_budget=5)
+    _, _, _, _, status = kernel_solve(Q, c, tau, max_iter=1, warm_budget=5)
     assert status.tolist() == [int(tg.SolverStatus.MAX_ITERATIONS)] * 2
 
 

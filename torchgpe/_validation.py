@@ -42,8 +42,13 @@ def all_true(condition: torch.Tensor) -> bool:
     """``bool(condition.all())``, or True where values cannot be inspected (under vmap).
 
     Value checks are then skipped: torch.func.vmap forbids data-dependent control flow,
-    and the same checks ran (or will run) on the unbatched call.
+    and the same checks ran (or will run) on the unbatched call. They are skipped under
+    ``torch.compile`` too, so that a graph does not break on them: a compiled function
+    raises the errors of eager mode only where the kernels check their inputs themselves
+    (the growth distance's poses and bodies).
     """
+    if torch.compiler.is_compiling():
+        return True
     try:
         return bool(condition.all())
     except RuntimeError as err:

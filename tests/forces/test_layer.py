@@ -11,7 +11,8 @@ import torch
 from torch.autograd import gradcheck
 
 from torchgpe import SolverStatus, _kernels
-from torchgpe.forces import ContactForceLayer, ForceSolveError, _ckernel
+from torchgpe.forces import ContactForceLayer, ForceSolveError
+from torchgpe.forces import _native as _ckernel
 from _helpers import make_generator, reference_path
 
 F64 = torch.float64
@@ -360,7 +361,7 @@ def test_native_solver_converges_on_badly_scaled_problems(kernel):
 
     if kernel and not _ckernel.kernel_available():
         pytest.skip("no C kernel")
-    solve = _ckernel.socp_solve if kernel else pdip_solve
+    solve = _ckernel.kernel_solve if kernel else pdip_solve
     gen = make_generator(70)
     for trial in range(30):
         m = int(torch.randint(1, 9, (1,), generator=gen))

@@ -9,17 +9,15 @@ need (those of :func:`torchgpe.contact._solver.solution_terms`).
 from __future__ import annotations
 
 import ctypes
-from typing import NamedTuple
-
 import torch
 
 from .. import _kernels
+from ..ops import kernels_available
 from ..geometry._support import SupportTerms
 from . import _solver
 from ._solver import SolveResult, kernel_params
 
-__all__ = ["PairsCheckError", "PairsSpec", "kernel_pairs", "kernel_pairs_vjp", "kernel_posed",
-           "kernel_solve", "lane_width", "use_kernel"]
+__all__ = ["kernel_posed", "kernel_solve", "lane_width", "use_kernel"]
 
 _PARAMS: dict = {}
 
@@ -28,7 +26,7 @@ def use_kernel(*tensors: torch.Tensor) -> bool:
     """Whether a solve on these tensors runs on the compiled kernel (CPU, float32/64)."""
     t = tensors[0]
     return t.is_cpu and (t.dtype == torch.float64 or t.dtype == torch.float32) and \
-        _kernels.available()
+        kernels_available()
 
 
 def _params(dtype, max_iterations: int, tol: float):
@@ -150,125 +148,3 @@ def kernel_posed(X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, deg2: float, x0, *,
     if rc != 0:
         raise MemoryError("the growth-distance kernel could not allocate its workspace")
     return (sigma, x, point, wit_i, wit_j, iters, res, status), tangents
-
-
-class PairsSpec(NamedTuple):
-    """What a pairs call needs besides its differentiable tensors (see :func:`kernel_pairs`)."""
-
-    Bo: int  # pose pairs
-    m_i: int  # pieces
-    m_j: int
-    X_stride: int  # 7: one pose_i per pair, 0: one shared
-    Xj_stride: int
-    o_i: torch.Tensor | None  # (m_i, 3) offsets subtracted from the raw vertices, or None
-    c_i: torch.Tensor  # (m_i, 3) growth centres
-    o_j: torch.Tensor | None
-    c_j: torch.Tensor
-    deg_rel: float  # relative centre distance below which a pair is DEGENERATE
-    x0: torch.Tensor | None  # (B, 3) world initial normals
-    out_shape: tuple  # the result's shape, B = prod(out_shape)
-    max_iterations: int
-    tol: float
-
-
-def _pairs_inputs(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j):
-    """The leading arguments of tg_gd_pairs(_vjp), and the tensors they point into."""
-    keep = [t if t.is_contiguous() else t.contiguous() for t in (X, Xj, V_i, p_i, V_j, p_j)]
-    X, Xj, V_i, p_i, V_j, p_j = keep
-    keep = list(keep)
-    m_i, m_j = spec.m_i, spec.m_j
-    consts = [None if t is None else t if t.is_contiguous() else t.contiguous()
-              for t in (spec.o_i, spec.c_i, spec.o_j, spec.c_j)]
-    keep += consts  # (alive until the call returns)
-    ptr = [None if t is None else t.data_ptr() for t in consts]
-    dtype = X.dtype
-    args = [spec.Bo, torch.get_num_threads(), _params(dtype, spec.max_iterations, spec.tol),
-            X.data_ptr(), spec.X_stride, Xj.data_ptr(), spec.Xj_stride,
-            m_i, V_i.shape[-2], V_i.data_ptr(), ptr[0], p_i.data_ptr(), ptr[1],
-            m_j, V_j.shape[-2], V_j.data_ptr(), ptr[2], p_j.data_ptr(), ptr[3], spec.deg_rel]
-    return args, keep
-
-
-#: tg_gd_pairs' check codes: 10 * argument + check
-PAIRS_ARGUMENTS = {1: "pose_i", 2: "pose_j", 3: "geom_i", 4: "geom_j"}
-PAIRS_CHECKS = {1: "contains non-finite values (NaN or inf)",
-                2: "has a zero quaternion (entries 3:7 must be nonzero)",
-                3: "has p <= 2 or a non-finite p (eq. 4 needs p > 2)",
-                4: "has non-finite vertices", 5: "has a growth centre outside its hull"}
-
-
-class PairsCheckError(ValueError):
-    """A check of tg_gd_pairs failed (``code``: 10 * argument + check)."""
-
-    def __init__(self, code: int):
-        self.code = code
-        super().__init__(f"{PAIRS_ARGUMENTS.get(code // 10, '?')} "
-                         f"{PAIRS_CHECKS.get(code % 10, f'failed check {code}')}")
-
-
-def _raise(rc: int):
-    if rc == -1:
-        raise MemoryError("the growth-distance kernel could not allocate its workspace")
-    if rc != 0:
-        raise PairsCheckError(rc)
-
-
-def kernel_pairs(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, *, views: bool = True,
-                 prepared=None, arms=None):
-    """growth_distance on the kernel, checks included: ``X (Bo or 1, 7)``, ``Xj``, raw
-    vertices ``V (m, n, 3)`` or ``(n, 3)`` and exponents ``(m,)`` or ``()``. Returns
-    ``(sigma, x, point, witness_i, witness_j, iterations, residual, status)`` shaped
-    ``spec.out_shape`` (+ (3,)); raises :class:`PairsCheckError` where a check fails.
-    With ``views`` the outputs are views of three buffers (cheaper; not for outputs of an
-    autograd Function, which must not be views if they are to be modified in place).
-    ``prepared`` is a list that receives the call's leading arguments and the tensors
-    they point into (:func:`_pairs_inputs`), for a later :func:`kernel_pairs_vjp`.
-    ``arms``, a contiguous ``spec.out_shape + (6,)`` tensor or None, receives the world
-    arms ``a_i, a_j`` at each solution (what the backward of sigma alone needs)."""
-    args, keep = _pairs_inputs(spec, X, Xj, V_i, p_i, V_j, p_j)
-    if prepared is not None:
-        prepared[:] = (args, keep)
-    shape, dtype = tuple(spec.out_shape), keep[0].dtype
-    shape3 = shape + (3,)
-    if views:  # three allocations, split by unbind (a third of the cost of eight)
-        x, point, wit_i, wit_j = torch.empty((4,) + shape3, dtype=dtype).unbind(0)
-        sigma, res = torch.empty((2,) + shape, dtype=dtype).unbind(0)
-        iters, status = torch.empty((2,) + shape, dtype=torch.int64).unbind(0)
-    else:  # separate tensors: outputs of an autograd Function may then be modified in place
-        x, point, wit_i, wit_j = (torch.empty(shape3, dtype=dtype),
-                                  torch.empty(shape3, dtype=dtype),
-                                  torch.empty(shape3, dtype=dtype),
-                                  torch.empty(shape3, dtype=dtype))
-        sigma, res = torch.empty(shape, dtype=dtype), torch.empty(shape, dtype=dtype)
-        iters = torch.empty(shape, dtype=torch.int64)
-        status = torch.empty(shape, dtype=torch.int64)
-    x0 = None if spec.x0 is None else spec.x0.data_ptr()
-    lib = _kernels.library()
-    fn = lib.tg_gd_pairs_f64 if dtype == torch.float64 else lib.tg_gd_pairs_f32
-    _kernels.calls["growth_distance_pairs"] += 1
-    _raise(fn(*args, x0, sigma.data_ptr(), x.data_ptr(), point.data_ptr(), wit_i.data_ptr(),
-              wit_j.data_ptr(), iters.data_ptr(), res.data_ptr(), status.data_ptr(),
-              None if arms is None else arms.data_ptr()))
-    return sigma, x, point, wit_i, wit_j, iters, res, status
-
-
-def kernel_pairs_vjp(spec: PairsSpec, X, Xj, V_i, p_i, V_j, p_j, sigma, x, status, cotangents,
-                     needs, prepared=None, arms=None):
-    """Reverse mode of :func:`kernel_pairs`: ``cotangents`` of (sigma, x, point,
-    witness_i, witness_j), each a tensor or None; ``needs`` six flags for the gradients of
-    (X, Xj, V_i, p_i, V_j, p_j). Returns those gradients (None where not needed), shaped
-    like the inputs. ``prepared``: what the forward's :func:`kernel_pairs` put in its
-    ``prepared`` list, for these same tensors (their arguments are then not rebuilt).
-    ``arms``: the forward's arms, or None (the supports are then evaluated again)."""
-    args, keep = prepared if prepared else _pairs_inputs(spec, X, Xj, V_i, p_i, V_j, p_j)
-    grads = [torch.empty_like(t) if need else None for t, need in zip(keep, needs)]
-    cots = [None if g is None else g if g.is_contiguous() else g.contiguous()
-            for g in cotangents]
-    lib = _kernels.library()
-    fn = lib.tg_gd_pairs_vjp_f64 if keep[0].dtype == torch.float64 else lib.tg_gd_pairs_vjp_f32
-    _kernels.calls["growth_distance_pairs_vjp"] += 1
-    _raise(fn(*args, sigma.data_ptr(), x.data_ptr(), status.data_ptr(),
-              None if arms is None else arms.data_ptr(),
-              *(None if g is None else g.data_ptr() for g in cots),
-              *(None if g is None else g.data_ptr() for g in grads)))
-    return grads

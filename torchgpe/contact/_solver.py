@@ -80,8 +80,8 @@ def kernel_params(dtype: torch.dtype, max_iterations: int, tol: float) -> tuple[
     ``params[]``: the compiled kernel reads them from here, as the PyTorch path does."""
     return (tol, tolerance(dtype, "step"), _ETA, _DELTA0, _DELTA_MAX, _STEP_RESIDUAL_FACTOR,
             _DIRECT_BUDGET, _STAGE_BUDGET, _STAGE_TOL, _P0, _P_FACTOR, max_iterations,
-            SolverStatus.CONVERGED, SolverStatus.MAX_ITERATIONS,
-            SolverStatus.NUMERICAL_FAILURE, SolverStatus.DEGENERATE,
+            int(SolverStatus.CONVERGED), int(SolverStatus.MAX_ITERATIONS),
+            int(SolverStatus.NUMERICAL_FAILURE), int(SolverStatus.DEGENERATE),
             certify_tolerance(dtype), float(KERNEL_LANES))
 
 

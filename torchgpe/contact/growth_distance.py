@@ -17,10 +17,11 @@ from .._validation import (all_true, check_float_tensor, check_int, check_same_d
 from ..geometry._support import support_jvp_params, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix, quaternion_to_matrix_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
-from ._kernel import (PairsCheckError, PairsSpec, kernel_pairs, kernel_pairs_vjp, kernel_posed,
-                      kernel_solve, use_kernel)
-from ._solver import (_sym33, _sym_mv, cold_start, newton_direction, posed_support_terms,
-                      solution_terms, solve_growth_distance)
+from ..ops.growth_distance import GD_PAIRS, PairsCheckError, gd_pairs, gd_pairs_vjp
+from . import _solver
+from ._kernel import kernel_posed, kernel_solve, use_kernel
+from ._solver import (_sym33, _sym_mv, cold_start, kernel_params, newton_direction,
+                      posed_support_terms, solution_terms, solve_growth_distance)
 
 __all__ = ["GrowthDistance", "GrowthDistanceResult", "growth_distance"]
 
@@ -484,8 +485,8 @@ def _raw_body(geom):
 
 
 def _kernel_applies(tensors) -> bool:
-    """Whether the pairs kernel can take these tensors (CPU, one float dtype, no forward AD
-    or functorch transform in effect: those take the general path)."""
+    """Whether the pairs op's CPU kernel can take these tensors (CPU, one float dtype, no
+    forward AD or functorch transform in effect: those take the general path)."""
     t0 = tensors[0]
     if not use_kernel(t0):
         return False
@@ -493,6 +494,8 @@ def _kernel_applies(tensors) -> bool:
     for t in tensors:
         if t.dtype != dtype or not t.is_cpu:
             return False
+    if torch.compiler.is_compiling():  # (graph capture: no transform is in effect)
+        return True
     if torch.autograd.forward_ad._current_level >= 0:
         return False
     try:
@@ -501,69 +504,85 @@ def _kernel_applies(tensors) -> bool:
         return False
 
 
-class _KernelPairs(torch.autograd.Function):
-    """:func:`growth_distance` on the CPU kernel, from the poses and the raw vertices, with
-    a compiled backward (``tg_gd_pairs_vjp``: the rule of :meth:`GrowthDistance.backward`
-    composed with the centres, the rotations and the outputs' maps). A backward that is
-    itself differentiated (``create_graph=True``) re-runs the general path and
-    differentiates that instead, so that higher derivatives stay exact."""
+# The derivative rule of torchgpe::gd_pairs (the kernel's reverse mode, tg_gd_pairs_vjp:
+# the rule of GrowthDistance.backward composed with the centres, the rotations and the
+# outputs' maps). A backward that is itself differentiated (create_graph=True) runs the
+# general path and differentiates that instead, so that higher derivatives stay exact.
+def _pairs_setup(ctx, inputs, output):
+    pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, out_shape, deg_rel, params = \
+        inputs
+    # the solution, copied: a user may modify the outputs in place (arms stays internal)
+    sigma, x, status, arms = output[0].clone(), output[1].clone(), output[7].clone(), output[8]
+    ctx.save_for_backward(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, sigma,
+                          x, status, arms)
+    ctx.out_shape, ctx.deg_rel, ctx.params = tuple(out_shape), deg_rel, params
 
-    @staticmethod
-    def forward(ctx, X, Xj, V_i, p_i, V_j, p_j, spec, bodies):
-        prepared = []
-        arms = torch.empty(tuple(spec.out_shape) + (6,), dtype=X.dtype)
-        outs = kernel_pairs(spec, X, Xj, V_i, p_i, V_j, p_j, views=False, prepared=prepared,
-                            arms=arms)
-        ctx.spec, ctx.bodies, ctx.prepared, ctx.arms = spec, bodies, prepared, arms
-        ctx.set_materialize_grads(False)  # unused outputs: no zero cotangents
-        ctx.save_for_backward(X, Xj, V_i, p_i, V_j, p_j)
-        # the solution, copied: a user may modify the outputs in place
-        ctx.solution = (outs[0].clone(), outs[1].clone(), outs[7].clone())
-        ctx.mark_non_differentiable(*outs[5:])
-        return outs
 
-    @staticmethod
-    def backward(ctx, g_sigma, g_x, g_point, g_wi, g_wj, *unused):
-        X, Xj, V_i, p_i, V_j, p_j = ctx.saved_tensors
-        sigma, x, status = ctx.solution
-        needs = ctx.needs_input_grad[:6]
-        cots = (g_sigma, g_x, g_point, g_wi, g_wj)
-        if torch.is_grad_enabled():  # create_graph: differentiate the general path
-            return _KernelPairs._differentiable_backward(ctx, (X, Xj, V_i, p_i, V_j, p_j),
-                                                         cots, needs)
-        grads = kernel_pairs_vjp(ctx.spec, X, Xj, V_i, p_i, V_j, p_j, sigma, x, status, cots,
-                                 needs, ctx.prepared, ctx.arms)
-        return (*grads, None, None)
+def _pairs_backward(ctx, g_sigma, g_x, g_point, g_wi, g_wj, *unused):
+    (pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, sigma, x, status,
+     arms) = ctx.saved_tensors
+    need = ctx.needs_input_grad
+    needs = (need[0], need[1], need[2], need[4], need[6], need[8])
+    cots = (g_sigma, g_x, g_point, g_wi, g_wj)
+    inputs = (pose_i, pose_j, V_i, p_i, V_j, p_j)
+    if torch.is_grad_enabled():  # create_graph: differentiate the general path
+        grads = _differentiable_backward(ctx, inputs, (o_i, c_i, o_j, c_j, x0), cots, needs)
+    else:
+        grads = gd_pairs_vjp(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j,
+                             ctx.deg_rel, ctx.params, sigma, x, status, arms, cots, needs)
+    gX, gXj, gV_i, gp_i, gV_j, gp_j = (g if n else None for g, n in zip(grads, needs))
+    return (gX, gXj, gV_i, None, gp_i, None, gV_j, None, gp_j, None, None, None, None, None)
 
-    @staticmethod
-    def _differentiable_backward(ctx, inputs, cots, needs):
-        spec = ctx.spec
-        X, Xj, V_i, p_i, V_j, p_j = inputs
 
-        def body(V, o, p, c, m, comp):
-            Vc = (V - o if o is not None else V).reshape(m, V.shape[-2], 3)
-            return Vc, p.reshape(m), c.reshape(m, 3), comp
+torch.library.register_autograd(GD_PAIRS, _pairs_backward, setup_context=_pairs_setup)
 
-        (_, o_i, _, c_i, m_i, comp_i), (_, o_j, _, c_j, m_j, comp_j) = ctx.bodies
-        r = _general(body(V_i, o_i, p_i, c_i, m_i, comp_i), X,
-                     body(V_j, o_j, p_j, c_j, m_j, comp_j), Xj, spec.max_iterations, spec.tol,
-                     None if spec.x0 is None else spec.x0.reshape(spec.out_shape + (3,)))
-        outs = (r.sigma, r.normal, r.point, r.witness_i, r.witness_j)
-        pairs = [(o, g) for o, g in zip(outs, cots) if g is not None]
-        wanted = [t for t, need in zip(inputs, needs) if need]
-        got = iter(torch.autograd.grad([o for o, _ in pairs], wanted, [g for _, g in pairs],
-                                       create_graph=True, allow_unused=True))
-        grads = [next(got) if need else None for need in needs]
-        grads = [torch.zeros_like(t) if need and g is None else g
-                 for t, g, need in zip(inputs, grads, needs)]
-        return (*grads, None, None)
+
+def _differentiable_backward(ctx, inputs, consts, cots, needs):
+    """The backward of :data:`GD_PAIRS` as a differentiable function: the general path's
+    autograd graph, differentiated with ``create_graph``."""
+    X, Xj, V_i, p_i, V_j, p_j = inputs
+    o_i, c_i, o_j, c_j, x0 = consts
+    max_iterations, tol = int(ctx.params[11]), float(ctx.params[0])
+
+    def body(V, o, p, c):
+        m = c.numel() // 3
+        Vc = (V - o if o is not None else V).reshape(m, V.shape[-2], 3)
+        return Vc, p.reshape(m), c.reshape(m, 3), V.ndim == 3
+
+    shape = ctx.out_shape
+    batch = shape[:len(shape) - (V_i.ndim == 3) - (V_j.ndim == 3)]
+
+    def posed(X):
+        return X.reshape(batch + (7,)) if X.shape[0] > 1 or not batch else X.reshape(7)
+
+    r = _general(body(V_i, o_i, p_i, c_i), posed(X), body(V_j, o_j, p_j, c_j), posed(Xj),
+                 max_iterations, tol, None if x0 is None else x0.reshape(shape + (3,)))
+    outs = (r.sigma, r.normal, r.point, r.witness_i, r.witness_j)
+    pairs = [(o, g) for o, g in zip(outs, cots) if g is not None]
+    wanted = [t for t, need in zip(inputs, needs) if need]
+    got = iter(torch.autograd.grad([o for o, _ in pairs], wanted, [g for _, g in pairs],
+                                   create_graph=True, allow_unused=True))
+    grads = [next(got) if need else None for need in needs]
+    return [torch.zeros_like(t) if need and g is None else g
+            for t, g, need in zip(inputs, grads, needs)]
+
+
+def _params(dtype, max_iterations: int, tol: float) -> list:
+    """The solver's constants for the ops (``kernel_params``), one list per setting."""
+    key = (dtype, int(max_iterations), float(tol), _solver.KERNEL_LANES)
+    if key not in _PARAMS:
+        _PARAMS[key] = [float(v) for v in kernel_params(dtype, int(max_iterations), float(tol))]
+    return _PARAMS[key]
+
+
+_PARAMS: dict = {}
 
 
 def _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal):
-    """:func:`growth_distance` as one kernel call (and one compiled backward), with every
-    check of the contract done inside the kernel; None where it does not apply (another
-    device or dtype, forward AD, a functorch transform, or arguments that the general path
-    must reject with its own message)."""
+    """:func:`growth_distance` as one call of the ``torchgpe::gd_pairs`` op (and one of its
+    vjp for the backward), with every check of the contract done inside the kernel; None
+    where it does not apply (another device or dtype, forward AD, a functorch transform,
+    or arguments that the general path must reject with its own message)."""
     if not (isinstance(pose_i, torch.Tensor) and isinstance(pose_j, torch.Tensor)) or \
             pose_i.ndim == 0 or pose_j.ndim == 0 or pose_i.shape[-1] != 7 or \
             pose_j.shape[-1] != 7:
@@ -588,38 +607,24 @@ def _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_norm
             batch = torch.broadcast_shapes(batch_i, batch_j)
         except RuntimeError:
             return None
-    X, Xj, X_stride, Xj_stride = pose_i, pose_j, 7, 7
-    if batch_i != batch:
-        if pose_i.numel() == 7:
-            X_stride = 0
-        else:
-            X = pose_i.expand(batch + (7,))
-    if batch_j != batch:
-        if pose_j.numel() == 7:
-            Xj_stride = 0
-        else:
-            Xj = pose_j.expand(batch + (7,))
+    X = pose_i.reshape(1, 7) if batch_i != batch and pose_i.numel() == 7 else \
+        pose_i.expand(batch + (7,)).reshape(-1, 7)
+    Xj = pose_j.reshape(1, 7) if batch_j != batch and pose_j.numel() == 7 else \
+        pose_j.expand(batch + (7,)).reshape(-1, 7)
     Bo = 1
     for d in batch:
         Bo *= d
     out_shape = batch + ((m_i,) if comp_i else ()) + ((m_j,) if comp_j else ())
     x0 = None
     if initial_normal is not None:
-        x0 = _initial_normals(initial_normal, out_shape, Bo * m_i * m_j, dtype).contiguous()
-    spec = PairsSpec(Bo, m_i, m_j, X_stride, Xj_stride, o_i, c_i, o_j, c_j,
-                     tolerance(dtype, "degenerate"), x0, out_shape, max_iterations, tol)
-    tensors = (X, Xj, V_i, p_i, V_j, p_j)
+        x0 = _initial_normals(initial_normal, out_shape, Bo * m_i * m_j, dtype)
     try:
-        if torch.is_grad_enabled() and (X.requires_grad or Xj.requires_grad or
-                                        V_i.requires_grad or p_i.requires_grad or
-                                        V_j.requires_grad or p_j.requires_grad):
-            outs = _KernelPairs.apply(*tensors, spec, (raw_i, raw_j))
-        else:
-            outs = kernel_pairs(spec, *tensors)
+        outs = gd_pairs(X, Xj, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, list(out_shape),
+                        tolerance(dtype, "degenerate"), _params(dtype, max_iterations, tol))
     except PairsCheckError:
         _check_args(geom_i, pose_i, geom_j, pose_j, max_iterations, tol)  # its own message
         raise
-    sigma, x, point, wit_i, wit_j, iters, res, status = outs
+    sigma, x, point, wit_i, wit_j, iters, res, status, _ = outs
     return GrowthDistanceResult(sigma=sigma, normal=x, point=point, witness_i=wit_i,
                                 witness_j=wit_j, status=status, iterations=iters, residual=res)
 

@@ -11,7 +11,8 @@ finds one point ``(g, z)`` of the central path (``Q g - c = z``, ``g_k o z_k = 2
 at ``tau = smoothing``, the smoothed friction cone of the paper (Sec. IV-B.2), whose
 solution is a smooth function of the data; or, for the exact SOCP, at ``tau = _EXACT_TAU``
 times the problem's scale, a duality gap of ``2 m tau``. On CPU it runs as the compiled
-kernel ``_socp_kernel.c`` (via ``_ckernel``), elsewhere (or without the built kernel) as its
+kernel ``_socp_kernel.c`` (the ops ``torchgpe::socp_solve`` and ``torchgpe::socp_sensitivity``
+of :mod:`torchgpe.ops.forces`), elsewhere (or without the built kernel) as its
 PyTorch twin ``_pdip.pdip_solve``; both are tested against each other.
 
 The derivatives come from the optimality condition ``Q g - c + tau grad phi(g) = 0``::
@@ -29,15 +30,31 @@ import torch
 
 from .._status import SolverStatus
 from .._validation import all_true
-from . import _ckernel
-from ._pdip import add_block_diagonal, pdip_solve
+from .. import ops
+from ._pdip import TOLERANCES, add_block_diagonal, pdip_solve
 
 _WARM_BUDGET = 8  # iterations a warm start gets before it restarts cold
 # barrier weight, relative to the problem's scale, of the central point that stands for the
 # exact SOCP (solution and derivatives within O(1e-12) of the SOCP's)
 _EXACT_TAU = 1e-12
 
-__all__ = ["ForceSolveError", "NativeForces", "sensitivity_solve"]
+__all__ = ["ForceSolveError", "NativeForces", "kernel_available", "kernel_solve",
+           "sensitivity_solve"]
+_TOLERANCES = [float(v) for v in TOLERANCES]
+_CONVERGED = int(SolverStatus.CONVERGED)  # (a plain int: graph capture compares with it)
+
+
+def kernel_available() -> bool:
+    """Whether the force solve and its sensitivity run on the compiled CPU kernel."""
+    return ops.kernels_available()
+
+
+def kernel_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
+                 warm_budget: int):
+    """The central point on the compiled kernel (``torchgpe::socp_solve``), with the
+    signature of its PyTorch twin :func:`~torchgpe.forces._pdip.pdip_solve`."""
+    return ops.forces.socp_solve(Q, c, tau, tau_rel, initial, max_iter=max_iter,
+                          warm_budget=warm_budget, tolerances=_TOLERANCES)
 
 
 class ForceSolveError(RuntimeError):
@@ -96,9 +113,11 @@ def _wrapped(t) -> bool:
 def _sensitivity(Q, g, z, tau, rhs):
     """:func:`sensitivity_solve` (by the compiled kernel on CPU); both paths raise on a
     singular system rather than hand back NaN derivatives."""
-    if g.device.type == "cpu" and _ckernel.kernel_available() and not any(
-            _wrapped(t) for t in (Q, g, z, tau, rhs)):
-        u, singular = _ckernel.socp_sensitivity(Q, g, z, tau, rhs)
+    if g.device.type == "cpu" and kernel_available() and (
+            torch.compiler.is_compiling() or not any(_wrapped(t) for t in (Q, g, z, tau, rhs))):
+        u = ops.forces.socp_sensitivity(Q.detach(), g.detach(), z.detach(), tau.detach(),
+                                 rhs.detach())
+        singular = ~torch.isfinite(u).all(-1)
     else:  # (under vmap / jacrev / jacfwd the PyTorch twin: the kernel needs plain memory)
         u, singular = sensitivity_solve(Q, g, z, tau, rhs)
     if not all_true(~singular):
@@ -111,8 +130,7 @@ def _sensitivity(Q, g, z, tau, rhs):
 def _solve(Q, c, smoothing, max_newton, initial):
     """(g, status, iterations, z, tau): one central point, for f and the derivatives;
     ``status`` a (B,) int64 :class:`~torchgpe.SolverStatus`."""
-    solve = (_ckernel.socp_solve if Q.device.type == "cpu" and _ckernel.kernel_available()
-             else pdip_solve)
+    solve = kernel_solve if Q.device.type == "cpu" and kernel_available() else pdip_solve
     tau = torch.full_like(c[:, 0], smoothing)
     g, z, tau, it, status = solve(Q, c, tau, 0.0 if smoothing > 0 else _EXACT_TAU, initial,
                                   max_iter=max_newton, warm_budget=_WARM_BUDGET)
@@ -123,6 +141,11 @@ def _implicit_u(D_inv, Q, f, z, conv, tau, rhs):
     """``D^-1 H^-1 rhs`` at the derivative point ``(g = D f, z)``, zero where the solve
     failed."""
     g = f / D_inv
+    if torch.compiler.is_compiling():  # no data-dependent branch in a captured graph
+        keep = conv.unsqueeze(-1)
+        one = torch.ones_like(g)
+        u = _sensitivity(Q, torch.where(keep, g, one), z.where(keep, one), tau, rhs)
+        return torch.where(keep, u, torch.zeros_like(u)) * D_inv
     if bool(conv.all()):
         u = _sensitivity(Q, g, z, tau, rhs)
         return u * D_inv
@@ -161,7 +184,7 @@ class NativeForces(torch.autograd.Function):
         Q = Ps.transpose(-1, -2) @ Ps + torch.diag_embed(w * (D_inv * D_inv))
         c = (gamma.unsqueeze(-2) @ Ps).squeeze(-2)
         g, status, it, z, tau = _solve(Q, c, smoothing, max_newton, initial)
-        conv = (status == SolverStatus.CONVERGED).unsqueeze(-1)
+        conv = (status == _CONVERGED).unsqueeze(-1)
         return torch.where(conv, g * D_inv, torch.zeros_like(g)), status, it, Q, z, tau
 
     @staticmethod
@@ -187,7 +210,7 @@ class NativeForces(torch.autograd.Function):
     def setup_context(ctx, inputs, output):
         P, gamma, _, D_inv = inputs[:4]
         f, status, it, Q, z, tau = output
-        conv = status == SolverStatus.CONVERGED
+        conv = status == _CONVERGED
         ctx.mark_non_differentiable(status, it, Q, z, tau)
         saved = (P, gamma, D_inv, Q, f, z, conv, tau)
         ctx.save_for_backward(*saved)
@@ -218,3 +241,21 @@ class NativeForces(torch.autograd.Function):
             rhs = rhs - dw * f
         return (_implicit_u(D_inv, Q, f, z, conv, tau, rhs * D_inv),
                 None, None, None, None, None)
+
+
+class _TracedNativeForces(torch.autograd.Function):
+    """:class:`NativeForces` for ``torch.compile``: the same forward and backward, without
+    the forward-mode and vmap rules, which graph capture does not take (neither is in
+    effect while a graph is captured)."""
+
+    forward = staticmethod(NativeForces.forward)
+    setup_context = staticmethod(NativeForces.setup_context)
+    backward = staticmethod(NativeForces.backward)
+
+
+def native_forces(*args):
+    """``NativeForces.apply(*args)``, or its traceable twin while ``torch.compile``
+    captures a graph."""
+    if torch.compiler.is_compiling():
+        return _TracedNativeForces.apply(*args)
+    return NativeForces.apply(*args)

@@ -10,7 +10,7 @@ from torch import nn
 from .._optional import require
 from .._status import SolverStatus
 from .._validation import all_true, check_float_tensor, check_int, check_same_dtype_device
-from ._native import ForceSolveError, NativeForces, _implicit_u
+from ._native import ForceSolveError, NativeForces, _implicit_u, native_forces
 
 __all__ = ["ContactForceLayer", "ForceSolveError", "ForceSolveInfo"]
 
@@ -339,8 +339,8 @@ class ContactForceLayer(nn.Module):
     def _solve_native(self, P, gamma, w_rep, f0=None):
         g0 = None if f0 is None else f0 * self.cone_scale()
         # (a warm start that does not centre quickly restarts cold inside the solver)
-        f, status, iters, *_ = NativeForces.apply(P, gamma, w_rep, self.cone_inverse(),
-                                                  self.smoothing, self.max_iterations, g0)
+        f, status, iters, *_ = native_forces(P, gamma, w_rep, self.cone_inverse(),
+                                             self.smoothing, self.max_iterations, g0)
         return f, status, iters
 
     def _solve_cvxpy(self, P, gamma, w_rep):
