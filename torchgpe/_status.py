@@ -10,7 +10,7 @@ __all__ = ["SolverStatus"]
 class SolverStatus(enum.IntEnum):
     """Outcome of one element of a batched solve (stored as int64 tensors).
 
-    ``converged`` in every result is ``status == SolverStatus.CONVERGED``.
+    ``converged`` in every result is ``status == int(SolverStatus.CONVERGED)``.
     """
 
     CONVERGED = 0

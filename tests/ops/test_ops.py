@@ -59,11 +59,11 @@ def test_gd_pairs_op_contract():
 def test_gd_pairs_vjp_op_contract():
     gen = make_generator(4)
     for args in _samples()[::2]:
-        sigma, x, point, wi, wj, _, _, status, arms = torch.ops.torchgpe.gd_pairs(*args)
-        cots = [torch.randn(t.shape, generator=gen, dtype=F64) for t in (sigma, x, point, wi, wj)]
-        vjp_args = args[:10] + args[12:14] + (sigma, x, status, arms, *cots,
-                                                [True, True, True, True, False, True])
-        torch.library.opcheck(torch.ops.torchgpe.gd_pairs_vjp.default, vjp_args)
+        outs = torch.ops.torchgpe.gd_pairs(*args)
+        cots = [torch.randn(t.shape, generator=gen, dtype=F64) for t in outs[:2]]
+        for needs in ([True, True, True, True, False, True], [False, True] + [False] * 4):
+            vjp_args = args[:10] + args[12:14] + (*outs, *cots, needs)
+            torch.library.opcheck(torch.ops.torchgpe.gd_pairs_vjp.default, vjp_args)
 
 
 def _socp(B=3, m=2, seed=5):

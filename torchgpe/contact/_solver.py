@@ -72,7 +72,7 @@ class SolveResult(NamedTuple):
 
     @property
     def converged(self) -> torch.Tensor:
-        return self.status == SolverStatus.CONVERGED
+        return self.status == int(SolverStatus.CONVERGED)
 
 
 def kernel_params(dtype: torch.dtype, max_iterations: int, tol: float) -> tuple[float, ...]:
@@ -420,7 +420,7 @@ def solve_growth_distance(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterati
     x, sig, it, res, status = _dogleg(d_l, Rij, bi, bj, x_l, first, tol)
     it = it + it32
     p_max = max(float(p_i.max()), float(p_j.max())) if p_i.numel() and p_j.numel() else 0.0
-    retry = status != SolverStatus.CONVERGED
+    retry = status != int(SolverStatus.CONVERGED)
     if p_max > _P0 and bool(retry.any()):
         idx = retry.nonzero().squeeze(-1)
         sub = (d_l[:, idx], Rij[:, idx], _take_body(bi, idx), _take_body(bj, idx))
@@ -453,7 +453,7 @@ def certify_float32(status, dhat, R_i, V_i, p_i, R_j, V_j, p_j, x, sig):
     a needle's or a plate's sharp faces can fake convergence); the kernel does the same."""
     if x.dtype != torch.float32:
         return status
-    conv = status == SolverStatus.CONVERGED
+    conv = status == int(SolverStatus.CONVERGED)
     d = torch.float64
     xd = x.to(d)
     xd = xd / xd.norm(dim=-1, keepdim=True)

@@ -17,7 +17,7 @@ from .._validation import (all_true, check_float_tensor, check_int, check_same_d
 from ..geometry._support import support_jvp_params, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix, quaternion_to_matrix_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
-from ..ops.growth_distance import GD_PAIRS, PairsCheckError, gd_pairs, gd_pairs_vjp
+from ..ops.growth_distance import PairsCheckError, gd_pairs, gd_pairs_vjp, unpack
 from . import _solver
 from ._kernel import kernel_posed, kernel_solve, use_kernel
 from ._solver import (_sym33, _sym_mv, cold_start, kernel_params, newton_direction,
@@ -95,7 +95,7 @@ class GrowthDistance(torch.autograd.Function):
     def setup_context(ctx, inputs, output):
         dhat, R_i, V_i, p_i, R_j, V_j, p_j, _, _, _ = inputs
         x, sig = output[:2]
-        conv = output[_N_DIFF + 2] == SolverStatus.CONVERGED
+        conv = output[_N_DIFF + 2] == int(SolverStatus.CONVERGED)
         saved = output[_N_DIFF + _N_STATS:]
         ctx.mark_non_differentiable(*output[_N_DIFF:])
         ctx.save_for_backward(R_i, V_i, p_i, R_j, V_j, p_j, x, sig, conv, *saved)
@@ -243,8 +243,8 @@ class GrowthDistanceResult:
 
     @property
     def converged(self) -> torch.Tensor:
-        """(...) bool, ``status == SolverStatus.CONVERGED``."""
-        return self.status == SolverStatus.CONVERGED
+        """(...) bool, ``status == int(SolverStatus.CONVERGED)``."""
+        return self.status == int(SolverStatus.CONVERGED)
 
     @property
     def gap(self) -> torch.Tensor:
@@ -474,13 +474,14 @@ def _prepare_bodies(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial
 
 
 def _raw_body(geom):
-    """``(vertices, offsets, p, centres, pieces, compound)`` for the kernel: a body's own raw
-    vertices (n, 3) with its centre as the offset, or a compound's stacked, centred ones."""
+    """``(vertices, raw, p, centres, pieces, compound)`` for the kernel: a body's own raw
+    vertices (n, 3) (``raw``: its centre is subtracted in the kernel), or a compound's
+    stacked, centred ones."""
     if isinstance(geom, SupportGeometry):
-        return geom.vertices, geom.center, geom.p, geom.center, 1, False
+        return geom.vertices, True, geom.p, geom.center, 1, False
     if isinstance(geom, SupportCompound):
         V, p, c = geom.stacked()
-        return V, None, p, c, V.shape[0], True
+        return V, False, p, c, V.shape[0], True
     return None
 
 
@@ -504,49 +505,61 @@ def _kernel_applies(tensors) -> bool:
         return False
 
 
-# The derivative rule of torchgpe::gd_pairs (the kernel's reverse mode, tg_gd_pairs_vjp:
-# the rule of GrowthDistance.backward composed with the centres, the rotations and the
-# outputs' maps). A backward that is itself differentiated (create_graph=True) runs the
-# general path and differentiates that instead, so that higher derivatives stay exact.
-def _pairs_setup(ctx, inputs, output):
-    pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, out_shape, deg_rel, params = \
-        inputs
-    # the solution, copied: a user may modify the outputs in place (arms stays internal)
-    sigma, x, status, arms = output[0].clone(), output[1].clone(), output[7].clone(), output[8]
-    ctx.save_for_backward(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, sigma,
-                          x, status, arms)
-    ctx.out_shape, ctx.deg_rel, ctx.params = tuple(out_shape), deg_rel, params
+class _PairsFunction(torch.autograd.Function):
+    """The derivative rule of ``torchgpe::gd_pairs``: its reverse mode is the op
+    ``torchgpe::gd_pairs_vjp`` (the rule of :meth:`GrowthDistance.backward` composed with
+    the centres, the rotations and the outputs' maps, in C). A backward that is itself
+    differentiated (``create_graph=True``) runs the general path and differentiates that
+    instead, so that higher derivatives stay exact.
+
+    The rule is this Function, not a ``torch.library.register_autograd`` on the op: both
+    trace under ``torch.compile``, but through the op's autograd kernel one pair's
+    forward and backward cost far more (its argument handling,
+    ``torch._library.utils.fill_defaults``, alone costs more than the pair's solve;
+    ``benchmarks/bench_kernel_mechanisms.py`` measures both). Inputs: the op's."""
+
+    @staticmethod
+    def forward(ctx, pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, out_shape,
+                deg_rel, params):
+        vectors, scalars, counts, arms = gd_pairs(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j,
+                                                  p_j, c_j, x0, out_shape, deg_rel, params)
+        ctx.set_materialize_grads(False)  # unused outputs: no zero cotangents
+        ctx.mark_non_differentiable(counts, arms)
+        # the solution, copied: a user may modify the outputs in place (arms is internal)
+        ctx.save_for_backward(pose_i, pose_j, V_i, p_i, c_i, V_j, p_j, c_j, x0,
+                              vectors.clone(), scalars.clone(), counts.clone(), arms)
+        ctx.raw, ctx.out_shape, ctx.deg_rel, ctx.params = (o_i, o_j), tuple(out_shape), \
+            deg_rel, params
+        return vectors, scalars, counts, arms
+
+    @staticmethod
+    def backward(ctx, g_vectors, g_scalars, *unused):
+        (pose_i, pose_j, V_i, p_i, c_i, V_j, p_j, c_j, x0, *outputs) = ctx.saved_tensors
+        o_i, o_j = ctx.raw
+        need = ctx.needs_input_grad
+        needs = (need[0], need[1], need[2], need[4], need[6], need[8])
+        inputs = (pose_i, pose_j, V_i, p_i, V_j, p_j)
+        if torch.is_grad_enabled():  # create_graph: differentiate the general path
+            grads = _differentiable_backward(ctx, inputs, (o_i, c_i, o_j, c_j, x0), g_vectors,
+                                             g_scalars, needs)
+        else:
+            grads = gd_pairs_vjp(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j,
+                                 ctx.deg_rel, ctx.params, outputs, g_vectors, g_scalars, needs)
+        gX, gXj, gV_i, gp_i, gV_j, gp_j = grads
+        return (gX, gXj, gV_i, None, gp_i, None, gV_j, None, gp_j, None, None, None, None,
+                None)
 
 
-def _pairs_backward(ctx, g_sigma, g_x, g_point, g_wi, g_wj, *unused):
-    (pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, sigma, x, status,
-     arms) = ctx.saved_tensors
-    need = ctx.needs_input_grad
-    needs = (need[0], need[1], need[2], need[4], need[6], need[8])
-    cots = (g_sigma, g_x, g_point, g_wi, g_wj)
-    inputs = (pose_i, pose_j, V_i, p_i, V_j, p_j)
-    if torch.is_grad_enabled():  # create_graph: differentiate the general path
-        grads = _differentiable_backward(ctx, inputs, (o_i, c_i, o_j, c_j, x0), cots, needs)
-    else:
-        grads = gd_pairs_vjp(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j,
-                             ctx.deg_rel, ctx.params, sigma, x, status, arms, cots, needs)
-    gX, gXj, gV_i, gp_i, gV_j, gp_j = (g if n else None for g, n in zip(grads, needs))
-    return (gX, gXj, gV_i, None, gp_i, None, gV_j, None, gp_j, None, None, None, None, None)
-
-
-torch.library.register_autograd(GD_PAIRS, _pairs_backward, setup_context=_pairs_setup)
-
-
-def _differentiable_backward(ctx, inputs, consts, cots, needs):
-    """The backward of :data:`GD_PAIRS` as a differentiable function: the general path's
+def _differentiable_backward(ctx, inputs, consts, g_vectors, g_scalars, needs):
+    """The backward of :class:`_PairsFunction` as a differentiable function: the general path's
     autograd graph, differentiated with ``create_graph``."""
     X, Xj, V_i, p_i, V_j, p_j = inputs
     o_i, c_i, o_j, c_j, x0 = consts
     max_iterations, tol = int(ctx.params[11]), float(ctx.params[0])
 
-    def body(V, o, p, c):
+    def body(V, raw, p, c):
         m = c.numel() // 3
-        Vc = (V - o if o is not None else V).reshape(m, V.shape[-2], 3)
+        Vc = (V - c if raw else V).reshape(m, V.shape[-2], 3)
         return Vc, p.reshape(m), c.reshape(m, 3), V.ndim == 3
 
     shape = ctx.out_shape
@@ -558,6 +571,8 @@ def _differentiable_backward(ctx, inputs, consts, cots, needs):
     r = _general(body(V_i, o_i, p_i, c_i), posed(X), body(V_j, o_j, p_j, c_j), posed(Xj),
                  max_iterations, tol, None if x0 is None else x0.reshape(shape + (3,)))
     outs = (r.sigma, r.normal, r.point, r.witness_i, r.witness_j)
+    cots = (None if g_scalars is None else g_scalars[0],
+            *((None,) * 4 if g_vectors is None else g_vectors.unbind(0)))
     pairs = [(o, g) for o, g in zip(outs, cots) if g is not None]
     wanted = [t for t, need in zip(inputs, needs) if need]
     got = iter(torch.autograd.grad([o for o, _ in pairs], wanted, [g for _, g in pairs],
@@ -576,6 +591,15 @@ def _params(dtype, max_iterations: int, tol: float) -> list:
 
 
 _PARAMS: dict = {}
+
+
+def _pose_rows(pose, own, batch):
+    """``pose (*own, 7)`` as the op's ``(1 or Bo, 7)`` rows for the result's ``batch``."""
+    if own == batch:
+        return pose if pose.ndim == 2 else pose.reshape(-1, 7)
+    if pose.numel() == 7:
+        return pose.reshape(1, 7)
+    return pose.expand(batch + (7,)).reshape(-1, 7)
 
 
 def _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_normal):
@@ -607,10 +631,7 @@ def _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_norm
             batch = torch.broadcast_shapes(batch_i, batch_j)
         except RuntimeError:
             return None
-    X = pose_i.reshape(1, 7) if batch_i != batch and pose_i.numel() == 7 else \
-        pose_i.expand(batch + (7,)).reshape(-1, 7)
-    Xj = pose_j.reshape(1, 7) if batch_j != batch and pose_j.numel() == 7 else \
-        pose_j.expand(batch + (7,)).reshape(-1, 7)
+    X, Xj = _pose_rows(pose_i, batch_i, batch), _pose_rows(pose_j, batch_j, batch)
     Bo = 1
     for d in batch:
         Bo *= d
@@ -618,15 +639,23 @@ def _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_norm
     x0 = None
     if initial_normal is not None:
         x0 = _initial_normals(initial_normal, out_shape, Bo * m_i * m_j, dtype)
+    args = (X, Xj, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, list(out_shape),
+            tolerance(dtype, "degenerate"), _params(dtype, max_iterations, tol))
     try:
-        outs = gd_pairs(X, Xj, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, list(out_shape),
-                        tolerance(dtype, "degenerate"), _params(dtype, max_iterations, tol))
+        if torch.is_grad_enabled() and (X.requires_grad or Xj.requires_grad or
+                                        V_i.requires_grad or p_i.requires_grad or
+                                        V_j.requires_grad or p_j.requires_grad):
+            outs = _PairsFunction.apply(*args)
+        else:
+            outs = gd_pairs(*args)
     except PairsCheckError:
         _check_args(geom_i, pose_i, geom_j, pose_j, max_iterations, tol)  # its own message
         raise
-    sigma, x, point, wit_i, wit_j, iters, res, status, _ = outs
-    return GrowthDistanceResult(sigma=sigma, normal=x, point=point, witness_i=wit_i,
-                                witness_j=wit_j, status=status, iterations=iters, residual=res)
+    f = unpack(*outs[:3])
+    return GrowthDistanceResult(sigma=f["sigma"], normal=f["normal"], point=f["point"],
+                                witness_i=f["witness_i"], witness_j=f["witness_j"],
+                                status=f["status"], iterations=f["iterations"],
+                                residual=f["residual"])
 
 
 def growth_distance(geom_i, pose_i: torch.Tensor, geom_j, pose_j: torch.Tensor, *,
@@ -706,7 +735,7 @@ def _certified(result, geom_i, pose_i, geom_j, pose_j):
     so the solve of the rounded problem can converge to a wrong normal."""
     if result.sigma.dtype != torch.float32 or not result.sigma.numel():
         return result
-    conv = result.status == SolverStatus.CONVERGED
+    conv = result.status == int(SolverStatus.CONVERGED)
     if not bool(conv.any()):
         return result
     from ._solver import certify_tolerance
@@ -758,7 +787,7 @@ def _general(body_i, pose_i, body_j, pose_j, max_iterations, tol, initial_normal
     if differentiable:
         # an element that did not converge carries no derivative at all: not through the
         # centre distance, the centres or a degenerate pair's normal either
-        conv = (status == SolverStatus.CONVERGED).unsqueeze(-1)
+        conv = (status == int(SolverStatus.CONVERGED)).unsqueeze(-1)
         sigma, x, point, witness_i, witness_j = (
             torch.where(conv, t, t.detach()) for t in
             (sigma.unsqueeze(-1), x, point, witness_i, witness_j))
@@ -832,7 +861,7 @@ def growth_distance_tangent(geom_i, pose_i: torch.Tensor, dpose_i: torch.Tensor,
         sigma = dist * sig
         d_sigma = d_dist * sig.unsqueeze(-1) + dist.unsqueeze(-1) * dsig
         d_point = dcw + d_sigma.unsqueeze(-1) * arm_i.unsqueeze(1) + sigma[:, None, None] * d_arm
-        conv = status == SolverStatus.CONVERGED
+        conv = status == int(SolverStatus.CONVERGED)
         keep = conv[:, None, None]
         dx = torch.where(keep, dx, torch.zeros_like(dx))
         d_point = torch.where(keep, d_point, torch.zeros_like(d_point))
@@ -857,7 +886,7 @@ def _certified_tangent(result, d_sigma, d_normal, d_point, geom_i, pose_i, geom_
     marks failed has zero tangents, as every unconverged element has."""
     out = _certified(result, geom_i, pose_i, geom_j, pose_j)
     if out is not result:
-        lost = (result.status == SolverStatus.CONVERGED) & ~out.converged
+        lost = (result.status == int(SolverStatus.CONVERGED)) & ~out.converged
         d_sigma = d_sigma.masked_fill(lost.unsqueeze(-1), 0.0)
         d_normal = d_normal.masked_fill(lost[..., None, None], 0.0)
         d_point = d_point.masked_fill(lost[..., None, None], 0.0)

@@ -820,7 +820,7 @@ class ContactModel(nn.Module):
                 pred = torch.linalg.solve_triangular(self.whitener, pred.unsqueeze(-1),
                                                      upper=False).squeeze(-1)
             conv = (feats.converged.reshape(lt + (m,)).all(-1)
-                    & (f_status == SolverStatus.CONVERGED)).all(-1)
+                    & (f_status == int(SolverStatus.CONVERGED))).all(-1)
             if a3 is not None:
                 f = f * a3
             out = ModelOutput(residual, 0.5 * (residual * residual).sum(-1), f, pred, gap,
@@ -1070,11 +1070,11 @@ def _compiled_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_
         ctypes.byref(steps), _ptr(f0), ctypes.byref(out))
     if rc < 0:
         raise MemoryError("the compiled model could not allocate its workspace")
-    f_ok = f_status == SolverStatus.CONVERGED
+    f_ok = f_status == int(SolverStatus.CONVERGED)
     if layer_raises(model) and not bool(f_ok.all()):
         raise ForceSolveError(f"the native force solve did not converge (or its sensitivity "
                               f"system is singular) for {int((~f_ok).sum())} of {N} problems")
-    conv = ((gd_status == SolverStatus.CONVERGED).reshape(lt + (m,)).all(-1)
+    conv = ((gd_status == int(SolverStatus.CONVERGED)).reshape(lt + (m,)).all(-1)
             & f_ok.reshape(lt)).reshape(lead + (T,)).all(-1)
     out = compiled_output(model, residual.reshape(lead + (R,)), forces.reshape(lt + (3 * m,)),
                           pred.reshape(lt + (n,)), gaps.reshape(lt + (m,)),

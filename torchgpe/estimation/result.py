@@ -74,8 +74,8 @@ class EstimationResult:
 
     @property
     def converged(self) -> torch.Tensor:
-        """(...) bool, ``status == SolverStatus.CONVERGED``."""
-        return self.status == SolverStatus.CONVERGED
+        """(...) bool, ``status == int(SolverStatus.CONVERGED)``."""
+        return self.status == int(SolverStatus.CONVERGED)
 
 
 def broad_phase_model(model: ContactModel, lower, upper, frame_poses, points):

@@ -25,8 +25,8 @@ class ForceSolveInfo(NamedTuple):
 
     @property
     def converged(self) -> torch.Tensor:
-        """(...) bool, ``status == SolverStatus.CONVERGED``."""
-        return self.status == SolverStatus.CONVERGED
+        """(...) bool, ``status == int(SolverStatus.CONVERGED)``."""
+        return self.status == int(SolverStatus.CONVERGED)
 
 
 def covariance_whitener(covariance, n: int, dtype: torch.dtype) -> torch.Tensor | None:
@@ -237,8 +237,8 @@ class ContactForceLayer(nn.Module):
     def _check_status(self, status):
         """Raise for failed problems unless failures are flagged (``on_failure="flag"``)."""
         if self.on_failure == "raise" and status.numel() and not all_true(
-                status == SolverStatus.CONVERGED):  # (not inspectable under vmap: skipped)
-            bad = status != SolverStatus.CONVERGED
+                status == int(SolverStatus.CONVERGED)):  # (not inspectable under vmap: skipped)
+            bad = status != int(SolverStatus.CONVERGED)
             raise ForceSolveError(
                 f"the {self.solver} force solve did not converge for {int(bad.sum())} of "
                 f"{status.numel()} problems (statuses "
@@ -301,7 +301,7 @@ class ContactForceLayer(nn.Module):
             f, status, _, Q, z, tau = NativeForces.forward(
                 P64, g64, w_rep, D, self.smoothing, self.max_iterations, g0)
             self._check_status(status)
-            conv = status == SolverStatus.CONVERGED
+            conv = status == int(SolverStatus.CONVERGED)
             # NativeForces.jvp for every direction: rhs = dP^T (gamma - P f) - P^T dP f - dw f
             res = g64 - (P64 @ f.unsqueeze(-1)).squeeze(-1)
             rhs = ((res[:, None, None, :] @ dP64).squeeze(-2)

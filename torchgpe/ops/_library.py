@@ -8,7 +8,7 @@ import torch
 
 from .. import _kernels
 
-__all__ = ["LIB", "OPS", "define", "kernels_available", "c_doubles", "ptr"]
+__all__ = ["LIB", "OPS", "define", "eager", "kernels_available", "c_doubles", "ptr"]
 
 #: the namespace every op is defined in (``torch.ops.torchgpe``)
 LIB = torch.library.Library("torchgpe", "DEF")
@@ -30,6 +30,16 @@ def kernels_available() -> bool:
     """Whether the ops' CPU kernels can run (the compiled library is loaded; under
     ``torch.compile`` a constant of the graph, read once when it is traced)."""
     return _kernels.available()
+
+
+def eager(t: torch.Tensor) -> bool:
+    """Whether a call on ``t`` may run its CPU kernel directly: a plain CPU tensor, outside
+    graph capture and outside torch.func transforms. Everywhere else an op goes through
+    the dispatcher, which ``torch.compile`` records as one node of its graph. (The
+    dispatcher's own cost, about 20 us a call, is a third of one pair's growth distance;
+    its choice here is the CPU kernel all the same.)"""
+    return t.is_cpu and not torch.compiler.is_compiling() and \
+        not torch._C._functorch.is_functorch_wrapped_tensor(t)
 
 
 def c_doubles(values: tuple) -> ctypes.Array:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 
 from .. import _kernels
-from ._library import c_doubles, define, ptr
+from ._library import c_doubles, define, eager, ptr
 
 __all__ = ["socp_sensitivity", "socp_solve"]
 
@@ -36,7 +36,6 @@ def _solve_outputs(c, tau):
             c.new_empty(B, dtype=torch.int64), c.new_empty(B, dtype=torch.int64))
 
 
-@torch.library.impl(SOCP_SOLVE, "CPU")
 def _socp_solve_cpu(Q, c, tau, tau_rel, initial, max_iter, warm_budget, tolerances):
     B, n = c.shape
     Q, c, tau = Q.contiguous(), c.contiguous(), tau.contiguous()
@@ -52,12 +51,14 @@ def _socp_solve_cpu(Q, c, tau, tau_rel, initial, max_iter, warm_budget, toleranc
     return outs
 
 
+torch.library.impl(SOCP_SOLVE, "CPU", _socp_solve_cpu)
+
+
 @torch.library.register_fake(SOCP_SOLVE)
 def _socp_solve_fake(Q, c, tau, tau_rel, initial, max_iter, warm_budget, tolerances):
     return _solve_outputs(c, tau)
 
 
-@torch.library.impl(SOCP_SENSITIVITY, "CPU")
 def _socp_sensitivity_cpu(Q, g, z, tau, rhs):
     B, n = g.shape
     Q, g, z, tau, rhs = (t.contiguous() for t in (Q, g, z, tau, rhs))
@@ -71,6 +72,9 @@ def _socp_sensitivity_cpu(Q, g, z, tau, rhs):
     return u
 
 
+torch.library.impl(SOCP_SENSITIVITY, "CPU", _socp_sensitivity_cpu)
+
+
 @torch.library.register_fake(SOCP_SENSITIVITY)
 def _socp_sensitivity_fake(Q, g, z, tau, rhs):
     return torch.empty_like(rhs)
@@ -78,6 +82,8 @@ def _socp_sensitivity_fake(Q, g, z, tau, rhs):
 
 def socp_solve(Q, c, tau, tau_rel, initial, *, max_iter: int, warm_budget: int, tolerances):
     """``torch.ops.torchgpe.socp_solve`` (module docstring)."""
+    if eager(c):
+        return _socp_solve_cpu(Q, c, tau, tau_rel, initial, max_iter, warm_budget, tolerances)
     return torch.ops.torchgpe.socp_solve.default(Q, c, tau, float(tau_rel), initial,
                                                  int(max_iter), int(warm_budget),
                                                  list(tolerances))
@@ -85,4 +91,6 @@ def socp_solve(Q, c, tau, tau_rel, initial, *, max_iter: int, warm_budget: int, 
 
 def socp_sensitivity(Q, g, z, tau, rhs):
     """``torch.ops.torchgpe.socp_sensitivity`` (module docstring)."""
+    if eager(g):
+        return _socp_sensitivity_cpu(Q, g, z, tau, rhs)
     return torch.ops.torchgpe.socp_sensitivity.default(Q, g, z, tau, rhs)
