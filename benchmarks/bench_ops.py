@@ -11,9 +11,9 @@ alternating rounds (the median of each round's median):
 - **one pair** (box against hexagonal prism, p = 20, float64, one thread),
   ``f(pose_i, pose_j).sum().backward()``: a trivial ``autograd.Function`` of the same
   call (two poses in, one value out), ``growth_distance`` as shipped (its derivative rule
-  an ``autograd.Function`` around ``torchgpe::gd_pairs`` and ``torchgpe::gd_pairs_vjp``),
-  and the same rule registered on the op with ``torch.library.register_autograd`` and
-  called through the dispatcher;
+  applied as an ``autograd.Function`` around ``torchgpe::gd_pairs`` and
+  ``torchgpe::gd_pairs_vjp``), and the op called through the dispatcher, where the same
+  rule is registered with ``torch.library.register_autograd``;
 - **one pair, forward only** (no grad): ``growth_distance`` as shipped (its CPU kernel
   called directly outside graph capture) and the op through the dispatcher.
 
@@ -34,8 +34,8 @@ import torch
 
 import torchgpe as tg
 from torchgpe import _kernels
-from torchgpe.contact import growth_distance as gdm
-from torchgpe.ops import growth_distance as ops_gd
+import importlib
+gdm = importlib.import_module("torchgpe.contact.growth_distance")
 from _results import write_results
 from bench_vs_dgd import _Trivial, make_problem
 
@@ -85,31 +85,6 @@ def cpp_noop_op():
     except Exception as err:  # no compiler, no ninja: the row says why
         return None, f"not built: {type(err).__name__}"
     return torch.ops.tgbench.noop.default, "built"
-
-
-def registered_rule():
-    """``growth_distance``'s pair with its derivative registered on the op instead
-    (``torch.library.register_autograd``), called through the dispatcher."""
-
-    def setup(ctx, inputs, output):
-        (pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, out_shape, deg_rel,
-         params) = inputs
-        vectors, scalars, counts, arms = output
-        ctx.save_for_backward(pose_i, pose_j, V_i, p_i, c_i, V_j, p_j, c_j, vectors.clone(),
-                              scalars.clone(), counts.clone(), arms)
-        ctx.raw, ctx.deg_rel, ctx.params = (o_i, o_j), deg_rel, params
-
-    def backward(ctx, g_vectors, g_scalars, *unused):
-        pose_i, pose_j, V_i, p_i, c_i, V_j, p_j, c_j, *outputs = ctx.saved_tensors
-        need = ctx.needs_input_grad
-        needs = (need[0], need[1], need[2], need[4], need[6], need[8])
-        gX, gXj, gV_i, gp_i, gV_j, gp_j = ops_gd.gd_pairs_vjp(
-            pose_i, pose_j, V_i, ctx.raw[0], p_i, c_i, V_j, ctx.raw[1], p_j, c_j, ctx.deg_rel,
-            ctx.params, outputs, g_vectors, g_scalars, needs)
-        return (gX, gXj, gV_i, None, gp_i, None, gV_j, None, gp_j, None, None, None, None,
-                None)
-
-    torch.library.register_autograd("torchgpe::gd_pairs", backward, setup_context=setup)
 
 
 def pair_args(box, hexa, a, b):
@@ -166,12 +141,9 @@ def main():
     def forward_op():
         torch.ops.torchgpe.gd_pairs.default(*no_grad_args)
 
-    pair = alternate({"trivial": trivial, "shipped": shipped, "forward": forward_shipped,
-                      "forward_op": forward_op}, seconds, args.rounds)
-    registered_rule()
-    registered = alternate({"trivial": trivial, "registered": through_dispatcher}, seconds,
-                           args.rounds)
-    ratio = pair["trivial"] / registered["trivial"]  # the two runs' trivial, to compare
+    pair = alternate({"trivial": trivial, "shipped": shipped, "registered": through_dispatcher,
+                      "forward": forward_shipped, "forward_op": forward_op}, seconds,
+                     args.rounds)
     rows = [dict(call=name, us=us, vs=us / overhead["a Python function"], kind="per call")
             for name, us in overhead.items()]
     triv = pair["trivial"]
@@ -180,9 +152,8 @@ def main():
              kind="one pair, fwd + backward"),
         dict(call="growth_distance (the rule: an autograd.Function around the ops)",
              us=pair["shipped"], vs=pair["shipped"] / triv, kind="one pair, fwd + backward"),
-        dict(call="the same rule registered on the op (register_autograd)",
-             us=registered["registered"] * ratio,
-             vs=registered["registered"] / registered["trivial"],
+        dict(call="torchgpe::gd_pairs through the dispatcher (the rule by register_autograd)",
+             us=pair["registered"], vs=pair["registered"] / triv,
              kind="one pair, fwd + backward"),
         dict(call="growth_distance, no grad (its CPU kernel called directly)",
              us=pair["forward"], vs=pair["forward"] / triv, kind="one pair, forward"),
@@ -199,8 +170,7 @@ def main():
         preamble=(f"The ops seam's costs, one thread, float64, alternating rounds in one "
                   f"process (median of {args.rounds} rounds' medians); the C++ op: "
                   f"{cpp_note}. One pair: box against hexagonal prism, p = 20, "
-                  "`f(pose_i, pose_j).sum().backward()`; the registered rule's row is "
-                  "scaled by the ratio of the two runs' trivial Functions. torch "
+                  "`f(pose_i, pose_j).sum().backward()`. torch "
                   f"{torch.__version__}."))
 
 

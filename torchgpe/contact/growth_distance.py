@@ -505,49 +505,59 @@ def _kernel_applies(tensors) -> bool:
         return False
 
 
-class _PairsFunction(torch.autograd.Function):
+def _pairs_save(ctx, inputs, output):
+    """What the derivative rule of ``torchgpe::gd_pairs`` keeps of a call."""
+    pose_i, pose_j, V_i, raw_i, p_i, c_i, V_j, raw_j, p_j, c_j, x0, out_shape, deg_rel, \
+        params = inputs
+    vectors, scalars, counts, arms = output
+    # the solution, copied: a user may modify the outputs in place (arms is internal)
+    ctx.save_for_backward(pose_i, pose_j, V_i, p_i, c_i, V_j, p_j, c_j, x0, vectors.clone(),
+                          scalars.clone(), counts.clone(), arms)
+    ctx.raw, ctx.out_shape, ctx.deg_rel, ctx.params = (raw_i, raw_j), tuple(out_shape), \
+        deg_rel, params
+
+
+def _pairs_backward(ctx, g_vectors, g_scalars, *unused):
     """The derivative rule of ``torchgpe::gd_pairs``: its reverse mode is the op
     ``torchgpe::gd_pairs_vjp`` (the rule of :meth:`GrowthDistance.backward` composed with
     the centres, the rotations and the outputs' maps, in C). A backward that is itself
     differentiated (``create_graph=True``) runs the general path and differentiates that
-    instead, so that higher derivatives stay exact.
+    instead, so that higher derivatives stay exact."""
+    pose_i, pose_j, V_i, p_i, c_i, V_j, p_j, c_j, x0, *outputs = ctx.saved_tensors
+    raw_i, raw_j = ctx.raw
+    need = ctx.needs_input_grad
+    needs = (need[0], need[1], need[2], need[4], need[6], need[8])
+    inputs = (pose_i, pose_j, V_i, p_i, V_j, p_j)
+    if torch.is_grad_enabled():  # create_graph: differentiate the general path
+        grads = _differentiable_backward(ctx, inputs, (raw_i, c_i, raw_j, c_j, x0), g_vectors,
+                                         g_scalars, needs)
+    else:
+        grads = gd_pairs_vjp(pose_i, pose_j, V_i, raw_i, p_i, c_i, V_j, raw_j, p_j, c_j,
+                             ctx.deg_rel, ctx.params, outputs, g_vectors, g_scalars, needs)
+    gX, gXj, gV_i, gp_i, gV_j, gp_j = grads
+    return (gX, gXj, gV_i, None, gp_i, None, gV_j, None, gp_j, None, None, None, None, None)
 
-    The rule is this Function, not a ``torch.library.register_autograd`` on the op: both
-    trace under ``torch.compile``, but through the op's autograd kernel one pair's
-    forward and backward cost far more (its argument handling,
-    ``torch._library.utils.fill_defaults``, alone costs more than the pair's solve;
-    ``benchmarks/bench_kernel_mechanisms.py`` measures both). Inputs: the op's."""
+
+# the rule, registered on the op for a caller of torch.ops.torchgpe.gd_pairs itself
+torch.library.register_autograd("torchgpe::gd_pairs", _pairs_backward, setup_context=_pairs_save)
+
+
+class _PairsFunction(torch.autograd.Function):
+    """``torchgpe::gd_pairs`` with its derivative rule (:func:`_pairs_save`,
+    :func:`_pairs_backward`), applied as a Function: ``growth_distance`` calls this, not
+    the op's registered autograd kernel, whose argument handling
+    (``torch._library.utils.fill_defaults``) costs more than one pair's solve
+    (``benchmarks/bench_ops.py``). Both trace under ``torch.compile``."""
 
     @staticmethod
-    def forward(ctx, pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, out_shape,
-                deg_rel, params):
-        vectors, scalars, counts, arms = gd_pairs(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j,
-                                                  p_j, c_j, x0, out_shape, deg_rel, params)
+    def forward(ctx, *inputs):
+        outputs = gd_pairs(*inputs)
         ctx.set_materialize_grads(False)  # unused outputs: no zero cotangents
-        ctx.mark_non_differentiable(counts, arms)
-        # the solution, copied: a user may modify the outputs in place (arms is internal)
-        ctx.save_for_backward(pose_i, pose_j, V_i, p_i, c_i, V_j, p_j, c_j, x0,
-                              vectors.clone(), scalars.clone(), counts.clone(), arms)
-        ctx.raw, ctx.out_shape, ctx.deg_rel, ctx.params = (o_i, o_j), tuple(out_shape), \
-            deg_rel, params
-        return vectors, scalars, counts, arms
+        ctx.mark_non_differentiable(outputs[2], outputs[3])
+        _pairs_save(ctx, inputs, outputs)
+        return outputs
 
-    @staticmethod
-    def backward(ctx, g_vectors, g_scalars, *unused):
-        (pose_i, pose_j, V_i, p_i, c_i, V_j, p_j, c_j, x0, *outputs) = ctx.saved_tensors
-        o_i, o_j = ctx.raw
-        need = ctx.needs_input_grad
-        needs = (need[0], need[1], need[2], need[4], need[6], need[8])
-        inputs = (pose_i, pose_j, V_i, p_i, V_j, p_j)
-        if torch.is_grad_enabled():  # create_graph: differentiate the general path
-            grads = _differentiable_backward(ctx, inputs, (o_i, c_i, o_j, c_j, x0), g_vectors,
-                                             g_scalars, needs)
-        else:
-            grads = gd_pairs_vjp(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j,
-                                 ctx.deg_rel, ctx.params, outputs, g_vectors, g_scalars, needs)
-        gX, gXj, gV_i, gp_i, gV_j, gp_j = grads
-        return (gX, gXj, gV_i, None, gp_i, None, gV_j, None, gp_j, None, None, None, None,
-                None)
+    backward = staticmethod(_pairs_backward)
 
 
 def _differentiable_backward(ctx, inputs, consts, g_vectors, g_scalars, needs):

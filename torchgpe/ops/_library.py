@@ -33,13 +33,15 @@ def kernels_available() -> bool:
 
 
 def eager(t: torch.Tensor) -> bool:
-    """Whether a call on ``t`` may run its CPU kernel directly: a plain CPU tensor, outside
-    graph capture and outside torch.func transforms. Everywhere else an op goes through
-    the dispatcher, which ``torch.compile`` records as one node of its graph. (The
-    dispatcher's own cost, about 20 us a call, is a third of one pair's growth distance;
-    its choice here is the CPU kernel all the same.)"""
-    return t.is_cpu and not torch.compiler.is_compiling() and \
-        not torch._C._functorch.is_functorch_wrapped_tensor(t)
+    """Whether a call on ``t`` may run its CPU kernel directly: a plain CPU tensor (no
+    fake or functional tensor, no torch.func wrapper), outside graph capture and any
+    dispatch mode. Everywhere else an op goes through the dispatcher, which
+    ``torch.compile`` records as one node of its graph. (The dispatcher's own cost,
+    about 20 us a call, is a third of one pair's growth distance; its choice here is the
+    CPU kernel all the same.)"""
+    return (type(t) is torch.Tensor or type(t) is torch.nn.Parameter) and t.is_cpu and \
+        not torch.compiler.is_compiling() and torch._C._len_torch_dispatch_stack() == 0 \
+        and not torch._C._functorch.is_functorch_wrapped_tensor(t)
 
 
 def c_doubles(values: tuple) -> ctypes.Array:
