@@ -120,6 +120,19 @@ def test_kernel_mechanisms_benchmark_quick(tmp_path):
     assert len(rows) == 5
 
 
+def test_ops_benchmark_quick(tmp_path):
+    """The ops seam's benchmark: every row measured, ratios against the first of each kind."""
+    import csv
+
+    out = run("benchmarks/bench_ops.py", "--quick", "--out", str(tmp_path))
+    assert "a Python-registered op" in out and "register_autograd" in out
+    with open(tmp_path / "bench_ops_quick.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 7  # two per-call rows (no C++ build with --quick), five of one pair
+    for r in rows:
+        assert float(r["us"]) > 0 and float(r["vs"]) > 0
+
+
 def test_mesh_bodies_benchmark_quick(tmp_path):
     """Bodies from fine meshes: each row within the default tolerance, its bounds kept."""
     run("benchmarks/bench_mesh_bodies.py", "--quick", "--out", str(tmp_path))
