@@ -146,7 +146,7 @@ def solve_speed(batch: int, threads: int, repeats: int):
 
     import _numba_gd as nb
     from bench_growth_distance import make_problem
-    from torchgpe.contact._kernel import kernel_solve
+    from torchgpe.contact.growth_distance import kernel_solve
     from torchgpe.contact._solver import kernel_params
     from torchgpe.contact.growth_distance import _prepare
 

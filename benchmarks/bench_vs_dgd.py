@@ -258,8 +258,9 @@ def main():
                  "`f(pose_i, pose_j).sum().backward()` for both functions, timed in "
                  "alternating rounds in the same run (median of the rounds' medians).")
     flags = " ".join(CXXFLAGS)
-    from torchgpe.contact._kernel import lane_width
-    lanes = lane_width(torch.float64)
+    from torchgpe.contact._solver import KERNEL_LANES
+    from torchgpe.ops.growth_distance import lane_width
+    lanes = lane_width(torch.float64, KERNEL_LANES)
     write_results(
         args.out, "bench_vs_dgd" + ("_quick" if args.quick else ""), rows,
         [("p", "p", "d"), ("solver", "solver", "s"), ("forward us/pair", "forward_us", ".2f"),

@@ -543,11 +543,14 @@ def _lane_case(name, gen):
 
 @needs_kernel
 def test_lane_widths_follow_the_mode():
-    from torchgpe.contact._kernel import lane_width
+    from torchgpe.contact import _solver
+    from torchgpe.ops.growth_distance import lane_width
+
     widths = {}
     for mode in (0, 1, 2):
         with _lanes(mode):
-            widths[mode] = (lane_width(F64), lane_width(F32))
+            widths[mode] = (lane_width(F64, _solver.KERNEL_LANES),
+                            lane_width(F32, _solver.KERNEL_LANES))
     assert widths[0] == (0, 0) and widths[1] == (2, 4)
     assert widths[2] in ((2, 4), (4, 8))  # (4, 8) where the CPU has AVX2
 

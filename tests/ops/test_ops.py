@@ -44,6 +44,7 @@ def _samples():
 
 def test_every_op_is_declared_in_one_namespace():
     assert sorted(ops.OPS) == ["torchgpe::gd_pairs", "torchgpe::gd_pairs_vjp",
+                               "torchgpe::gd_posed", "torchgpe::gd_solve",
                                "torchgpe::socp_sensitivity", "torchgpe::socp_solve"]
     for name in ops.OPS:
         assert getattr(torch.ops.torchgpe, name.split("::")[1]).default is not None
@@ -64,6 +65,30 @@ def test_gd_pairs_vjp_op_contract():
         for needs in ([True, True, True, True, False, True], [False, True] + [False] * 4):
             vjp_args = args[:10] + args[12:14] + (*outs, *cots, needs)
             torch.library.opcheck(torch.ops.torchgpe.gd_pairs_vjp.default, vjp_args)
+
+
+@needs_kernels
+def test_gd_solve_and_posed_ops_contract():
+    """The general path's flat solve (with and without its terms) and the posed batches
+    (with and without tangents)."""
+    from torchgpe.contact.growth_distance import _prepare
+
+    box, hexa, hole = _bodies()
+    gen = make_generator(8)
+    pi, pj = random_pose((3,), gen, scale=0.1), random_pose((), gen, scale=0.1)
+    pairs = _prepare(box, pi, hexa, pj, 50, 1e-10, None)
+    inputs = tuple(t.detach() for t in pairs.inputs)
+    for terms in (False, True):
+        torch.library.opcheck(torch.ops.torchgpe.gd_solve.default,
+                              inputs + (None, _params(F64, 50, 1e-10), terms))
+    V_i, p_i, c_i = (t.detach() for t in hole.stacked())
+    V_j, p_j, c_j = (t.detach() for t in (hexa.centered_vertices.unsqueeze(0),
+                                          hexa.p.reshape(1), hexa.center.unsqueeze(0)))
+    dX = torch.randn(3, 2, 7, generator=gen, dtype=F64)
+    for tangents in (None, dX):
+        torch.library.opcheck(torch.ops.torchgpe.gd_posed.default,
+                              (pi, tangents, V_i, p_i, c_i, pj, V_j, p_j, c_j, 1e-18, None,
+                               _params(F64, 50, 1e-10)))
 
 
 def _socp(B=3, m=2, seed=5):

@@ -17,13 +17,42 @@ from .._validation import (all_true, check_float_tensor, check_int, check_same_d
 from ..geometry._support import support_jvp_params, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix, quaternion_to_matrix_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
-from ..ops.growth_distance import PairsCheckError, gd_pairs, gd_pairs_vjp, unpack
+from ..ops import kernels_available
+from ..ops.growth_distance import (PairsCheckError, gd_pairs, gd_pairs_vjp, gd_posed, gd_solve,
+                                   unpack)
 from . import _solver
-from ._kernel import kernel_posed, kernel_solve, use_kernel
 from ._solver import (_sym33, _sym_mv, cold_start, kernel_params, newton_direction,
                       posed_support_terms, solution_terms, solve_growth_distance)
 
 __all__ = ["GrowthDistance", "GrowthDistanceResult", "growth_distance"]
+
+
+def use_kernel(t: torch.Tensor) -> bool:
+    """Whether a solve on ``t`` runs on the compiled kernel (CPU, float32/64)."""
+    return t.is_cpu and (t.dtype == torch.float64 or t.dtype == torch.float32) and \
+        kernels_available()
+
+
+def kernel_solve(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, *, max_iterations: int, tol: float,
+                 terms: bool):
+    """:func:`~torchgpe.contact._solver.solve_growth_distance` for a flat batch on the
+    kernel (``torchgpe::gd_solve``; ``x0`` None: the cold start, in the kernel). Returns
+    ``(SolveResult, arm_i, arm_j, extra)``; ``extra`` None, or with ``terms=True`` the
+    tuple ``(y, Ainv, xl_i, T_i, xl_j, T_j)`` of
+    :func:`~torchgpe.contact._solver.solution_terms` (``Ainv`` in the (B x 6) layout),
+    with ``SupportTerms`` whose per-vertex fields are batch-major (B x n) here."""
+    from ..geometry._support import SupportTerms
+
+    if x0 is not None:
+        x0 = x0.to(dhat.dtype)
+    x, sig, iters, res, status, arm_i, arm_j, extra = gd_solve(
+        dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, _params(dhat.dtype, max_iterations, tol), terms)
+    sol = _solver.SolveResult(x, sig, iters, res, status)
+    if not terms:
+        return sol, arm_i, arm_j, None
+    y, Ainv, xl_i, *T_i = extra[:9]
+    xl_j, *T_j = extra[9:]
+    return sol, arm_i, arm_j, (y, Ainv, xl_i, SupportTerms(*T_i), xl_j, SupportTerms(*T_j))
 
 
 def _mv(M, v):
@@ -379,14 +408,15 @@ def _posed_on_kernel(geom_i, pose_i, dpose_i, geom_j, pose_j, max_iterations, to
     scale = max(float(V_i.detach().abs().max()), float(V_j.detach().abs().max()))
     deg2 = (tolerance(dtype, "degenerate") * scale) ** 2
     k = 0 if dpose_i is None else dpose_i.shape[-2]
-    values, tangents = kernel_posed(
-        pose_i.reshape(Bo, 7), None if dpose_i is None else dpose_i.reshape(Bo, k, 7), V_i, p_i,
-        c_i, pose_j, V_j, p_j, c_j, deg2, x0, max_iterations=int(max_iterations), tol=tol)
+    *values, tangents = gd_posed(
+        pose_i.reshape(Bo, 7), None if dpose_i is None else dpose_i.reshape(Bo, k, 7),
+        *(t.to(dtype) for t in (V_i, p_i, c_i, pose_j, V_j, p_j, c_j)), deg2, x0,
+        _params(dtype, max_iterations, tol))
     sigma, x, point, wit_i, wit_j, iters, res, status = (
         t.reshape(out_shape + t.shape[1:]) for t in values)
     result = GrowthDistanceResult(sigma=sigma, normal=x, point=point, witness_i=wit_i,
                                   witness_j=wit_j, status=status, iterations=iters, residual=res)
-    if tangents is None:
+    if not tangents:
         return result, None
     return result, tuple(t.reshape(out_shape + t.shape[1:]) for t in tangents)
 

@@ -961,8 +961,8 @@ def _compiled_model_args(model: ContactModel) -> dict:
 
     from .. import _kernels
     from .._validation import tolerance
-    from ..contact._kernel import _params
-    from ..contact.growth_distance import _pieces
+    from ..contact.growth_distance import _params, _pieces
+    from ..ops._library import c_doubles
     from ..forces._native import _EXACT_TAU, _WARM_BUDGET
     from ..forces._pdip import TOLERANCES
 
@@ -977,7 +977,8 @@ def _compiled_model_args(model: ContactModel) -> dict:
                                    for t in (V_i, p_i, c_i, V_j, p_j, c_j))
     scale = max(float(V_i.abs().max()), float(V_j.abs().max()))
     piece_map = model.piece_map
-    keep = dict(gd_params=_params(f64, 50, tolerance(f64, "residual")), V_i=V_i, p_i=p_i,
+    keep = dict(gd_params=c_doubles(tuple(_params(f64, 50, tolerance(f64, "residual")))),
+                V_i=V_i, p_i=p_i,
                 c_i=c_i, pose_j=model.environment_pose.to(f64).contiguous(), V_j=V_j, p_j=p_j,
                 c_j=c_j, piece_j=None if piece_map is None else piece_map.contiguous(),
                 whitener=None if model.whitener is None else model.whitener.to(f64).contiguous(),

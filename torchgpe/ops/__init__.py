@@ -17,6 +17,10 @@ op                                 what it computes
 ``torchgpe::gd_pairs``             growth distances of posed piece pairs (eq. 7), the
                                    checks of the contract included
 ``torchgpe::gd_pairs_vjp``         its reverse-mode derivative (eq. 9)
+``torchgpe::gd_solve``             eq. 7 for a flat batch of posed pairs, and the
+                                   support terms the implicit derivatives read
+``torchgpe::gd_posed``             object poses against one environment pose, with
+                                   the implicit tangents along pose directions
 ``torchgpe::socp_solve``           the contact-force SOCP's central point (eq. 10)
 ``torchgpe::socp_sensitivity``     the SOCP's implicit sensitivity solve
 =================================  ===================================================

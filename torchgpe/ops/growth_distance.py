@@ -31,7 +31,8 @@ import torch
 from .. import _kernels
 from ._library import c_doubles, define, eager, ptr
 
-__all__ = ["PairsCheckError", "gd_pairs", "gd_pairs_vjp", "unpack"]
+__all__ = ["PairsCheckError", "gd_pairs", "gd_pairs_vjp", "gd_posed", "gd_solve", "lane_width",
+           "unpack"]
 
 #: tg_gd_pairs' check codes: 10 * argument + check
 PAIRS_ARGUMENTS = {1: "pose_i", 2: "pose_j", 3: "geom_i", 4: "geom_j"}
@@ -202,3 +203,127 @@ def gd_pairs_vjp(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel
     flat = _gd_pairs_vjp_cpu(*args) if eager(pose_i) else \
         torch.ops.torchgpe.gd_pairs_vjp.default(*args)
     return _split_gradients(flat, (pose_i, pose_j, V_i, p_i, V_j, p_j), needs)
+
+
+# ---- the general path's flat solve (tg_gd_solve) and the posed batches with tangents
+# (tg_gd_posed): values only, their derivatives are the domain's (GrowthDistance)
+GD_SOLVE = define("gd_solve(Tensor dhat, Tensor R_i, Tensor V_i, Tensor p_i, Tensor R_j, "
+                  "Tensor V_j, Tensor p_j, Tensor? x0, float[] params, bool terms) -> "
+                  "(Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor[])")
+GD_POSED = define("gd_posed(Tensor X, Tensor? dX, Tensor V_i, Tensor p_i, Tensor c_i, "
+                  "Tensor X_j, Tensor V_j, Tensor p_j, Tensor c_j, float deg2, Tensor? x0, "
+                  "float[] params) -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, "
+                  "Tensor, Tensor, Tensor[])")
+
+
+def _solve_outputs(dhat, V_i, V_j, terms: bool):
+    B, new = dhat.shape[0], dhat.new_empty
+    outs = (new(B, 3), new(B), new(B, dtype=torch.int64), new(B), new(B, dtype=torch.int64),
+            new(B, 3), new(B, 3))
+    if not terms:
+        return outs + ([],)
+    n_i, n_j = V_i.shape[-2], V_j.shape[-2]
+    # y, Ainv (6 entries of the symmetric inverse), then per body: xl, h, s, H, w, e, lu
+    extra = [new(B, 3), new(B, 6)]
+    for n in (n_i, n_j):
+        extra += [new(B, 3), new(B), new(B, 3), new(B, 3, 3), new(B, n), new(B, n), new(B, n)]
+    return outs + (extra,)
+
+
+def _gd_solve_cpu(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, params, terms):
+    outs = _solve_outputs(dhat, V_i, V_j, terms)
+    x, sig, iters, res, status, arm_i, arm_j, extra = outs
+    dhat, R_i, R_j, V_i, p_i, V_j, p_j, x0 = (_contiguous(t) for t in (dhat, R_i, R_j, V_i,
+                                                                        p_i, V_j, p_j, x0))
+    strides = [(0 if V.ndim == 2 else V.shape[-2] * 3, 0 if p.numel() == 1 else 1)
+               for V, p in ((V_i, p_i), (V_j, p_j))]
+    ptrs = [t.data_ptr() for t in extra] if terms else [None] * 16
+    lib = _kernels.library()
+    fn = lib.tg_gd_solve_f64 if dhat.dtype == torch.float64 else lib.tg_gd_solve_f32
+    _kernels.calls["growth_distance"] += 1
+    rc = fn(dhat.shape[0], torch.get_num_threads(), c_doubles(tuple(params)), dhat.data_ptr(),
+            R_i.data_ptr(), V_i.data_ptr(), V_i.shape[-2], strides[0][0], p_i.data_ptr(),
+            strides[0][1], R_j.data_ptr(), V_j.data_ptr(), V_j.shape[-2], strides[1][0],
+            p_j.data_ptr(), strides[1][1], ptr(x0), x.data_ptr(), sig.data_ptr(),
+            iters.data_ptr(), res.data_ptr(), status.data_ptr(), arm_i.data_ptr(),
+            arm_j.data_ptr(), *ptrs)
+    if rc != 0:
+        raise MemoryError("the growth-distance kernel could not allocate its workspace")
+    return outs
+
+
+torch.library.impl(GD_SOLVE, "CPU", _gd_solve_cpu)
+
+
+@torch.library.register_fake(GD_SOLVE)
+def _gd_solve_fake(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, params, terms):
+    return _solve_outputs(dhat, V_i, V_j, terms)
+
+
+def gd_solve(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, params, terms: bool):
+    """``torch.ops.torchgpe.gd_solve``: eq. 7 for a flat batch of ``B`` pairs (the contract
+    of ``contact._solver.solve_growth_distance``): ``dhat (B, 3)``, rotations ``(B, 3,
+    3)``, centred vertices ``(n, 3)`` shared or ``(B, n, 3)``, exponents ``(1,)`` or
+    ``(B,)``, ``x0 (B, 3)`` or None (the cold start). Returns ``(x, sig, iterations,
+    residual, status, arm_i, arm_j, terms)``, ``terms`` empty, or with ``terms=True`` the
+    support terms at the solution (``y, Ainv`` then ``xl, h, s, H, w, e, lu`` of each
+    body, per-vertex fields batch-major)."""
+    args = (dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, params, bool(terms))
+    return _gd_solve_cpu(*args) if eager(dhat) else torch.ops.torchgpe.gd_solve.default(*args)
+
+
+def _posed_outputs(X, dX, V_i, c_j):
+    B = X.shape[0] * V_i.shape[0] * c_j.shape[0]
+    new = X.new_empty
+    outs = (new(B), new(B, 3), new(B, 3), new(B, 3), new(B, 3), new(B, dtype=torch.int64),
+            new(B), new(B, dtype=torch.int64))
+    k = 0 if dX is None else dX.shape[1]
+    return outs + ([new(B, k), new(B, k, 3), new(B, k, 3)] if k else [],)
+
+
+def _gd_posed_cpu(X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, deg2, x0, params):
+    outs = _posed_outputs(X, dX, V_i, c_j)
+    X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, x0 = (
+        _contiguous(t) for t in (X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, x0))
+    k = 0 if dX is None else dX.shape[1]
+    lib = _kernels.library()
+    fn = lib.tg_gd_posed_f64 if X.dtype == torch.float64 else lib.tg_gd_posed_f32
+    _kernels.calls["growth_distance_posed"] += 1
+    rc = fn(X.shape[0], torch.get_num_threads(), c_doubles(tuple(params)), X.data_ptr(), k,
+            ptr(dX), V_i.shape[0], V_i.shape[1], V_i.data_ptr(), p_i.data_ptr(),
+            c_i.data_ptr(), X_j.data_ptr(), V_j.shape[0], V_j.shape[1], V_j.data_ptr(),
+            p_j.data_ptr(), c_j.data_ptr(), float(deg2), ptr(x0),
+            *(t.data_ptr() for t in outs[:8]), *([t.data_ptr() for t in outs[8]] or [None] * 3))
+    if rc != 0:
+        raise MemoryError("the growth-distance kernel could not allocate its workspace")
+    return outs
+
+
+torch.library.impl(GD_POSED, "CPU", _gd_posed_cpu)
+
+
+@torch.library.register_fake(GD_POSED)
+def _gd_posed_fake(X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, deg2, x0, params):
+    return _posed_outputs(X, dX, V_i, c_j)
+
+
+def gd_posed(X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, deg2: float, x0, params):
+    """``torch.ops.torchgpe.gd_posed``: object poses ``X (Bo, 7)`` against one
+    environment pose ``X_j (7,)``, every piece pair (``B = Bo m_i m_j``, environment piece
+    fastest), with tangents along ``dX (Bo, k, 7)`` or None; pieces as centred vertices
+    ``(m, n, 3)``, exponents ``(m,)`` and centres ``(m, 3)``; ``deg2`` the squared centre
+    distance below which a pair is degenerate; ``x0 (B, 3)`` world initial normals or
+    None. Returns ``(sigma, normal, point, witness_i, witness_j, iterations, residual,
+    status, tangents)`` over ``B``, ``tangents`` empty or ``[d_sigma (B, k), d_normal (B,
+    k, 3), d_point (B, k, 3)]``."""
+    args = (X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, float(deg2), x0, params)
+    return _gd_posed_cpu(*args) if eager(X) else torch.ops.torchgpe.gd_posed.default(*args)
+
+
+def lane_width(dtype: torch.dtype, mode: int) -> int:
+    """Pairs the compiled solver advances together in ``dtype`` under the lanes ``mode``
+    (0 off, 1 16-byte vectors, 2 the widest this CPU has); 0 without the kernels."""
+    if not _kernels.available():
+        return 0
+    itemsize = torch.tensor([], dtype=dtype).element_size()
+    return int(_kernels.library().tg_gd_lane_width(int(mode), itemsize))
