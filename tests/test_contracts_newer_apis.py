@@ -17,19 +17,28 @@ from hypothesis import strategies as st
 
 import torchgpe as tg
 from torchgpe.applications import GaussNewtonTracker, ParticleFilterTracker, whitened_model
-from torchgpe.estimation.model import _compiled_model_args, compiled_model_args
+from torchgpe.estimation.model import compiled_model
 
 from estimation._problems import XI_TRUE, make_model, reference_problem, synthetic_problem
 
 F64 = torch.float64
 
 
-def _same_args(a, b):
-    return all(torch.equal(a[k], b[k]) for k in ("V_i", "p_i", "c_i", "V_j", "p_j", "c_j",
-                                                "pose_j", "cone_inverse"))
+def _agrees_with_the_torch_path(model):
+    """The compiled model's residuals (built from the model at this call) are the PyTorch
+    path's: no state of an earlier call survives an edit."""
+    spec, _, fp, gamma = reference_problem()
+    with torch.no_grad():
+        compiled = model(XI_TRUE[0], fp, gamma).residual
+        model.backend = "torch"
+        try:
+            reference = model(XI_TRUE[0], fp, gamma).residual
+        finally:
+            model.backend = "auto"
+    torch.testing.assert_close(compiled, reference, rtol=1e-9, atol=1e-12)
 
 
-# --------------------------------------------------------------- the kernel-argument cache
+# -------------------------------------------- edits the compiled model must see
 def _edit(model, route: str, factor: float):
     """Scale one environment piece's vertices by ``factor`` about its growth centre (so
     that the centre stays inside, however many edits) along ``route``."""
@@ -53,21 +62,24 @@ def _edit(model, route: str, factor: float):
 
 
 @pytest.mark.parametrize("route", ["data_mul", "data_assign", "numpy_view", "friction"])
-def test_kernel_arguments_follow_edits_that_bypass_the_version_counter(route):
+def test_the_compiled_model_follows_edits_that_bypass_the_version_counter(route):
     _, model = make_model()
-    compiled_model_args(model)
+    _agrees_with_the_torch_path(model)
     _edit(model, route, 1.05)
-    assert _same_args(compiled_model_args(model), _compiled_model_args(model))
+    assert torch.equal(compiled_model(model).V_j[0, :model.environment_geometry.pieces[0]
+                                                 .num_vertices],
+                       model.environment_geometry.pieces[0].centered_vertices.detach())
+    _agrees_with_the_torch_path(model)
 
 
-def test_kernel_arguments_follow_vector_to_parameters():
+def test_the_compiled_model_follows_vector_to_parameters():
     _, model = make_model(learnable=True)
-    compiled_model_args(model)
+    _agrees_with_the_torch_path(model)
     params = list(model.parameters())
     with torch.no_grad():
         torch.nn.utils.vector_to_parameters(
             1.03 * torch.nn.utils.parameters_to_vector(params), params)
-    assert _same_args(compiled_model_args(model), _compiled_model_args(model))
+    _agrees_with_the_torch_path(model)
 
 
 def test_a_deep_copy_edited_once_is_estimated_on_its_own_geometry():
@@ -115,12 +127,12 @@ ROUTES = st.sampled_from(["data_mul", "data_assign", "numpy_view", "friction", "
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.tuples(ROUTES, st.floats(0.9, 1.1)), min_size=1, max_size=6))
-def test_kernel_arguments_under_random_edit_streams(edits):
+def test_the_compiled_model_under_random_edit_streams(edits):
     _, model = make_model()
     for route, factor in edits:
         if route != "none":
             _edit(model, route, factor)
-        assert _same_args(compiled_model_args(model), _compiled_model_args(model))
+    _agrees_with_the_torch_path(model)
 
 
 # ----------------------------------------------------------------- joint-torque memo

@@ -40,7 +40,7 @@
 
 /* A contact model: the held object's bodies (m_i pieces of n_i vertices), the
  * environment's (m_j of n_j, posed by pose_j), the sensor's readings per step, the force
- * layer and the penalties (estimation/model.py: compiled_model_args). */
+ * layer and the penalties (torchgpe/ops/model.py: CompiledModel). */
 typedef struct {
     int64_t nthreads;
     const double *gd_params;

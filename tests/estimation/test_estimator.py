@@ -8,11 +8,12 @@ import pytest
 import torch
 
 import torchgpe as tg
+from torchgpe import _kernels
 from torchgpe.datasets import peg_in_hole as pih
 from torchgpe.estimation import (PlanarGraspOffset, cost_gradient, cost_hessian,
                                  model_jacobian)
 
-from _problems import F64, XI_TRUE, make_model, synthetic_problem
+from _problems import F64, XI_TRUE, make_model, reference_problem, synthetic_problem
 
 
 @pytest.fixture(scope="module")
@@ -362,29 +363,41 @@ def test_laplace_covariance_is_s2_inverse_fisher_of_the_reference_jacobian(probl
 
 
 
-def test_kernel_arguments_follow_the_model():
-    """The compiled kernels' model arguments are remembered while the model is unchanged,
-    and rebuilt when a body changes in place (an optimizer step) or k1 does."""
-    from torchgpe.estimation.model import compiled_model_args
+def test_the_compiled_model_reads_the_model_at_each_call():
+    """The compiled kernels' model is built from the model's values at each call: an
+    in-place edit of a body (an optimizer step), a new k1 and a buffer replaced by a new
+    tensor are all seen, and the compiled residuals stay the PyTorch path's."""
+    from torchgpe.estimation.model import compiled_model
 
-    _, model = make_model()
-    a = compiled_model_args(model)
-    assert compiled_model_args(model) is a
+    spec, model, fp, gamma = reference_problem()
+
+    def agree():
+        before = _kernels.calls["model_linearize"]
+        with torch.no_grad():
+            compiled = model(XI_TRUE[0], fp, gamma).residual
+        assert _kernels.calls["model_linearize"] == before + 1
+        model.backend = "torch"
+        try:
+            with torch.no_grad():
+                reference = model(XI_TRUE[0], fp, gamma).residual
+        finally:
+            model.backend = "auto"
+        torch.testing.assert_close(compiled, reference, rtol=1e-9, atol=1e-12)
+
+    agree()
+    a = compiled_model(model)
     with torch.no_grad():
         model.object_geometry.pieces[0].vertices.mul_(1.01)
-    b = compiled_model_args(model)
-    assert b is not a
-    torch.testing.assert_close(b["V_i"], 1.01 * a["V_i"])
+    torch.testing.assert_close(compiled_model(model).V_i, 1.01 * a.V_i)
+    agree()
     model.k1 = 2 * model.k1
-    assert compiled_model_args(model)["struct"].k1 == model.k1
-    # a buffer replaced by a new tensor, even one of the same values and size
+    assert compiled_model(model).k1 == model.k1
+    agree()
     piece = model.environment_geometry.pieces[0]
-    c = compiled_model_args(model)
     piece.vertices = 1.02 * piece.vertices
-    d = compiled_model_args(model)
-    assert d is not c
-    torch.testing.assert_close(d["V_j"][0, :piece.num_vertices],
+    torch.testing.assert_close(compiled_model(model).V_j[0, :piece.num_vertices],
                                piece.centered_vertices.to(torch.float64))
+    agree()
 
 
 def test_a_buffer_that_requires_grad_takes_the_differentiable_path():

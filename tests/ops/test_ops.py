@@ -45,6 +45,7 @@ def _samples():
 def test_every_op_is_declared_in_one_namespace():
     assert sorted(ops.OPS) == ["torchgpe::gd_pairs", "torchgpe::gd_pairs_vjp",
                                "torchgpe::gd_posed", "torchgpe::gd_solve",
+                               "torchgpe::lm_solve", "torchgpe::model_linearize",
                                "torchgpe::socp_sensitivity", "torchgpe::socp_solve"]
     for name in ops.OPS:
         assert getattr(torch.ops.torchgpe, name.split("::")[1]).default is not None
@@ -113,6 +114,34 @@ def test_socp_ops_contract():
                           (Q, c, tau, 0.0, g, 50, 8, _TOLERANCES))
     torch.library.opcheck(torch.ops.torchgpe.socp_sensitivity.default,
                           (Q, g, z, tau_used, c))
+
+
+@needs_kernels
+def test_model_ops_contract():
+    """The compiled model (values and Jacobian) and the compiled estimate, on the rect
+    peg's model with its own readings."""
+    from estimation._problems import XI_TRUE, reference_problem
+    from torchgpe.estimation.model import compiled_model, compiled_steps
+    from torchgpe.geometry.pose import pose_compose
+    from torchgpe.ops.model import LMOptions
+
+    spec, model, fp, gamma = reference_problem()
+    T = fp.shape[0]
+    a = compiled_model(model)
+    steps = compiled_steps(model, fp, gamma, T)
+    pose, dpose = model.parameterization.linearize(XI_TRUE[0])
+    X = pose_compose(fp, pose.expand(T, 7))
+    dX = torch.randn(T, 3, 7, generator=make_generator(9), dtype=F64)
+    for tangents in (dX, dX[:, :0]):
+        torch.library.opcheck(torch.ops.torchgpe.model_linearize.default,
+                              (*a, *steps, X, tangents, None, None, 1, T))
+    nominal, basis = model.parameterization.pose_basis()
+    options = LMOptions(nominal, basis, 20, 1e-10, 1e-12, 1e-3,
+                        torch.ones(1, dtype=F64), None, None, None, True, None, None, None)
+    xi = XI_TRUE[0].expand(2, 3) + 1e-4
+    for jacobian in (False, True):
+        torch.library.opcheck(torch.ops.torchgpe.lm_solve.default,
+                              (*a, *steps, *options, fp.unsqueeze(0), xi, 1, 2, T, jacobian))
 
 
 def _one_graph(fn, *args):

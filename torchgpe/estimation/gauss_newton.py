@@ -264,10 +264,8 @@ class GaussNewtonEstimator(nn.Module):
         """:meth:`solve` as one call of the compiled estimator (``_model_kernel.c``,
         ``tg_lm_solve``): the same iteration, step for step, on the compiled model with a
         :class:`PoseOffset` (tested against the loop in :meth:`solve`)."""
-        import ctypes
-
-        from .. import _kernels
-        from .model import _ptr, compiled_model_args, compiled_output, compiled_steps
+        from ..ops.model import LMOptions, lm_solve
+        from .model import compiled_model, compiled_output, compiled_steps
 
         model, f64 = self.model if model is None else model, torch.float64
         batch, S, n = xi.shape[:-2], xi.shape[-2], xi.shape[-1]
@@ -276,25 +274,15 @@ class GaussNewtonEstimator(nn.Module):
         for d in batch:
             P *= d
         frames = frame_poses.expand(batch + frame_poses.shape[-2:])
-        F = model.sensor.frame_pose(frames).to(f64).reshape(P, T, 7).contiguous()
-        steps, keep = compiled_steps(model, frames, gamma.expand(batch + (T, nr)), P * T)
-        a = compiled_model_args(model)
-        m, E = a["m_i"] * a["m_j"], P * S
+        F = model.sensor.frame_pose(frames).to(f64).reshape(P, T, 7)
+        steps = compiled_steps(model, frames, gamma.expand(batch + (T, nr)), P * T)
+        a = compiled_model(model)
+        m_i, m_j = a.num_slots
+        m, E = m_i * m_j, P * S
         R = T * (nr + m)
         nominal, basis = model.parameterization.pose_basis()
-        nominal, basis = nominal.to(f64).contiguous(), basis.to(f64).contiguous()
-        xi = xi.to(f64).reshape(E, n).contiguous().clone()
-        new = xi.new_empty
-        res, cost, forces = new(E, R), new(E), new(E, T, 3 * m)
-        pred, gaps, normals = new(E, T, nr), new(E, T, m), new(E, T, m, 3)
-        conv, iters, done = (torch.empty(E, dtype=torch.int64) for _ in range(3))
-        J = new(E, R, n) if return_jacobian else None
-        max_step = None if self.max_step is None else self.max_step.to(f64).contiguous()
-        lower = None if self.lower is None else self.lower.to(f64).contiguous()
-        upper = None if self.upper is None else self.upper.to(f64).contiguous()
-        factors = factors.to(f64).contiguous()
         if target is not None:
-            target = target.to(f64).expand(batch).reshape(P).contiguous()
+            target = target.to(f64).expand(batch).reshape(P)
         prior_mean = prior_U = None
         if len(model.terms):  # one PriorTerm (torchgpe.backend)
             term = model.terms[0]
@@ -302,43 +290,25 @@ class GaussNewtonEstimator(nn.Module):
                 raise ValueError(f"the model's PriorTerm must have mean ({n},) and precision "
                                  f"({n}, {n}), got {tuple(term.mean.shape)} and "
                                  f"{tuple(term.sqrt_precision.shape)}")
-            prior_mean = term.mean.detach().to(f64).expand(P, n).contiguous()
-            prior_U = term.sqrt_precision.to(f64).contiguous()
-        def size(t):
-            return 0 if t is None else t.numel()
+            prior_mean = term.mean.detach().to(f64).expand(P, n)
+            prior_U = term.sqrt_precision.detach().to(f64)
 
-        options = _kernels.STRUCTS["tg_lm_options_t"](
-            num_parameters=n, nominal=nominal.data_ptr(), basis=basis.data_ptr(),
-            nominal_size=nominal.numel(), basis_size=basis.numel(),
-            max_iterations=self.max_iterations if max_iterations is None else max_iterations,
-            tol=self.tol, step_tol=self.step_tol,
-            damping=self.damping if damping is None else damping,
-            num_factors=factors.numel(), factors=factors.data_ptr(),
-            max_step=_ptr(max_step), lower=_ptr(lower), upper=_ptr(upper),
-            max_step_size=size(max_step), lower_size=size(lower), upper_size=size(upper),
-            drop_starts=int(self.drop_starts), prior_mean=_ptr(prior_mean),
-            prior_sqrt_precision=_ptr(prior_U), prior_mean_size=size(prior_mean),
-            prior_sqrt_precision_size=size(prior_U), target=_ptr(target),
-            target_size=size(target))
-        out = _kernels.STRUCTS["tg_lm_out_t"](*(_ptr(t) for t in (
-            res, cost, forces, pred, gaps, normals, J, conv, iters, done)))
-        _kernels.calls["lm_solve"] += 1
-        rc = _kernels.library().tg_lm_solve(ctypes.byref(a["struct"]), ctypes.byref(options),
-                                            P, S, T, F.data_ptr(), ctypes.byref(steps),
-                                            xi.data_ptr(), ctypes.byref(out))
-        if rc == _kernels.CONSTANTS["TG_LM_BAD_SIZE"]:
-            raise ValueError(
-                f"the compiled estimator's buffers disagree with its {n} parameters: "
-                f"nominal {size(nominal)}, basis {tuple(basis.shape)}, max_step "
-                f"{size(max_step)}, bounds {size(lower)} and {size(upper)}, prior mean "
-                f"{size(prior_mean)}, target {size(target)} (expected 7, (6, {n}), {n} or 0 "
-                f"each, {P * n} or 0, {P} or 0)")
-        if rc != 0:
-            raise MemoryError("the compiled estimator could not allocate its workspace")
+        def f(t):
+            return None if t is None else t.detach().to(f64)
+
+        options = LMOptions(
+            f(nominal), f(basis), self.max_iterations if max_iterations is None else
+            max_iterations, self.tol, self.step_tol, self.damping if damping is None else
+            damping, f(factors), f(self.max_step), f(self.lower), f(self.upper),
+            bool(self.drop_starts), prior_mean, prior_U, target)
+        xi, res, cost, forces, pred, gaps, normals, J, conv, iters, done = lm_solve(
+            a, steps, options, F, xi.to(f64).reshape(E, n), P, S, T, return_jacobian)
+        if not return_jacobian:
+            J = None
         lead = batch + (S,)
         out = compiled_output(model, res.reshape(lead + (R,)), forces.reshape(lead + (T, 3 * m)),
                               pred.reshape(lead + (T, nr)), gaps.reshape(lead + (T, m)),
-                              normals.reshape(lead + (T, a["m_i"], a["m_j"], 3)),
+                              normals.reshape(lead + (T, m_i, m_j, 3)),
                               conv.bool().reshape(lead))
         xi = xi.reshape(lead + (n,))
         if J is not None:

@@ -904,23 +904,6 @@ def _follow(culled: "ContactModel", live: "ContactModel") -> "ContactModel":
     return culled
 
 
-def _sources(model: ContactModel) -> list[torch.Tensor]:
-    """The tensors :func:`compiled_model_args` reads."""
-    tensors = [model.environment_pose, model.force_layer.friction]
-    if model.whitener is not None:
-        tensors.append(model.whitener)
-    for compound in (model.object_geometry, model.environment_geometry):
-        for pc in compound.pieces:
-            tensors += [pc.vertices, pc.p, pc.center]
-    return tensors
-
-
-def _numbers(model: ContactModel) -> tuple:
-    layer = model.force_layer
-    return (model.k1, model.k2, model.horizon, layer.regularization, layer.smoothing,
-            layer.max_iterations)
-
-
 def _same_values(saved: list[torch.Tensor], tensors: list[torch.Tensor]) -> bool:
     """Whether ``tensors`` hold exactly the values of the copies ``saved`` (a NaN never
     compares equal, so it is never taken for a hit)."""
@@ -928,87 +911,38 @@ def _same_values(saved: list[torch.Tensor], tensors: list[torch.Tensor]) -> bool
         torch.equal(a, b) for a, b in zip(saved, tensors))  # (False on another shape)
 
 
-#: model -> (copies of the source tensors, numbers, compiled arguments); weakly keyed, so
-#: that the ctypes objects in the arguments never reach a model's pickle or deep copy,
-#: and a copy starts without them
-_COMPILED_ARGS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
-
-
-def compiled_model_args(model: ContactModel) -> dict:
-    """The model's bodies, force layer and penalties as the compiled model takes them: the
-    ``tg_model_t`` structure of ``_ckernels.h`` under ``"struct"``, with the contiguous
-    float64 tensors it points into, remembered while the values they come from are
-    unchanged (an estimator calls the kernel once per estimate; a tracker, once per
-    sample).
-
-    The key is the values themselves (copies of every source tensor, compared at each
-    call), not the tensors' identity and version counters, which edits through ``.data``,
-    a numpy view or ``vector_to_parameters`` bypass, and which a deep copy can match."""
-    tensors, numbers = _sources(model), _numbers(model)
-    cached = _COMPILED_ARGS.get(model)
-    with torch.no_grad():
-        if cached is not None and cached[1] == numbers and _same_values(cached[0], tensors):
-            args = cached[2]
-        else:
-            args = _compiled_model_args(model)
-            _COMPILED_ARGS[model] = ([t.detach().clone() for t in tensors], numbers, args)
-    args["struct"].nthreads = torch.get_num_threads()  # the caller's, at each call
-    return args
-
-
-def _compiled_model_args(model: ContactModel) -> dict:
-    import ctypes
-
-    from .. import _kernels
+def compiled_model(model: ContactModel):
+    """The model's bodies, force layer and penalties as the compiled kernels take them
+    (:class:`torchgpe.ops.model.CompiledModel`), from its values at this call: an edit of
+    any body, buffer or setting is seen by the next call, whichever way it was made."""
     from .._validation import tolerance
     from ..contact.growth_distance import _params, _pieces
-    from ..ops._library import c_doubles
-    from ..forces._native import _EXACT_TAU, _WARM_BUDGET
-    from ..forces._pdip import TOLERANCES
+    from ..forces._native import _EXACT_TAU, _TOLERANCES, _WARM_BUDGET
+    from ..ops.model import CompiledModel
 
-    global _SOCP_TOLS
-    if _SOCP_TOLS is None:
-        _SOCP_TOLS = (ctypes.c_double * len(TOLERANCES))(*TOLERANCES)
     f64 = torch.float64
-    V_i, p_i, c_i, _ = _pieces("object_geometry", model.object_geometry)
-    V_j, p_j, c_j, _ = _pieces("environment_geometry", model.environment_geometry)
-    layer = model.force_layer
-    V_i, p_i, c_i, V_j, p_j, c_j = (t.detach().to(f64).contiguous()
-                                   for t in (V_i, p_i, c_i, V_j, p_j, c_j))
-    scale = max(float(V_i.abs().max()), float(V_j.abs().max()))
-    piece_map = model.piece_map
-    keep = dict(gd_params=c_doubles(tuple(_params(f64, 50, tolerance(f64, "residual")))),
-                V_i=V_i, p_i=p_i,
-                c_i=c_i, pose_j=model.environment_pose.to(f64).contiguous(), V_j=V_j, p_j=p_j,
-                c_j=c_j, piece_j=None if piece_map is None else piece_map.contiguous(),
-                whitener=None if model.whitener is None else model.whitener.to(f64).contiguous(),
-                cone_inverse=layer.cone_inverse().to(f64).contiguous())
-    struct = _kernels.STRUCTS["tg_model_t"](
-        gd_params=ctypes.addressof(keep["gd_params"]),
-        m_i=V_i.shape[0], n_i=V_i.shape[1], V_i=_ptr(V_i), p_i=_ptr(p_i), c_i=_ptr(c_i),
-        pose_j=_ptr(keep["pose_j"]),
-        m_j=V_j.shape[0] if piece_map is None else piece_map.shape[1], n_j=V_j.shape[1],
-        V_j=_ptr(V_j), p_j=_ptr(p_j), c_j=_ptr(c_j),
-        deg2=(tolerance(f64, "degenerate") * scale) ** 2, piece_j=_ptr(keep["piece_j"]),
-        num_readings=model.num_measurements, whitener=_ptr(keep["whitener"]),
-        cone_inverse=_ptr(keep["cone_inverse"]), regularization=layer.regularization,
-        smoothing=layer.smoothing, tau_rel=0.0 if layer.smoothing > 0 else _EXACT_TAU,
-        max_newton=layer.max_iterations, warm_budget=_WARM_BUDGET,
-        socp_tols=ctypes.addressof(_SOCP_TOLS), k1=model.k1, k2=model.k2,
-        horizon=model.horizon)
-    return dict(keep, struct=struct, m_i=V_i.shape[0], m_j=struct.m_j)
-
-
-def _ptr(t):
-    return None if t is None else t.data_ptr()
+    with torch.no_grad():
+        V_i, p_i, c_i, _ = _pieces("object_geometry", model.object_geometry)
+        V_j, p_j, c_j, _ = _pieces("environment_geometry", model.environment_geometry)
+        V_i, p_i, c_i, V_j, p_j, c_j = (t.detach().to(f64)
+                                       for t in (V_i, p_i, c_i, V_j, p_j, c_j))
+        scale = torch.maximum(V_i.abs().amax(), V_j.abs().amax())
+        layer = model.force_layer
+        return CompiledModel(
+            V_i, p_i, c_i, model.environment_pose.to(f64), V_j, p_j, c_j, model.piece_map,
+            None if model.whitener is None else model.whitener.to(f64),
+            layer.cone_inverse().detach().to(f64), model.num_measurements,
+            float((tolerance(f64, "degenerate") * scale) ** 2), layer.regularization,
+            layer.smoothing, 0.0 if layer.smoothing > 0 else _EXACT_TAU, layer.max_iterations,
+            _WARM_BUDGET, model.k1, model.k2, model.horizon,
+            _params(f64, 50, tolerance(f64, "residual")), _TOLERANCES)
 
 
 def compiled_steps(model: ContactModel, frames: torch.Tensor, gamma: torch.Tensor, N: int):
-    """The ``tg_steps_t`` of ``N`` steps of data ``frames (..., d)``, ``gamma (..., n)``
-    (both expanded to the same leading shape): the sensor's wrench pose, readout and
-    feature pose (:meth:`readout` of the built-in sensors), with the tensors it points
-    into."""
-    from .. import _kernels
+    """The :class:`torchgpe.ops.model.Steps` of ``N`` steps of data ``frames (..., d)``,
+    ``gamma (..., n)`` (both expanded to the same leading shape): the sensor's wrench
+    pose, readout and feature pose (its :meth:`~torchgpe.estimation.WrenchReadout.readout`)."""
+    from ..ops.model import Steps
 
     f64 = torch.float64
     n = model.num_measurements
@@ -1020,22 +954,19 @@ def compiled_steps(model: ContactModel, frames: torch.Tensor, gamma: torch.Tenso
             raise ValueError(f"the sensor's {name} has shape {tuple(t.shape)}, expected "
                              f"{tuple(lead) + tail} ({n} readings per step, steps "
                              f"{tuple(lead)})")
-    keep = [S.reshape(N, 7).to(f64).contiguous(), None if A is None else
-            A.reshape(N, n, 6).to(f64).contiguous(), None if Phi is None else
-            Phi.reshape(N, 7).to(f64).contiguous(), gamma.reshape(N, n).to(f64).contiguous()]
-    struct = _kernels.STRUCTS["tg_steps_t"](*(_ptr(t) for t in keep))
-    return struct, keep
+    return Steps(S.reshape(N, 7).to(f64), None if A is None else A.reshape(N, n, 6).to(f64),
+                 None if Phi is None else Phi.reshape(N, 7).to(f64),
+                 gamma.reshape(N, n).to(f64))
 
 
 def _compiled_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_normal,
                         initial_forces):
     """:meth:`ContactModel.linearize` from the object poses ``X (..., T, 7)`` and their
-    tangents ``dX (..., T, k, 7)`` in one call of the compiled model."""
-    import ctypes
-
-    from .. import _kernels
+    tangents ``dX (..., T, k, 7)`` in one call of the compiled model
+    (``torchgpe::model_linearize``)."""
     from ..contact.growth_distance import _initial_normals
     from ..forces._native import ForceSolveError
+    from ..ops.model import model_linearize
 
     f64 = torch.float64
     lt = X.shape[:-1]  # (..., T)
@@ -1044,33 +975,20 @@ def _compiled_linearize(model: ContactModel, X, dX, frame_poses, gamma, initial_
     for d in lead:
         E *= d
     N = E * T
-    a = compiled_model_args(model)
-    m_i, m_j = a["m_i"], a["m_j"]
+    a = compiled_model(model)
+    m_i, m_j = a.num_slots
     m, n = m_i * m_j, model.num_measurements
     x0 = None
     if initial_normal is not None:
-        x0 = _initial_normals(initial_normal, lt + (m_i, m_j), N * m, f64).contiguous()
+        x0 = _initial_normals(initial_normal, lt + (m_i, m_j), N * m, f64)
     frames = frame_poses.expand(lt + frame_poses.shape[-1:])
-    steps, keep = compiled_steps(model, frames, gamma.expand(lt + (n,)), N)
+    steps = compiled_steps(model, frames, gamma.expand(lt + (n,)), N)
     f0 = None
     if initial_forces is not None:
-        f0 = initial_forces.expand(lt + (3 * m,)).reshape(N, 3 * m).to(f64).contiguous()
-    X = X.reshape(N, 7).contiguous()
-    dX = dX.reshape(N, k, 7).contiguous()
+        f0 = initial_forces.expand(lt + (3 * m,)).reshape(N, 3 * m).to(f64)
+    residual, J, forces, pred, gaps, normals, gd_status, f_status = model_linearize(
+        a, steps, X.reshape(N, 7), dX.reshape(N, k, 7), x0, f0, E, T)
     R = T * (n + m)
-    new = X.new_empty
-    residual, J = new(E, R), new(E, R, k)
-    forces, pred, gaps, normals = new(N, 3 * m), new(N, n), new(N, m), new(N * m, 3)
-    gd_status = torch.empty(N * m, dtype=torch.int64)
-    f_status = torch.empty(N, dtype=torch.int64)
-    out = _kernels.STRUCTS["tg_model_out_t"](*(t.data_ptr() for t in (
-        residual, J, forces, pred, gaps, normals, gd_status, f_status)))
-    _kernels.calls["model_linearize"] += 1
-    rc = _kernels.library().tg_model_linearize(
-        ctypes.byref(a["struct"]), E, T, k, X.data_ptr(), dX.data_ptr(), _ptr(x0),
-        ctypes.byref(steps), _ptr(f0), ctypes.byref(out))
-    if rc < 0:
-        raise MemoryError("the compiled model could not allocate its workspace")
     f_ok = f_status == int(SolverStatus.CONVERGED)
     if layer_raises(model) and not bool(f_ok.all()):
         raise ForceSolveError(f"the native force solve did not converge (or its sensitivity "
@@ -1096,5 +1014,3 @@ def compiled_output(model, residual, forces, pred, gaps, normals, conv) -> Model
     return ModelOutput(residual, 0.5 * (residual * residual).sum(-1), forces, pred, gaps,
                        normals, conv)
 
-
-_SOCP_TOLS = None

@@ -23,12 +23,14 @@ op                                 what it computes
                                    the implicit tangents along pose directions
 ``torchgpe::socp_solve``           the contact-force SOCP's central point (eq. 10)
 ``torchgpe::socp_sensitivity``     the SOCP's implicit sensitivity solve
+``torchgpe::model_linearize``      a contact model's residuals and Jacobian (eq. 11)
+``torchgpe::lm_solve``             a whole Levenberg-Marquardt estimate
 =================================  ===================================================
 """
 
 from __future__ import annotations
 
-from . import forces, growth_distance
+from . import forces, growth_distance, model
 from ._library import OPS, kernels_available
 
-__all__ = ["OPS", "forces", "growth_distance", "kernels_available"]
+__all__ = ["OPS", "forces", "growth_distance", "kernels_available", "model"]
