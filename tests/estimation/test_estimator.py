@@ -363,10 +363,10 @@ def test_laplace_covariance_is_s2_inverse_fisher_of_the_reference_jacobian(probl
 
 
 
-def test_the_compiled_model_reads_the_model_at_each_call():
-    """The compiled kernels' model is built from the model's values at each call: an
-    in-place edit of a body (an optimizer step), a new k1 and a buffer replaced by a new
-    tensor are all seen, and the compiled residuals stay the PyTorch path's."""
+def test_the_compiled_model_follows_the_model():
+    """The compiled kernels' model is remembered while the model is unchanged, and built
+    again when a body changes in place (an optimizer step), k1 does or a buffer is
+    replaced by a new tensor; the compiled residuals stay the PyTorch path's."""
     from torchgpe.estimation.model import compiled_model
 
     spec, model, fp, gamma = reference_problem()
@@ -386,6 +386,7 @@ def test_the_compiled_model_reads_the_model_at_each_call():
 
     agree()
     a = compiled_model(model)
+    assert compiled_model(model) is a
     with torch.no_grad():
         model.object_geometry.pieces[0].vertices.mul_(1.01)
     torch.testing.assert_close(compiled_model(model).V_i, 1.01 * a.V_i)

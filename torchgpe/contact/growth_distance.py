@@ -336,6 +336,17 @@ def _check_vertices(name: str, V: torch.Tensor) -> None:
                          "(its vertices collapsed or moved off the centre; re-centre the body)")
 
 
+def _valid_pieces(V: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """A bool tensor: every check of :func:`_pieces` passes for the stacked pieces ``V
+    (m, n, 3)``, ``p (m,)`` (finite ``p > 2``, finite vertices, the centre inside every
+    piece), in one reduction; :func:`_pieces` names what failed."""
+    key = (V.dtype, V.device)
+    if key not in _DIRECTIONS:
+        _check_vertices("geometry", V[:1])  # (fills the directions)
+    finite = torch.isfinite(V).all() & (torch.isfinite(p) & (p > 2)).all()
+    return finite & ((V @ _DIRECTIONS[key]).amax(-2) > 0).all()
+
+
 def _check_pose(name: str, pose, ref: torch.Tensor) -> torch.Tensor:
     check_float_tensor(name, pose, last_dims=(7,))
     check_same_dtype_device("the geometry", ref, **{name: pose})

@@ -911,27 +911,75 @@ def _same_values(saved: list[torch.Tensor], tensors: list[torch.Tensor]) -> bool
         torch.equal(a, b) for a, b in zip(saved, tensors))  # (False on another shape)
 
 
+def _sources(model: ContactModel) -> list[torch.Tensor]:
+    """The tensors :func:`compiled_model` reads."""
+    tensors = [model.environment_pose, model.force_layer.friction]
+    if model.whitener is not None:
+        tensors.append(model.whitener)
+    if model.piece_map is not None:
+        tensors.append(model.piece_map)
+    for compound in (model.object_geometry, model.environment_geometry):
+        for pc in compound.pieces:
+            tensors += [pc.vertices, pc.p, pc.center]
+    return tensors
+
+
+def _numbers(model: ContactModel) -> tuple:
+    layer = model.force_layer
+    return (model.k1, model.k2, model.horizon, layer.regularization, layer.smoothing,
+            layer.max_iterations, model.num_measurements)
+
+
+#: model -> (copies of the source tensors, numbers, CompiledModel); weakly keyed, so that
+#: nothing of it reaches a model's pickle or deep copy
+_COMPILED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
 def compiled_model(model: ContactModel):
     """The model's bodies, force layer and penalties as the compiled kernels take them
-    (:class:`torchgpe.ops.model.CompiledModel`), from its values at this call: an edit of
-    any body, buffer or setting is seen by the next call, whichever way it was made."""
+    (:class:`torchgpe.ops.model.CompiledModel`: float64 tensors and named settings).
+
+    Remembered while the values it comes from are unchanged: building it (the pieces
+    stacked, checked and converted) costs about four times comparing them. The key is
+    the values themselves (copies of every source tensor, compared at each call), not the
+    tensors' identity and version counters, which edits through ``.data``, a numpy view
+    or ``vector_to_parameters`` bypass, and which a deep copy can match."""
+    tensors, numbers = _sources(model), _numbers(model)
+    cached = _COMPILED.get(model)
+    with torch.no_grad():
+        if cached is not None and cached[1] == numbers and _same_values(cached[0], tensors):
+            return cached[2]
+        built = _build_compiled_model(model)
+        _COMPILED[model] = ([t.detach().clone() for t in tensors], numbers, built)
+    return built
+
+
+def _build_compiled_model(model: ContactModel):
     from .._validation import tolerance
-    from ..contact.growth_distance import _params, _pieces
+    from ..contact.growth_distance import _params, _pieces, _valid_pieces
     from ..forces._native import _EXACT_TAU, _TOLERANCES, _WARM_BUDGET
     from ..ops.model import CompiledModel
 
     f64 = torch.float64
+    layer = model.force_layer
     with torch.no_grad():
-        V_i, p_i, c_i, _ = _pieces("object_geometry", model.object_geometry)
-        V_j, p_j, c_j, _ = _pieces("environment_geometry", model.environment_geometry)
-        V_i, p_i, c_i, V_j, p_j, c_j = (t.detach().to(f64)
-                                       for t in (V_i, p_i, c_i, V_j, p_j, c_j))
+        V_i, p_i, c_i = (t.detach().to(f64) for t in model.object_geometry.stacked())
+        V_j, p_j, c_j = (t.detach().to(f64) for t in model.environment_geometry.stacked())
+        mu = layer.friction.detach()
+        ok = _valid_pieces(V_i, p_i) & _valid_pieces(V_j, p_j) & (
+            torch.isfinite(mu) & (mu > 0)).all()
+        if not bool(ok):  # (one check of all; the same checks again name what failed)
+            _pieces("object_geometry", model.object_geometry)
+            _pieces("environment_geometry", model.environment_geometry)
+            layer.cone_scale()
+        mu = mu.to(f64).reshape(-1, 1)
+        cone_inverse = torch.cat((1.0 / mu, torch.ones_like(mu), torch.ones_like(mu)),
+                                 -1).reshape(-1)  # (the force layer's cone_inverse)
         scale = torch.maximum(V_i.abs().amax(), V_j.abs().amax())
-        layer = model.force_layer
         return CompiledModel(
             V_i, p_i, c_i, model.environment_pose.to(f64), V_j, p_j, c_j, model.piece_map,
             None if model.whitener is None else model.whitener.to(f64),
-            layer.cone_inverse().detach().to(f64), model.num_measurements,
+            cone_inverse, model.num_measurements,
             float((tolerance(f64, "degenerate") * scale) ** 2), layer.regularization,
             layer.smoothing, 0.0 if layer.smoothing > 0 else _EXACT_TAU, layer.max_iterations,
             _WARM_BUDGET, model.k1, model.k2, model.horizon,
