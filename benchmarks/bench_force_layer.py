@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from _results import write_results
+from torchgpe import _kernels
 from torchgpe.forces import ContactForceLayer
 from torchgpe.forces import _native as _ckernel
 
@@ -80,7 +81,7 @@ def main():
             res = {}
             for solver in ("native", "native-pytorch", "MOREAU", "DIFFCP"):
                 layer = ContactForceLayer(m, 18, 0.5, solver=solver.split("-")[0])
-                path = (mock.patch.object(_ckernel, "kernel_available", lambda: False)
+                path = (mock.patch.object(_kernels, "available", lambda: False)
                         if solver == "native-pytorch" else contextlib.nullcontext())
                 with path:
                     res[solver] = time_fb(layer, P, gamma, w, args.min_time)

@@ -375,7 +375,8 @@ def test_the_compiled_model_follows_the_model():
         before = _kernels.calls["model_linearize"]
         with torch.no_grad():
             compiled = model(XI_TRUE[0], fp, gamma).residual
-        assert _kernels.calls["model_linearize"] == before + 1
+        if _kernels.available():  # (without the kernels both runs take PyTorch)
+            assert _kernels.calls["model_linearize"] == before + 1
         model.backend = "torch"
         try:
             with torch.no_grad():

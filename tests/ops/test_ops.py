@@ -144,6 +144,31 @@ def test_model_ops_contract():
                               (*a, *steps, *options, fp.unsqueeze(0), xi, 1, 2, T, jacobian))
 
 
+def test_the_socp_ops_run_their_pytorch_twins_without_kernels(monkeypatch):
+    """Off the CPU, or on a CPU without the compiled kernels, the force ops run their
+    PyTorch twins (registered by forces/_native.py): the same outputs as the twin itself,
+    and (with the kernels) as the C kernel to the solvers' tolerance."""
+    from torchgpe.forces._native import sensitivity_solve
+    from torchgpe.forces._pdip import pdip_solve
+    from torchgpe.ops._library import twin
+
+    Q, c, tau = _socp()
+    args = (Q, c, tau, 0.0, None, 50, 8, _TOLERANCES)
+    assert twin("torchgpe::socp_solve") is not None
+    with_kernels = torch.ops.torchgpe.socp_solve(*args) if _kernels.available() else None
+    monkeypatch.setattr(_kernels, "available", lambda: False)
+    before = _kernels.calls["socp_solve"]
+    g, z, tau_used, iters, status = torch.ops.torchgpe.socp_solve(*args)
+    assert _kernels.calls["socp_solve"] == before  # not the kernel
+    reference = pdip_solve(Q, c, tau, 0.0, None, max_iter=50, warm_budget=8)
+    for a, b in zip((g, z, tau_used, iters, status), reference):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    u = torch.ops.torchgpe.socp_sensitivity(Q, g, z, tau_used, c)
+    torch.testing.assert_close(u, sensitivity_solve(Q, g, z, tau_used, c)[0], rtol=0, atol=0)
+    if with_kernels is not None:
+        torch.testing.assert_close(g, with_kernels[0], rtol=1e-8, atol=1e-10)
+
+
 def _one_graph(fn, *args):
     """``fn`` compiled with fullgraph=True (which raises at a graph break): its values and
     input gradients against eager's, and the graph breaks ``torch._dynamo.explain``

@@ -51,10 +51,19 @@ def kernel_available() -> bool:
 
 def kernel_solve(Q, c, tau, tau_rel: float = 0.0, initial=None, *, max_iter: int,
                  warm_budget: int):
-    """The central point on the compiled kernel (``torchgpe::socp_solve``), with the
-    signature of its PyTorch twin :func:`~torchgpe.forces._pdip.pdip_solve`."""
+    """The central point by the op ``torchgpe::socp_solve`` (the compiled kernel on the
+    CPU), with the signature of its PyTorch twin :func:`~torchgpe.forces._pdip.pdip_solve`."""
     return ops.forces.socp_solve(Q, c, tau, tau_rel, initial, max_iter=max_iter,
-                          warm_budget=warm_budget, tolerances=_TOLERANCES)
+                                 warm_budget=warm_budget, tolerances=_TOLERANCES)
+
+
+def _socp_solve_twin(Q, c, tau, tau_rel, initial, max_iter, warm_budget, tolerances):
+    return pdip_solve(Q, c, tau, tau_rel, initial, max_iter=max_iter, warm_budget=warm_budget)
+
+
+def _socp_sensitivity_twin(Q, g, z, tau, rhs):
+    u, singular = sensitivity_solve(Q, g, z, tau, rhs)
+    return torch.where(singular.unsqueeze(-1), torch.full_like(u, float("nan")), u)
 
 
 class ForceSolveError(RuntimeError):
@@ -111,12 +120,12 @@ def _wrapped(t) -> bool:
 
 
 def _sensitivity(Q, g, z, tau, rhs):
-    """:func:`sensitivity_solve` (by the compiled kernel on CPU); both paths raise on a
-    singular system rather than hand back NaN derivatives."""
-    if g.device.type == "cpu" and kernel_available() and (
-            torch.compiler.is_compiling() or not any(_wrapped(t) for t in (Q, g, z, tau, rhs))):
+    """:func:`sensitivity_solve` by the op ``torchgpe::socp_sensitivity`` (the compiled
+    kernel on the CPU, else the twin); both raise on a singular system rather than hand
+    back NaN derivatives."""
+    if torch.compiler.is_compiling() or not any(_wrapped(t) for t in (Q, g, z, tau, rhs)):
         u = ops.forces.socp_sensitivity(Q.detach(), g.detach(), z.detach(), tau.detach(),
-                                 rhs.detach())
+                                        rhs.detach())
         singular = ~torch.isfinite(u).all(-1)
     else:  # (under vmap / jacrev / jacfwd the PyTorch twin: the kernel needs plain memory)
         u, singular = sensitivity_solve(Q, g, z, tau, rhs)
@@ -130,10 +139,10 @@ def _sensitivity(Q, g, z, tau, rhs):
 def _solve(Q, c, smoothing, max_newton, initial):
     """(g, status, iterations, z, tau): one central point, for f and the derivatives;
     ``status`` a (B,) int64 :class:`~torchgpe.SolverStatus`."""
-    solve = kernel_solve if Q.device.type == "cpu" and kernel_available() else pdip_solve
-    tau = torch.full_like(c[:, 0], smoothing)
-    g, z, tau, it, status = solve(Q, c, tau, 0.0 if smoothing > 0 else _EXACT_TAU, initial,
-                                  max_iter=max_newton, warm_budget=_WARM_BUDGET)
+    tau = torch.full_like(c[:, 0], smoothing)  # (the op: C on the CPU, else the twin)
+    g, z, tau, it, status = kernel_solve(Q, c, tau, 0.0 if smoothing > 0 else _EXACT_TAU,
+                                         initial, max_iter=max_newton,
+                                         warm_budget=_WARM_BUDGET)
     return g, status, it, z, tau
 
 
@@ -259,3 +268,8 @@ def native_forces(*args):
     if torch.compiler.is_compiling():
         return _TracedNativeForces.apply(*args)
     return NativeForces.apply(*args)
+
+
+# the PyTorch twins: the ops' implementations off the CPU, and on it without the kernels
+ops.register_twin("torchgpe::socp_solve", _socp_solve_twin)
+ops.register_twin("torchgpe::socp_sensitivity", _socp_sensitivity_twin)

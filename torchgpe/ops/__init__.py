@@ -31,6 +31,6 @@ op                                 what it computes
 from __future__ import annotations
 
 from . import forces, growth_distance, model
-from ._library import OPS, kernels_available
+from ._library import OPS, kernels_available, register_twin
 
-__all__ = ["OPS", "forces", "growth_distance", "kernels_available", "model"]
+__all__ = ["OPS", "forces", "growth_distance", "kernels_available", "model", "register_twin"]

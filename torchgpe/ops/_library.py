@@ -8,13 +8,15 @@ import torch
 
 from .. import _kernels
 
-__all__ = ["LIB", "OPS", "define", "eager", "kernels_available", "c_doubles", "ptr"]
+__all__ = ["LIB", "OPS", "define", "eager", "kernels_available", "c_doubles", "ptr",
+           "register_twin", "twin"]
 
 #: the namespace every op is defined in (``torch.ops.torchgpe``)
 LIB = torch.library.Library("torchgpe", "DEF")
 #: the qualified names of the ops defined so far, in order
 OPS: list[str] = []
 _DOUBLES: dict = {}
+_TWINS: dict = {}
 
 
 def define(schema: str) -> str:
@@ -23,6 +25,20 @@ def define(schema: str) -> str:
     name = "torchgpe::" + schema.split("(", 1)[0]
     OPS.append(name)
     return name
+
+
+def register_twin(qualname: str, fn) -> None:
+    """Register ``fn``, the PyTorch twin of the op ``qualname`` (same arguments, same
+    outputs), as the op's implementation on every device but the CPU
+    (``CompositeExplicitAutograd``), and as the CPU's where the compiled kernels are not
+    available. The domain module that holds the twin registers it."""
+    _TWINS[qualname] = fn
+    LIB.impl(qualname.split("::")[1], fn, "CompositeExplicitAutograd")
+
+
+def twin(qualname: str):
+    """The registered PyTorch twin of ``qualname``, or None."""
+    return _TWINS.get(qualname)
 
 
 @torch.compiler.assume_constant_result

@@ -12,6 +12,10 @@ used (B,), and int64 iteration counts and :class:`~torchgpe.SolverStatus` codes 
 ``socp_sensitivity(Q, g, z, tau, rhs)`` solves ``H u = rhs`` with ``H = Q + tau hess
 phi(g)`` at a central point, through the well-conditioned augmented system; ``u`` is NaN
 where that system is singular. Both take float64 tensors.
+
+On the CPU both run the C kernel; on any other device (and on a CPU without the compiled
+kernels) their PyTorch twins, which ``forces/_native.py`` registers
+(:func:`~torchgpe.ops._library.register_twin`): the dispatcher chooses.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from __future__ import annotations
 import torch
 
 from .. import _kernels
-from ._library import c_doubles, define, eager, ptr
+from ._library import c_doubles, define, eager, ptr, twin
 
 __all__ = ["socp_sensitivity", "socp_solve"]
 
@@ -37,6 +41,8 @@ def _solve_outputs(c, tau):
 
 
 def _socp_solve_cpu(Q, c, tau, tau_rel, initial, max_iter, warm_budget, tolerances):
+    if not _kernels.available():  # no compiled kernels: the PyTorch twin
+        return twin(SOCP_SOLVE)(Q, c, tau, tau_rel, initial, max_iter, warm_budget, tolerances)
     B, n = c.shape
     Q, c, tau = Q.contiguous(), c.contiguous(), tau.contiguous()
     initial = None if initial is None else initial.contiguous()
@@ -60,6 +66,8 @@ def _socp_solve_fake(Q, c, tau, tau_rel, initial, max_iter, warm_budget, toleran
 
 
 def _socp_sensitivity_cpu(Q, g, z, tau, rhs):
+    if not _kernels.available():  # no compiled kernels: the PyTorch twin
+        return twin(SOCP_SENSITIVITY)(Q, g, z, tau, rhs)
     B, n = g.shape
     Q, g, z, tau, rhs = (t.contiguous() for t in (Q, g, z, tau, rhs))
     u = torch.empty_like(rhs)
