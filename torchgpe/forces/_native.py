@@ -120,14 +120,16 @@ def _wrapped(t) -> bool:
 
 
 def _sensitivity(Q, g, z, tau, rhs):
-    """:func:`sensitivity_solve` by the op ``torchgpe::socp_sensitivity`` (the compiled
-    kernel on the CPU, else the twin); both raise on a singular system rather than hand
-    back NaN derivatives."""
-    if torch.compiler.is_compiling() or not any(_wrapped(t) for t in (Q, g, z, tau, rhs)):
+    """:func:`sensitivity_solve` by the op ``torchgpe::socp_sensitivity`` on the CPU (its
+    compiled kernel, or its twin without the kernels); both raise on a singular system
+    rather than hand back NaN derivatives."""
+    if g.device.type == "cpu" and (torch.compiler.is_compiling() or not any(
+            _wrapped(t) for t in (Q, g, z, tau, rhs))):
         u = ops.forces.socp_sensitivity(Q.detach(), g.detach(), z.detach(), tau.detach(),
                                         rhs.detach())
         singular = ~torch.isfinite(u).all(-1)
-    else:  # (under vmap / jacrev / jacfwd the PyTorch twin: the kernel needs plain memory)
+    else:  # (other devices and vmap / jacrev / jacfwd: the twin itself, which autograd
+        # records, so that a backward differentiated again stays exact there)
         u, singular = sensitivity_solve(Q, g, z, tau, rhs)
     if not all_true(~singular):
         raise ForceSolveError(
