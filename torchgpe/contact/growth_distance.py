@@ -336,17 +336,6 @@ def _check_vertices(name: str, V: torch.Tensor) -> None:
                          "(its vertices collapsed or moved off the centre; re-centre the body)")
 
 
-def _valid_pieces(V: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """A bool tensor: every check of :func:`_pieces` passes for the stacked pieces ``V
-    (m, n, 3)``, ``p (m,)`` (finite ``p > 2``, finite vertices, the centre inside every
-    piece), in one reduction; :func:`_pieces` names what failed."""
-    key = (V.dtype, V.device)
-    if key not in _DIRECTIONS:
-        _check_vertices("geometry", V[:1])  # (fills the directions)
-    finite = torch.isfinite(V).all() & (torch.isfinite(p) & (p > 2)).all()
-    return finite & ((V @ _DIRECTIONS[key]).amax(-2) > 0).all()
-
-
 def _check_pose(name: str, pose, ref: torch.Tensor) -> torch.Tensor:
     check_float_tensor(name, pose, last_dims=(7,))
     check_same_dtype_device("the geometry", ref, **{name: pose})
@@ -605,7 +594,7 @@ def _differentiable_backward(ctx, inputs, consts, g_vectors, g_scalars, needs):
     """The backward of :class:`_PairsFunction` as a differentiable function: the general path's
     autograd graph, differentiated with ``create_graph``."""
     X, Xj, V_i, p_i, V_j, p_j = inputs
-    o_i, c_i, o_j, c_j, x0 = consts
+    raw_i, c_i, raw_j, c_j, x0 = consts
     max_iterations, tol = int(ctx.params[11]), float(ctx.params[0])
 
     def body(V, raw, p, c):
@@ -619,7 +608,7 @@ def _differentiable_backward(ctx, inputs, consts, g_vectors, g_scalars, needs):
     def posed(X):
         return X.reshape(batch + (7,)) if X.shape[0] > 1 or not batch else X.reshape(7)
 
-    r = _general(body(V_i, o_i, p_i, c_i), posed(X), body(V_j, o_j, p_j, c_j), posed(Xj),
+    r = _general(body(V_i, raw_i, p_i, c_i), posed(X), body(V_j, raw_j, p_j, c_j), posed(Xj),
                  max_iterations, tol, None if x0 is None else x0.reshape(shape + (3,)))
     outs = (r.sigma, r.normal, r.point, r.witness_i, r.witness_j)
     cots = (None if g_scalars is None else g_scalars[0],
@@ -633,11 +622,12 @@ def _differentiable_backward(ctx, inputs, consts, g_vectors, g_scalars, needs):
             for t, g, need in zip(inputs, grads, needs)]
 
 
-def _params(dtype, max_iterations: int, tol: float) -> list:
-    """The solver's constants for the ops (``kernel_params``), one list per setting."""
+def _params(dtype, max_iterations: int, tol: float) -> tuple:
+    """The solver's constants for the ops (``kernel_params``), one tuple per setting."""
     key = (dtype, int(max_iterations), float(tol), _solver.KERNEL_LANES)
     if key not in _PARAMS:
-        _PARAMS[key] = [float(v) for v in kernel_params(dtype, int(max_iterations), float(tol))]
+        _PARAMS[key] = tuple(float(v) for v in kernel_params(dtype, int(max_iterations),
+                                                             float(tol)))
     return _PARAMS[key]
 
 
@@ -662,11 +652,11 @@ def _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_norm
             pose_i.ndim == 0 or pose_j.ndim == 0 or pose_i.shape[-1] != 7 or \
             pose_j.shape[-1] != 7:
         return None
-    raw_i, raw_j = _raw_body(geom_i), _raw_body(geom_j)
-    if raw_i is None or raw_j is None:
+    body_i, body_j = _raw_body(geom_i), _raw_body(geom_j)
+    if body_i is None or body_j is None:
         return None
-    V_i, o_i, p_i, c_i, m_i, comp_i = raw_i
-    V_j, o_j, p_j, c_j, m_j, comp_j = raw_j
+    V_i, raw_i, p_i, c_i, m_i, comp_i = body_i
+    V_j, raw_j, p_j, c_j, m_j, comp_j = body_j
     if not _kernel_applies((V_i, V_j, pose_i, pose_j, p_i, p_j)):
         return None
     if not (isinstance(max_iterations, int) and max_iterations >= 1) or \
@@ -690,7 +680,7 @@ def _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_norm
     x0 = None
     if initial_normal is not None:
         x0 = _initial_normals(initial_normal, out_shape, Bo * m_i * m_j, dtype)
-    args = (X, Xj, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, list(out_shape),
+    args = (X, Xj, V_i, raw_i, p_i, c_i, V_j, raw_j, p_j, c_j, x0, list(out_shape),
             tolerance(dtype, "degenerate"), _params(dtype, max_iterations, tol))
     try:
         if torch.is_grad_enabled() and (X.requires_grad or Xj.requires_grad or

@@ -940,7 +940,7 @@ def compiled_model(model: ContactModel):
     (:class:`torchgpe.ops.model.CompiledModel`: float64 tensors and named settings).
 
     Remembered while the values it comes from are unchanged: building it (the pieces
-    stacked, checked and converted) costs about four times comparing them. The key is
+    stacked, checked and converted) costs about ten times comparing them. The key is
     the values themselves (copies of every source tensor, compared at each call), not the
     tensors' identity and version counters, which edits through ``.data``, a numpy view
     or ``vector_to_parameters`` bypass, and which a deep copy can match."""
@@ -956,30 +956,22 @@ def compiled_model(model: ContactModel):
 
 def _build_compiled_model(model: ContactModel):
     from .._validation import tolerance
-    from ..contact.growth_distance import _params, _pieces, _valid_pieces
+    from ..contact.growth_distance import _params, _pieces
     from ..forces._native import _EXACT_TAU, _TOLERANCES, _WARM_BUDGET
     from ..ops.model import CompiledModel
 
     f64 = torch.float64
     layer = model.force_layer
-    with torch.no_grad():
-        V_i, p_i, c_i = (t.detach().to(f64) for t in model.object_geometry.stacked())
-        V_j, p_j, c_j = (t.detach().to(f64) for t in model.environment_geometry.stacked())
-        mu = layer.friction.detach()
-        ok = _valid_pieces(V_i, p_i) & _valid_pieces(V_j, p_j) & (
-            torch.isfinite(mu) & (mu > 0)).all()
-        if not bool(ok):  # (one check of all; the same checks again name what failed)
-            _pieces("object_geometry", model.object_geometry)
-            _pieces("environment_geometry", model.environment_geometry)
-            layer.cone_scale()
-        mu = mu.to(f64).reshape(-1, 1)
-        cone_inverse = torch.cat((1.0 / mu, torch.ones_like(mu), torch.ones_like(mu)),
-                                 -1).reshape(-1)  # (the force layer's cone_inverse)
+    with torch.no_grad():  # (the bodies' and the friction's checks, with their messages)
+        V_i, p_i, c_i, _ = _pieces("object_geometry", model.object_geometry)
+        V_j, p_j, c_j, _ = _pieces("environment_geometry", model.environment_geometry)
+        V_i, p_i, c_i, V_j, p_j, c_j = (t.detach().to(f64)
+                                       for t in (V_i, p_i, c_i, V_j, p_j, c_j))
         scale = torch.maximum(V_i.abs().amax(), V_j.abs().amax())
         return CompiledModel(
             V_i, p_i, c_i, model.environment_pose.to(f64), V_j, p_j, c_j, model.piece_map,
             None if model.whitener is None else model.whitener.to(f64),
-            cone_inverse, model.num_measurements,
+            layer.cone_inverse().to(f64), model.num_measurements,
             float((tolerance(f64, "degenerate") * scale) ** 2), layer.regularization,
             layer.smoothing, 0.0 if layer.smoothing > 0 else _EXACT_TAU, layer.max_iterations,
             _WARM_BUDGET, model.k1, model.k2, model.horizon,

@@ -146,18 +146,29 @@ def _steps_struct(steps: Steps):
     return _kernels.STRUCTS["tg_steps_t"](*(ptr(t) for t in keep)), keep
 
 
-def _linearize_outputs(V_i, c_j, piece_j, readings, X, dX, E, T):
-    m = V_i.shape[0] * (c_j.shape[0] if piece_j is None else piece_j.shape[1])
-    n, N, k = readings.shape[-1], X.shape[0], dX.shape[1]
-    R, new = T * (n + m), X.new_empty
+def _sizes(model: CompiledModel, steps: Steps, T: int) -> tuple:
+    """``(m, n, R)``: contact slots, readings per step, residual rows of ``T`` steps."""
+    m_i, m_j = model.num_slots
+    m, n = m_i * m_j, steps.readings.shape[-1]
+    return m, n, T * (n + m)
+
+
+def _linearize_args(args):
+    """The schema's flat arguments of :data:`MODEL_LINEARIZE` as ``(model, steps, X, dX,
+    x0, f0, E, T)``."""
+    return (CompiledModel(*args[:22]), Steps(*args[22:26])) + tuple(args[26:])
+
+
+def _linearize_outputs(model, steps, X, dX, x0, f0, E, T):
+    m, n, R = _sizes(model, steps, T)
+    N, k, new = X.shape[0], dX.shape[1], X.new_empty
     return (new(E, R), new(E, R, k), new(N, 3 * m), new(N, n), new(N, m), new(N * m, 3),
             new(N * m, dtype=torch.int64), new(N, dtype=torch.int64))
 
 
 def _model_linearize_cpu(*args):
-    model, steps = CompiledModel(*args[:22]), Steps(*args[22:26])
-    X, dX, x0, f0, E, T = args[26:]
-    outs = _linearize_outputs(model.V_i, model.c_j, model.piece_j, steps.readings, X, dX, E, T)
+    model, steps, X, dX, x0, f0, E, T = _linearize_args(args)
+    outs = _linearize_outputs(model, steps, X, dX, x0, f0, E, T)
     m_struct, _k1 = _model_struct(model)
     s_struct, _k2 = _steps_struct(steps)
     X, dX, x0, f0 = _c(X), _c(dX), _c(x0), _c(f0)
@@ -176,9 +187,7 @@ torch.library.impl(MODEL_LINEARIZE, "CPU", _model_linearize_cpu)
 
 @torch.library.register_fake(MODEL_LINEARIZE)
 def _model_linearize_fake(*args):
-    V_i, c_j, piece_j, readings = args[0], args[6], args[7], args[25]
-    X, dX, _, _, E, T = args[26:]
-    return _linearize_outputs(V_i, c_j, piece_j, readings, X, dX, E, T)
+    return _linearize_outputs(*_linearize_args(args))
 
 
 def model_linearize(model: CompiledModel, steps: Steps, X, dX, x0, f0, E: int, T: int):
@@ -192,10 +201,16 @@ def model_linearize(model: CompiledModel, steps: Steps, X, dX, x0, f0, E: int, T
         torch.ops.torchgpe.model_linearize.default(*args)
 
 
-def _lm_outputs(V_i, c_j, piece_j, readings, xi, T, return_jacobian):
-    m = V_i.shape[0] * (c_j.shape[0] if piece_j is None else piece_j.shape[1])
-    nr, (E, n) = readings.shape[-1], xi.shape
-    R, new = T * (nr + m), xi.new_empty
+def _lm_args(args):
+    """The schema's flat arguments of :data:`LM_SOLVE` as ``(model, steps, options,
+    frames, xi, P, S, T, return_jacobian)``."""
+    return (CompiledModel(*args[:22]), Steps(*args[22:26]),
+            LMOptions(*args[26:40])) + tuple(args[40:])
+
+
+def _lm_outputs(model, steps, options, frames, xi, P, S, T, return_jacobian):
+    m, nr, R = _sizes(model, steps, T)
+    (E, n), new = xi.shape, xi.new_empty
     return (new(E, n), new(E, R), new(E), new(E, T, 3 * m), new(E, T, nr), new(E, T, m),
             new(E, T, m, 3), new(E, R, n) if return_jacobian else new(0),
             new(E, dtype=torch.int64), new(E, dtype=torch.int64), new(E, dtype=torch.int64))
@@ -206,11 +221,8 @@ def _size(t) -> int:
 
 
 def _lm_solve_cpu(*args):
-    model, steps, options = CompiledModel(*args[:22]), Steps(*args[22:26]), \
-        LMOptions(*args[26:40])
-    frames, xi, P, S, T, return_jacobian = args[40:]
-    outs = _lm_outputs(model.V_i, model.c_j, model.piece_j, steps.readings, xi, T,
-                       return_jacobian)
+    model, steps, options, frames, xi, P, S, T, return_jacobian = _lm_args(args)
+    outs = _lm_outputs(model, steps, options, frames, xi, P, S, T, return_jacobian)
     xi_out, res, cost, forces, pred, gaps, normals, J, conv, iters, done = outs
     xi_out.copy_(xi)
     m_struct, _k1 = _model_struct(model)
@@ -253,9 +265,7 @@ torch.library.impl(LM_SOLVE, "CPU", _lm_solve_cpu)
 
 @torch.library.register_fake(LM_SOLVE)
 def _lm_solve_fake(*args):
-    V_i, c_j, piece_j, readings = args[0], args[6], args[7], args[25]
-    frames, xi, P, S, T, return_jacobian = args[40:]
-    return _lm_outputs(V_i, c_j, piece_j, readings, xi, T, return_jacobian)
+    return _lm_outputs(*_lm_args(args))
 
 
 def lm_solve(model: CompiledModel, steps: Steps, options: LMOptions, frames, xi, P: int,
