@@ -113,7 +113,8 @@ def model_rows(pegs, n: int):
             full = tg.ContactModel(planar.object_geometry, planar.environment_geometry,
                                    tg.PoseOffset.full(planar.parameterization.nominal),
                                    planar.sensor, k1=planar.k1, k2=planar.k2,
-                                   environment_pose=planar.environment_pose, **kw)
+                                   environment_pose=planar.environment_pose,
+                                   horizon=planar.horizon, **kw)
             sim = tg.simulate_readings(planar, table.xi, lifted,
                                        generator=torch.Generator().manual_seed(0),
                                        approach=torch.tensor([0, 0, -1.0], dtype=torch.float64),

@@ -92,7 +92,8 @@ def main():
         model = tg.ContactModel(planar.object_geometry, planar.environment_geometry,
                                 tg.PoseOffset.full(planar.parameterization.nominal),
                                 planar.sensor, k1=planar.k1, k2=planar.k2,
-                                environment_pose=planar.environment_pose)
+                                environment_pose=planar.environment_pose,
+                                horizon=planar.horizon)
         xi, gamma0, poses = datasets(spec, args.datasets, seed=0)
         prior, bounds = tg.offset_prior(LIMIT)
         methods = (("Ours", tg.make_estimator(model, prior, bounds=bounds, num_starts=5)),

@@ -94,15 +94,21 @@ def test_learnable_geometry_is_checked_at_call_time():
 
 def test_defaults_constructor_prior_and_numpy_inputs(peg):
     """A new user's path: ContactModel.from_polytopes with the defaults is the experiments'
-    model; numpy inputs work where tensors do; the prior takes its ranges."""
+    model but for its horizon (every constructor's default; the experiments' is inf, as
+    eq. 10); numpy inputs work where tensors do; the prior takes its ranges."""
     import numpy as np
+
+    from torchgpe.estimation.model import DEFAULT_HORIZON
 
     model, prior, bounds, fp, gamma = peg
     spec = pih.rect_peg()
-    user = tg.ContactModel.from_polytopes(
-        spec.peg_vertices, [np.asarray(v) for v in spec.hole_pieces],
-        tg.PlanarGraspOffset(np.asarray(spec.parameterization(F64).nominal)),
-        tg.WristForceTorqueSensor(), environment_pose=pih.hole_pose(F64))
+    args = (spec.peg_vertices, [np.asarray(v) for v in spec.hole_pieces],
+            tg.PlanarGraspOffset(np.asarray(spec.parameterization(F64).nominal)),
+            tg.WristForceTorqueSensor())
+    default = tg.ContactModel.from_polytopes(*args, environment_pose=pih.hole_pose(F64))
+    assert default.horizon == DEFAULT_HORIZON and model.horizon == float("inf")
+    user = tg.ContactModel.from_polytopes(*args, environment_pose=pih.hole_pose(F64),
+                                          horizon=float("inf"))
     assert (user.k1, user.k2) == (model.k1, model.k2)
     xi = torch.tensor([[1e-3, -5e-4, 0.01]], dtype=F64).expand(3, 3)
     torch.testing.assert_close(user(xi, fp, gamma).cost, model(xi, fp, gamma).cost,

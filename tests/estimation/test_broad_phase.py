@@ -152,6 +152,36 @@ def test_culled_estimate_equals_the_full_one_on_the_pytorch_path(monkeypatch):
     torch.testing.assert_close(culled.xi, full.xi, rtol=0, atol=1e-9)
 
 
+def test_broad_phase_runs_once_per_stage_model_and_not_for_one_piece(monkeypatch):
+    """An estimate's stages and escalation share their broad phases (one per stage model,
+    box and data), and a scene of one environment piece has nothing to drop: no broad
+    phase at all, and the model itself is solved."""
+    from torchgpe.estimation import ContactModel
+    from torchgpe.estimation.result import broad_phase_model
+
+    calls = []
+    run = ContactModel.broad_phase
+
+    def counted(self, *args, **kwargs):
+        calls.append(id(self))
+        return run(self, *args, **kwargs)
+
+    monkeypatch.setattr(ContactModel, "broad_phase", counted)
+    model = _grid_model()
+    xi, fp, gamma = _data(model, batch=1)
+    est_kw = dict(escalation_draws=16)
+    r = _estimates(model, "gauss-newton", xi, fp, gamma, True, **est_kw)
+    est = tg.make_estimator(model, tg.offset_prior([0.003, 0.003, math.radians(3)])[0],
+                            bounds=tg.offset_prior([0.003, 0.003, math.radians(3)])[1])
+    stages = len(est.schedule())
+    assert 1 <= len(calls) <= stages and len(set(calls)) == len(calls)
+    assert r.contact_pairs < 16
+    one = _grid_model(rows=1, cols=1)
+    calls.clear()
+    low = torch.tensor([-0.003, -0.003, -0.05], dtype=F64)
+    assert broad_phase_model(one, low, -low, fp, xi) is one and not calls
+
+
 def test_culled_model_contract():
     model = _grid_model(rows=2, cols=3)
     xi, fp, gamma = _data(model, batch=1)

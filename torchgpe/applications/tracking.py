@@ -49,7 +49,8 @@ def whitened_model(model: ContactModel, reading_std: float) -> ContactModel:
                         friction=model.force_layer.friction.tolist(), k1=model.k1 / s2,
                         k2=model.k2 / s2, smoothing=model.force_layer.smoothing / s2,
                         covariance=s2 * torch.eye(n, dtype=model.dtype),
-                        environment_pose=model.environment_pose, terms=list(model.terms))
+                        environment_pose=model.environment_pose, terms=list(model.terms),
+                        horizon=model.horizon)
 
 
 def _belief(xi0, covariance0, n, dtype):

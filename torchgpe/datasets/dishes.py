@@ -474,7 +474,8 @@ def nominal_model(spec: DishSpec, *, p: float = 300.0, max_vertices: int | None 
     return ContactModel(dish_geometry(spec, p, max_vertices, dtype), floor,
                         spec.parameterization(dtype), WristForceTorqueSensor(),
                         friction=spec.friction, k1=k1, k2=k2, smoothing=smoothing,
-                        covariance=covariance, environment_pose=floor_pose)
+                        covariance=covariance, environment_pose=floor_pose,
+                        horizon=float("inf"))
 
 
 def offset_prior(dtype=torch.float64, *, max_shift: float = MAX_SHIFT,

@@ -227,7 +227,7 @@ def localisation_model(spec: PostSpec, *, p: float = 60.0, k1: float = 1e3, k2: 
                         LinkContactJointTorqueSensor(panda_chain(dtype), "tool"),
                         friction=spec.friction, k1=k1, k2=k2, smoothing=smoothing,
                         reading_scale=None if reading_scale == 1.0 else reading_scale,
-                        environment_pose=hand_pose, terms=list(terms))
+                        environment_pose=hand_pose, terms=list(terms), horizon=float("inf"))
 
 
 def hand_surface(num_points: int = 4000, dtype=torch.float64):

@@ -371,6 +371,7 @@ def panda_models(spec: PegInHoleSpec, *, p: float = 150.0, reading_scale: float 
     hole = torch.as_tensor(HOLE_POSE, dtype=dtype)
     common = dict(friction=spec.friction, k1=wrist.k1, k2=wrist.k2,
                   smoothing=wrist.force_layer.smoothing, environment_pose=hole,
+                  horizon=wrist.horizon,
                   terms=list(terms))
     wrist = ContactModel(wrist.object_geometry, wrist.environment_geometry,
                          wrist.parameterization, wrist.sensor, **common)

@@ -501,7 +501,8 @@ def nominal_model(spec: PegInHoleSpec, *, p: float = 150.0, k1: float = 1e3, k2:
                             for v in spec.hole_pieces])
     return ContactModel(peg, hole, spec.parameterization(dtype), WristForceTorqueSensor(),
                         friction=spec.friction, k1=k1, k2=k2, smoothing=smoothing,
-                        covariance=covariance, environment_pose=hole_pose(dtype))
+                        covariance=covariance, environment_pose=hole_pose(dtype),
+                        horizon=float("inf"))
 
 
 def offset_prior(dtype=torch.float64, *, max_shift: float = MAX_SHIFT,

@@ -364,14 +364,14 @@ class GaussNewtonEstimator(nn.Module):
         return build
 
     def _solve_stage(self, k: int, fp, g, xi0, damping: float,
-                     target: torch.Tensor | None = None) -> "_Record":
+                     target: torch.Tensor | None = None, memo: dict | None = None) -> "_Record":
         """LM at stage ``k`` from the starts ``xi0 (b, S, n)`` of problems with data ``fp
         (b, T, d)``, ``g (b, T, n)``: each problem's best start (``target``: see
-        :meth:`solve`)."""
+        :meth:`solve`; ``memo``: the estimate's broad phases, :func:`broad_phase_model`)."""
         full = self._stage_model(k)
         model = full
         if self.broad_phase:
-            model = broad_phase_model(full, self.lower, self.upper, fp, xi0)
+            model = broad_phase_model(full, self.lower, self.upper, fp, xi0, memo)
         J = None
         if self.covariance and self.covariance_from_last_step and not self.newton_polish:
             xi, out, iters, done, J = self.solve(fp, g, xi0, return_jacobian=True,
@@ -391,11 +391,11 @@ class GaussNewtonEstimator(nn.Module):
             J=None if J is None else J[rows, best], start_costs=out.cost,
             start_done=done)
 
-    def _estimate(self, fp, g, xi0) -> "_Run":
+    def _estimate(self, fp, g, xi0, memo: dict | None = None) -> "_Run":
         """The estimate of problems ``(B, ...)`` from the starts ``xi0 (B, S, n)``: LM at
         the model's own bodies, then each sharpening stage from the last kept estimate,
         kept where it lowers the cost to at most ``sharpen_ratio`` of the last."""
-        base = self._solve_stage(0, fp, g, xi0, self.damping)
+        base = self._solve_stage(0, fp, g, xi0, self.damping, memo=memo)
         B = xi0.shape[0]
         run = _Run(records=[base], record=torch.zeros(B, dtype=torch.int64),
                    rows=[torch.arange(B)], xi=base.xi.clone(), cost=base.cost.clone(),
@@ -416,7 +416,8 @@ class GaussNewtonEstimator(nn.Module):
             idx = active.nonzero().squeeze(-1)
             # (a start that cannot reach the cost the stage must pay stops there)
             rec = self._solve_stage(k, fp[idx], g[idx], run.xi[idx].unsqueeze(-2),
-                                    self.sharpen_damping, self.sharpen_ratio * run.cost[idx])
+                                    self.sharpen_damping, self.sharpen_ratio * run.cost[idx],
+                                    memo)
             run.iterations[idx] += rec.iterations
             accept = rec.done & rec.converged & (rec.cost <= self.sharpen_ratio * run.cost[idx])
             run.records.append(rec)
@@ -471,7 +472,7 @@ class GaussNewtonEstimator(nn.Module):
         return ok & (agree.sum(-1) < 2)
 
     @torch.no_grad()
-    def _escalate(self, run: "_Run", test, suspect, fp, g, generator):
+    def _escalate(self, run: "_Run", test, suspect, fp, g, generator, memo=None):
         """More starts for the ``suspect`` problems: ``escalation_draws`` draws from the
         prior, screened by their cost in one batched model call, LM (and the sharpening)
         from the best ``num_starts`` of them; a problem keeps the better estimate (by its
@@ -481,11 +482,11 @@ class GaussNewtonEstimator(nn.Module):
         draws = self.prior((b, K), generator, model.dtype).to(fp.device)
         screen = model
         if self.broad_phase:
-            screen = broad_phase_model(model, self.lower, self.upper, fp[idx], draws)
+            screen = broad_phase_model(model, self.lower, self.upper, fp[idx], draws, memo)
         out = screen(draws, fp[idx].unsqueeze(-3), g[idx].unsqueeze(-3))
         keep = out.trusted_cost.topk(min(self.num_starts, K), -1, largest=False).indices
         starts = draws.gather(-2, keep.unsqueeze(-1).expand(keep.shape + (draws.shape[-1],)))
-        more = self._estimate(fp[idx], g[idx], starts)
+        more = self._estimate(fp[idx], g[idx], starts, memo)
         better = more.converged & more.done & (more.base_cost < run.base_cost[idx])
         if not bool(better.any()):
             return run, test
@@ -624,14 +625,15 @@ class GaussNewtonEstimator(nn.Module):
         xi0 = xi0.reshape((B,) + xi0.shape[-2:])
         noise = self.noise
         silent = readings_at_zero(model, g, noise, self.fit_level)
-        run = self._estimate(fp, g, xi0)
+        memo: dict = {}  # the broad phase of each stage's model, box and data, once
+        run = self._estimate(fp, g, xi0, memo)
         test = None
         if self.fit_test and noise_known(model, noise):
             test = self._fit_test(run, fp, g)
         if self.escalation_draws:
             suspect = self._suspect(run, test) & ~silent
             if bool(suspect.any()):
-                run, test = self._escalate(run, test, suspect, fp, g, generator)
+                run, test = self._escalate(run, test, suspect, fp, g, generator, memo)
         status = tested_status(estimation_status(run.done, run.converged),
                                silent | self._out_of_reach(run), test, self.fit_level)
         xi, cost, forces, cov = self._finish(run, fp, g)

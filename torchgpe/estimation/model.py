@@ -41,6 +41,15 @@ __all__ = ["ContactModel", "ModelOutput", "contact_activity"]
 MAX_SHARP_P = 1000.0
 
 
+#: The contacts' horizon of every constructor (:class:`ContactModel`,
+#: :meth:`~ContactModel.from_meshes`, :meth:`~ContactModel.from_polytopes`): a pair whose
+#: bodies must grow by a quarter to touch takes no force, one that must grow by an eighth
+#: its full weight. A gap ``sigma - 1`` is a relative growth of both bodies about their
+#: centres, so the horizon scales with the bodies' sizes: for a peg of radius 2 cm beside a
+#: piece of radius 2 cm it reaches about 1 cm out.
+DEFAULT_HORIZON = 0.25
+
+
 def contact_activity(gap: torch.Tensor, horizon: float):
     """``(a, da/dgap)``: the weight with which a contact of gap ``g = sigma - 1`` enters
     the readings, 1 up to ``horizon / 2``, falling as a quintic smoothstep (C^2) to 0 at
@@ -160,8 +169,10 @@ class ContactModel(nn.Module):
             finite horizon the estimators drop, before they solve, every pair that cannot
             come within it inside their bounds (:meth:`broad_phase`): the same estimate,
             in time that follows the pieces near the touches rather than the whole
-            environment. ``inf`` (the default): every pair counts at every gap, as in
-            eq. 10, and nothing is dropped. :meth:`from_meshes` takes 0.25.
+            environment. Default :data:`DEFAULT_HORIZON` (0.25, every constructor's: a
+            relative growth, so it scales with the bodies). ``inf``: every pair counts at
+            every gap, as in eq. 10, and nothing is dropped (the peg-in-hole datasets'
+            models, as in the paper).
         covariance: optional (n x n) ``Sigma`` of one step's reading noise: the readings'
             residuals are whitened by it (then ``smoothing`` and the penalties weigh
             against residuals in units of the noise), and the estimators take the noise as
@@ -186,7 +197,7 @@ class ContactModel(nn.Module):
 
     def __init__(self, object_geometry, environment_geometry, parameterization: Callable,
                  sensor: nn.Module, *, friction: float = 0.5, k1: float = 1e3,
-                 k2: float = 3e2, smoothing: float = 1e-3, horizon: float = float("inf"),
+                 k2: float = 3e2, smoothing: float = 1e-3, horizon: float = DEFAULT_HORIZON,
                  covariance=None, environment_pose: torch.Tensor | None = None,
                  force_layer: ContactForceLayer | None = None, num_parameters: int | None = None,
                  terms=(), backend: str = "auto", reading_scale=None):
@@ -291,7 +302,8 @@ class ContactModel(nn.Module):
     def from_meshes(cls, object_mesh, environment, parameterization, sensor=None, *,
                     tolerance: float | None = None, decompose_object: bool = False,
                     decomposition: dict | None = None, floor_size: float = 0.6,
-                    horizon: float = 0.25, dtype=torch.float64, **kwargs) -> "ContactModel":
+                    horizon: float = DEFAULT_HORIZON, dtype=torch.float64,
+                    **kwargs) -> "ContactModel":
         """A ready model from a user's own meshes: the held object and its environment.
 
         Args:
@@ -311,10 +323,10 @@ class ContactModel(nn.Module):
                 ``torchgpe.geometry.support_geometry.MESH_TOLERANCE``).
             decomposition: arguments of :func:`torchgpe.geometry.convex_decomposition`
                 (``threshold``, ``cache_dir``, ...).
-            horizon: the contacts' horizon (0.25: a pair whose bodies must grow by a
-                quarter to touch takes no force, and one that must grow by an eighth its
-                full weight), with which the estimators drop the pairs that cannot touch
-                within their bounds.
+            horizon: the contacts' horizon (default :data:`DEFAULT_HORIZON`, 0.25: a pair
+                whose bodies must grow by a quarter to touch takes no force, and one that
+                must grow by an eighth its full weight), with which the estimators drop
+                the pairs that cannot touch within their bounds.
             kwargs: the constructor's (``friction``, ``k1``, ``k2``, ``smoothing``,
                 ``covariance``, ``environment_pose``, ...). Their defaults (mu = 0.5, k1 =
                 1e3, k2 = 3e2, smoothing 1e-3) are those of the peg-in-hole and
@@ -436,33 +448,36 @@ class ContactModel(nn.Module):
         low, high = _as_box_pair(low, high, self.num_parameters, self.dtype)
         from ..geometry.pose import pose_apply, quaternion_to_matrix
 
-        s = 1.0 + self.horizon  # (on the CPU: a few small tensor ops per piece)
+        s = 1.0 + self.horizon  # (on the CPU: every environment piece at once)
         F = self.sensor.frame_pose(frame_poses.detach().to(self.dtype)).cpu()
         F = F.reshape(-1, T, 1, 7)  # (problems, T, 1, 7)
         E = self.environment_pose.detach().cpu()
         R_env = quaternion_to_matrix(E[3:])
         axes = torch.cat((R_env.T, -R_env.T))  # (6, 3) the environment frame's axes
-        obj = []  # per object piece: its grown hull's points' balls in the world, per step
+        V, p, c = (t.detach().cpu() for t in self.environment_geometry.stacked())
+        c_env = E[:3] + c @ R_env.T  # (m_env, 3) the pieces' centres in the world
+        W = V @ R_env.T  # (m_env, n, 3) world-frame arms (zero-padded: exact for a support)
+        counts = torch.tensor([pc.num_vertices for pc in self.environment_geometry.pieces],
+                              dtype=V.dtype)
+        reach_env = s * counts ** (1.0 / p)  # (m_env,) the grown pieces' scale, s beta_j
+        near = torch.zeros(T, n_env, dtype=torch.bool)
         for pc in self.object_geometry.pieces:
             grow = s * float(pc.num_vertices) ** (1.0 / float(pc.p.detach()))
-            c = pc.center.detach().cpu()
+            c_i = pc.center.detach().cpu()
             mid, r = self.parameterization.reach(
-                low, high, (c + grow * pc.centered_vertices.detach().cpu()).to(
+                low, high, (c_i + grow * pc.centered_vertices.detach().cpu()).to(
                     self.environment_pose.device))
-            obj.append((pose_apply(F, mid.cpu()), r.cpu(),
-                        pose_apply(F, c.unsqueeze(0))[..., 0, :]))
-        near = torch.zeros(T, n_env, dtype=torch.bool)
-        for j, pc in enumerate(self.environment_geometry.pieces):
-            c_j = E[:3] + R_env @ pc.center.detach().cpu()
-            W = pc.centered_vertices.detach().cpu() @ R_env.T  # (n, 3) world-frame arms
-            beta_j = float(pc.num_vertices) ** (1.0 / float(pc.p.detach()))
-            for Q, r, c_i in obj:  # Q (problems, T, n_i, 3), c_i (problems, T, 3)
-                d = c_j - c_i
-                u_c = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-300)
-                U = torch.cat((u_c.unsqueeze(-2), axes.expand(d.shape[:-1] + (6, 3))), -2)
-                sup_i = ((U @ Q.transpose(-1, -2)) + r).amax(-1)  # (problems, T, 7)
-                inf_j = (U @ c_j) - s * beta_j * (-(U @ W.T)).amax(-1).clamp_min(0)
-                near[:, j] |= ~(sup_i < inf_j).any(-1).all(0)
+            Q = pose_apply(F, mid.cpu())  # (problems, T, n_i, 3) the balls' centres
+            o = pose_apply(F, c_i.unsqueeze(0))  # (problems, T, 1, 3)
+            d = c_env - o  # (problems, T, m_env, 3)
+            u_c = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+            U = torch.cat((u_c.unsqueeze(-2), axes.expand(d.shape[:-1] + (6, 3))), -2)
+            # (problems, T, m_env, 7) the object piece's reach along each direction, and
+            # the environment piece's least extent along it
+            sup_i = ((U @ Q.transpose(-1, -2).unsqueeze(-3)) + r.cpu()).amax(-1)
+            inf_j = (U @ c_env.unsqueeze(-1)).squeeze(-1) - reach_env.unsqueeze(-1) * (
+                -(U @ W.transpose(-1, -2))).amax(-1).clamp_min(0)
+            near |= ~(sup_i < inf_j).any(-1).all(0)
         return near
 
     def culled(self, near) -> "ContactModel":

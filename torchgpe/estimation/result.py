@@ -78,19 +78,30 @@ class EstimationResult:
         return self.status == int(SolverStatus.CONVERGED)
 
 
-def broad_phase_model(model: ContactModel, lower, upper, frame_poses, points):
+def broad_phase_model(model: ContactModel, lower, upper, frame_poses, points,
+                      memo: dict | None = None):
     """The model an estimator solves: ``model`` culled to the environment pieces that can
     come within its horizon (:meth:`ContactModel.broad_phase`) anywhere in the box that
     holds the bounds ``[lower, upper]`` and the points ``points (..., n_xi)`` it evaluates
-    outside them (its starts or initial particles). Without bounds, or with an infinite
-    horizon, ``model`` itself."""
-    if lower is None or model.horizon == float("inf") or not hasattr(
-            model.parameterization, "reach"):
+    outside them (its starts or initial particles). Without bounds, with an infinite
+    horizon, or with one environment piece (nothing to drop), ``model`` itself.
+    ``memo``: a dict that remembers the pieces kept per model, box and data (an estimate's
+    stages and its escalation share one)."""
+    if lower is None or model.horizon == float("inf") or len(
+            model.environment_geometry) == 1 or not hasattr(model.parameterization, "reach"):
         return model
     flat = points.detach().reshape(-1, points.shape[-1]).to(lower.dtype)
     low = torch.minimum(lower, flat.amin(0)).cpu()
     high = torch.maximum(upper, flat.amax(0)).cpu()
-    return model.culled(model.broad_phase(frame_poses, low, high))
+    if memo is None:
+        return model.culled(model.broad_phase(frame_poses, low, high))
+    fp = frame_poses.detach().cpu()
+    key = (id(model), low.numpy().tobytes(), high.numpy().tobytes(), tuple(fp.shape),
+           fp.numpy().tobytes())
+    hit = memo.get(key)
+    if hit is None or hit[0] is not model:
+        hit = memo[key] = (model, model.broad_phase(frame_poses, low, high))
+    return model.culled(hit[1])
 
 
 def full_forces(model: ContactModel, culled: ContactModel, forces: torch.Tensor):
