@@ -12,24 +12,31 @@ def write_results(out_dir: str, name: str, rows: list[dict], columns, preamble: 
     ``columns`` lists ``(header, key, format)`` for the Markdown table.
     """
     os.makedirs(out_dir, exist_ok=True)
+    fields = list(dict.fromkeys(k for r in rows for k in r))  # every row's keys, in order
     with open(os.path.join(out_dir, name + ".csv"), "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(fh, fieldnames=fields)
         writer.writeheader()
         writer.writerows(rows)
     with open(os.path.join(out_dir, name + ".md"), "w") as fh:
         if preamble:
             fh.write(preamble + "\n\n")
-        fh.write("| " + " | ".join(h for h, _, _ in columns) + " |\n")
+        fh.write("| " + " | ".join(_escape(h) for h, _, _ in columns) + " |\n")
         fh.write("|" + "---|" * len(columns) + "\n")
         for r in rows:
-            fh.write("| " + " | ".join(_cell(r[k], f) for _, k, f in columns) + " |\n")
+            fh.write("| " + " | ".join(_cell(r.get(k, float("nan")), f) for _, k, f in columns)
+                     + " |\n")
+
+
+def _escape(text: str) -> str:
+    """A cell's text with its pipes escaped (a bare ``|`` would end the cell)."""
+    return text.replace("|", "\\|")
 
 
 def _cell(value, fmt: str) -> str:
-    """A table cell; NaN (not measured) shows as a dash."""
-    if isinstance(value, float) and value != value:
+    """A table cell; NaN (not measured) or absent shows as a dash."""
+    if value is None or (isinstance(value, float) and value != value):
         return "-"
-    return format(value, fmt)
+    return _escape(format(value, fmt))
 
 
 def coverage_curve(ax, d2, dof: int, *args, **kwargs):

@@ -171,15 +171,29 @@ def test_broad_phase_runs_once_per_stage_model_and_not_for_one_piece(monkeypatch
     xi, fp, gamma = _data(model, batch=1)
     est_kw = dict(escalation_draws=16)
     r = _estimates(model, "gauss-newton", xi, fp, gamma, True, **est_kw)
-    est = tg.make_estimator(model, tg.offset_prior([0.003, 0.003, math.radians(3)])[0],
-                            bounds=tg.offset_prior([0.003, 0.003, math.radians(3)])[1])
-    stages = len(est.schedule())
-    assert 1 <= len(calls) <= stages and len(set(calls)) == len(calls)
-    assert r.contact_pairs < 16
+    # the sharpened stages' bodies (polytope fits at a larger p) lie in the model's, grown
+    # as the broad phase grows them: its one broad phase serves every stage
+    assert calls == [id(model)]
+    assert r.contact_pairs < 16 and r.stage is not None
     one = _grid_model(rows=1, cols=1)
     calls.clear()
     low = torch.tensor([-0.003, -0.003, -0.05], dtype=F64)
     assert broad_phase_model(one, low, -low, fp, xi) is one and not calls
+
+
+def test_grown_within_is_containment_of_the_grown_bodies():
+    """A sharpened polytope fit grows within its source (``k^(1/(2p))`` grows less than
+    ``n^(1/p)`` shrinks); larger vertices, another centre or another horizon do not."""
+    from torchgpe.estimation.model import grown_within
+
+    model = _grid_model(rows=1, cols=2)
+    sharp = model.sharpened(1000.0 / 150.0)
+    assert grown_within(sharp, model) and grown_within(model, model)
+    assert not grown_within(model, sharp)  # the smoother body bulges more
+    big = _grid_model(rows=1, cols=2)
+    big.object_geometry.pieces[0].vertices.data.mul_(1.01)
+    assert not grown_within(big, model)
+    assert not grown_within(model, _grid_model(rows=1, cols=2, horizon=0.25))
 
 
 def test_culled_model_contract():

@@ -18,7 +18,7 @@ from .derivatives import cost_gradient, cost_hessian, implicit_estimate, model_j
 from .estimator import make_estimator
 from .fit import FitTest
 from .gauss_newton import GaussNewtonEstimator
-from .model import ContactModel, ModelOutput, contact_activity
+from .model import DEFAULT_HORIZON, ContactModel, ModelOutput, contact_activity
 from .parameterization import PlanarGraspOffset, PoseBasis, PoseOffset
 from .particle_filter import ParticleFilterEstimator
 from .priors import offset_prior, uniform_prior
@@ -33,7 +33,8 @@ from .uncertainty import (CovarianceCalibration, calibrate_covariance, chi2_quan
 __all__ = ["PoseOffset", "PlanarGraspOffset", "PoseBasis", "Sensor", "WrenchReadout",
            "WristForceTorqueSensor",
            "JointTorqueSensor", "LinkContactJointTorqueSensor", "ContactModel",
-           "ModelOutput", "contact_activity", "simulate_readings", "SimulatedReadings",
+           "ModelOutput", "DEFAULT_HORIZON", "contact_activity", "simulate_readings",
+           "SimulatedReadings",
            "FitTest",
            "offset_prior", "uniform_prior",
            "GaussNewtonEstimator", "ParticleFilterEstimator", "EstimationResult",

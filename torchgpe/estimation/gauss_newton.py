@@ -15,7 +15,7 @@ from . import _lm
 from .derivatives import cost_gradient, cost_hessian, implicit_estimate, model_jacobian
 from .fit import (FitTest, check_noise, fit_test, noise_known, out_of_reach,
                   readings_at_zero, readings_statistic, tested_status)
-from .model import ContactModel, ModelOutput, _follow, _same_values
+from .model import ContactModel, ModelOutput, _follow, _same_values, grown_within
 from .priors import check_prior, register_bounds
 from .result import EstimationResult, broad_phase_model, estimation_status, full_forces
 from .uncertainty import (_force_dof, check_covariance_option, covariance_from_jacobian,
@@ -343,7 +343,8 @@ class GaussNewtonEstimator(nn.Module):
         hit = cache.get(k)
         if hit is None or hit[0] != key or not _same_values(hit[1], geometry):
             sharp = live.sharpened(p_factor, smoothing_factor)
-            cache[k] = hit = (key, [t.detach().clone() for t in geometry], sharp)
+            cache[k] = hit = (key, [t.detach().clone() for t in geometry], sharp,
+                              grown_within(sharp, live))
         sharp = hit[2]
         modules = dict(live._modules, object_geometry=sharp._modules["object_geometry"],
                        environment_geometry=sharp._modules["environment_geometry"],
@@ -370,8 +371,10 @@ class GaussNewtonEstimator(nn.Module):
         :meth:`solve`; ``memo``: the estimate's broad phases, :func:`broad_phase_model`)."""
         full = self._stage_model(k)
         model = full
-        if self.broad_phase:
-            model = broad_phase_model(full, self.lower, self.upper, fp, xi0, memo)
+        if self.broad_phase:  # a stage whose bodies the base's hold: the base's broad phase
+            hit = self.__dict__.get("_sharp_cache", {}).get(k) if k else None
+            source = self.model if hit is not None and hit[2] is full and hit[3] else None
+            model = broad_phase_model(full, self.lower, self.upper, fp, xi0, memo, source)
         J = None
         if self.covariance and self.covariance_from_last_step and not self.newton_polish:
             xi, out, iters, done, J = self.solve(fp, g, xi0, return_jacobian=True,

@@ -896,6 +896,35 @@ def _as_box_pair(low, high, n: int, dtype):
     return low.detach().to(dtype), high.detach().to(dtype)
 
 
+def grown_within(inner: ContactModel, outer: ContactModel) -> bool:
+    """Whether every body of ``inner``, grown as :meth:`ContactModel.broad_phase` grows it
+    (``n^(1/p)`` times its vertices about its centre), lies in ``outer``'s: the same
+    pieces about the same centres, each vertex set a scaling ``r`` of ``outer``'s with
+    ``n^(1/p_inner) r <= n^(1/p_outer)``. Then ``outer``'s broad phase keeps every pair
+    ``inner`` can touch (as for a sharpened model of ``outer``'s polytope fits, whose
+    ``k^(1/(2p))`` scaling grows less than ``n^(1/p)`` shrinks)."""
+    if inner.horizon > outer.horizon or inner.environment_pose is not outer.environment_pose \
+            and not torch.equal(inner.environment_pose, outer.environment_pose):
+        return False
+    for a_c, b_c in ((inner.object_geometry, outer.object_geometry),
+                     (inner.environment_geometry, outer.environment_geometry)):
+        if len(a_c) != len(b_c):
+            return False
+        for a, b in zip(a_c.pieces, b_c.pieces):
+            if a.num_vertices != b.num_vertices or not torch.equal(a.center.detach(),
+                                                                   b.center.detach()):
+                return False
+            da, db = a.centered_vertices.detach(), b.centered_vertices.detach()
+            r = float(da.norm() / db.norm().clamp_min(1e-300))
+            if not torch.allclose(da, r * db, rtol=1e-12, atol=0.0):
+                return False
+            n = float(a.num_vertices)
+            if n ** (1.0 / float(a.p.detach())) * r > n ** (1.0 / float(b.p.detach())) * (
+                    1 + 1e-12):
+                return False
+    return True
+
+
 #: model -> {settings: its culled model}; weakly keyed
 _CULLED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 

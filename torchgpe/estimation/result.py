@@ -78,30 +78,47 @@ class EstimationResult:
         return self.status == int(SolverStatus.CONVERGED)
 
 
-def broad_phase_model(model: ContactModel, lower, upper, frame_poses, points,
-                      memo: dict | None = None):
-    """The model an estimator solves: ``model`` culled to the environment pieces that can
-    come within its horizon (:meth:`ContactModel.broad_phase`) anywhere in the box that
-    holds the bounds ``[lower, upper]`` and the points ``points (..., n_xi)`` it evaluates
-    outside them (its starts or initial particles). Without bounds, with an infinite
-    horizon, or with one environment piece (nothing to drop), ``model`` itself.
-    ``memo``: a dict that remembers the pieces kept per model, box and data (an estimate's
-    stages and its escalation share one)."""
-    if lower is None or model.horizon == float("inf") or len(
-            model.environment_geometry) == 1 or not hasattr(model.parameterization, "reach"):
-        return model
-    flat = points.detach().reshape(-1, points.shape[-1]).to(lower.dtype)
-    low = torch.minimum(lower, flat.amin(0)).cpu()
-    high = torch.maximum(upper, flat.amax(0)).cpu()
+def cullable(model: ContactModel, lower) -> bool:
+    """Whether the broad phase can drop pairs of ``model`` within bounds (``lower`` not
+    None): a finite horizon, more than one environment piece and a parameterization that
+    bounds its reach."""
+    return lower is not None and model.horizon < float("inf") and len(
+        model.environment_geometry) > 1 and hasattr(model.parameterization, "reach")
+
+
+def region_model(model: ContactModel, low, high, frame_poses, memo: dict | None = None,
+                 source: ContactModel | None = None):
+    """``model`` culled to the pairs that can come within its horizon for some ``xi`` in
+    the box ``[low, high]`` (:meth:`ContactModel.broad_phase`); ``memo``: a dict that
+    remembers the pieces kept per model, box and data (an estimate's stages and its
+    escalation share one); ``source``: a model whose broad phase keeps every pair this one
+    can touch (its bodies, grown as the broad phase grows them, hold this one's), run
+    instead."""
+    source = model if source is None else source
+    low, high = low.detach().cpu(), high.detach().cpu()
     if memo is None:
-        return model.culled(model.broad_phase(frame_poses, low, high))
+        return model.culled(source.broad_phase(frame_poses, low, high))
     fp = frame_poses.detach().cpu()
-    key = (id(model), low.numpy().tobytes(), high.numpy().tobytes(), tuple(fp.shape),
+    key = (id(source), low.numpy().tobytes(), high.numpy().tobytes(), tuple(fp.shape),
            fp.numpy().tobytes())
     hit = memo.get(key)
-    if hit is None or hit[0] is not model:
-        hit = memo[key] = (model, model.broad_phase(frame_poses, low, high))
+    if hit is None or hit[0] is not source:
+        hit = memo[key] = (source, source.broad_phase(frame_poses, low, high))
     return model.culled(hit[1])
+
+
+def broad_phase_model(model: ContactModel, lower, upper, frame_poses, points,
+                      memo: dict | None = None, source: ContactModel | None = None):
+    """The model an estimator solves over its whole bounds: ``model`` culled to the
+    environment pieces that can come within its horizon anywhere in the box that holds
+    the bounds ``[lower, upper]`` and the points ``points (..., n_xi)`` it evaluates
+    outside them (its starts or initial particles), by :func:`region_model` (``memo``,
+    ``source``: its). Where nothing can be dropped (:func:`cullable`), ``model`` itself."""
+    if not cullable(model, lower):
+        return model
+    flat = points.detach().reshape(-1, points.shape[-1]).to(lower.dtype)
+    return region_model(model, torch.minimum(lower, flat.amin(0)),
+                        torch.maximum(upper, flat.amax(0)), frame_poses, memo, source)
 
 
 def full_forces(model: ContactModel, culled: ContactModel, forces: torch.Tensor):
