@@ -17,7 +17,14 @@ on the rim of its own hole in MuJoCo, which collides the pieces themselves. Per 
 - whether a wrong estimate (more than 1 mm or 1 deg off) comes back ``CONVERGED``: the
   all-default model with every estimator default (no noise level), and with the readings'
   noise given (``noise=``), each with and without the escalation (``escalation_draws=0``),
-  written to ``bench_mesh_scene_status.{md,csv}``.
+  written to ``bench_mesh_scene_status.{md,csv}``;
+- where an estimate's time goes (the all-default model with the broad phase, timed around
+  the broad phase, the compiled LM calls, which hold the growth distances and the force
+  solves, and the other model evaluations: the fit test, the escalation's screen; the
+  rest is Python), the constructor with its defaults against ``from_meshes`` on the same
+  data, and a one-pair scene (the box peg on the floor, ``from_meshes(peg, "floor")``,
+  readings simulated by the model) with and without the broad phase, written to
+  ``bench_mesh_scene_profile.{md,csv}``.
 
     python benchmarks/bench_mesh_scene.py            # 3 pegs x 10 datasets
     python benchmarks/bench_mesh_scene.py --quick    # 1 peg x 3 datasets
@@ -129,7 +136,7 @@ def main():
     t1_model = pih.nominal_model(table1)
     t1_data = pih.generate_datasets(table1, args.datasets, seed=0)
     t1_gamma = t1_data.noisy_gamma(args.std, torch.Generator().manual_seed(1))
-    rows, status_rows = [], []
+    rows, status_rows, profile_rows = [], [], []
     for name in args.pegs:
         import trimesh
 
@@ -190,6 +197,8 @@ def main():
                   f"{row['pf50_ms']:7.1f} ms ({row['pf50_over_table1']:5.2f}x)  err "
                   f"{row['median_pos_err_mm']:.3f} mm {row['median_rot_err_deg']:.3f} deg")
         print(f"{name:8s} culled against unculled: max |dxi| {diff:.2e}")
+        profile_rows.extend(_profile_rows(name, spec, peg_mesh, mesh, decomposition, defaults,
+                                          data, gamma, prior, bounds, t1["gauss-newton"]))
         status_rows.extend(_status_rows(name, defaults, data, gamma, prior, bounds, args.std))
     write_results(args.out, "bench_mesh_scene", rows, [
         ("peg", "peg", "s"), ("model", "model", "s"), ("pieces", "pieces", "d"),
@@ -198,7 +207,7 @@ def main():
         ("PF50 / Table I", "pf50_over_table1", ".2f"),
         ("median pos. err. (mm)", "median_pos_err_mm", ".3f"),
         ("median rot. err. (deg)", "median_rot_err_deg", ".3f"),
-        ("culled - full, max |dxi|", "culled_vs_full_max_dxi", ".1e")],
+        ("max abs. xi difference, culled - full", "culled_vs_full_max_dxi", ".1e")],
         preamble=f"Mesh scene ({len(pieces)} CoACD pieces) against the Table I rect hole, "
                  f"{args.datasets} datasets per peg, noise {args.std}, one thread, medians "
                  "per estimate (one problem per call).")
@@ -211,6 +220,126 @@ def main():
                  f"(`ContactModel.from_meshes`), Gauss-Newton with 3 starts, {args.datasets} "
                  f"datasets per peg at noise {args.std}: does a wrong estimate come back "
                  "CONVERGED?")
+    write_results(args.out, "bench_mesh_scene_profile", profile_rows, [
+        ("peg", "peg", "s"), ("measured", "measured", "s"), ("part", "part", "s"),
+        ("ms per estimate", "ms", ".2f"), ("share", "share", ".2f"),
+        ("/ Table I rect", "vs_table1", ".2f"), ("/ from_meshes", "vs_from_meshes", ".2f"),
+        ("/ no broad phase", "vs_no_broad_phase", ".2f")],
+        preamble=f"Mesh scene ({len(pieces)} CoACD pieces), {args.datasets} datasets per peg "
+                 f"at noise {args.std}, one thread, Gauss-Newton with every default: where "
+                 "an estimate's time goes (mean per estimate, the parts timed around their "
+                 "functions), the constructor with its defaults against `from_meshes` "
+                 "(medians), and a one-pair scene with and without the broad phase "
+                 "(medians, interleaved).")
+
+
+class _Timers:
+    """Wall time spent in a few functions (patched for the measurement, then restored)."""
+
+    def __init__(self, targets):
+        self.seconds = {label: 0.0 for label in targets}
+        self._saved = []
+        for label, (owner, attr) in targets.items():
+            fn = getattr(owner, attr)
+            self._saved.append((owner, attr, fn))
+            setattr(owner, attr, self._timed(label, fn))
+
+    def _timed(self, label, fn):
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[label] += time.perf_counter() - t0
+        return timed
+
+    def restore(self):
+        for owner, attr, fn in self._saved:
+            setattr(owner, attr, fn)
+
+
+def _median_ms(fn, reps):
+    fn()  # warm-up
+    return 1e3 * statistics.median(_timed(fn) for _ in range(reps))
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def _profile_rows(name, spec, peg_mesh, mesh, decomposition, defaults, data, gamma, prior,
+                  bounds, t1_seconds):
+    """Where an all-default estimate's time goes; the constructor against from_meshes; the
+    one-pair floor scene with and without the broad phase."""
+    import torchgpe.ops.model as ops_model
+
+    est = tg.make_estimator(defaults, prior, bounds=bounds)
+    n = len(data.xi)
+    for i in range(min(n, 2)):  # warm-up
+        _estimate(est, data.gripper_poses[i], gamma[i])
+    timers = _Timers({"broad phase": (tg.ContactModel, "broad_phase"),
+                      "compiled LM (growth distances + force solves)":
+                          (ops_model, "_lm_solve_cpu"),
+                      "other model evaluations (fit test, screen)":
+                          (ops_model, "_model_linearize_cpu")})
+    total = 0.0
+    try:
+        for i in range(n):
+            total += _estimate(est, data.gripper_poses[i], gamma[i])[1]
+    finally:
+        timers.restore()
+    rows = [dict(peg=name, measured="profile", part=k, ms=1e3 * v / n, share=v / total)
+            for k, v in timers.seconds.items()]
+    rest = total - sum(timers.seconds.values())
+    rows.append(dict(peg=name, measured="profile", part="Python (the rest)", ms=1e3 * rest / n,
+                     share=rest / total))
+    rows.append(dict(peg=name, measured="profile", part="total", ms=1e3 * total / n,
+                     share=1.0, vs_table1=total / n / t1_seconds))
+    # the constructor with its defaults, on the same scene and data
+    param = spec.parameterization()
+    built = tg.ContactModel(tg.SupportGeometry.from_mesh(peg_mesh),
+                            tg.SupportCompound.from_mesh_decomposition(mesh, **decomposition),
+                            param, tg.WristForceTorqueSensor(), friction=spec.friction)
+    ests = {"from_meshes": est, "constructor": tg.make_estimator(built, prior, bounds=bounds)}
+    times = {k: [] for k in ests}
+    for i in range(n):
+        for k, e in ests.items():
+            times[k].append(_estimate(e, data.gripper_poses[i], gamma[i])[1])
+    base = statistics.median(times["from_meshes"])
+    for k in ests:
+        t = statistics.median(times[k])
+        rows.append(dict(peg=name, measured="constructor", part=k, ms=1e3 * t,
+                         vs_from_meshes=t / base))
+    if name != "box":
+        return rows
+    # one pair: the box peg on the floor
+    floor = tg.ContactModel.from_meshes(peg_mesh, "floor", param, friction=spec.friction)
+    touches = [(0.0, 0.0, 0.3), (0.01, -0.01, -0.3), (-0.01, 0.01, 0.15)]
+    fp = []
+    for x, y, tilt in touches:
+        q = tg.axis_angle_to_quaternion(torch.tensor([tilt, 0.3 * tilt, 0.0],
+                                                     dtype=torch.float64))
+        fp.append(torch.cat((torch.tensor([x, y, 0.3], dtype=torch.float64), q)))
+    xi = torch.tensor([0.002, -0.001, 0.02], dtype=torch.float64)
+    sim = tg.simulate_readings(floor, xi, torch.stack(fp), approach=[0.0, 0.0, -1.0],
+                               travel=0.5, generator=torch.Generator().manual_seed(0))
+    g = sim.gamma + 1e-3 * torch.randn(sim.gamma.shape, generator=torch.Generator()
+                                       .manual_seed(1), dtype=torch.float64)
+    ests = {bp: tg.make_estimator(floor, prior, bounds=bounds, broad_phase=bp)
+            for bp in (False, True)}
+    times = {bp: [] for bp in ests}
+    for rep in range(3 * n):
+        for bp, e in ests.items():
+            times[bp].append(_estimate(e, sim.frame_poses, g)[1])
+    base = statistics.median(times[False])
+    for bp in ests:
+        t = statistics.median(times[bp])
+        rows.append(dict(peg=name, measured="one pair (floor)",
+                         part="broad phase" if bp else "no broad phase", ms=1e3 * t,
+                         vs_no_broad_phase=t / base))
+    return rows
 
 
 def _status_rows(name, model, data, gamma, prior, bounds, std):
