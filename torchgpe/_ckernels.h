@@ -107,111 +107,129 @@ const char *tg_source_digest(void);
  * 1 16-byte vectors, 2 the widest the CPU has) and an element size (8 float64, 4 float32) */
 int64_t tg_gd_lane_width(int64_t mode, int64_t itemsize);
 
-/* the growth distance (contact/_gd_kernel.c, one body per type: _gd_kernel_impl.h) */
-int64_t tg_gd_posed_mapped_f64(int64_t Bo, int64_t nthreads, const double *prm,
-                               const double *X, int64_t k, const double *dX, int64_t m_i,
-                               int64_t n_i, const double *V_i, const double *p_i,
-                               const double *c_i, const double *Xj, int64_t m_j,
-                               int64_t n_j, const double *V_j, const double *p_j,
-                               const double *c_j, double deg2, const double *x0,
-                               double *sigma, double *x, double *point, double *wit_i,
-                               double *wit_j, int64_t *iters, double *res, int64_t *status,
-                               double *d_sigma, double *d_x, double *d_point,
-                               const int64_t *piece_j, int64_t map_rows);
+/* the growth distance (contact/_gd_kernel.c, one body per type: _gd_kernel_impl.h). The
+ * arrays of reals in its structures are double for the _f64 entries, float for _f32. */
 
-int64_t tg_gd_posed_f64(int64_t Bo, int64_t nthreads, const double *prm, const double *X,
-                        int64_t k, const double *dX, int64_t m_i, int64_t n_i,
-                        const double *V_i, const double *p_i, const double *c_i,
-                        const double *Xj, int64_t m_j, int64_t n_j, const double *V_j,
-                        const double *p_j, const double *c_j, double deg2,
-                        const double *x0, double *sigma, double *x, double *point,
-                        double *wit_i, double *wit_j, int64_t *iters, double *res,
-                        int64_t *status, double *d_sigma, double *d_x, double *d_point);
+/* A body of a pairs call: m pieces of n vertices, V (m, n, 3) raw vertices minus origin
+ * (m, 3) where not NULL, exponents p (m,), growth centres c (m, 3). */
+typedef struct {
+    int64_t m, n;
+    const void *V, *origin, *p, *c;
+} tg_gd_body_t;
+
+/* count pose pairs: X (count or 1, 7) with X_stride 7 or 0 (one pose shared), Xj alike */
+typedef struct {
+    int64_t count;
+    const void *X;
+    int64_t X_stride;
+    const void *Xj;
+    int64_t Xj_stride;
+} tg_gd_poses_t;
+
+/* per pair (B = count m_i m_j, piece j fastest): sigma, the normal x (3), the point (3),
+ * the witnesses (3 each), the residual, and the world arms a_i, a_j (6) or NULL; the
+ * iterations and the status */
+typedef struct {
+    void *sigma, *x, *point, *wit_i, *wit_j, *res, *arms;
+    int64_t *iters, *status;
+} tg_gd_solution_t;
+
+/* the cotangents of a solution's sigma, x, point, wit_i, wit_j (NULL: zero) */
+typedef struct {
+    const void *sigma, *x, *point, *wit_i, *wit_j;
+} tg_gd_cotangents_t;
+
+/* the gradients of a pairs call's poses (shaped as X, Xj), raw vertices (m, n, 3) and
+ * exponents (m,); NULL: not wanted */
+typedef struct {
+    void *X, *Xj, *V_i, *p_i, *V_j, *p_j;
+} tg_gd_gradients_t;
+
+/* k tangents of the poses X, dX (count, k, 7), and the solution's directional
+ * derivatives along them, d_sigma (B, k), d_x, d_point (B, k, 3); k = 0: none */
+typedef struct {
+    int64_t k;
+    const void *dX;
+    void *d_sigma, *d_x, *d_point;
+} tg_gd_tangents_t;
+
+/* a body of a flat solve (B pairs): rotations R (B, 3, 3), n centred vertices V (n, 3)
+ * shared (V_stride 0) or (B, n, 3) (V_stride 3 n), exponents p (1,) shared (p_stride 0)
+ * or (B,) (p_stride 1) */
+typedef struct {
+    int64_t n, V_stride, p_stride;
+    const void *R, *V, *p;
+} tg_gd_flat_body_t;
+
+/* a flat solve's outputs per pair: the normal x (3), sig, the residual, the body-frame
+ * arms arm_i, arm_j (3 each); the iterations and the status */
+typedef struct {
+    void *x, *sig, *res, *arm_i, *arm_j;
+    int64_t *iters, *status;
+} tg_gd_flat_solution_t;
+
+/* the support terms at a flat solve's solution (NULL each: not wanted): y (3), Ainv (6),
+ * then per body xl (3), h, s (3), H (3, 3), w, e, lu (n) */
+typedef struct {
+    void *y, *Ainv, *xl_i, *h_i, *s_i, *H_i, *w_i, *e_i, *lu_i, *xl_j, *h_j, *s_j, *H_j,
+        *w_j, *e_j, *lu_j;
+} tg_gd_terms_t;
+
+int64_t tg_gd_posed_mapped_f64(int64_t nthreads, const double *prm,
+                               const tg_gd_poses_t *poses, const tg_gd_body_t *body_i,
+                               const tg_gd_body_t *body_j, double deg2, const double *x0,
+                               const tg_gd_tangents_t *tangents,
+                               const tg_gd_solution_t *out, const int64_t *piece_j,
+                               int64_t map_rows);
+
+int64_t tg_gd_posed_f64(int64_t nthreads, const double *prm, const tg_gd_poses_t *poses,
+                        const tg_gd_body_t *body_i, const tg_gd_body_t *body_j, double deg2,
+                        const double *x0, const tg_gd_tangents_t *tangents,
+                        const tg_gd_solution_t *out);
 
 int64_t tg_gd_solve_f64(int64_t B, int64_t nthreads, const double *prm, const double *dhat,
-                        const double *R_i, const double *V_i, int64_t n_i,
-                        int64_t V_i_stride, const double *p_i, int64_t p_i_stride,
-                        const double *R_j, const double *V_j, int64_t n_j,
-                        int64_t V_j_stride, const double *p_j, int64_t p_j_stride,
-                        const double *x0, double *x, double *sig, int64_t *iters,
-                        double *res, int64_t *status, double *arm_i, double *arm_j,
-                        double *y, double *Ainv, double *xl_i, double *h_i, double *s_i,
-                        double *H_i, double *w_i, double *e_i, double *lu_i, double *xl_j,
-                        double *h_j, double *s_j, double *H_j, double *w_j, double *e_j,
-                        double *lu_j);
+                        const tg_gd_flat_body_t *body_i, const tg_gd_flat_body_t *body_j,
+                        const double *x0, const tg_gd_flat_solution_t *out,
+                        const tg_gd_terms_t *terms);
 
-int64_t tg_gd_pairs_f64(int64_t Bo, int64_t nthreads, const double *prm, const double *X,
-                        int64_t X_stride, const double *Xj, int64_t Xj_stride, int64_t m_i,
-                        int64_t n_i, const double *V_i, const double *o_i,
-                        const double *p_i, const double *c_i, int64_t m_j, int64_t n_j,
-                        const double *V_j, const double *o_j, const double *p_j,
-                        const double *c_j, double deg_rel, const double *x0, double *sigma,
-                        double *x, double *point, double *wit_i, double *wit_j,
-                        int64_t *iters, double *res, int64_t *status, double *arms);
+int64_t tg_gd_pairs_f64(int64_t nthreads, const double *prm, const tg_gd_poses_t *poses,
+                        const tg_gd_body_t *body_i, const tg_gd_body_t *body_j,
+                        double deg_rel, const double *x0, const tg_gd_solution_t *out);
 
-int64_t tg_gd_pairs_vjp_f64(int64_t Bo, int64_t nthreads, const double *prm,
-                            const double *X, int64_t X_stride, const double *Xj,
-                            int64_t Xj_stride, int64_t m_i, int64_t n_i, const double *V_i,
-                            const double *o_i, const double *p_i, const double *c_i,
-                            int64_t m_j, int64_t n_j, const double *V_j, const double *o_j,
-                            const double *p_j, const double *c_j, double deg_rel,
-                            const double *sigma, const double *x, const int64_t *status,
-                            const double *arms,
-                            const double *g_sigma, const double *g_x,
-                            const double *g_point, const double *g_wi, const double *g_wj,
-                            double *gX, double *gXj, double *gV_i, double *gp_i,
-                            double *gV_j, double *gp_j);
+int64_t tg_gd_pairs_vjp_f64(int64_t nthreads, const double *prm,
+                            const tg_gd_poses_t *poses, const tg_gd_body_t *body_i,
+                            const tg_gd_body_t *body_j, double deg_rel,
+                            const tg_gd_solution_t *solution,
+                            const tg_gd_cotangents_t *cotangents,
+                            const tg_gd_gradients_t *gradients);
 
-int64_t tg_gd_posed_mapped_f32(int64_t Bo, int64_t nthreads, const double *prm,
-                               const float *X, int64_t k, const float *dX, int64_t m_i,
-                               int64_t n_i, const float *V_i, const float *p_i,
-                               const float *c_i, const float *Xj, int64_t m_j, int64_t n_j,
-                               const float *V_j, const float *p_j, const float *c_j,
-                               double deg2, const float *x0, float *sigma, float *x,
-                               float *point, float *wit_i, float *wit_j, int64_t *iters,
-                               float *res, int64_t *status, float *d_sigma, float *d_x,
-                               float *d_point, const int64_t *piece_j, int64_t map_rows);
+int64_t tg_gd_posed_mapped_f32(int64_t nthreads, const double *prm,
+                               const tg_gd_poses_t *poses, const tg_gd_body_t *body_i,
+                               const tg_gd_body_t *body_j, double deg2, const float *x0,
+                               const tg_gd_tangents_t *tangents,
+                               const tg_gd_solution_t *out, const int64_t *piece_j,
+                               int64_t map_rows);
 
-int64_t tg_gd_posed_f32(int64_t Bo, int64_t nthreads, const double *prm, const float *X,
-                        int64_t k, const float *dX, int64_t m_i, int64_t n_i,
-                        const float *V_i, const float *p_i, const float *c_i,
-                        const float *Xj, int64_t m_j, int64_t n_j, const float *V_j,
-                        const float *p_j, const float *c_j, double deg2, const float *x0,
-                        float *sigma, float *x, float *point, float *wit_i, float *wit_j,
-                        int64_t *iters, float *res, int64_t *status, float *d_sigma,
-                        float *d_x, float *d_point);
+int64_t tg_gd_posed_f32(int64_t nthreads, const double *prm, const tg_gd_poses_t *poses,
+                        const tg_gd_body_t *body_i, const tg_gd_body_t *body_j, double deg2,
+                        const float *x0, const tg_gd_tangents_t *tangents,
+                        const tg_gd_solution_t *out);
 
 int64_t tg_gd_solve_f32(int64_t B, int64_t nthreads, const double *prm, const float *dhat,
-                        const float *R_i, const float *V_i, int64_t n_i,
-                        int64_t V_i_stride, const float *p_i, int64_t p_i_stride,
-                        const float *R_j, const float *V_j, int64_t n_j,
-                        int64_t V_j_stride, const float *p_j, int64_t p_j_stride,
-                        const float *x0, float *x, float *sig, int64_t *iters, float *res,
-                        int64_t *status, float *arm_i, float *arm_j, float *y, float *Ainv,
-                        float *xl_i, float *h_i, float *s_i, float *H_i, float *w_i,
-                        float *e_i, float *lu_i, float *xl_j, float *h_j, float *s_j,
-                        float *H_j, float *w_j, float *e_j, float *lu_j);
+                        const tg_gd_flat_body_t *body_i, const tg_gd_flat_body_t *body_j,
+                        const float *x0, const tg_gd_flat_solution_t *out,
+                        const tg_gd_terms_t *terms);
 
-int64_t tg_gd_pairs_f32(int64_t Bo, int64_t nthreads, const double *prm, const float *X,
-                        int64_t X_stride, const float *Xj, int64_t Xj_stride, int64_t m_i,
-                        int64_t n_i, const float *V_i, const float *o_i, const float *p_i,
-                        const float *c_i, int64_t m_j, int64_t n_j, const float *V_j,
-                        const float *o_j, const float *p_j, const float *c_j,
-                        double deg_rel, const float *x0, float *sigma, float *x,
-                        float *point, float *wit_i, float *wit_j, int64_t *iters,
-                        float *res, int64_t *status, float *arms);
+int64_t tg_gd_pairs_f32(int64_t nthreads, const double *prm, const tg_gd_poses_t *poses,
+                        const tg_gd_body_t *body_i, const tg_gd_body_t *body_j,
+                        double deg_rel, const float *x0, const tg_gd_solution_t *out);
 
-int64_t tg_gd_pairs_vjp_f32(int64_t Bo, int64_t nthreads, const double *prm,
-                            const float *X, int64_t X_stride, const float *Xj,
-                            int64_t Xj_stride, int64_t m_i, int64_t n_i, const float *V_i,
-                            const float *o_i, const float *p_i, const float *c_i,
-                            int64_t m_j, int64_t n_j, const float *V_j, const float *o_j,
-                            const float *p_j, const float *c_j, double deg_rel,
-                            const float *sigma, const float *x, const int64_t *status,
-                            const float *arms,
-                            const float *g_sigma, const float *g_x, const float *g_point,
-                            const float *g_wi, const float *g_wj, float *gX, float *gXj,
-                            float *gV_i, float *gp_i, float *gV_j, float *gp_j);
+int64_t tg_gd_pairs_vjp_f32(int64_t nthreads, const double *prm,
+                            const tg_gd_poses_t *poses, const tg_gd_body_t *body_i,
+                            const tg_gd_body_t *body_j, double deg_rel,
+                            const tg_gd_solution_t *solution,
+                            const tg_gd_cotangents_t *cotangents,
+                            const tg_gd_gradients_t *gradients);
 
 int64_t tg_model_linearize(const tg_model_t *model, int64_t E, int64_t T, int64_t k,
                            const double *X, const double *dX, const double *x0,

@@ -933,58 +933,66 @@ static void FN(run)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
 /* tg_gd_posed over m_j slots per object pose, slot c of pose o being the environment piece
  * piece_j[(o % map_rows) m_j + c] (V_j, p_j, c_j hold every piece): the pairs the broad
  * phase kept at each step. piece_j NULL: slot c is piece c. */
-int64_t FN(tg_gd_posed_mapped)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
-                               int64_t k, const REAL *dX, int64_t m_i, int64_t n_i,
-                               const REAL *V_i, const REAL *p_i, const REAL *c_i,
-                               const REAL *Xj, int64_t m_j, int64_t n_j, const REAL *V_j,
-                               const REAL *p_j, const REAL *c_j, double deg2, const REAL *x0,
-                               REAL *sigma, REAL *x, REAL *point, REAL *wit_i, REAL *wit_j,
-                               int64_t *iters, REAL *res, int64_t *status, REAL *d_sigma,
-                               REAL *d_x, REAL *d_point, const int64_t *piece_j,
+int64_t FN(tg_gd_posed_mapped)(int64_t nthreads, const double *prm, const tg_gd_poses_t *poses,
+                               const tg_gd_body_t *body_i, const tg_gd_body_t *body_j,
+                               double deg2, const REAL *x0, const tg_gd_tangents_t *tangents,
+                               const tg_gd_solution_t *out, const int64_t *piece_j,
                                int64_t map_rows) {
-    FN(posed_t) job = {n_i > n_j ? n_i : n_j, k, m_i, n_i, m_j, n_j, prm, X, dX, V_i, p_i,
-                       c_i, Xj, V_j, p_j, c_j, x0, 7, 0, (REAL)deg2, sigma, x, point, wit_i,
-                       wit_j, res, d_sigma, d_x, d_point, iters, status, piece_j,
-                       map_rows > 0 ? map_rows : 1, 0};
-    FN(quat_matrix)(Xj + 3, 0, job.Rj, 0); /* (Xj: one pose) */
-    return FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
+    const int64_t n_i = body_i->n, n_j = body_j->n, m_i = body_i->m, m_j = body_j->m;
+    const REAL *Xj = (const REAL *)poses->Xj;
+    FN(posed_t) job = {n_i > n_j ? n_i : n_j, tangents ? tangents->k : 0, m_i, n_i, m_j, n_j,
+                       prm, (const REAL *)poses->X,
+                       tangents ? (const REAL *)tangents->dX : 0, (const REAL *)body_i->V,
+                       (const REAL *)body_i->p, (const REAL *)body_i->c, Xj,
+                       (const REAL *)body_j->V, (const REAL *)body_j->p,
+                       (const REAL *)body_j->c, x0, poses->X_stride, poses->Xj_stride,
+                       (REAL)deg2, (REAL *)out->sigma, (REAL *)out->x, (REAL *)out->point,
+                       (REAL *)out->wit_i, (REAL *)out->wit_j, (REAL *)out->res,
+                       tangents ? (REAL *)tangents->d_sigma : 0,
+                       tangents ? (REAL *)tangents->d_x : 0,
+                       tangents ? (REAL *)tangents->d_point : 0, out->iters, out->status,
+                       piece_j, map_rows > 0 ? map_rows : 1, (REAL *)out->arms};
+    if (poses->count > 0) FN(quat_matrix)(Xj + 3, 0, job.Rj, 0); /* (Xj: one pose) */
+    return FN(parallel_for)(FN(run_posed), &job, poses->count * m_i * m_j, nthreads);
 }
 
-/* Bo object poses X (Bo, 7) against the environment pose Xj (7): every object piece (m_i,
- * centred vertices V_i (m_i, n_i, 3), exponents p_i, centres c_i (m_i, 3)) against every
- * environment piece, B = Bo m_i m_j pairs (environment piece fastest). Pairs whose centre
- * distance^2 is at most deg2 are DEGENERATE. x0 (B, 3) world initial normals or NULL. With
- * k > 0, dX (Bo, k, 7) are tangents of X and d_sigma (B, k), d_x, d_point (B, k, 3) their
- * directional derivatives (zero where not converged). Returns 0 or -1 (workspace). */
-int64_t FN(tg_gd_posed)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
-                        int64_t k, const REAL *dX, int64_t m_i, int64_t n_i, const REAL *V_i,
-                        const REAL *p_i, const REAL *c_i, const REAL *Xj, int64_t m_j,
-                        int64_t n_j, const REAL *V_j, const REAL *p_j, const REAL *c_j,
-                        double deg2, const REAL *x0, REAL *sigma, REAL *x, REAL *point,
-                        REAL *wit_i, REAL *wit_j, int64_t *iters, REAL *res, int64_t *status,
-                        REAL *d_sigma, REAL *d_x, REAL *d_point) {
-    return FN(tg_gd_posed_mapped)(Bo, nthreads, prm, X, k, dX, m_i, n_i, V_i, p_i, c_i, Xj,
-                                  m_j, n_j, V_j, p_j, c_j, deg2, x0, sigma, x, point, wit_i,
-                                  wit_j, iters, res, status, d_sigma, d_x, d_point, 0, 1);
+/* The poses' objects (X (count, 7), X_stride 7) against one environment pose (Xj (7),
+ * Xj_stride 0): every piece of body i (centred vertices, origin NULL) against every piece
+ * of body j, B = count m_i m_j pairs (environment piece fastest), into out (its arms
+ * NULL or not, as tg_gd_pairs). Pairs whose centre distance^2 is at most deg2 are
+ * DEGENERATE. x0 (B, 3) world initial normals or NULL. tangents (NULL or k = 0: none):
+ * directional derivatives along dX, zero where not converged. tg_gd_posed_mapped: piece j
+ * of slot c is piece_j[(o % map_rows) m_j + c] (body_j holds every piece): the pairs the
+ * broad phase kept at each step. Returns 0 or -1 (workspace). */
+int64_t FN(tg_gd_posed)(int64_t nthreads, const double *prm, const tg_gd_poses_t *poses,
+                        const tg_gd_body_t *body_i, const tg_gd_body_t *body_j, double deg2,
+                        const REAL *x0, const tg_gd_tangents_t *tangents,
+                        const tg_gd_solution_t *out) {
+    return FN(tg_gd_posed_mapped)(nthreads, prm, poses, body_i, body_j, deg2, x0, tangents,
+                                  out, 0, 1);
 }
 
 
 /* Solve B pairs on up to nthreads threads. Returns 0, or -1 if a workspace could not be
  * allocated (or a thread not started; its share then runs on the calling thread). */
 int64_t FN(tg_gd_solve)(int64_t B, int64_t nthreads, const double *prm, const REAL *dhat,
-                        const REAL *R_i, const REAL *V_i, int64_t n_i, int64_t V_i_stride,
-                        const REAL *p_i, int64_t p_i_stride, const REAL *R_j, const REAL *V_j,
-                        int64_t n_j, int64_t V_j_stride, const REAL *p_j, int64_t p_j_stride,
-                        const REAL *x0, REAL *x, REAL *sig, int64_t *iters, REAL *res,
-                        int64_t *status, REAL *arm_i, REAL *arm_j, REAL *y, REAL *Ainv,
-                        REAL *xl_i, REAL *h_i, REAL *s_i, REAL *H_i, REAL *w_i, REAL *e_i,
-                        REAL *lu_i, REAL *xl_j, REAL *h_j, REAL *s_j, REAL *H_j, REAL *w_j,
-                        REAL *e_j, REAL *lu_j) {
-    FN(job_t) job = {n_i > n_j ? n_i : n_j, prm, dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0,
-                     n_i, n_j, V_i_stride, V_j_stride, p_i_stride, p_j_stride,
-                     x, sig, res, arm_i, arm_j, iters, status,
-                     y, Ainv, xl_i, h_i, s_i, H_i, w_i, e_i, lu_i,
-                     xl_j, h_j, s_j, H_j, w_j, e_j, lu_j};
+                        const tg_gd_flat_body_t *body_i, const tg_gd_flat_body_t *body_j,
+                        const REAL *x0, const tg_gd_flat_solution_t *out,
+                        const tg_gd_terms_t *terms) {
+    static const tg_gd_terms_t none = {0};
+    const tg_gd_terms_t *t = terms ? terms : &none;
+    const int64_t n_i = body_i->n, n_j = body_j->n;
+#define R_(p) ((REAL *)(p))
+    FN(job_t) job = {n_i > n_j ? n_i : n_j, prm, dhat, (const REAL *)body_i->R,
+                     (const REAL *)body_i->V, (const REAL *)body_i->p,
+                     (const REAL *)body_j->R, (const REAL *)body_j->V,
+                     (const REAL *)body_j->p, x0, n_i, n_j, body_i->V_stride,
+                     body_j->V_stride, body_i->p_stride, body_j->p_stride, R_(out->x),
+                     R_(out->sig), R_(out->res), R_(out->arm_i), R_(out->arm_j), out->iters,
+                     out->status, R_(t->y), R_(t->Ainv), R_(t->xl_i), R_(t->h_i), R_(t->s_i),
+                     R_(t->H_i), R_(t->w_i), R_(t->e_i), R_(t->lu_i), R_(t->xl_j), R_(t->h_j),
+                     R_(t->s_j), R_(t->H_j), R_(t->w_j), R_(t->e_j), R_(t->lu_j)};
+#undef R_
     return FN(parallel_for)(FN(run), &job, B, nthreads);
 }
 
@@ -1063,20 +1071,25 @@ static int64_t FN(pairs_setup)(int64_t Bo, const REAL *X, int64_t X_stride, cons
     return 0;
 }
 
-/* growth_distance of Bo pose pairs (X (Bo or 1, 7) by X_stride 7 or 0, likewise Xj)
- * between the m_i pieces of body i (raw vertices V_i (m_i, n_i, 3) minus offsets o_i
- * (m_i, 3) or NULL, exponents p_i (m_i,), growth centres c_i (m_i, 3)) and the m_j of body
- * j; pairs and outputs as tg_gd_posed (B = Bo m_i m_j, piece j fastest), and, where arms
- * is not NULL, the world arms a_i, a_j (B, 6) at each solution, for tg_gd_pairs_vjp. The
+/* growth_distance of the poses' pairs (tg_gd_poses_t) between the pieces of body i and
+ * those of body j (tg_gd_body_t), into out (tg_gd_solution_t; B = count m_i m_j pairs,
+ * piece j fastest, as tg_gd_posed); where out->arms is not NULL, the world arms a_i, a_j
+ * (B, 6) at each solution, for tg_gd_pairs_vjp. x0 (B, 3) initial normals or NULL. The
  * inputs are checked first (see pairs_setup for the return codes). */
-int64_t FN(tg_gd_pairs)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
-                        int64_t X_stride, const REAL *Xj, int64_t Xj_stride, int64_t m_i,
-                        int64_t n_i, const REAL *V_i, const REAL *o_i, const REAL *p_i,
-                        const REAL *c_i, int64_t m_j, int64_t n_j, const REAL *V_j,
-                        const REAL *o_j, const REAL *p_j, const REAL *c_j, double deg_rel,
-                        const REAL *x0, REAL *sigma, REAL *x, REAL *point, REAL *wit_i,
-                        REAL *wit_j, int64_t *iters, REAL *res, int64_t *status,
-                        REAL *arms) {
+int64_t FN(tg_gd_pairs)(int64_t nthreads, const double *prm, const tg_gd_poses_t *poses,
+                        const tg_gd_body_t *body_i, const tg_gd_body_t *body_j,
+                        double deg_rel, const REAL *x0, const tg_gd_solution_t *out) {
+    const int64_t Bo = poses->count, X_stride = poses->X_stride, Xj_stride = poses->Xj_stride;
+    const REAL *X = (const REAL *)poses->X, *Xj = (const REAL *)poses->Xj;
+    const int64_t m_i = body_i->m, n_i = body_i->n, m_j = body_j->m, n_j = body_j->n;
+    const REAL *V_i = (const REAL *)body_i->V, *o_i = (const REAL *)body_i->origin;
+    const REAL *p_i = (const REAL *)body_i->p, *c_i = (const REAL *)body_i->c;
+    const REAL *V_j = (const REAL *)body_j->V, *o_j = (const REAL *)body_j->origin;
+    const REAL *p_j = (const REAL *)body_j->p, *c_j = (const REAL *)body_j->c;
+    REAL *sigma = (REAL *)out->sigma, *x = (REAL *)out->x, *point = (REAL *)out->point;
+    REAL *wit_i = (REAL *)out->wit_i, *wit_j = (REAL *)out->wit_j, *res = (REAL *)out->res;
+    REAL *arms = (REAL *)out->arms;
+    int64_t *iters = out->iters, *status = out->status;
     REAL *Vc, deg2;
     int64_t rc = FN(pairs_setup)(Bo, X, X_stride, Xj, Xj_stride, m_i, n_i, V_i, o_i, p_i, m_j,
                                  n_j, V_j, o_j, p_j, deg_rel, &Vc, &deg2);
@@ -1321,22 +1334,33 @@ static void FN(run_pairs_vjp)(const void *ctx, int64_t lo, int64_t hi, int *fail
     free(scratch); /* acc stays, for the entry's ordered sum */
 }
 
-/* The reverse-mode product of tg_gd_pairs: from the cotangents of (sigma (B), x, point,
- * witness_i, witness_j (B, 3); NULL for none) at a solution (sigma, x, status from
- * tg_gd_pairs, same inputs; arms from tg_gd_pairs or NULL, when the supports are evaluated
- * again), the gradients to the poses gX, gXj (shaped like X, Xj), the raw
- * vertices gV_i, gV_j (m, n, 3) and the exponents gp_i, gp_j (m,); any gradient may be NULL
- * (not wanted). All are overwritten. Elements that did not converge contribute nothing.
- * Returns 0, -1 (memory), or a check code as tg_gd_pairs. */
-int64_t FN(tg_gd_pairs_vjp)(int64_t Bo, int64_t nthreads, const double *prm, const REAL *X,
-                            int64_t X_stride, const REAL *Xj, int64_t Xj_stride, int64_t m_i,
-                            int64_t n_i, const REAL *V_i, const REAL *o_i, const REAL *p_i,
-                            const REAL *c_i, int64_t m_j, int64_t n_j, const REAL *V_j,
-                            const REAL *o_j, const REAL *p_j, const REAL *c_j, double deg_rel,
-                            const REAL *sigma, const REAL *x, const int64_t *status,
-                            const REAL *arms, const REAL *g_sigma, const REAL *g_x, const REAL *g_point,
-                            const REAL *g_wi, const REAL *g_wj, REAL *gX, REAL *gXj,
-                            REAL *gV_i, REAL *gp_i, REAL *gV_j, REAL *gp_j) {
+/* The reverse-mode product of tg_gd_pairs: from the cotangents (tg_gd_cotangents_t) at a
+ * solution of the same inputs (its sigma, x and status; its arms, or NULL when the
+ * supports are evaluated again), the gradients (tg_gd_gradients_t) to the poses, the raw
+ * vertices and the exponents; any may be NULL (not wanted), the others are overwritten.
+ * Elements that did not converge contribute nothing. Returns 0, -1 (memory), or a check
+ * code as tg_gd_pairs. */
+int64_t FN(tg_gd_pairs_vjp)(int64_t nthreads, const double *prm, const tg_gd_poses_t *poses,
+                            const tg_gd_body_t *body_i, const tg_gd_body_t *body_j,
+                            double deg_rel, const tg_gd_solution_t *solution,
+                            const tg_gd_cotangents_t *cotangents,
+                            const tg_gd_gradients_t *gradients) {
+    const int64_t Bo = poses->count, X_stride = poses->X_stride, Xj_stride = poses->Xj_stride;
+    const REAL *X = (const REAL *)poses->X, *Xj = (const REAL *)poses->Xj;
+    const int64_t m_i = body_i->m, n_i = body_i->n, m_j = body_j->m, n_j = body_j->n;
+    const REAL *V_i = (const REAL *)body_i->V, *o_i = (const REAL *)body_i->origin;
+    const REAL *p_i = (const REAL *)body_i->p, *c_i = (const REAL *)body_i->c;
+    const REAL *V_j = (const REAL *)body_j->V, *o_j = (const REAL *)body_j->origin;
+    const REAL *p_j = (const REAL *)body_j->p, *c_j = (const REAL *)body_j->c;
+    const REAL *sigma = (const REAL *)solution->sigma, *x = (const REAL *)solution->x;
+    const REAL *arms = (const REAL *)solution->arms;
+    const int64_t *status = solution->status;
+    const REAL *g_sigma = (const REAL *)cotangents->sigma, *g_x = (const REAL *)cotangents->x;
+    const REAL *g_point = (const REAL *)cotangents->point;
+    const REAL *g_wi = (const REAL *)cotangents->wit_i, *g_wj = (const REAL *)cotangents->wit_j;
+    REAL *gX = (REAL *)gradients->X, *gXj = (REAL *)gradients->Xj;
+    REAL *gV_i = (REAL *)gradients->V_i, *gp_i = (REAL *)gradients->p_i;
+    REAL *gV_j = (REAL *)gradients->V_j, *gp_j = (REAL *)gradients->p_j;
     REAL *Vc, deg2;
     int64_t rc = FN(pairs_setup)(Bo, X, X_stride, Xj, Xj_stride, m_i, n_i, V_i, o_i, p_i, m_j,
                                  n_j, V_j, o_j, p_j, deg_rel, &Vc, &deg2);

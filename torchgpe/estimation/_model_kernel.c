@@ -160,10 +160,16 @@ int64_t tg_model_linearize(const tg_model_t *M, int64_t E, int64_t T, int64_t k,
     double *Pw = dC + 9 * k, *dPw = Pw + NW * n3; /* one step's wrench map */
     int64_t *gd_iters = iwork, *f_iters = iwork + Bp;
     int64_t *n_live = live + Bp, *full = n_live + N; /* full: compact -> full index */
-    rc = tg_gd_posed_mapped_f64(N, M->nthreads, M->gd_params, X, k, dX, m_i, M->n_i, M->V_i,
-                                M->p_i, M->c_i, M->pose_j, m_j, M->n_j, M->V_j, M->p_j,
-                                M->c_j, M->deg2, x0, sigma, normals, point, wi, wj, gd_iters,
-                                gd_res, gd_status, dsig, dx, dpt, M->piece_j, T);
+    {
+        const tg_gd_poses_t poses = {N, X, 7, M->pose_j, 0};
+        const tg_gd_body_t body_i = {m_i, M->n_i, M->V_i, 0, M->p_i, M->c_i};
+        const tg_gd_body_t body_j = {m_j, M->n_j, M->V_j, 0, M->p_j, M->c_j}; /* m_j slots */
+        const tg_gd_tangents_t tangents = {k, dX, dsig, dx, dpt};
+        const tg_gd_solution_t feats = {sigma, normals, point, wi, wj, gd_res, 0, gd_iters,
+                                        gd_status};
+        rc = tg_gd_posed_mapped_f64(M->nthreads, M->gd_params, &poses, &body_i, &body_j,
+                                    M->deg2, x0, &tangents, &feats, M->piece_j, T);
+    }
     if (rc != 0) goto done;
     /* the sensor map and its tangents (the sensors' linearize), the penalty weights, then
      * the force problem (NativeForces.forward) per step */

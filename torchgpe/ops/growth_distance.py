@@ -26,9 +26,12 @@ A failed check raises :class:`PairsCheckError`.
 
 from __future__ import annotations
 
+import ctypes
+
 import torch
 
 from .. import _kernels
+from .._kernels import STRUCTS
 from ._library import c_doubles, define, eager, ptr
 
 __all__ = ["PairsCheckError", "gd_pairs", "gd_pairs_vjp", "gd_posed", "gd_solve", "lane_width",
@@ -85,18 +88,33 @@ def _contiguous(t):
 
 
 def _leading(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel, params, B):
-    """The leading arguments of tg_gd_pairs(_vjp), and the tensors they point into."""
+    """The leading arguments of tg_gd_pairs(_vjp): the thread count, the solver constants,
+    the poses and the two bodies (``tg_gd_poses_t``, ``tg_gd_body_t``) and ``deg_rel``;
+    and the tensors they point into."""
     keep = [_contiguous(t) for t in (pose_i, pose_j, V_i, p_i, V_j, p_j, c_i, c_j)]
     X, Xj, Vi, pi, Vj, pj, ci, cj = keep
-    oi, oj = ci if o_i else None, cj if o_j else None
     m_i, m_j = ci.numel() // 3, cj.numel() // 3
-    Bo = B // (m_i * m_j) if B else 0
-    args = [Bo, torch.get_num_threads(), c_doubles(tuple(params)), X.data_ptr(),
-            0 if X.shape[0] == 1 else 7, Xj.data_ptr(), 0 if Xj.shape[0] == 1 else 7,
-            m_i, Vi.shape[-2], Vi.data_ptr(), ptr(oi), pi.data_ptr(), ci.data_ptr(),
-            m_j, Vj.shape[-2], Vj.data_ptr(), ptr(oj), pj.data_ptr(), cj.data_ptr(),
-            float(deg_rel)]
-    return args, keep
+    poses = STRUCTS["tg_gd_poses_t"](
+        count=B // (m_i * m_j) if B else 0, X=X.data_ptr(), X_stride=0 if X.shape[0] == 1 else 7,
+        Xj=Xj.data_ptr(), Xj_stride=0 if Xj.shape[0] == 1 else 7)
+    body = STRUCTS["tg_gd_body_t"]
+    body_i = body(m=m_i, n=Vi.shape[-2], V=Vi.data_ptr(), origin=ptr(ci) if o_i else None,
+                  p=pi.data_ptr(), c=ci.data_ptr())
+    body_j = body(m=m_j, n=Vj.shape[-2], V=Vj.data_ptr(), origin=ptr(cj) if o_j else None,
+                  p=pj.data_ptr(), c=cj.data_ptr())
+    args = [torch.get_num_threads(), c_doubles(tuple(params)), ctypes.byref(poses),
+            ctypes.byref(body_i), ctypes.byref(body_j), float(deg_rel)]
+    return args, keep + [poses, body_i, body_j]
+
+
+def _solution(vectors, scalars, counts, arms):
+    """``tg_gd_solution_t`` over :data:`GD_PAIRS`' four buffers (contiguous)."""
+    x, point, wit_i, wit_j = _rows(vectors, 4)
+    sigma, res = _rows(scalars, 2)
+    iters, status = _rows(counts, 2)
+    return STRUCTS["tg_gd_solution_t"](sigma=sigma, x=x, point=point, wit_i=wit_i,
+                                       wit_j=wit_j, res=res, arms=ptr(arms), iters=iters,
+                                       status=status)
 
 
 def _pairs_outputs(like: torch.Tensor, out_shape):
@@ -115,18 +133,14 @@ def _rows(buffer: torch.Tensor | None, rows: int) -> list:
 
 def _gd_pairs_cpu(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, out_shape,
                   deg_rel, params):
-    vectors, scalars, counts, arms = outs = _pairs_outputs(pose_i, out_shape)
+    outs = _pairs_outputs(pose_i, out_shape)
     args, _keep = _leading(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel,
-                           params, arms.numel() // 6)
+                           params, outs[3].numel() // 6)
     x0 = _contiguous(x0)
-    x, point, wit_i, wit_j = _rows(vectors, 4)
-    sigma, res = _rows(scalars, 2)
-    iters, status = _rows(counts, 2)
     lib = _kernels.library()
     fn = lib.tg_gd_pairs_f64 if pose_i.dtype == torch.float64 else lib.tg_gd_pairs_f32
     _kernels.calls["growth_distance_pairs"] += 1
-    _raise(fn(*args, ptr(x0), sigma, x, point, wit_i, wit_j, iters, res, status,
-              arms.data_ptr()))
+    _raise(fn(*args, ptr(x0), ctypes.byref(_solution(*outs))))
     return outs
 
 
@@ -164,11 +178,16 @@ def _gd_pairs_vjp_cpu(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, de
     vectors, scalars, counts, arms, g_vectors, g_scalars = (
         _contiguous(t) for t in (vectors, scalars, counts, arms, g_vectors, g_scalars))
     g_x, g_point, g_wi, g_wj = _rows(g_vectors, 4)
+    cotangents = STRUCTS["tg_gd_cotangents_t"](sigma=_rows(g_scalars, 2)[0], x=g_x,
+                                               point=g_point, wit_i=g_wi, wit_j=g_wj)
+    gX, gXj, gV_i, gp_i, gV_j, gp_j = pointers
+    gradients = STRUCTS["tg_gd_gradients_t"](X=gX, Xj=gXj, V_i=gV_i, p_i=gp_i, V_j=gV_j,
+                                             p_j=gp_j)
     lib = _kernels.library()
     fn = lib.tg_gd_pairs_vjp_f64 if pose_i.dtype == torch.float64 else lib.tg_gd_pairs_vjp_f32
     _kernels.calls["growth_distance_pairs_vjp"] += 1
-    _raise(fn(*args, _rows(scalars, 2)[0], vectors.data_ptr(), _rows(counts, 2)[1],
-              arms.data_ptr(), _rows(g_scalars, 2)[0], g_x, g_point, g_wi, g_wj, *pointers))
+    _raise(fn(*args, ctypes.byref(_solution(vectors, scalars, counts, arms)),
+              ctypes.byref(cotangents), ctypes.byref(gradients)))
     return flat
 
 
@@ -230,25 +249,33 @@ def _solve_outputs(dhat, V_i, V_j, terms: bool):
     return outs + (extra,)
 
 
+_TERMS = ("y", "Ainv", "xl_i", "h_i", "s_i", "H_i", "w_i", "e_i", "lu_i", "xl_j", "h_j", "s_j",
+          "H_j", "w_j", "e_j", "lu_j")
+
+
 def _gd_solve_cpu(dhat, R_i, V_i, p_i, R_j, V_j, p_j, x0, params, terms):
     outs = _solve_outputs(dhat, V_i, V_j, terms)
     x, sig, iters, res, status, arm_i, arm_j, extra = outs
     dhat, R_i, R_j, V_i, p_i, V_j, p_j, x0 = (_contiguous(t) for t in (dhat, R_i, R_j, V_i,
                                                                         p_i, V_j, p_j, x0))
-    strides = [(0 if V.ndim == 2 else V.shape[-2] * 3, 0 if p.numel() == 1 else 1)
-               for V, p in ((V_i, p_i), (V_j, p_j))]
-    ptrs = [t.data_ptr() for t in extra] if terms else [None] * 16
+
+    def body(R, V, p):
+        return STRUCTS["tg_gd_flat_body_t"](
+            n=V.shape[-2], V_stride=0 if V.ndim == 2 else V.shape[-2] * 3,
+            p_stride=0 if p.numel() == 1 else 1, R=R.data_ptr(), V=V.data_ptr(),
+            p=p.data_ptr())
+
+    body_i, body_j = body(R_i, V_i, p_i), body(R_j, V_j, p_j)
+    solution = STRUCTS["tg_gd_flat_solution_t"](
+        x=x.data_ptr(), sig=sig.data_ptr(), res=res.data_ptr(), arm_i=arm_i.data_ptr(),
+        arm_j=arm_j.data_ptr(), iters=iters.data_ptr(), status=status.data_ptr())
+    support = STRUCTS["tg_gd_terms_t"](**{k: t.data_ptr() for k, t in zip(_TERMS, extra)})
     lib = _kernels.library()
     fn = lib.tg_gd_solve_f64 if dhat.dtype == torch.float64 else lib.tg_gd_solve_f32
     _kernels.calls["growth_distance"] += 1
-    rc = fn(dhat.shape[0], torch.get_num_threads(), c_doubles(tuple(params)), dhat.data_ptr(),
-            R_i.data_ptr(), V_i.data_ptr(), V_i.shape[-2], strides[0][0], p_i.data_ptr(),
-            strides[0][1], R_j.data_ptr(), V_j.data_ptr(), V_j.shape[-2], strides[1][0],
-            p_j.data_ptr(), strides[1][1], ptr(x0), x.data_ptr(), sig.data_ptr(),
-            iters.data_ptr(), res.data_ptr(), status.data_ptr(), arm_i.data_ptr(),
-            arm_j.data_ptr(), *ptrs)
-    if rc != 0:
-        raise MemoryError("the growth-distance kernel could not allocate its workspace")
+    _raise(fn(dhat.shape[0], torch.get_num_threads(), c_doubles(tuple(params)),
+              dhat.data_ptr(), ctypes.byref(body_i), ctypes.byref(body_j), ptr(x0),
+              ctypes.byref(solution), ctypes.byref(support)))
     return outs
 
 
@@ -285,17 +312,27 @@ def _gd_posed_cpu(X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, deg2, x0, params):
     outs = _posed_outputs(X, dX, V_i, c_j)
     X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, x0 = (
         _contiguous(t) for t in (X, dX, V_i, p_i, c_i, X_j, V_j, p_j, c_j, x0))
-    k = 0 if dX is None else dX.shape[1]
+    poses = STRUCTS["tg_gd_poses_t"](count=X.shape[0], X=X.data_ptr(), X_stride=7,
+                                     Xj=X_j.data_ptr(), Xj_stride=0)
+    body = STRUCTS["tg_gd_body_t"]
+    body_i = body(m=V_i.shape[0], n=V_i.shape[1], V=V_i.data_ptr(), origin=None,
+                  p=p_i.data_ptr(), c=c_i.data_ptr())
+    body_j = body(m=V_j.shape[0], n=V_j.shape[1], V=V_j.data_ptr(), origin=None,
+                  p=p_j.data_ptr(), c=c_j.data_ptr())
+    sigma, normal, point, wit_i, wit_j, iters, res, status, d = outs
+    solution = STRUCTS["tg_gd_solution_t"](
+        sigma=sigma.data_ptr(), x=normal.data_ptr(), point=point.data_ptr(),
+        wit_i=wit_i.data_ptr(), wit_j=wit_j.data_ptr(), res=res.data_ptr(), arms=None,
+        iters=iters.data_ptr(), status=status.data_ptr())
+    d_sigma, d_x, d_point = (t.data_ptr() for t in d) if d else (None, None, None)
+    tangents = STRUCTS["tg_gd_tangents_t"](k=0 if dX is None else dX.shape[1], dX=ptr(dX),
+                                           d_sigma=d_sigma, d_x=d_x, d_point=d_point)
     lib = _kernels.library()
     fn = lib.tg_gd_posed_f64 if X.dtype == torch.float64 else lib.tg_gd_posed_f32
     _kernels.calls["growth_distance_posed"] += 1
-    rc = fn(X.shape[0], torch.get_num_threads(), c_doubles(tuple(params)), X.data_ptr(), k,
-            ptr(dX), V_i.shape[0], V_i.shape[1], V_i.data_ptr(), p_i.data_ptr(),
-            c_i.data_ptr(), X_j.data_ptr(), V_j.shape[0], V_j.shape[1], V_j.data_ptr(),
-            p_j.data_ptr(), c_j.data_ptr(), float(deg2), ptr(x0),
-            *(t.data_ptr() for t in outs[:8]), *([t.data_ptr() for t in outs[8]] or [None] * 3))
-    if rc != 0:
-        raise MemoryError("the growth-distance kernel could not allocate its workspace")
+    _raise(fn(torch.get_num_threads(), c_doubles(tuple(params)), ctypes.byref(poses),
+              ctypes.byref(body_i), ctypes.byref(body_j), float(deg2), ptr(x0),
+              ctypes.byref(tangents), ctypes.byref(solution)))
     return outs
 
 
