@@ -68,6 +68,13 @@ def c_doubles(values: tuple) -> ctypes.Array:
     return array
 
 
+def check_workspace(failed: bool, kernel: str) -> None:
+    """Raise ``MemoryError`` where the kernel (named as ``kernel``) could not allocate its
+    workspace (``failed``: its return code says so)."""
+    if failed:
+        raise MemoryError(f"{kernel} could not allocate its workspace")
+
+
 def ptr(t: torch.Tensor | None):
     """A tensor's data pointer (None for None)."""
     return None if t is None else t.data_ptr()

@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 
 from .. import _kernels
-from ._library import c_doubles, define, eager, ptr, twin
+from ._library import c_doubles, check_workspace, define, eager, ptr, twin
 
 __all__ = ["socp_sensitivity", "socp_solve"]
 
@@ -52,8 +52,7 @@ def _socp_solve_cpu(Q, c, tau, tau_rel, initial, max_iter, warm_budget, toleranc
         B, n // 3, Q.data_ptr(), c.data_ptr(), tau.data_ptr(), float(tau_rel), ptr(initial),
         int(max_iter), int(warm_budget), c_doubles(tuple(tolerances)), g.data_ptr(),
         z.data_ptr(), tau_out.data_ptr(), iters.data_ptr(), status.data_ptr())
-    if rc != 0:
-        raise MemoryError("the native force solver's C kernel could not allocate its workspace")
+    check_workspace(rc != 0, "the native force solver's C kernel")
     return outs
 
 
@@ -75,8 +74,7 @@ def _socp_sensitivity_cpu(Q, g, z, tau, rhs):
     bad = _kernels.library().tg_socp_sensitivity(B, n // 3, Q.data_ptr(), g.data_ptr(),
                                                  z.data_ptr(), tau.data_ptr(), rhs.data_ptr(),
                                                  u.data_ptr())
-    if bad < 0:
-        raise MemoryError("the native force solver's C kernel could not allocate its workspace")
+    check_workspace(bad < 0, "the native force solver's C kernel")
     return u
 
 

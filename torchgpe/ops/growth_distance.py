@@ -32,7 +32,7 @@ import torch
 
 from .. import _kernels
 from .._kernels import STRUCTS
-from ._library import c_doubles, define, eager, ptr
+from ._library import c_doubles, check_workspace, define, eager, ptr
 
 __all__ = ["PairsCheckError", "gd_pairs", "gd_pairs_vjp", "gd_posed", "gd_solve", "lane_width",
            "unpack"]
@@ -55,8 +55,7 @@ class PairsCheckError(ValueError):
 
 
 def _raise(rc: int):
-    if rc == -1:
-        raise MemoryError("the growth-distance kernel could not allocate its workspace")
+    check_workspace(rc == -1, "the growth-distance kernel")
     if rc != 0:
         raise PairsCheckError(rc)
 

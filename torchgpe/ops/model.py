@@ -17,7 +17,7 @@ from typing import NamedTuple
 import torch
 
 from .. import _kernels
-from ._library import c_doubles, define, eager, ptr
+from ._library import c_doubles, check_workspace, define, eager, ptr
 
 __all__ = ["CompiledModel", "LMOptions", "Steps", "lm_solve", "model_linearize"]
 
@@ -177,8 +177,7 @@ def _model_linearize_cpu(*args):
     rc = _kernels.library().tg_model_linearize(
         ctypes.byref(m_struct), E, T, dX.shape[1], X.data_ptr(), dX.data_ptr(), ptr(x0),
         ctypes.byref(s_struct), ptr(f0), ctypes.byref(out))
-    if rc < 0:
-        raise MemoryError("the compiled model could not allocate its workspace")
+    check_workspace(rc < 0, "the compiled model")
     return outs
 
 
@@ -255,8 +254,7 @@ def _lm_solve_cpu(*args):
             f"{_size(o.max_step)}, bounds {_size(o.lower)} and {_size(o.upper)}, prior mean "
             f"{_size(o.prior_mean)}, target {_size(o.target)} (expected 7, (6, {n}), {n} or "
             f"0 each, {P * n} or 0, {P} or 0)")
-    if rc != 0:
-        raise MemoryError("the compiled estimator could not allocate its workspace")
+    check_workspace(rc != 0, "the compiled estimator")
     return outs
 
 
