@@ -5,9 +5,16 @@ import sys
 
 sys.path.insert(0, os.path.abspath(".."))
 
+from importlib.metadata import PackageNotFoundError, version as _version
+
 project = "torchgpe"
 author = "the torchgpe authors"
 copyright = "2026, the torchgpe authors"
+try:
+    release = _version("torchgpe")
+except PackageNotFoundError:  # a tree that was never installed
+    release = "unknown"
+version = release
 
 extensions = [
     "myst_parser",
@@ -22,7 +29,7 @@ source_suffix = {".md": "markdown", ".rst": "restructuredtext"}
 exclude_patterns = ["_build", "auto_examples/*.ipynb", "auto_examples/*.py",
                     "auto_examples/*.zip", "auto_examples/*.json", "sg_execution_times.rst"]
 html_theme = "furo"
-html_title = "torchgpe"
+html_title = f"torchgpe {release}"
 myst_enable_extensions = ["dollarmath", "colon_fence"]
 myst_heading_anchors = 3
 
@@ -33,7 +40,7 @@ autosummary_imported_members = False
 autodoc_default_options = {"members": True, "show-inheritance": True,
                            "member-order": "bysource"}
 autodoc_typehints = "description"
-autodoc_class_signature = "separated"
+autodoc_class_signature = "mixed"  # the constructor's signature and defaults on the class
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False
 napoleon_use_rtype = False

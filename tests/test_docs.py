@@ -87,3 +87,33 @@ def test_readme_example_runs():
     assert out.returncode == 0, out.stderr
     assert "CONVERGED" in out.stdout
 
+
+
+def test_the_html_check_finds_a_table_left_as_raw_pipes():
+    """docs/check_html.py (run by .ci/run on the built site) flags a table's separator row
+    in a page's text, and not one inside a code block or a rendered table."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("check_html", ROOT / "docs" / "check_html.py")
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    raw = "<p>| peg | max |dxi| |\n|---|---|\n| box | 0 |</p>"
+    assert check.unrendered_tables(raw) == ["|---|---|"]
+    rendered = "<table><tr><th>peg</th></tr><tr><td>box</td></tr></table>"
+    code = "<pre>| a | b |\n|---|---|</pre><code>|---|</code>"
+    assert check.unrendered_tables(rendered + code) == []
+
+
+def test_the_documented_default_horizon_is_the_code_s():
+    """The value docs/concepts/estimation.md gives DEFAULT_HORIZON (a py:data entry, which
+    autodoc cannot give a float) is the constructors' default."""
+    import inspect
+
+    from torchgpe.estimation import DEFAULT_HORIZON, ContactModel
+
+    page = (ROOT / "docs" / "concepts" / "estimation.md").read_text()
+    value = re.search(r"py:data:: torchgpe\.estimation\.DEFAULT_HORIZON\n\s+:value: (\S+)",
+                      page).group(1)
+    assert float(value) == DEFAULT_HORIZON
+    for fn in (ContactModel.__init__, ContactModel.from_meshes):
+        assert inspect.signature(fn).parameters["horizon"].default == DEFAULT_HORIZON
