@@ -183,17 +183,22 @@ def test_broad_phase_runs_once_per_stage_model_and_not_for_one_piece(monkeypatch
 
 def test_grown_within_is_containment_of_the_grown_bodies():
     """A sharpened polytope fit grows within its source (``k^(1/(2p))`` grows less than
-    ``n^(1/p)`` shrinks); larger vertices, another centre or another horizon do not."""
+    ``n^(1/p)`` shrinks); larger vertices, a wider horizon or another parameterization do
+    not."""
     from torchgpe.estimation.model import grown_within
 
     model = _grid_model(rows=1, cols=2)
     sharp = model.sharpened(1000.0 / 150.0)
     assert grown_within(sharp, model) and grown_within(model, model)
     assert not grown_within(model, sharp)  # the smoother body bulges more
-    big = _grid_model(rows=1, cols=2)
-    big.object_geometry.pieces[0].vertices.data.mul_(1.01)
+    big = model.sharpened(1.0)  # the same bodies, then the peg 1% larger about its centre
+    assert grown_within(big, model)
+    big.object_geometry.pieces[0].vertices.mul_(1.01)
     assert not grown_within(big, model)
-    assert not grown_within(model, _grid_model(rows=1, cols=2, horizon=0.25))
+    wide = model.sharpened(1.0)
+    wide.horizon = 0.75
+    assert not grown_within(wide, model) and grown_within(model, wide)
+    assert not grown_within(_grid_model(rows=1, cols=2), model)  # its own parameterization
 
 
 def test_culled_model_contract():

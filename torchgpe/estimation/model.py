@@ -900,11 +900,14 @@ def grown_within(inner: ContactModel, outer: ContactModel) -> bool:
     """Whether every body of ``inner``, grown as :meth:`ContactModel.broad_phase` grows it
     (``n^(1/p)`` times its vertices about its centre), lies in ``outer``'s: the same
     pieces about the same centres, each vertex set a scaling ``r`` of ``outer``'s with
-    ``n^(1/p_inner) r <= n^(1/p_outer)``. Then ``outer``'s broad phase keeps every pair
+    ``n^(1/p_inner) r <= n^(1/p_outer)``, with the same parameterization, sensor and
+    environment pose and a horizon no larger. Then ``outer``'s broad phase keeps every pair
     ``inner`` can touch (as for a sharpened model of ``outer``'s polytope fits, whose
     ``k^(1/(2p))`` scaling grows less than ``n^(1/p)`` shrinks)."""
-    if inner.horizon > outer.horizon or inner.environment_pose is not outer.environment_pose \
-            and not torch.equal(inner.environment_pose, outer.environment_pose):
+    if inner.parameterization is not outer.parameterization or inner.sensor is not \
+            outer.sensor or inner.horizon > outer.horizon:
+        return False  # (the reach and the frames: the same ones)
+    if not torch.equal(inner.environment_pose, outer.environment_pose):
         return False
     for a_c, b_c in ((inner.object_geometry, outer.object_geometry),
                      (inner.environment_geometry, outer.environment_geometry)):
