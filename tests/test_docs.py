@@ -7,6 +7,8 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 RESULTS = "\n".join(p.read_text() for p in sorted((ROOT / "experiments").glob("*/*.md")))
@@ -117,3 +119,32 @@ def test_the_documented_default_horizon_is_the_code_s():
     assert float(value) == DEFAULT_HORIZON
     for fn in (ContactModel.__init__, ContactModel.from_meshes):
         assert inspect.signature(fn).parameters["horizon"].default == DEFAULT_HORIZON
+
+
+def _docs_pages():
+    skip = {"_build", "generated", "auto_examples", "_templates"}
+    return [p for p in sorted((ROOT / "docs").rglob("*.md"))
+            if not skip & set(p.relative_to(ROOT / "docs").parts)]
+
+
+@pytest.mark.parametrize("page", [p for p in _docs_pages()
+                                  if "```python" in p.read_text()],
+                         ids=lambda p: str(p.relative_to(ROOT / "docs")))
+def test_every_code_block_of_a_docs_page_runs(page):
+    """A page's Python blocks, in order, as one script, run as written. (Every other code
+    on the site is a literalinclude of a script the suite runs: examples, experiments'
+    quick runs, the tests.)"""
+    code = "\n".join(re.findall(r"```python\n(.*?)```", page.read_text(), re.S))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+
+
+def test_docs_code_is_run_or_included_from_run_scripts():
+    """Every Python block on the site is run by the test above, or included from a file
+    (literalinclude) that exists; the README's by test_readme_example_runs."""
+    pages = _docs_pages()
+    assert sum("```python" in p.read_text() for p in pages) >= 2
+    for p in pages:
+        for target in re.findall(r"```\{literalinclude\} (\S+)", p.read_text()):
+            assert (p.parent / target).resolve().is_file(), (p, target)
