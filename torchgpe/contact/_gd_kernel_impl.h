@@ -1045,21 +1045,37 @@ static int64_t FN(centred_body)(int64_t m, int64_t n, const REAL *V, const REAL 
     return CHECK_OK;
 }
 
+/* A pairs call's inputs (tg_gd_poses_t and two tg_gd_body_t) as this type's arrays */
+typedef struct {
+    int64_t Bo, X_stride, Xj_stride, m_i, n_i, m_j, n_j;
+    const REAL *X, *Xj, *V_i, *o_i, *p_i, *c_i, *V_j, *o_j, *p_j, *c_j;
+} FN(pairs_in_t);
+
+static FN(pairs_in_t) FN(pairs_in)(const tg_gd_poses_t *poses, const tg_gd_body_t *body_i,
+                                   const tg_gd_body_t *body_j) {
+    const FN(pairs_in_t) in = {
+        poses->count, poses->X_stride, poses->Xj_stride, body_i->m, body_i->n, body_j->m,
+        body_j->n, (const REAL *)poses->X, (const REAL *)poses->Xj, (const REAL *)body_i->V,
+        (const REAL *)body_i->origin, (const REAL *)body_i->p, (const REAL *)body_i->c,
+        (const REAL *)body_j->V, (const REAL *)body_j->origin, (const REAL *)body_j->p,
+        (const REAL *)body_j->c};
+    return in;
+}
+
 /* Checks, centred copies and deg2 for a pairs call. Returns 0, -1 (memory) or a code
  * 10 * which + CHECK_* (which: 1 pose_i, 2 pose_j, 3 geom_i, 4 geom_j). */
-static int64_t FN(pairs_setup)(int64_t Bo, const REAL *X, int64_t X_stride, const REAL *Xj,
-                               int64_t Xj_stride, int64_t m_i, int64_t n_i, const REAL *V_i,
-                               const REAL *o_i, const REAL *p_i, int64_t m_j, int64_t n_j,
-                               const REAL *V_j, const REAL *o_j, const REAL *p_j,
-                               double deg_rel, REAL **Vc, REAL *deg2) {
+static int64_t FN(pairs_setup)(const FN(pairs_in_t) *in, double deg_rel, REAL **Vc,
+                               REAL *deg2) {
+    const int64_t Bo = in->Bo, m_i = in->m_i, n_i = in->n_i, m_j = in->m_j, n_j = in->n_j;
     int64_t rc;
-    if ((rc = FN(check_poses)(X, X_stride ? Bo : 1))) return 10 + rc;
-    if ((rc = FN(check_poses)(Xj, Xj_stride ? Bo : 1))) return 20 + rc;
+    if ((rc = FN(check_poses)(in->X, in->X_stride ? Bo : 1))) return 10 + rc;
+    if ((rc = FN(check_poses)(in->Xj, in->Xj_stride ? Bo : 1))) return 20 + rc;
     *Vc = (REAL *)malloc(sizeof(REAL) * 3 * (size_t)(m_i * n_i + m_j * n_j));
     if (!*Vc) return -1;
     REAL s_i = 0, s_j = 0;
-    if ((rc = FN(centred_body)(m_i, n_i, V_i, o_i, p_i, *Vc, &s_i))) rc += 30;
-    else if ((rc = FN(centred_body)(m_j, n_j, V_j, o_j, p_j, *Vc + 3 * m_i * n_i, &s_j)))
+    if ((rc = FN(centred_body)(m_i, n_i, in->V_i, in->o_i, in->p_i, *Vc, &s_i))) rc += 30;
+    else if ((rc = FN(centred_body)(m_j, n_j, in->V_j, in->o_j, in->p_j, *Vc + 3 * m_i * n_i,
+                                    &s_j)))
         rc += 40;
     if (rc) {
         free(*Vc);
@@ -1079,27 +1095,19 @@ static int64_t FN(pairs_setup)(int64_t Bo, const REAL *X, int64_t X_stride, cons
 int64_t FN(tg_gd_pairs)(int64_t nthreads, const double *prm, const tg_gd_poses_t *poses,
                         const tg_gd_body_t *body_i, const tg_gd_body_t *body_j,
                         double deg_rel, const REAL *x0, const tg_gd_solution_t *out) {
-    const int64_t Bo = poses->count, X_stride = poses->X_stride, Xj_stride = poses->Xj_stride;
-    const REAL *X = (const REAL *)poses->X, *Xj = (const REAL *)poses->Xj;
-    const int64_t m_i = body_i->m, n_i = body_i->n, m_j = body_j->m, n_j = body_j->n;
-    const REAL *V_i = (const REAL *)body_i->V, *o_i = (const REAL *)body_i->origin;
-    const REAL *p_i = (const REAL *)body_i->p, *c_i = (const REAL *)body_i->c;
-    const REAL *V_j = (const REAL *)body_j->V, *o_j = (const REAL *)body_j->origin;
-    const REAL *p_j = (const REAL *)body_j->p, *c_j = (const REAL *)body_j->c;
-    REAL *sigma = (REAL *)out->sigma, *x = (REAL *)out->x, *point = (REAL *)out->point;
-    REAL *wit_i = (REAL *)out->wit_i, *wit_j = (REAL *)out->wit_j, *res = (REAL *)out->res;
-    REAL *arms = (REAL *)out->arms;
-    int64_t *iters = out->iters, *status = out->status;
+    const FN(pairs_in_t) in = FN(pairs_in)(poses, body_i, body_j);
+    const int64_t m_i = in.m_i, n_i = in.n_i, m_j = in.m_j, n_j = in.n_j;
     REAL *Vc, deg2;
-    int64_t rc = FN(pairs_setup)(Bo, X, X_stride, Xj, Xj_stride, m_i, n_i, V_i, o_i, p_i, m_j,
-                                 n_j, V_j, o_j, p_j, deg_rel, &Vc, &deg2);
+    int64_t rc = FN(pairs_setup)(&in, deg_rel, &Vc, &deg2);
     if (rc) return rc;
-    FN(posed_t) job = {n_i > n_j ? n_i : n_j, 0, m_i, n_i, m_j, n_j, prm, X, 0, Vc, p_i,
-                       c_i, Xj, Vc + 3 * m_i * n_i, p_j, c_j, x0, X_stride, Xj_stride, deg2,
-                       sigma, x, point, wit_i, wit_j, res, 0, 0, 0, iters, status, 0, 1,
-                       arms};
-    if (Bo > 0) FN(quat_matrix)(Xj + 3, 0, job.Rj, 0); /* (no pose to read in an empty batch) */
-    rc = FN(parallel_for)(FN(run_posed), &job, Bo * m_i * m_j, nthreads);
+    FN(posed_t) job = {n_i > n_j ? n_i : n_j, 0, m_i, n_i, m_j, n_j, prm, in.X, 0, Vc, in.p_i,
+                       in.c_i, in.Xj, Vc + 3 * m_i * n_i, in.p_j, in.c_j, x0, in.X_stride,
+                       in.Xj_stride, deg2, (REAL *)out->sigma, (REAL *)out->x,
+                       (REAL *)out->point, (REAL *)out->wit_i, (REAL *)out->wit_j,
+                       (REAL *)out->res, 0, 0, 0, out->iters, out->status, 0, 1,
+                       (REAL *)out->arms};
+    if (in.Bo > 0) FN(quat_matrix)(in.Xj + 3, 0, job.Rj, 0); /* (no pose in an empty batch) */
+    rc = FN(parallel_for)(FN(run_posed), &job, in.Bo * m_i * m_j, nthreads);
     free(Vc);
     return rc;
 }
@@ -1345,13 +1353,8 @@ int64_t FN(tg_gd_pairs_vjp)(int64_t nthreads, const double *prm, const tg_gd_pos
                             double deg_rel, const tg_gd_solution_t *solution,
                             const tg_gd_cotangents_t *cotangents,
                             const tg_gd_gradients_t *gradients) {
-    const int64_t Bo = poses->count, X_stride = poses->X_stride, Xj_stride = poses->Xj_stride;
-    const REAL *X = (const REAL *)poses->X, *Xj = (const REAL *)poses->Xj;
-    const int64_t m_i = body_i->m, n_i = body_i->n, m_j = body_j->m, n_j = body_j->n;
-    const REAL *V_i = (const REAL *)body_i->V, *o_i = (const REAL *)body_i->origin;
-    const REAL *p_i = (const REAL *)body_i->p, *c_i = (const REAL *)body_i->c;
-    const REAL *V_j = (const REAL *)body_j->V, *o_j = (const REAL *)body_j->origin;
-    const REAL *p_j = (const REAL *)body_j->p, *c_j = (const REAL *)body_j->c;
+    const FN(pairs_in_t) in = FN(pairs_in)(poses, body_i, body_j);
+    const int64_t Bo = in.Bo, m_i = in.m_i, n_i = in.n_i, m_j = in.m_j, n_j = in.n_j;
     const REAL *sigma = (const REAL *)solution->sigma, *x = (const REAL *)solution->x;
     const REAL *arms = (const REAL *)solution->arms;
     const int64_t *status = solution->status;
@@ -1362,11 +1365,10 @@ int64_t FN(tg_gd_pairs_vjp)(int64_t nthreads, const double *prm, const tg_gd_pos
     REAL *gV_i = (REAL *)gradients->V_i, *gp_i = (REAL *)gradients->p_i;
     REAL *gV_j = (REAL *)gradients->V_j, *gp_j = (REAL *)gradients->p_j;
     REAL *Vc, deg2;
-    int64_t rc = FN(pairs_setup)(Bo, X, X_stride, Xj, Xj_stride, m_i, n_i, V_i, o_i, p_i, m_j,
-                                 n_j, V_j, o_j, p_j, deg_rel, &Vc, &deg2);
+    int64_t rc = FN(pairs_setup)(&in, deg_rel, &Vc, &deg2);
     if (rc) return rc;
-    if (gX && !X_stride) memset(gX, 0, sizeof(REAL) * 7); /* per-object rows: in the threads */
-    if (gXj && !Xj_stride) memset(gXj, 0, sizeof(REAL) * 7);
+    if (gX && !in.X_stride) memset(gX, 0, sizeof(REAL) * 7); /* per-object rows: threads */
+    if (gXj && !in.Xj_stride) memset(gXj, 0, sizeof(REAL) * 7);
     if (gV_i) memset(gV_i, 0, sizeof(REAL) * 3 * (size_t)(m_i * n_i));
     if (gp_i) memset(gp_i, 0, sizeof(REAL) * (size_t)m_i);
     if (gV_j) memset(gV_j, 0, sizeof(REAL) * 3 * (size_t)(m_j * n_j));
@@ -1374,9 +1376,10 @@ int64_t FN(tg_gd_pairs_vjp)(int64_t nthreads, const double *prm, const tg_gd_pos
     /* per-object pose gradients that are not wanted go to a scrap row per object: keep
      * them real buffers so that the range function needs no tests */
     REAL *tmpX = 0, *tmpXj = 0;
-    if (!gX && X_stride) tmpX = (REAL *)malloc(sizeof(REAL) * 7 * (size_t)(Bo > 0 ? Bo : 1));
-    if (!gXj && Xj_stride) tmpXj = (REAL *)malloc(sizeof(REAL) * 7 * (size_t)(Bo > 0 ? Bo : 1));
-    if ((!gX && X_stride && !tmpX) || (!gXj && Xj_stride && !tmpXj)) {
+    const size_t rows = (size_t)(Bo > 0 ? Bo : 1);
+    if (!gX && in.X_stride) tmpX = (REAL *)malloc(sizeof(REAL) * 7 * rows);
+    if (!gXj && in.Xj_stride) tmpXj = (REAL *)malloc(sizeof(REAL) * 7 * rows);
+    if ((!gX && in.X_stride && !tmpX) || (!gXj && in.Xj_stride && !tmpXj)) {
         free(Vc); free(tmpX); free(tmpXj);
         return -1;
     }
@@ -1386,9 +1389,10 @@ int64_t FN(tg_gd_pairs_vjp)(int64_t nthreads, const double *prm, const tg_gd_pos
     if (nthreads < 1) nthreads = 1;
     REAL *partial[MAX_THREADS];
     for (int64_t t = 0; t < MAX_THREADS; ++t) partial[t] = 0;
-    FN(pairs_vjp_t) job = {n_i > n_j ? n_i : n_j, Bo, m_i, n_i, m_j, n_j, X_stride, Xj_stride,
-                           prm, X, Xj, Vc, p_i, c_i, Vc + 3 * m_i * n_i, p_j, c_j, deg2, sigma,
-                           x, arms, g_sigma, g_x, g_point, g_wi, g_wj, status,
+    FN(pairs_vjp_t) job = {n_i > n_j ? n_i : n_j, Bo, m_i, n_i, m_j, n_j, in.X_stride,
+                           in.Xj_stride, prm, in.X, in.Xj, Vc, in.p_i, in.c_i,
+                           Vc + 3 * m_i * n_i, in.p_j, in.c_j, deg2, sigma, x, arms,
+                           g_sigma, g_x, g_point, g_wi, g_wj, status,
                            gX ? gX : tmpX, gXj ? gXj : tmpXj, gV_i, gp_i, gV_j, gp_j, nthreads,
                            partial};
     rc = FN(parallel_for)(FN(run_pairs_vjp), &job, Bo, nthreads);
@@ -1406,9 +1410,9 @@ int64_t FN(tg_gd_pairs_vjp)(int64_t nthreads, const double *prm, const tg_gd_pos
             for (int64_t q = 0; q < nV_j; ++q) gV_j[q] += aV_j[q];
         if (gp_j)
             for (int64_t q = 0; q < m_j; ++q) gp_j[q] += ap_j[q];
-        if (!X_stride && gX)
+        if (!in.X_stride && gX)
             for (int q = 0; q < 7; ++q) gX[q] += aX[q];
-        if (!Xj_stride && gXj)
+        if (!in.Xj_stride && gXj)
             for (int q = 0; q < 7; ++q) gXj[q] += aXj[q];
         free(acc);
     }
