@@ -258,17 +258,6 @@ class _Timers:
             setattr(owner, attr, fn)
 
 
-def _median_ms(fn, reps):
-    fn()  # warm-up
-    return 1e3 * statistics.median(_timed(fn) for _ in range(reps))
-
-
-def _timed(fn):
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
-
-
 def _profile_rows(name, spec, peg_mesh, mesh, decomposition, defaults, data, gamma, prior,
                   bounds, t1_seconds):
     """Where an all-default estimate's time goes; the constructor against from_meshes; the
