@@ -23,11 +23,13 @@ extensions = [
     "sphinx.ext.napoleon",
     "sphinx.ext.mathjax",
     "sphinx_gallery.gen_gallery",
+    "sphinx-mathjax-offline",  # MathJax served from the built site: math renders offline
 ]
 
 source_suffix = {".md": "markdown", ".rst": "restructuredtext"}
 exclude_patterns = ["_build", "auto_examples/*.ipynb", "auto_examples/*.py",
-                    "auto_examples/*.zip", "auto_examples/*.json", "sg_execution_times.rst"]
+                    "auto_examples/*.zip", "auto_examples/*.json", "sg_execution_times.rst",
+                    "figures.py"]
 html_theme = "furo"
 html_title = f"torchgpe {release}"
 myst_enable_extensions = ["dollarmath", "colon_fence"]
@@ -56,6 +58,7 @@ sphinx_gallery_conf = {
     "plot_gallery": "False",
     "download_all_examples": False,
     "within_subsection_order": "FileNameSortKey",
+    "write_computation_times": False,  # its page loads jQuery from a CDN
 }
 
 # ---------------------------------------------------------------- the public API, all of it
@@ -119,7 +122,19 @@ def _check_every_name_documented(app, env):
         logging.getLogger(__name__).warning(f"public name {name} is not documented")
 
 
+def _draw_figures(app):
+    """The diagrams (``docs/figures.py``), drawn by the library at each build."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("figures", os.path.join(app.srcdir,
+                                                                          "figures.py"))
+    figures = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(figures)
+    figures.main(os.path.join(app.srcdir, "_figures"))
+
+
 def setup(app):
     # written before autosummary reads the sources (its own builder-inited handler)
     _write_top_level(app)
+    _draw_figures(app)
     app.connect("env-updated", _check_every_name_documented)

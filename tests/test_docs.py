@@ -106,6 +106,25 @@ def test_the_html_check_finds_a_table_left_as_raw_pipes():
     assert check.unrendered_tables(rendered + code) == []
 
 
+def test_the_html_check_finds_assets_from_the_network_or_missing(tmp_path):
+    """docs/check_html.py flags a script or stylesheet from a CDN (the site must read
+    offline, math included) and a local one that is not there."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("check_html", ROOT / "docs" / "check_html.py")
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    (tmp_path / "_static").mkdir()
+    (tmp_path / "_static" / "mathjax.js").write_text("")
+    page = ('<script src="_static/mathjax.js"></script><script src="_static/gone.js"></script>'
+            '<script src="https://cdn.example/mathjax.js"></script>'
+            '<link rel="stylesheet" href="//cdn.example/a.css" />')
+    found = check.missing_assets(page, tmp_path / "index.html")
+    assert found == ["missing: _static/gone.js",
+                     "loaded from the network: https://cdn.example/mathjax.js",
+                     "loaded from the network: //cdn.example/a.css"]
+
+
 def test_the_documented_default_horizon_is_the_code_s():
     """The value docs/concepts/estimation.md gives DEFAULT_HORIZON (a py:data entry, which
     autodoc cannot give a float) is the constructors' default."""
