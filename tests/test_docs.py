@@ -79,15 +79,22 @@ def test_no_development_log_words_in_the_product():
 
 
 def test_readme_example_runs():
-    """The front page's example, as written: it converges near the truth it simulated."""
-    code = re.search(r"## A grasp offset from your own readings\n\n```python\n(.*?)```",
-                     README, re.S).group(1)
-    code += ("\nassert bool(((result.xi - truth).abs() <= 3 * result.covariance.diagonal()"
+    """The front page's example, as written: it converges near the truth it simulated,
+    within one standard deviation, and prints what the README says it prints (every number
+    within 0.01 of the printed one: the last digit may round the other way elsewhere)."""
+    quick = re.search(r"## A grasp offset from your own readings\n\n```python\n(.*?)```"
+                      r"\n\nIt prints[^\n]*\n\n```text\n(.*?)```", README, re.S)
+    code, printed = quick.group(1), quick.group(2)
+    code += ("\nassert bool(((result.xi - truth).abs() <= result.covariance.diagonal()"
              ".sqrt()).all()), (result.xi, truth)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert "CONVERGED" in out.stdout
+    number = r"-?\d+\.\d+"
+    assert re.sub(number, "#", out.stdout) == re.sub(number, "#", printed), out.stdout
+    got = [float(v) for v in re.findall(number, out.stdout)]
+    want = [float(v) for v in re.findall(number, printed)]
+    assert max(abs(a - b) for a, b in zip(got, want)) <= 0.01 + 1e-9, out.stdout
 
 
 
