@@ -31,6 +31,8 @@ exclude_patterns = ["_build", "auto_examples/*.ipynb", "auto_examples/*.py",
                     "auto_examples/*.zip", "auto_examples/*.json", "sg_execution_times.rst",
                     "figures.py"]
 html_theme = "furo"
+html_static_path = ["_static"]
+html_css_files = ["tables.css"]  # wide results tables fit the page
 html_title = f"torchgpe {release}"
 myst_enable_extensions = ["dollarmath", "colon_fence"]
 myst_heading_anchors = 3
@@ -49,13 +51,19 @@ napoleon_use_rtype = False
 napoleon_use_ivar = True  # "Attributes:" as fields: no second entry beside autodoc's
 autodoc_inherit_docstrings = False  # not torch.autograd.Function's docstrings
 
-# the examples are shown with their source, not run at build time: the test suite runs
-# them (tests/test_scripts.py), and some need MuJoCo and a few minutes
+# the examples run at build time (each under 10 s; about a minute in all), so that their
+# pages show what they print and their figure; the suite runs them too
+# (tests/test_scripts.py). An example slower than that goes in SHOWN_ONLY: its page shows
+# the source alone.
+SHOWN_ONLY: list[str] = []
 sphinx_gallery_conf = {
     "examples_dirs": "../examples",
     "gallery_dirs": "auto_examples",
-    "filename_pattern": r"^$",  # execute none
-    "plot_gallery": "False",
+    "filename_pattern": (r"/(?!(" + "|".join(SHOWN_ONLY) + r")\.py$)[^/]+\.py$") if SHOWN_ONLY
+    else r"\.py$",
+    "plot_gallery": "True",
+    "abort_on_example_error": True,
+    "matplotlib_animations": False,
     "download_all_examples": False,
     "within_subsection_order": "FileNameSortKey",
     "write_computation_times": False,  # its page loads jQuery from a CDN

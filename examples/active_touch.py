@@ -17,6 +17,7 @@ number of touches taken in the candidates' own order.
 """
 import math
 
+import matplotlib.pyplot as plt
 import torch
 
 import torchgpe as tg
@@ -47,7 +48,8 @@ down = [0.0, 0.0, -1.0]
 
 
 def touch_loop(choose, truth, touches=4, seed=0):
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)  # the robot's noise
+    draws = torch.Generator().manual_seed(seed)  # the estimator's extra starts, if it needs any
     belief = (torch.zeros(3, dtype=F64), torch.diag(prior_std ** 2))
     frames, readings, errors = [], [], []
     for k in range(touches):
@@ -57,7 +59,8 @@ def touch_loop(choose, truth, touches=4, seed=0):
         frames.append(made.frame_poses[0])
         readings.append(made.gamma[0])
         starts = torch.cat((belief[0][None], estimator.initial_starts((), gen)[:2]))
-        result = estimator(torch.stack(frames), torch.stack(readings), initial_xi=starts)
+        result = estimator(torch.stack(frames), torch.stack(readings), initial_xi=starts,
+                           generator=draws)
         belief = (result.xi.detach(), result.covariance)
         e = result.xi.detach() - truth
         errors.append((1e3 * float(e[:2].norm()), math.degrees(float(e[2].abs()))))
@@ -74,8 +77,17 @@ def in_order(k, belief):
 
 # four grasp offsets (x, z in m, angle in rad) inside the prior; the median errors
 truths = (2 * torch.rand(4, 3, generator=torch.Generator().manual_seed(1), dtype=F64) - 1) * limits
+fig, (ax_p, ax_r) = plt.subplots(1, 2, figsize=(8, 3.2))
 for name, choose in (("planned", planned), ("in order", in_order)):
     errors = torch.tensor([touch_loop(choose, t, seed=i) for i, t in enumerate(truths)])
     med = errors.median(0).values
     print(f"{name:9s}" + "  ".join(f"{k + 1}: {p:.2f} mm {r:.2f} deg"
                                    for k, (p, r) in enumerate(med.tolist())))
+    touches = range(1, len(med) + 1)
+    ax_p.plot(touches, med[:, 0], "o-", label=name)
+    ax_r.plot(touches, med[:, 1], "o-", label=name)
+ax_p.set(xlabel="touches", ylabel="median position error (mm)")
+ax_r.set(xlabel="touches", ylabel="median rotation error (deg)")
+ax_p.legend()
+fig.tight_layout()
+plt.show()

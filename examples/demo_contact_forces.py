@@ -12,6 +12,7 @@ convention), and the forces from the low-level SOCP (eq. 10).
     python examples/demo_contact_forces.py
 """
 
+import matplotlib.pyplot as plt
 import torch
 
 import torchgpe as tg
@@ -57,6 +58,17 @@ def main():
     print("net contact force error:", float((net(f_hat) - net(f_true)).norm()))
     print("note: opposite x-shears on the two feet (an internal squeeze) barely change the "
           "wrench,\n      so one force/torque sensor resolves their split only weakly.")
+
+    labels = [f"{c}, foot {k + 1}" for k in range(2) for c in ("f_n", "f_t1", "f_t2")]
+    at = torch.arange(6, dtype=dtype)
+    fig, ax = plt.subplots(figsize=(7, 3))
+    ax.bar(at - 0.2, f_true, 0.4, label="true")
+    ax.bar(at + 0.2, f_hat, 0.4, label="recovered from the noisy reading")
+    ax.set_xticks(at.tolist(), labels, fontsize=8)
+    ax.set_ylabel("force (N)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    plt.show()
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ Growth distances and their gradients between a box and a hexagonal prism.
     python examples/demo_growth_distance.py
 """
 
+import matplotlib.pyplot as plt
 import torch
 
 import torchgpe as tg
@@ -37,6 +38,22 @@ def main():
         print(f"  d sigma / d position_j = {grad_pose[k, :3]}")
     print("d sum(sigma) / d box p        =", f"{box.p.grad.item():.5f}")
     print("d sum(sigma) / d box vertices =\n", box.vertices.grad)
+
+    # a sweep of the prism along x in one batched call, and d sigma / dx from autograd
+    x = torch.linspace(0.02, 0.2, 100, dtype=dtype)
+    sweep = torch.cat((torch.stack((x, torch.full_like(x, 0.01), torch.zeros_like(x)), -1),
+                       q.expand(100, 4)), -1).requires_grad_()
+    s = tg.growth_distance(box, pose_box, hexa, sweep).sigma
+    (ds,) = torch.autograd.grad(s.sum(), sweep)
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    ax.plot(x, s.detach(), label="sigma")
+    ax.plot(x, ds[:, 0] / 10, label="d sigma / dx (1/m), divided by 10")
+    ax.plot(pose_hexa[:, 0].detach(), res.sigma.detach(), "ko", label="the three poses")
+    ax.axhline(1.0, color="0.6", lw=0.8)
+    ax.set_xlabel("prism position x (m)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    plt.show()
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ import os
 import sys
 import tempfile
 
+import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
@@ -49,3 +50,16 @@ print(f"estimated offset dx {xi[0] * 1e3:6.2f} mm  dz {xi[1] * 1e3:6.2f} mm  "
       f"theta {np.degrees(xi[2]):6.2f} deg  ({r.status[0].item() == 0 and 'converged'})")
 rack = dishes.rack_for(spec)
 print("gripper pose for slot 1:", np.round(dishes.placement_pose(spec, rack, xi, slot=1), 4))
+
+# the readings against those the model predicts at the estimate, touch by touch
+with torch.no_grad():
+    predicted = model(r.xi[0], torch.as_tensor(poses), gamma).predicted  # P f* (eq. 10)
+fig, ax = plt.subplots(figsize=(7, 3))
+at = np.arange(24)
+ax.bar(at - 0.2, gamma.reshape(-1), 0.4, label="measured")
+ax.bar(at + 0.2, predicted.reshape(-1), 0.4, label="predicted at the estimate")
+ax.set_xticks(at[::6] + 2.5, [f"touch {k + 1}" for k in range(4)])
+ax.set_ylabel("fx, fy, fz (N), tx, ty, tz (N m)", fontsize=8)
+ax.legend(fontsize=8)
+fig.tight_layout()
+plt.show()

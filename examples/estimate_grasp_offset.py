@@ -15,6 +15,7 @@ import argparse
 import math
 import time
 
+import matplotlib.pyplot as plt
 import torch
 
 import torchgpe as tg
@@ -54,6 +55,16 @@ def main(argv=None):
     pos_err = 1e3 * float((est[:2] - truth[:2]).norm())
     rot_err = math.degrees(float((est[2] - truth[2]).abs()))
     print(f"error: {pos_err:.3f} mm, {rot_err:.3f} deg")
+
+    # every start's final cost: the estimate is the lowest
+    fig, ax = plt.subplots(figsize=(5, 3))
+    costs = result.start_costs.detach()
+    ax.bar(range(len(costs)), costs, color=["tab:blue" if c > costs.min() else "tab:green"
+                                            for c in costs.tolist()])
+    ax.set(xlabel="start", ylabel="final cost (eq. 11)", yscale="log")
+    ax.set_title("the estimate is the start with the least cost", fontsize=9)
+    fig.tight_layout()
+    plt.show()
     return pos_err, rot_err
 
 

@@ -13,6 +13,7 @@ a p = 5 cube. Gradients reach its vertices and p through the implicit derivative
 
 import argparse
 
+import matplotlib.pyplot as plt
 import torch
 
 import torchgpe as tg
@@ -45,6 +46,7 @@ def main():
 
     print(f"start: max |h_model - h_true| over directions = {shape_error():.4f}, "
           f"p = {float(model.p.detach()):.2f}")
+    history = []
     for step in range(args.steps + 1):
         opt.zero_grad()
         r = tg.growth_distance(model, tg.identity_pose(), probe, poses)
@@ -55,12 +57,21 @@ def main():
         opt.step()
         with torch.no_grad():
             model.p.clamp_(min=2.5)
+        history.append((loss.item(), shape_error()))
         if step % 25 == 0:
             print(f"step {step:4d}  loss {loss.item():.3e}  p {float(model.p.detach()):6.2f}  "
                   f"shape error {shape_error():.4f}  converged {ok.double().mean().item():.3f}")
     v = model.vertices.detach()
     print("learned half extents (mean |vertex| per axis):", v.abs().mean(0))
     print(f"end: max |h_model - h_true| = {shape_error():.4f} (true half extents 0.5, 0.3, 0.2)")
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    ax.semilogy([h[0] for h in history], label="loss")
+    ax.semilogy([h[1] for h in history], label="max |h_model - h_true|")
+    ax.set_xlabel("Adam step")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    plt.show()
 
 
 if __name__ == "__main__":

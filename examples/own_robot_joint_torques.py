@@ -13,6 +13,7 @@ import math
 import os
 import tempfile
 
+import matplotlib.pyplot as plt
 import torch
 import trimesh
 
@@ -64,3 +65,14 @@ print(f"{chain.n_joints}-joint arm, readings {tuple(touches.gamma.shape)} (touch
       f"path {result.backend}, status {tg.SolverStatus(int(result.status)).name}")
 for name, unit, f, k in (("x", "mm", 1e3, 0), ("z", "mm", 1e3, 1), ("theta", "deg", 180 / math.pi, 2)):
     print(f"{name:5s} truth {f * truth[k]:7.3f} {unit}  estimate {f * result.xi[k]:7.3f} +- {f * std[k]:.3f}")
+
+fig, ax = plt.subplots(figsize=(6, 3))
+scale = torch.tensor([1e3, 1e3, 180 / math.pi], dtype=torch.float64)
+ax.bar([k - 0.2 for k in range(3)], truth * scale, 0.4, label="truth")
+ax.bar([k + 0.2 for k in range(3)], result.xi.detach() * scale, 0.4,
+       yerr=std * scale, capsize=4, label="estimate +- std")
+ax.set_xticks(range(3), ["x (mm)", "z (mm)", "theta (deg)"])
+ax.axhline(0.0, color="0.6", lw=0.8)
+ax.legend(fontsize=8)
+fig.tight_layout()
+plt.show()
