@@ -25,7 +25,10 @@ APE/ARE (mean -log of the error in m / rad), ``at_ms`` (median time of one estim
     python experiments/joint_torque.py            # both pegs, N = 20, K = 3 (about 5 min)
     python experiments/joint_torque.py --quick    # CI: rect, N = 3, K = 2
 
-Writes experiments/results/joint_torque.{csv,md,png}.
+Writes experiments/results/joint_torque.{csv,md,png}, and
+``joint_torque_noise_free.{csv,md}``: the model's own bias, Ours on the test split's
+noise-free readings, joint torques at every reading scale and the wrist sensor, with and
+without the continuation to sharper cones and bodies (``sharpen=()``).
 """
 
 from __future__ import annotations
@@ -161,6 +164,30 @@ def run(pegs, num_datasets, copies):
     return rows, extra, d2s
 
 
+def noise_free(pegs, num_datasets):
+    """Median errors of Ours on noise-free readings: what the model itself biases."""
+    rows = []
+    for spec in pegs:
+        test = panda.generate_panda_datasets(spec, num_datasets, seed=0, progress=True)
+        cases = [("joint torque", s) for s in SCALES] + [("wrist F/T", None)]
+        for sensor, scale in cases:
+            jt = sensor == "joint torque"
+            model = panda.panda_models(spec, reading_scale=scale or 1.0)[0 if jt else 1]
+            frames, gamma, truth = readings(test, sensor, 0.0, 1, 0)
+            prior, bounds = pih.offset_prior()
+            for continuation in (True, False):
+                kw = {} if continuation else {"sharpen": ()}
+                r = tg.make_estimator(model, prior, bounds=bounds, **kw)(
+                    frames, gamma, generator=torch.Generator().manual_seed(5))
+                pos, rot = errors(r.xi.detach(), truth)
+                rows.append(dict(shape=spec.name, sensor=sensor, reading_scale=scale or 1.0,
+                                 continuation="yes" if continuation else "no",
+                                 pos_err_mm=1e3 * float(pos.median()),
+                                 rot_err_deg=math.degrees(float(rot.median())),
+                                 converged=float(r.converged.double().mean())))
+    return rows
+
+
 def figure(d2s, path):
     keys = sorted({(s, n) for s, n, _, _ in d2s})
     fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys), 3.4), squeeze=False)
@@ -187,12 +214,33 @@ def main(argv=None):
     ap.add_argument("--datasets", type=int, default=None)
     ap.add_argument("--copies", type=int, default=None)
     ap.add_argument("--out", default=OUT)
+    ap.add_argument("--noise-free-only", action="store_true",
+                    help="only the noise-free table (the model's own bias)")
     args = ap.parse_args(argv)
     n = args.datasets or (3 if args.quick else 20)
     k = args.copies or (2 if args.quick else 3)
     pegs = (pih.rect_peg(),) if args.quick else (pih.rect_peg(), pih.hex_peg())
-    rows, extra, d2s = run(pegs, n, k)
     name = "joint_torque" + ("_quick" if args.quick else "")
+    torch.set_num_threads(1)
+    bias = noise_free(pegs, n)
+    write_results(args.out, name + "_noise_free", bias,
+                  [("shape", "shape", "s"), ("sensor", "sensor", "s"),
+                   ("reading scale (m)", "reading_scale", "g"),
+                   ("continuation", "continuation", "s"),
+                   ("median pos. err. (mm)", "pos_err_mm", ".3f"),
+                   ("median rot. err. (deg)", "rot_err_deg", ".3f"),
+                   ("converged", "converged", ".2f")],
+                  preamble=f"Simulated Panda, the {n} test datasets' noise-free readings "
+                           "(seed 0): the model's own bias. Ours, 3 starts; continuation: "
+                           "the estimator's default sharpening stages, or none "
+                           "(sharpen=()). 1 thread.")
+    for r in bias:
+        print(f"noise-free {r['shape']:4s} {r['sensor']:12s} s = {r['reading_scale']:<4g} "
+              f"continuation {r['continuation']:3s}: {r['pos_err_mm']:.3f} mm "
+              f"{r['rot_err_deg']:.3f} deg")
+    if args.noise_free_only:
+        return bias
+    rows, extra, d2s = run(pegs, n, k)
     notes = "; ".join(f"{e['shape']} {e['sensor']} {e['noise']} {e['method']}: "
                       + (f"reading scale {e['reading_scale']} m, " if e['reading_scale'] else "")
                       + f"uncalibrated coverage {e['raw68']:.2f}/{e['raw95']:.2f}, converged "

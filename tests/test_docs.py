@@ -174,3 +174,88 @@ def test_docs_code_is_run_or_included_from_run_scripts():
     for p in pages:
         for target in re.findall(r"```\{literalinclude\} (\S+)", p.read_text()):
             assert (p.parent / target).resolve().is_file(), (p, target)
+
+
+# ------------------------------------------------------------ numbers in the prose
+_PROSE_NUMBER = re.compile(
+    r"(?<![\w.\-/^])(\d+\.\d+(?:e-?\d+)?|\d+e-?\d+|\d+(?=\s?(?:ms|mm|deg|s|N|x|%|Hz)\b))"
+    r"(?![\w.]*\.\d)(?!\.\d)")
+_LITERAL = re.compile(r"(?<![\w.])-?(\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)")
+
+
+def _prose(text):
+    """``text`` (Markdown) without what is not prose: code, math, directives, tables,
+    link targets, version numbers and the arXiv identifier."""
+    text = re.sub(r"```.*?```", " ", text, flags=re.S)
+    text = re.sub(r"\$\$.*?\$\$|\$[^$\n]+\$", " ", text, flags=re.S)
+    text = re.sub(r"`[^`\n]+`", " ", text)
+    text = re.sub(r"\]\([^)]*\)", "]", text)
+    text = re.sub(r"<!--.*?-->", " ", text, flags=re.S)
+    text = re.sub(r"\b\d+\.\d+\.\d+\b", " ", text)
+    text = re.sub(r"arXiv \d+\.\d+", " ", text)
+    return "\n".join(line for line in text.splitlines() if not line.strip().startswith("|"))
+
+
+def _values(text):
+    return {float(m) for m in _LITERAL.findall(text) if m not in ("", ".")}
+
+
+def _given(token, pool):
+    """A value of ``pool`` that prints as ``token`` at its precision."""
+    x = float(token)
+    if "e" in token:
+        return any(abs(v - x) <= 0.05 * abs(x) for v in pool)
+    decimals = len(token.split(".")[1]) if "." in token else 0
+    half = 0.5 * 10 ** -decimals + 1e-12 * max(1.0, abs(x))
+    return any(abs(v - x) <= half for v in pool)
+
+
+@pytest.fixture(scope="module")
+def number_sources():
+    code = []
+    for folder in ("torchgpe", "examples", "experiments", "benchmarks", "tests", ".ci",
+                   "docs"):
+        code += [p for p in (ROOT / folder).rglob("*.py") if "_build" not in p.parts]
+    code += [ROOT / "pyproject.toml", ROOT / "setup.py", ROOT / ".ci" / "run"]
+    code_values = _values("\n".join(p.read_text() for p in code if p.is_file()))
+    results = {p: _values(p.read_text()) for p in sorted(
+        (ROOT / "experiments" / "results").glob("*")) if p.suffix in (".md", ".csv")}
+    return code_values, results
+
+
+def _pool(page, text, code_values, results):
+    """What may give the numbers of ``page``: the code, and the results files' Markdown
+    (as printed); a results page also the full-precision CSVs of the files it names."""
+    printed = set().union(*(v for p, v in results.items() if p.suffix == ".md"))
+    if page.parent.name == "results" and page.parent.parent.name == "docs":
+        named = [p for p in results if p.stem in text]
+        return code_values | printed | set().union(*(results[p] for p in named))
+    return code_values | printed
+
+
+def test_numbers_in_the_prose_come_from_results_or_code(number_sources):
+    """A number in the README's and the documentation's prose (one with a decimal point or
+    an exponent, or a count with a unit: ms, mm, deg, s, N, x, %, Hz) is one that a results
+    file prints (``experiments/results/*.md``, at the number's precision; a results page
+    also the CSVs of the files it names) or the code gives (a literal in the package, the
+    scripts or the tests). A measured number that no file holds has gone stale, or was never
+    reproducible."""
+    code_values, results = number_sources
+    pages = _docs_pages() + [ROOT / "README.md", ROOT / "experiments" / "README.md"]
+    untied = []
+    for page in pages:
+        text = page.read_text()
+        pool = _pool(page, text, code_values, results)
+        for k, line in enumerate(_prose(text).splitlines(), 1):
+            for token in _PROSE_NUMBER.findall(line):
+                if not _given(token, pool):
+                    untied.append(f"{page.relative_to(ROOT)}: {token}: {line.strip()[:100]}")
+    assert not untied, "\n".join(untied)
+
+
+def test_the_prose_number_check_finds_a_number_no_file_gives():
+    assert _PROSE_NUMBER.findall(_prose("took 3.96 mm and 12 ms; MuJoCo 4.2.0; `p = 2.5`; "
+                                        "$x^2.5$ 1e-11 arXiv 2305.16778\n| 7.7 |")) == \
+        ["3.96", "12", "1e-11"]
+    assert _given("0.27", {0.266}) and not _given("0.27", {0.264, 0.3})
+    assert _given("1e-11", {1e-11}) and not _given("1e-11", {1e-9})
