@@ -33,25 +33,27 @@ URDF = """<robot name="arm">
     <origin xyz="0.25 0 0"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="20" velocity="1"/></joint>
 </robot>"""
 
-# The robot and what it holds: a 3 x 2 x 8 cm box, 6 cm below the tool frame, at an unknown
-# planar offset (x, z, angle), sensed through the four joint torques.
+# The robot and what it holds: a 3 x 2 x 8 cm box, 6 cm below the tool frame, at an
+# unknown planar offset (x, z, angle), sensed through the four joint torques.
 chain = serial_chain_from_urdf(URDF, "tool")  # exact in float64 (see its docstring)
 sensor = tg.JointTorqueSensor(chain, "tool")
 box_file = os.path.join(tempfile.mkdtemp(), "box.stl")
 trimesh.creation.box((0.03, 0.02, 0.08)).export(box_file)
-grasp = tg.PlanarGraspOffset(torch.tensor([0.0, 0.0, -0.06, 1.0, 0.0, 0.0, 0.0], dtype=F64))
+grasp = tg.PlanarGraspOffset(torch.tensor([0.0, 0.0, -0.06, 1.0, 0.0, 0.0, 0.0],
+                                          dtype=F64))
 model = tg.ContactModel.from_meshes(box_file, "floor", grasp, sensor, floor_size=2.0)
 truth = torch.tensor([0.002, -0.001, math.radians(2.0)], dtype=F64)
 
 # Six touches: yaw, shoulder and wrist angles; the lift is lowered until the box just
 # touches the floor (a guarded move, here by bisection on the model's gaps).
-angles = torch.tensor([[0.2, 0.3, -0.1], [-0.3, 0.1, 0.25], [0.5, 0.4, -0.6], [-0.1, -0.2, 0.5],
-                       [0.1, 0.5, -1.0], [-0.4, -0.3, 0.9]],
+angles = torch.tensor([[0.2, 0.3, -0.1], [-0.3, 0.1, 0.25], [0.5, 0.4, -0.6],
+                       [-0.1, -0.2, 0.5], [0.1, 0.5, -1.0], [-0.4, -0.3, 0.9]],
                       dtype=F64)
 low, high = torch.full((6,), -1.0, dtype=F64), torch.full((6,), 1.0, dtype=F64)
 for _ in range(50):
     lift = 0.5 * (low + high)
-    touching = model.gaps(truth, torch.cat((lift[:, None], angles), -1)).amin(-1) <= 0
+    gaps = model.gaps(truth, torch.cat((lift[:, None], angles), -1))
+    touching = gaps.amin(-1) <= 0
     low, high = torch.where(touching, lift, low), torch.where(touching, high, lift)
 q = torch.cat((low[:, None], angles), -1)  # the highest lift found that touches
 touches = tg.simulate_readings(model, truth, q, noise_std=0.002,
@@ -59,15 +61,18 @@ touches = tg.simulate_readings(model, truth, q, noise_std=0.002,
 
 prior, bounds = tg.offset_prior([0.003, 0.003, math.radians(3.0)])
 estimator = tg.make_estimator(model, prior, bounds=bounds, covariance=True)
-result = estimator(touches.frame_poses, touches.gamma, generator=torch.Generator().manual_seed(1))
+result = estimator(touches.frame_poses, touches.gamma,
+                   generator=torch.Generator().manual_seed(1))
 std = result.covariance.diagonal().sqrt()
-print(f"{chain.n_joints}-joint arm, readings {tuple(touches.gamma.shape)} (touches x joints), "
-      f"path {result.backend}, status {tg.SolverStatus(int(result.status)).name}")
-for name, unit, f, k in (("x", "mm", 1e3, 0), ("z", "mm", 1e3, 1), ("theta", "deg", 180 / math.pi, 2)):
-    print(f"{name:5s} truth {f * truth[k]:7.3f} {unit}  estimate {f * result.xi[k]:7.3f} +- {f * std[k]:.3f}")
+print(f"{chain.n_joints}-joint arm, readings {tuple(touches.gamma.shape)} (touches x "
+      f"joints), path {result.backend}, status {tg.SolverStatus(int(result.status)).name}")
+for name, unit, f, k in (("x", "mm", 1e3, 0), ("z", "mm", 1e3, 1),
+                         ("theta", "deg", 180 / math.pi, 2)):
+    print(f"{name:5s} truth {f * truth[k]:7.3f} {unit}  "
+          f"estimate {f * result.xi[k]:7.3f} +- {f * std[k]:.3f}")
 
 fig, ax = plt.subplots(figsize=(6, 3))
-scale = torch.tensor([1e3, 1e3, 180 / math.pi], dtype=torch.float64)
+scale = torch.tensor([1e3, 1e3, 180 / math.pi], dtype=F64)
 ax.bar([k - 0.2 for k in range(3)], truth * scale, 0.4, label="truth")
 ax.bar([k + 0.2 for k in range(3)], result.xi.detach() * scale, 0.4,
        yerr=std * scale, capsize=4, label="estimate +- std")
