@@ -125,8 +125,9 @@ class GaussNewtonTracker(nn.Module):
     def forward(self, frame_poses: torch.Tensor, gamma: torch.Tensor) -> EstimationResult:
         """One update from the new step(s) ``frame_poses (T, d)``, ``gamma (T, n)``;
         returns the estimate (its ``covariance`` the new belief's)."""
+        # the estimator checks the data; a bad call leaves the belief (xi, covariance) as
+        # it was, and the motion term is set from it again at every update
         frame_poses, gamma = as_tensor(frame_poses), as_tensor(gamma)
-        self.model.check_data(frame_poses, gamma)
         self.motion.update(self.xi, self._precision())
         # a trust region from the belief: at most max_sigmas predicted standard deviations
         sd = (self.covariance + self.process_noise).diagonal().sqrt()

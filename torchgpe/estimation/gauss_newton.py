@@ -200,8 +200,14 @@ class GaussNewtonEstimator(nn.Module):
         """``("compiled" | "torch", reason)``: the path an estimate takes
         (:func:`torchgpe.backend.select`)."""
         model = self.model if model is None else model
+        memo = self.__dict__.get("_path_memo")  # one decision per model within a forward
+        if memo is not None and id(model) in memo:
+            return memo[id(model)]
         backend = model.backend if self.backend is None else self.backend
-        return select(model, backend=backend, task="estimate")
+        decision = select(model, backend=backend, task="estimate")
+        if memo is not None:
+            memo[id(model)] = decision
+        return decision
 
     def initial_starts(self, batch, generator=None) -> torch.Tensor:
         device = self.model.environment_pose.device
@@ -605,6 +611,13 @@ class GaussNewtonEstimator(nn.Module):
                 prior).
             generator: for the prior's samples (the starts, and the escalation's draws).
         """
+        self.__dict__["_path_memo"] = {}  # the models of one forward stay alive through it
+        try:
+            return self._forward(frame_poses, gamma, initial_xi, generator)
+        finally:
+            self.__dict__["_path_memo"] = None
+
+    def _forward(self, frame_poses, gamma, initial_xi, generator) -> EstimationResult:
         model = self.model
         frame_poses, gamma, initial_xi = (as_tensor(t) for t in (frame_poses, gamma, initial_xi))
         model.check_data(frame_poses, gamma)
