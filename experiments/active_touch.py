@@ -1,28 +1,44 @@
 """Active touch in MuJoCo: touches planned by expected information gain against a fixed
-plan and random touches, on the peg-in-hole scene (rect peg) and a dish (dinner plate).
+plan and random touches, on the peg-in-hole scene (rect peg), a dish (dinner plate), and
+the 6-DoF grasp offset of both pegs, where four fixed touches do not pin the pose.
 
 For each of ``N`` random grasp offsets (low noise, std 0.001 on the readings) the robot
 starts from the prior and touches up to 8 times; after each touch the Gauss-Newton
 estimator re-estimates from all touches so far, warm-started at the previous estimate
 (plus draws of the prior). Strategies:
 
-* **planned**: greedy, :func:`torchgpe.applications.plan_next_touch` over 64 candidate
+* **planned**: greedy, :func:`torchgpe.applications.plan_next_touch` over the 64 candidate
   guarded moves (the peg's lowest point over the hole's walls at 16 azimuths, 2 tilts and
   3 turns of the tilt's axis, keeping those tilted by at least 5 deg about the closing
-  axis; the dish tilted about 16 horizontal axes by 4 angles), with the belief after the
-  previous touch;
+  axis; the dish tilted about 16 horizontal axes by 4 angles) not touched yet, with the
+  belief after the previous touch. A touch is not repeated: the plan takes the readings'
+  noise as independent, and a repeated touch repeats the model's mismatch exactly, which
+  the plan would count as new evidence (with repeats allowed it picked one touch up to six
+  times in eight, and its error stopped falling at the mismatch's level);
 * **fixed**: the scene's own touch plan (Table I's 3 touches for the peg, the dish's 4),
   then the same plan again at other tilts;
 * **random**: uniform from the same candidates, without repeats.
 
 The peg runs twice: with Table I's model (``p = 150``) and a sharper one (``p = 400``).
 
+**The 6-DoF scenes** (``rect6``, ``hexa6``): the peg held at an offset uniform in +-3 mm
+and +-3 deg about every axis (``PoseOffset.full``, as ``grasp_offset_6dof.py``, bodies at
+``p = 400``, 5 starts), at Table I's high noise (0.1) and at low noise (0.001). The fixed
+plan is that experiment's four touches, then again at other tilts; the candidates put the
+peg's lowest point over the hole's wall at 16 azimuths (the hole's own outline for the hex
+peg). There a fourth strategy runs: **PF50** (50 particles, the same model and prior) given
+the fixed plan's touches, the filter baseline of ``grasp_offset_6dof.py``. The target is
+1 mm and 1 deg (the planar scenes': 0.3 mm and 0.3 deg); errors are the offset's
+translation (mm) and rotation angle (deg).
+
 Readings are modelled with their effective noise ``s``, measured first on a calibration
 split (the fixed plan on 8 other offsets: ``s^2 = ||r||^2 / dof`` at the estimates, noise
-and model mismatch together). The estimate is the MAP one: the prior (its uniform box as a
+and model mismatch together, each on the model of the continuation stage its estimate
+comes from). The estimate is the MAP one: the prior (its uniform box as a
 Gaussian of the same variances) enters as a :class:`~torchgpe.PriorTerm` weighted for
 readings of noise ``s``. The belief is that estimate with the Laplace information of the
-readings at it, ``J^T J / s^2``, plus the prior's. The plan's predicted force is the median
+readings at it, ``J^T J / s^2``, plus the prior's, on the model of its stage (sharper
+bodies and cones where the estimator kept them); the plan predicts with that model too. The plan's predicted force is the median
 settled force of the screening touches. Candidates are screened once at the nominal grasp:
 one whose MuJoCo touch fails, or stops more than 2 mm from the model's predicted stop
 (another part of the scene touched first), is left out.
@@ -32,7 +48,8 @@ the offsets, and the median planning time of one touch. The final covariances' 9
 coverage is calibrated by leave-one-out (each offset's covariance calibrated, with
 :func:`torchgpe.estimation.calibrate_covariance`, on the other offsets' final estimates).
 
-    python experiments/active_touch.py            # 24 offsets, 8 touches (about 3 min)
+    python experiments/active_touch.py            # 24 offsets, 8 touches (about 12 min)
+    python experiments/active_touch.py --scenes rect6_high hexa6_high   # some scenes only
     python experiments/active_touch.py --quick    # CI: 2 offsets, 3 touches, 8 candidates
 
 Writes experiments/results/active_touch.{csv,png} and active_touch_summary.{csv,md}.
@@ -71,6 +88,9 @@ STRATEGIES = ("planned", "fixed", "random")
 DOWN = (0.0, 0.0, -1.0)
 F64 = torch.float64
 PEG_P = (150.0, 400.0)  # the peg model's exponents: Table I's, and a sharper one
+LIMIT6 = torch.tensor([3e-3] * 3 + [math.radians(3.0)] * 3, dtype=F64)  # 6-DoF offsets
+SCENES = ("peg_p150", "peg_p400", "dish", "rect6_high", "hexa6_high", "rect6_low",
+          "hexa6_low")
 
 
 @dataclass
@@ -90,6 +110,16 @@ class Scene:
     travel: float
     num_starts: int = 3
     frames: torch.Tensor = field(default=None)
+    noise: float = NOISE  # the readings' noise std
+    target: tuple = (TARGET_MM, TARGET_DEG)
+    strategies: tuple = STRATEGIES
+    calibration_touches: int = 3  # the fixed plan's first touches that measure the noise
+    errors: object = None  # (estimate (n,), truth (n,)) -> (position mm, rotation deg)
+
+
+def planar_errors(xi, truth):
+    err = (xi - truth).abs()
+    return 1e3 * float(err[:2].norm()), math.degrees(float(err[2]))
 
 
 def _peg_scene(max_touches: int, p: float = PEG_P[0]) -> Scene:
@@ -128,7 +158,72 @@ def _peg_scene(max_touches: int, p: float = PEG_P[0]) -> Scene:
     return Scene(f"peg_p{int(p)}", pih.nominal_model(spec, p=p), prior, bounds,
                  pih._offset_limits(pih.MAX_SHIFT, pih.MAX_ANGLE_DEG), candidates,
                  fixed[:max(max_touches, 3)], simulate, lambda t: pih.start_pose(spec, t),
-                 pih.sample_offsets, travel=spec.max_travel)
+                 pih.sample_offsets, travel=spec.max_travel, errors=planar_errors)
+
+
+def _wall_candidates(spec):
+    """The peg's lowest point over the hole's wall, 9 mm beyond the opening's edge, at 16
+    azimuths (the opening: the peg's outline grown by the clearance), tilted by 10 and 15
+    deg towards the wall, the tilt's axis turned by 0 and +-30 deg."""
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(np.asarray(spec.peg_vertices)[:, :2])
+    normals, offsets = hull.equations[:, :2], -hull.equations[:, 2] + 1e-3
+    candidates = []
+    for k in range(16):
+        phi = 2 * math.pi * k / 16
+        u = np.array([math.cos(phi), math.sin(phi)])
+        along = normals @ u
+        edge = float(np.min(offsets[along > 1e-12] / along[along > 1e-12]))
+        tip = (edge + 0.009) * u
+        for tilt_deg in (10.0, 15.0):
+            for twist_deg in (0.0, 30.0, -30.0):
+                t, w = math.radians(tilt_deg), phi + math.radians(twist_deg)
+                axis = np.array([-math.sin(w), math.cos(w)])
+                candidates.append(pih.Touch(tilt=(t * axis[0], t * axis[1], 0.0),
+                                            tip=(float(tip[0]), float(tip[1]), 0.008)))
+    return candidates
+
+
+def _peg6_scene(max_touches: int, shape: str, noise: float, p: float = 400.0) -> Scene:
+    """The 6-DoF grasp offset (``PoseOffset.full``) of the rect or hex peg."""
+    sys.path.insert(0, os.path.dirname(__file__))
+    from grasp_offset_6dof import errors as offset_errors, four_touches
+
+    spec = pih.rect_peg() if shape == "rect" else pih.hex_peg()
+    planar = pih.nominal_model(spec, p=p)
+    param = tg.PoseOffset.full(planar.parameterization.nominal)
+    model = tg.ContactModel(planar.object_geometry, planar.environment_geometry, param,
+                            planar.sensor, k1=planar.k1, k2=planar.k2,
+                            environment_pose=planar.environment_pose, horizon=planar.horizon)
+    fixed = []
+    for tilt in (10.0, 14.0, 18.0):  # the 6-DoF experiment's four, then at other tilts
+        fixed += four_touches(pih.rect_peg(tilt_deg=tilt) if shape == "rect"
+                              else pih.hex_peg(tilt_deg=tilt))
+    prior, bounds = tg.offset_prior(LIMIT6)
+    sim_param = tg.PoseOffset.full(torch.as_tensor(spec.nominal, dtype=F64))
+
+    def simulate(xi, touch):
+        try:
+            g, pose, _, _ = pih.simulate_touches(spec, xi, parameterization=sim_param,
+                                                 touches=[touch])
+        except RuntimeError:
+            return None
+        return g[0], pose[0]
+
+    def offsets(n, generator):
+        return (2 * torch.rand(n, 6, generator=generator, dtype=F64) - 1) * LIMIT6
+
+    def errors(xi, truth):
+        pos, rot = offset_errors(param, xi[None], truth[None])
+        return float(pos[0]), float(rot[0])
+
+    level = "high" if noise >= 0.01 else "low"
+    return Scene(f"{shape}6_{level}", model, prior, bounds, LIMIT6, _wall_candidates(spec),
+                 fixed[:max(max_touches, 4)], simulate, lambda t: pih.start_pose(spec, t),
+                 offsets, travel=spec.max_travel, num_starts=5, noise=noise,
+                 target=(1.0, 1.0), strategies=STRATEGIES + ("PF50",),
+                 calibration_touches=4, errors=errors)
 
 
 def _dish_scene(max_touches: int) -> Scene:
@@ -155,7 +250,8 @@ def _dish_scene(max_touches: int) -> Scene:
     return Scene("dish", dishes.nominal_model(spec), prior, bounds,
                  pih._offset_limits(dishes.MAX_SHIFT, dishes.MAX_ANGLE_DEG), candidates,
                  fixed[:max(max_touches, 4)], simulate, lambda t: dishes.start_pose(spec, t),
-                 dishes.sample_offsets, travel=0.15, num_starts=10)
+                 dishes.sample_offsets, travel=0.15, num_starts=10, calibration_touches=4,
+                 errors=planar_errors)
 
 
 def _direction(n: int) -> torch.Tensor:
@@ -168,14 +264,14 @@ def screen(scene: Scene, limit: int) -> float:
     median settled force of those touches (N), the plan's predicted force."""
     frames = torch.stack([torch.as_tensor(scene.start(t)) for t in scene.candidates])
     # the model's own guarded moves at the nominal grasp
-    predicted = tg.simulate_readings(scene.model, torch.zeros(3, dtype=F64), frames[:, None],
-                                     approach=DOWN, travel=scene.travel)
+    predicted = tg.simulate_readings(scene.model, torch.zeros(len(scene.limits), dtype=F64),
+                                     frames[:, None], approach=DOWN, travel=scene.travel)
     keep, forces = [], []
     for k, touch in enumerate(tqdm(scene.candidates, desc=f"screening {scene.name}",
                                    leave=False)):
         if len(keep) == limit:
             break
-        out = scene.simulate(np.zeros(3), touch)
+        out = scene.simulate(np.zeros(len(scene.limits)), touch)
         if out is None or not bool(predicted.contacts[k, 0].any()):
             continue
         if abs(float(out[1][2] - predicted.frame_poses[k, 0, 2])) <= 2e-3:
@@ -188,7 +284,8 @@ def screen(scene: Scene, limit: int) -> float:
 
 def prior_gaussian(scene: Scene):
     """The uniform prior box as a Gaussian of the same variances."""
-    return torch.zeros(3, dtype=F64), torch.diag(scene.limits.to(F64) ** 2 / 3)
+    return (torch.zeros(len(scene.limits), dtype=F64),
+            torch.diag(scene.limits.to(F64) ** 2 / 3))
 
 
 def estimation_model(scene: Scene, sigma: float):
@@ -210,6 +307,13 @@ def belief_after(scene: Scene, model, xi, poses, gammas, sigma: float):
     return xi.detach(), 0.5 * (cov + cov.T)
 
 
+def stage_model(model, result):
+    """The model of the continuation stage ``result`` comes from (the estimator keeps a
+    sharper model's estimate where it explains the readings much better)."""
+    stage = int(result.stage) if result.stage is not None else 0
+    return model if stage == 0 else model.sharpened(*result.schedule[stage])
+
+
 def estimate(scene: Scene, est, poses, gammas, previous, generator):
     starts = est.initial_starts((), generator)[: scene.num_starts - 1 if previous is not None
                                                else scene.num_starts]
@@ -221,24 +325,29 @@ def estimate(scene: Scene, est, poses, gammas, previous, generator):
 def effective_noise(scene: Scene, num: int, seed: int) -> float:
     """The readings' effective noise, measured on ``num`` calibration offsets (their own
     seed) with the fixed plan's first touches: ``s^2 = ||r||^2 / dof`` of the reading rows
-    at the estimates (the noise and the model's mismatch together)."""
+    at the estimates, each on the model its estimate comes from (the noise and that
+    model's mismatch together)."""
     gen = torch.Generator().manual_seed(seed)
     truths = scene.offsets(num, gen)
     est = tg.make_estimator(scene.model, scene.prior, "gauss-newton", bounds=scene.bounds,
                             num_starts=scene.num_starts)
-    T = 3 if scene.name.startswith("peg") else 4
+    T = scene.calibration_touches
     n, r2, dof = scene.model.num_measurements, 0.0, 0.0
     for i in tqdm(range(num), desc=f"noise of {scene.name}", leave=False):
         outs = [scene.simulate(truths[i].numpy(), t) for t in scene.fixed[:T]]
         if any(o is None for o in outs):
             continue
-        gam = torch.as_tensor(np.stack([o[0] for o in outs])) + NOISE * torch.randn(
+        gam = torch.as_tensor(np.stack([o[0] for o in outs])) + scene.noise * torch.randn(
             T, n, generator=gen, dtype=F64)
         poses = torch.as_tensor(np.stack([o[1] for o in outs]))
-        xi = estimate(scene, est, poses, gam, None, gen).xi.detach()
-        r = scene.model(xi, poses, gam).residual[: T * n]
+        result = estimate(scene, est, poses, gam, None, gen)
+        xi = result.xi.detach()
+        # the residual of the model the estimate comes from: the estimator's continuation
+        # ends at sharper bodies and cones where they explain the readings much better
+        model = stage_model(scene.model, result)
+        r = model(xi, poses, gam).residual[: T * n]
         r2 += float((r * r).sum())
-        dof += T * n - 3 - float(scene.model.force_dof(xi, poses, gam))
+        dof += T * n - len(scene.limits) - float(model.force_dof(xi, poses, gam))
     return math.sqrt(r2 / max(dof, 1.0))
 
 
@@ -246,45 +355,57 @@ def run_offset(scene: Scene, model, strategy: str, truth, force: float, max_touc
                seed: int, sigma: float):
     """One touch loop; returns per-touch rows (errors, planning ms) and the final belief's
     error and covariance."""
-    gen = torch.Generator().manual_seed(seed)
+    noise_gen = torch.Generator().manual_seed(seed)  # the readings' noise: the same data
+    gen = torch.Generator().manual_seed(seed + 7)  # for fixed and PF50; the estimators' draws
     rng = np.random.default_rng(seed)
-    est = tg.make_estimator(model, scene.prior, "gauss-newton", bounds=scene.bounds,
-                            num_starts=scene.num_starts)
+    if strategy == "PF50":  # the filter, on the fixed plan's touches
+        est = tg.make_estimator(scene.model, scene.prior, "particle-filter",
+                                bounds=scene.bounds, num_particles=50)
+    else:
+        est = tg.make_estimator(model, scene.prior, "gauss-newton", bounds=scene.bounds,
+                                num_starts=scene.num_starts)
     belief = prior_gaussian(scene)
     poses, gammas, rows = [], [], []
     previous, unused = None, list(range(len(scene.candidates)))
+    current = model  # the model of the last estimate's stage: the plan's and the belief's
     for k in range(1, max_touches + 1):
         plan_ms = float("nan")
-        if strategy == "planned":
+        if strategy == "planned":  # among the touches not made yet
             t0 = time.perf_counter()
-            plan = plan_next_touch(model, belief, scene.frames, _direction(len(scene.frames)),
-                                   force=force, noise_std=sigma, travel=scene.travel)
+            plan = plan_next_touch(current, belief, scene.frames[unused],
+                                   _direction(len(unused)), force=force,
+                                   noise_std=sigma, travel=scene.travel)
             plan_ms = 1e3 * (time.perf_counter() - t0)
-            touch = scene.candidates[plan.best]
+            touch = scene.candidates[unused.pop(plan.best)]
         elif strategy == "random":
             touch = scene.candidates[unused.pop(int(rng.integers(len(unused))))]
-        else:
+        else:  # fixed, and the filter given the fixed plan's touches
             touch = scene.fixed[k - 1]
         out = scene.simulate(truth.numpy(), touch)
         if out is not None:  # a move that met nothing tells nothing (to this estimator)
-            gammas.append(torch.as_tensor(out[0]) + NOISE * torch.randn(
-                model.num_measurements, generator=gen, dtype=F64))
+            gammas.append(torch.as_tensor(out[0]) + scene.noise * torch.randn(
+                model.num_measurements, generator=noise_gen, dtype=F64))
             poses.append(torch.as_tensor(out[1]))
         if poses:
             P, G = torch.stack(poses), torch.stack(gammas)
-            previous = estimate(scene, est, P, G, previous, gen).xi.detach()
-            belief = belief_after(scene, model, previous, P, G, sigma)
-        err = (belief[0] - truth).abs()
+            if strategy == "PF50":
+                r = est(P, G, generator=gen)
+                belief = (r.xi.detach(), r.covariance)
+            else:
+                result = estimate(scene, est, P, G, previous, gen)
+                previous = result.xi.detach()
+                current = stage_model(model, result)
+                belief = belief_after(scene, current, previous, P, G, sigma)
+        pos_mm, rot_deg = scene.errors(belief[0], truth)
         rows.append(dict(shape=scene.name, strategy=strategy, touches=k,
-                         pos_err_mm=1e3 * float(err[:2].norm()),
-                         rot_err_deg=math.degrees(float(err[2])), plan_ms=plan_ms))
+                         pos_err_mm=pos_mm, rot_err_deg=rot_deg, plan_ms=plan_ms))
     return rows, (belief[0] - truth, belief[1])
 
 
-def needed(med_rows, stay: bool = False):
-    """The fewest touches at which both medians are within the target (with ``stay``:
-    and remain so at every later touch), or None."""
-    ok = [r["pos_err_mm"] <= TARGET_MM and r["rot_err_deg"] <= TARGET_DEG for r in med_rows]
+def needed(med_rows, target, stay: bool = False):
+    """The fewest touches at which both medians are within ``target`` (mm, deg; with
+    ``stay``: and remain so at every later touch), or None."""
+    ok = [r["pos_err_mm"] <= target[0] and r["rot_err_deg"] <= target[1] for r in med_rows]
     for i, r in enumerate(med_rows):
         if ok[i] and (not stay or all(ok[i:])):
             return r["touches"]
@@ -309,23 +430,31 @@ def main():
     ap.add_argument("--calibration", type=int, default=8,
                     help="offsets that measure the readings' effective noise")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--quick", action="store_true", help="CI: 2 offsets, 3 touches")
+    ap.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
+    ap.add_argument("--quick", action="store_true",
+                    help="CI: 2 offsets, 3 touches; the rect peg, the dish, the 6-DoF rect peg")
     ap.add_argument("--out", default=OUT)
     args = ap.parse_args()
     if args.quick:
         args.offsets, args.touches, args.candidates, args.calibration = 2, 3, 8, 2
+        args.scenes = ["peg_p150", "dish", "rect6_high"]
     torch.set_num_threads(1)
     rows, summary, curves = [], [], {}
-    makers = [lambda k, p=p: _peg_scene(k, p) for p in PEG_P] + [_dish_scene]
-    for make in makers:
-        scene = make(args.touches)
+    makers = {"peg_p150": lambda k: _peg_scene(k, PEG_P[0]),
+              "peg_p400": lambda k: _peg_scene(k, PEG_P[1]), "dish": _dish_scene,
+              "rect6_high": lambda k: _peg6_scene(k, "rect", 0.1),
+              "hexa6_high": lambda k: _peg6_scene(k, "hexa", 0.1),
+              "rect6_low": lambda k: _peg6_scene(k, "rect", NOISE),
+              "hexa6_low": lambda k: _peg6_scene(k, "hexa", NOISE)}
+    for name in args.scenes:
+        scene = makers[name](args.touches)
         if args.quick:  # 8 candidates, spread round the scene
             scene.candidates = scene.candidates[::max(1, len(scene.candidates) // 8)]
         force = screen(scene, args.candidates)
         sigma = effective_noise(scene, args.calibration, 7919 + args.seed)
         model = estimation_model(scene, sigma)
         truths = scene.offsets(args.offsets, torch.Generator().manual_seed(104729 + args.seed))
-        for strategy in STRATEGIES:
+        for strategy in scene.strategies:
             per, finals = [], []
             for i in tqdm(range(args.offsets), desc=f"{scene.name} {strategy}", leave=False):
                 r, final = run_offset(scene, model, strategy, truths[i], force, args.touches,
@@ -346,7 +475,9 @@ def main():
             plans = [r["plan_ms"] for r in per if r["plan_ms"] == r["plan_ms"]]
             summary.append(dict(
                 shape=scene.name, strategy=strategy, candidates=len(scene.candidates),
-                touches_to_target=needed(med), touches_to_stay=needed(med, stay=True),
+                target=f"{scene.target[0]:g} mm, {scene.target[1]:g} deg",
+                noise=scene.noise, touches_to_target=needed(med, scene.target),
+                touches_to_stay=needed(med, scene.target, stay=True),
                 final_pos_err_mm=med[-1]["pos_err_mm"],
                 final_rot_err_deg=med[-1]["rot_err_deg"],
                 plan_ms_median=float(np.median(plans)) if plans else float("nan"),
@@ -366,40 +497,45 @@ def main():
     for r in summary:
         for key in ("touches_to_target", "touches_to_stay"):
             r[key] = "-" if r[key] is None else str(r[key])
+    firsts = [r for k, r in enumerate(summary)
+              if k == 0 or summary[k - 1]["shape"] != r["shape"]]
     write_results(
         args.out, name + "_summary", summary,
-        [("shape", "shape", "s"), ("strategy", "strategy", "s"),
-         ("candidates", "candidates", "d"),
-         (f"touches to {TARGET_MM} mm and {TARGET_DEG} deg (medians)", "touches_to_target",
-          "s"), ("... and within them from there on", "touches_to_stay", "s"),
+        [("shape", "shape", "s"), ("noise", "noise", "g"), ("strategy", "strategy", "s"),
+         ("candidates", "candidates", "d"), ("target", "target", "s"),
+         ("touches to the target (medians)", "touches_to_target", "s"),
+         ("... and within it from there on", "touches_to_stay", "s"),
          (f"pos err after {args.touches} (mm)", "final_pos_err_mm", ".2f"),
          (f"rot err after {args.touches} (deg)", "final_rot_err_deg", ".2f"),
          ("plan ms (median)", "plan_ms_median", ".1f"), ("plan ms (max)", "plan_ms_max", ".1f"),
          ("95% coverage, as estimated", "coverage95_as_estimated", ".2f"),
          ("95% coverage, calibrated (leave-one-out)", "coverage95_calibrated", ".2f")],
-        preamble=f"Active touch in MuJoCo, {args.offsets} grasp offsets per shape, up to "
-                 f"{args.touches} touches, noise std {NOISE}; median errors over the offsets. "
-                 "`-`: the target is not reached within the touches. Effective reading noise "
-                 "(calibration split): " + ", ".join(
-                     f"{r['shape']} {r['sigma']:.4f}" for r in summary[::len(STRATEGIES)])
+        preamble=f"Active touch in MuJoCo, {args.offsets} grasp offsets per scene, up to "
+                 f"{args.touches} touches; median errors over the offsets. PF50: the particle "
+                 "filter given the fixed plan's touches. `-`: the target is not reached "
+                 "within the touches. Effective reading noise (calibration split): "
+                 + ", ".join(f"{r['shape']} {r['sigma']:.4f}" for r in firsts)
                  + "; predicted force (N, the median settled force of the screening touches): "
-                 + ", ".join(
-                     f"{r['shape']} {r['force']:.1f}" for r in summary[::len(STRATEGIES)]) + ".")
-    figure(curves, args.touches, os.path.join(args.out, name + ".png"))
+                 + ", ".join(f"{r['shape']} {r['force']:.1f}" for r in firsts) + ".")
+    targets = {r["shape"]: tuple(float(v.split()[0]) for v in r["target"].split(", "))
+               for r in summary}
+    figure(curves, args.touches, os.path.join(args.out, name + ".png"), targets)
     print(open(os.path.join(args.out, name + "_summary.md")).read())
 
 
-def figure(curves, touches, path):
+def figure(curves, touches, path, targets):
     shapes = list(dict.fromkeys(s for s, _ in curves))
-    fig, axes = plt.subplots(2, len(shapes), figsize=(5.5 * len(shapes), 7), squeeze=False)
+    fig, axes = plt.subplots(2, len(shapes), figsize=(4.6 * len(shapes), 7), squeeze=False)
     for col, shape in enumerate(shapes):
-        for strategy, style in zip(STRATEGIES, ("o-", "s--", "^:")):
+        for strategy, style in zip(STRATEGIES + ("PF50",), ("o-", "s--", "^:", "x-.")):
+            if (shape, strategy) not in curves:
+                continue
             med = curves[shape, strategy]
             k = [r["touches"] for r in med]
             axes[0, col].semilogy(k, [r["pos_err_mm"] for r in med], style, label=strategy)
             axes[1, col].semilogy(k, [r["rot_err_deg"] for r in med], style, label=strategy)
-        axes[0, col].axhline(TARGET_MM, color="gray", lw=0.8)
-        axes[1, col].axhline(TARGET_DEG, color="gray", lw=0.8)
+        axes[0, col].axhline(targets[shape][0], color="gray", lw=0.8)
+        axes[1, col].axhline(targets[shape][1], color="gray", lw=0.8)
         axes[0, col].set_title(shape)
         axes[0, col].set_ylabel("median position error (mm)")
         axes[1, col].set_ylabel("median rotation error (deg)")

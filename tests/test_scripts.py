@@ -236,7 +236,10 @@ def test_active_touch_quick(tmp_path):
         rows = list(csv.DictReader(fh))
     assert list(rows[0]) == ["shape", "strategy", "touches", "pos_err_mm", "rot_err_deg",
                              "plan_ms"]
-    assert len(rows) == 3 * 3 * 3  # 3 shapes, 3 strategies, 3 touches
+    # the rect peg and the dish with 3 strategies, the 6-DoF peg with PF50 too; 3 touches
+    assert len(rows) == (3 + 3 + 4) * 3
+    assert {r["strategy"] for r in rows if r["shape"] == "rect6_high"} == {
+        "planned", "fixed", "random", "PF50"}
     planned = [r for r in rows if r["strategy"] == "planned"]
     assert all(0 < float(r["plan_ms"]) < 1000 for r in planned)
     assert all(r["plan_ms"] == "nan" for r in rows if r["strategy"] != "planned")
