@@ -202,11 +202,11 @@ class GaussNewtonEstimator(nn.Module):
         model = self.model if model is None else model
         memo = self.__dict__.get("_path_memo")  # one decision per model within a forward
         if memo is not None and id(model) in memo:
-            return memo[id(model)]
+            return memo[id(model)][1]
         backend = model.backend if self.backend is None else self.backend
         decision = select(model, backend=backend, task="estimate")
-        if memo is not None:
-            memo[id(model)] = decision
+        if memo is not None:  # the memo holds the model: its id is not reused meanwhile
+            memo[id(model)] = (model, decision)
         return decision
 
     def initial_starts(self, batch, generator=None) -> torch.Tensor:
@@ -611,7 +611,7 @@ class GaussNewtonEstimator(nn.Module):
                 prior).
             generator: for the prior's samples (the starts, and the escalation's draws).
         """
-        self.__dict__["_path_memo"] = {}  # the models of one forward stay alive through it
+        self.__dict__["_path_memo"] = {}
         try:
             return self._forward(frame_poses, gamma, initial_xi, generator)
         finally:
