@@ -224,6 +224,13 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
 
     Returns:
         :class:`TouchPlan`, the candidates ranked best first.
+
+    The readings' noise is taken as independent from touch to touch, so a candidate
+    already touched scores as fresh evidence. Where the model differs from the world
+    (smoothed bodies, a mesh's approximation), a repeated touch repeats that mismatch
+    exactly: leave the touches made out of ``candidates`` (in MuJoCo, allowed to repeat,
+    the greedy plan took one touch up to six times in eight and its error stopped falling;
+    ``experiments/active_touch.py``).
     """
     if not isinstance(model, ContactModel):
         raise TypeError(f"model must be a ContactModel, got {type(model).__name__}")
