@@ -2,8 +2,8 @@
 plan and random touches, on the peg-in-hole scene (rect peg), a dish (dinner plate), and
 the 6-DoF grasp offset of both pegs, where four fixed touches do not pin the pose.
 
-For each of ``N`` random grasp offsets (low noise, std 0.001 on the readings) the robot
-starts from the prior and touches up to 8 times; after each touch the Gauss-Newton
+For each of ``N`` random grasp offsets (reading noise std 0.001; 0.1 in the 6-DoF scenes'
+high-noise form) the robot starts from the prior and touches up to 8 times; after each touch the Gauss-Newton
 estimator re-estimates from all touches so far, warm-started at the previous estimate
 (plus draws of the prior). Strategies:
 
@@ -38,8 +38,8 @@ comes from). The estimate is the MAP one: the prior (its uniform box as a
 Gaussian of the same variances) enters as a :class:`~torchgpe.PriorTerm` weighted for
 readings of noise ``s``. The belief is that estimate with the Laplace information of the
 readings at it, ``J^T J / s^2``, plus the prior's, on the model of its stage (sharper
-bodies and cones where the estimator kept them); the plan predicts with that model too. The plan's predicted force is the median
-settled force of the screening touches. Candidates are screened once at the nominal grasp:
+bodies and cones where the estimator kept them); the plan predicts with that model too.
+The plan's predicted force is the median settled force of the screening touches. Candidates are screened once at the nominal grasp:
 one whose MuJoCo touch fails, or stops more than 2 mm from the model's predicted stop
 (another part of the scene touched first), is left out.
 
@@ -48,9 +48,10 @@ the offsets, and the median planning time of one touch. The final covariances' 9
 coverage is calibrated by leave-one-out (each offset's covariance calibrated, with
 :func:`torchgpe.estimation.calibrate_covariance`, on the other offsets' final estimates).
 
-    python experiments/active_touch.py            # 24 offsets, 8 touches (about 12 min)
+    python experiments/active_touch.py            # 24 offsets, 8 touches (about 16 min)
     python experiments/active_touch.py --scenes rect6_high hexa6_high   # some scenes only
-    python experiments/active_touch.py --quick    # CI: 2 offsets, 3 touches, 8 candidates
+    python experiments/active_touch.py --quick    # CI: 2 offsets, 3 touches, 8 candidates,
+                                                  # the rect peg, the dish, rect6_high
 
 Writes experiments/results/active_touch.{csv,png} and active_touch_summary.{csv,md}.
 """
@@ -355,8 +356,8 @@ def run_offset(scene: Scene, model, strategy: str, truth, force: float, max_touc
                seed: int, sigma: float):
     """One touch loop; returns per-touch rows (errors, planning ms) and the final belief's
     error and covariance."""
-    noise_gen = torch.Generator().manual_seed(seed)  # the readings' noise: the same data
-    gen = torch.Generator().manual_seed(seed + 7)  # for fixed and PF50; the estimators' draws
+    noise_gen = torch.Generator().manual_seed(seed)  # the readings' noise: fixed and PF50
+    gen = torch.Generator().manual_seed(seed + 7)  # see the same readings; the estimators' draws
     rng = np.random.default_rng(seed)
     if strategy == "PF50":  # the filter, on the fixed plan's touches
         est = tg.make_estimator(scene.model, scene.prior, "particle-filter",
