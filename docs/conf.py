@@ -51,8 +51,8 @@ napoleon_use_rtype = False
 napoleon_use_ivar = True  # "Attributes:" as fields: no second entry beside autodoc's
 autodoc_inherit_docstrings = False  # not torch.autograd.Function's docstrings
 
-# the examples run at build time (each under 10 s; about a minute in all), so that their
-# pages show what they print and their figure; the suite runs them too
+# the examples run at build time (each under 10 s; about half a minute in all), so that
+# their pages show what they print and their figure; the suite runs them too
 # (tests/test_scripts.py). An example slower than that goes in SHOWN_ONLY: its page shows
 # the source alone.
 SHOWN_ONLY: list[str] = []
