@@ -60,7 +60,7 @@ def main():
         history.append((loss.item(), shape_error()))
         if step % 25 == 0:
             print(f"step {step:4d}  loss {loss.item():.3e}  p {float(model.p.detach()):6.2f}  "
-                  f"shape error {shape_error():.4f}  converged {ok.double().mean().item():.3f}")
+                  f"shape error {history[-1][1]:.4f}  converged {ok.double().mean().item():.3f}")
     v = model.vertices.detach()
     print("learned half extents (mean |vertex| per axis):", v.abs().mean(0))
     print(f"end: max |h_model - h_true| = {shape_error():.4f} (true half extents 0.5, 0.3, 0.2)")

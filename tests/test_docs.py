@@ -98,14 +98,20 @@ def test_readme_example_runs():
 
 
 
-def test_the_html_check_finds_a_table_left_as_raw_pipes():
-    """docs/check_html.py (run by .ci/run on the built site) flags a table's separator row
-    in a page's text, and not one inside a code block or a rendered table."""
+def _check_html():
+    """``docs/check_html.py`` (a script, not a package module), loaded."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("check_html", ROOT / "docs" / "check_html.py")
     check = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(check)
+    return check
+
+
+def test_the_html_check_finds_a_table_left_as_raw_pipes():
+    """docs/check_html.py (run by .ci/run on the built site) flags a table's separator row
+    in a page's text, and not one inside a code block or a rendered table."""
+    check = _check_html()
     raw = "<p>| peg | max |dxi| |\n|---|---|\n| box | 0 |</p>"
     assert check.unrendered_tables(raw) == ["|---|---|"]
     rendered = "<table><tr><th>peg</th></tr><tr><td>box</td></tr></table>"
@@ -116,11 +122,7 @@ def test_the_html_check_finds_a_table_left_as_raw_pipes():
 def test_the_html_check_finds_assets_from_the_network_or_missing(tmp_path):
     """docs/check_html.py flags a script or stylesheet from a CDN (the site must read
     offline, math included) and a local one that is not there."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("check_html", ROOT / "docs" / "check_html.py")
-    check = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(check)
+    check = _check_html()
     (tmp_path / "_static").mkdir()
     (tmp_path / "_static" / "mathjax.js").write_text("")
     page = ('<script src="_static/mathjax.js"></script><script src="_static/gone.js"></script>'
@@ -210,43 +212,43 @@ def _given(token, pool):
     return any(abs(v - x) <= half for v in pool)
 
 
-@pytest.fixture(scope="module")
-def number_sources():
+def _number_sources():
+    """``(given, csvs)``: the values the code's literals and the results' Markdown give
+    (as printed), and each results CSV's (full precision) by its path."""
     code = []
     for folder in ("torchgpe", "examples", "experiments", "benchmarks", "tests", ".ci",
                    "docs"):
         code += [p for p in (ROOT / folder).rglob("*.py") if "_build" not in p.parts]
     code += [ROOT / "pyproject.toml", ROOT / "setup.py", ROOT / ".ci" / "run"]
-    code_values = _values("\n".join(p.read_text() for p in code if p.is_file()))
-    results = {p: _values(p.read_text()) for p in sorted(
-        (ROOT / "experiments" / "results").glob("*")) if p.suffix in (".md", ".csv")}
-    return code_values, results
+    given = _values("\n".join(p.read_text() for p in code if p.is_file()))
+    results = ROOT / "experiments" / "results"
+    for p in results.glob("*.md"):
+        given |= _values(p.read_text())
+    return given, {p: _values(p.read_text()) for p in sorted(results.glob("*.csv"))}
 
 
-def _pool(page, text, code_values, results):
-    """What may give the numbers of ``page``: the code, and the results files' Markdown
-    (as printed); a results page also the full-precision CSVs of the files it names."""
-    printed = set().union(*(v for p, v in results.items() if p.suffix == ".md"))
+def _pool(page, text, given, csvs):
+    """What may give the numbers of ``page``: ``given``, and on a results page the CSVs
+    of the files it names."""
     if page.parent.name == "results" and page.parent.parent.name == "docs":
-        named = [p for p in results if p.stem in text]
-        return code_values | printed | set().union(*(results[p] for p in named))
-    return code_values | printed
+        return given.union(*(v for p, v in csvs.items() if p.stem in text))
+    return given
 
 
-def test_numbers_in_the_prose_come_from_results_or_code(number_sources):
+def test_numbers_in_the_prose_come_from_results_or_code():
     """A number in the README's and the documentation's prose (one with a decimal point or
     an exponent, or a count with a unit: ms, mm, deg, s, N, x, %, Hz) is one that a results
     file prints (``experiments/results/*.md``, at the number's precision; a results page
     also the CSVs of the files it names) or the code gives (a literal in the package, the
     scripts or the tests). A measured number that no file holds has gone stale, or was never
     reproducible."""
-    code_values, results = number_sources
+    given, csvs = _number_sources()
     pages = _docs_pages() + [ROOT / "README.md", ROOT / "experiments" / "README.md"]
     untied = []
     for page in pages:
         text = page.read_text()
-        pool = _pool(page, text, code_values, results)
-        for k, line in enumerate(_prose(text).splitlines(), 1):
+        pool = _pool(page, text, given, csvs)
+        for line in _prose(text).splitlines():
             for token in _PROSE_NUMBER.findall(line):
                 if not _given(token, pool):
                     untied.append(f"{page.relative_to(ROOT)}: {token}: {line.strip()[:100]}")
