@@ -96,13 +96,18 @@ def estimator(model, method, covariance=True):
     return tg.make_estimator(model, prior, "particle-filter", bounds=bounds, num_particles=50)
 
 
-def run(pegs, num_datasets, copies):
-    torch.set_num_threads(1)
+def evaluation_split(spec, num_datasets):
+    """The test split of a peg (seed 0): the datasets both tables estimate."""
+    return panda.generate_panda_datasets(spec, num_datasets, seed=0, progress=True)
+
+
+def run(pegs, num_datasets, copies, tests):
+    """The table's rows; ``tests``: each peg's :func:`evaluation_split`, by name."""
     rows, extra, d2s = [], [], {}
     bar = tqdm(total=len(pegs) * len(NOISES) * len(SENSORS) * len(METHODS), desc="joint torque",
                unit="row")
     for spec in pegs:
-        test = panda.generate_panda_datasets(spec, num_datasets, seed=0, progress=True)
+        test = tests[spec.name]
         cal = panda.generate_panda_datasets(spec, num_datasets, seed=1, progress=True)
         for std in NOISES:
             for sensor in SENSORS:
@@ -164,17 +169,18 @@ def run(pegs, num_datasets, copies):
     return rows, extra, d2s
 
 
-def noise_free(pegs, num_datasets):
-    """Median errors of Ours on noise-free readings: what the model itself biases."""
+def noise_free(pegs, tests):
+    """Median errors of Ours on the test splits' noise-free readings (``tests``: each
+    peg's :func:`evaluation_split`, by name): what the model itself biases."""
     rows = []
+    prior, bounds = pih.offset_prior()
     for spec in pegs:
-        test = panda.generate_panda_datasets(spec, num_datasets, seed=0, progress=True)
+        test = tests[spec.name]
         cases = [("joint torque", s) for s in SCALES] + [("wrist F/T", None)]
         for sensor, scale in cases:
             jt = sensor == "joint torque"
             model = panda.panda_models(spec, reading_scale=scale or 1.0)[0 if jt else 1]
             frames, gamma, truth = readings(test, sensor, 0.0, 1, 0)
-            prior, bounds = pih.offset_prior()
             for continuation in (True, False):
                 kw = {} if continuation else {"sharpen": ()}
                 r = tg.make_estimator(model, prior, bounds=bounds, **kw)(
@@ -222,7 +228,8 @@ def main(argv=None):
     pegs = (pih.rect_peg(),) if args.quick else (pih.rect_peg(), pih.hex_peg())
     name = "joint_torque" + ("_quick" if args.quick else "")
     torch.set_num_threads(1)
-    bias = noise_free(pegs, n)
+    tests = {spec.name: evaluation_split(spec, n) for spec in pegs}
+    bias = noise_free(pegs, tests)
     write_results(args.out, name + "_noise_free", bias,
                   [("shape", "shape", "s"), ("sensor", "sensor", "s"),
                    ("reading scale (m)", "reading_scale", "g"),
@@ -240,7 +247,7 @@ def main(argv=None):
               f"{r['rot_err_deg']:.3f} deg")
     if args.noise_free_only:
         return bias
-    rows, extra, d2s = run(pegs, n, k)
+    rows, extra, d2s = run(pegs, n, k, tests)
     notes = "; ".join(f"{e['shape']} {e['sensor']} {e['noise']} {e['method']}: "
                       + (f"reading scale {e['reading_scale']} m, " if e['reading_scale'] else "")
                       + f"uncalibrated coverage {e['raw68']:.2f}/{e['raw95']:.2f}, converged "
