@@ -53,14 +53,12 @@ autodoc_inherit_docstrings = False  # not torch.autograd.Function's docstrings
 
 # the examples run at build time (each under 10 s; about half a minute in all), so that
 # their pages show what they print and their figure; the suite runs them too
-# (tests/test_scripts.py). An example slower than that goes in SHOWN_ONLY: its page shows
-# the source alone.
-SHOWN_ONLY: list[str] = []
+# (tests/test_scripts.py). A slower one would be left out of filename_pattern: its page
+# then shows the source alone.
 sphinx_gallery_conf = {
     "examples_dirs": "../examples",
     "gallery_dirs": "auto_examples",
-    "filename_pattern": (r"/(?!(" + "|".join(SHOWN_ONLY) + r")\.py$)[^/]+\.py$") if SHOWN_ONLY
-    else r"\.py$",
+    "filename_pattern": r"\.py$",  # every example runs
     "plot_gallery": "True",
     "abort_on_example_error": True,
     "matplotlib_animations": False,

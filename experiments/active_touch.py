@@ -80,7 +80,9 @@ from torchgpe.datasets import peg_in_hole as pih  # noqa: E402
 from torchgpe.estimation import calibrate_covariance, coverage, model_jacobian  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+sys.path.insert(0, os.path.dirname(__file__))
 from _results import write_results  # noqa: E402
+from grasp_offset_6dof import errors as offset_errors, four_touches  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(__file__), "results")
 NOISE = 0.001
@@ -125,25 +127,10 @@ def planar_errors(xi, truth):
 
 def _peg_scene(max_touches: int, p: float = PEG_P[0]) -> Scene:
     spec = pih.rect_peg()
-    a, b = (float(v) for v in np.abs(spec.peg_vertices).max(0)[:2])
-    ha, hb = a + 1e-3, b + 1e-3  # the opening (clearance 1 mm)
-    candidates = []
-    for k in range(16):  # the lowest point over the wall at azimuth phi, 9 mm from the edge
-        phi = 2 * math.pi * k / 16
-        u = np.array([math.cos(phi), math.sin(phi)])
-        edge = min(ha / max(abs(u[0]), 1e-12), hb / max(abs(u[1]), 1e-12))
-        tip = (edge + 0.009) * u
-        for tilt_deg in (10.0, 15.0):
-            for twist_deg in (0.0, 30.0, -30.0):  # the tilt's axis turned about z: a corner
-                t, w = math.radians(tilt_deg), phi + math.radians(twist_deg)
-                axis = np.array([-math.sin(w), math.cos(w)])  # lowers the side towards w
-                if abs(t * axis[1]) < math.radians(5.0):
-                    # the tilt about the closing axis must exceed the grasp's rotation (3 deg)
-                    # well, or a rotation of the grasp tips the touching edge from one corner
-                    # to the other (a contact the smooth model cannot follow)
-                    continue
-                candidates.append(pih.Touch(tilt=(t * axis[0], t * axis[1], 0.0),
-                                            tip=(float(tip[0]), float(tip[1]), 0.008)))
+    # the tilt about the closing axis must exceed the grasp's rotation (3 deg) well, or a
+    # rotation of the grasp tips the touching edge from one corner to the other (a contact
+    # the smooth model cannot follow)
+    candidates = _wall_candidates(spec, min_closing_tilt=math.radians(5.0))
     fixed = []
     for tilt in (10.0, 14.0, 18.0):  # the Table I plan, then again at other tilts
         fixed += pih.rect_peg(tilt_deg=tilt).touches
@@ -162,10 +149,12 @@ def _peg_scene(max_touches: int, p: float = PEG_P[0]) -> Scene:
                  pih.sample_offsets, travel=spec.max_travel, errors=planar_errors)
 
 
-def _wall_candidates(spec):
+def _wall_candidates(spec, min_closing_tilt: float = 0.0):
     """The peg's lowest point over the hole's wall, 9 mm beyond the opening's edge, at 16
     azimuths (the opening: the peg's outline grown by the clearance), tilted by 10 and 15
-    deg towards the wall, the tilt's axis turned by 0 and +-30 deg."""
+    deg towards the wall, the tilt's axis turned by 0 and +-30 deg (towards a corner);
+    those tilted by less than ``min_closing_tilt`` (rad) about the closing axis are left
+    out."""
     from scipy.spatial import ConvexHull
 
     hull = ConvexHull(np.asarray(spec.peg_vertices)[:, :2])
@@ -180,7 +169,9 @@ def _wall_candidates(spec):
         for tilt_deg in (10.0, 15.0):
             for twist_deg in (0.0, 30.0, -30.0):
                 t, w = math.radians(tilt_deg), phi + math.radians(twist_deg)
-                axis = np.array([-math.sin(w), math.cos(w)])
+                axis = np.array([-math.sin(w), math.cos(w)])  # lowers the side towards w
+                if abs(t * axis[1]) < min_closing_tilt:
+                    continue
                 candidates.append(pih.Touch(tilt=(t * axis[0], t * axis[1], 0.0),
                                             tip=(float(tip[0]), float(tip[1]), 0.008)))
     return candidates
@@ -188,8 +179,6 @@ def _wall_candidates(spec):
 
 def _peg6_scene(max_touches: int, shape: str, noise: float, p: float = 400.0) -> Scene:
     """The 6-DoF grasp offset (``PoseOffset.full``) of the rect or hex peg."""
-    sys.path.insert(0, os.path.dirname(__file__))
-    from grasp_offset_6dof import errors as offset_errors, four_touches
 
     spec = pih.rect_peg() if shape == "rect" else pih.hex_peg()
     planar = pih.nominal_model(spec, p=p)
