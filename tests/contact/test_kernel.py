@@ -456,6 +456,37 @@ def test_pairs_kernel_outputs_can_be_modified_in_place():
 
 
 @needs_kernel
+def test_pairs_kernel_result_is_an_ordinary_result_whenever_its_fields_are_read():
+    """The fields of a kernel result are views made when first read: read late, under
+    no_grad, replaced, copied or pickled, they are what a result built at once holds."""
+    import copy
+    import dataclasses
+    import pickle
+
+    gen = make_generator(85)
+    box, body = _bodies(gen)
+    pj = random_pose((3,), gen, scale=1.5).requires_grad_()
+    pi = random_pose((3,), gen, scale=0.02)
+    r = tg.growth_distance(box, pi, body, pj)
+    with general_kernel_path():
+        ref = tg.growth_distance(box, pi, body, pj)
+    with torch.no_grad():
+        late = r.normal  # read first under no_grad: still differentiable
+    assert late.requires_grad
+    (g,) = torch.autograd.grad(late.sum(), [pj])
+    (g_ref,) = torch.autograd.grad(ref.normal.sum(), [pj])
+    torch.testing.assert_close(g, g_ref, rtol=1e-9, atol=1e-12)
+    for other in (dataclasses.replace(r, sigma=r.sigma * 2), copy.copy(r),
+                  pickle.loads(pickle.dumps(tg.growth_distance(box, pi, body, pj.detach())))):
+        assert type(other) is tg.GrowthDistanceResult
+        torch.testing.assert_close(other.point, ref.point.detach(), rtol=1e-12, atol=1e-12)
+        assert torch.equal(other.status, ref.status)
+    assert "sigma=" in repr(r) and r.converged.all()
+    with pytest.raises(AttributeError, match="no attribute 'sigmaa'"):
+        r.sigmaa
+
+
+@needs_kernel
 def test_pairs_kernel_gradients_are_deterministic_and_thread_independent():
     """Shared gradients (vertices, p, a shared pose) are summed per range and then in range
     order: repeated runs are bitwise equal, and 1, 2 and 4 threads agree to rounding."""

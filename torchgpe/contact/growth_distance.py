@@ -18,8 +18,8 @@ from ..geometry._support import support_jvp_params, support_vjp_params
 from ..geometry.pose import quaternion_to_matrix, quaternion_to_matrix_tangent
 from ..geometry.support_geometry import SupportCompound, SupportGeometry
 from ..ops import kernels_available
-from ..ops.growth_distance import (PairsCheckError, gd_pairs, gd_pairs_vjp, gd_posed, gd_solve,
-                                   unpack)
+from ..ops.growth_distance import (FIELDS, PairsCheckError, field, gd_pairs, gd_pairs_vjp,
+                                   gd_posed, gd_solve, unpack)
 from . import _solver
 from ._solver import (_sym33, _sym_mv, cold_start, kernel_params, newton_direction,
                       posed_support_terms, solution_terms, solve_growth_distance)
@@ -269,6 +269,27 @@ class GrowthDistanceResult:
     status: torch.Tensor
     iterations: torch.Tensor
     residual: torch.Tensor
+
+    @classmethod
+    def _of_buffers(cls, buffers) -> "GrowthDistanceResult":
+        """A result over the pairs op's buffers, each field the view of its buffer, made
+        where it is first read (one pair's call is short enough for eight views to
+        count)."""
+        result = object.__new__(cls)
+        result.__dict__["_buffers"] = buffers
+        return result
+
+    def __getattr__(self, name):  # only for the fields not read yet of _of_buffers
+        buffers = self.__dict__.get("_buffers")
+        if buffers is None or name not in FIELDS:
+            raise AttributeError(f"'{type(self).__name__}' object has no attribute '{name}'")
+        if torch.is_grad_enabled() or not buffers[0].requires_grad:
+            value = field(buffers, name)
+        else:  # read under no_grad: the view a result made at once would have been
+            with torch.enable_grad():
+                value = field(buffers, name)
+        self.__dict__[name] = value
+        return value
 
     @property
     def converged(self) -> torch.Tensor:
@@ -556,14 +577,17 @@ def _pairs_backward(ctx, g_vectors, g_scalars, *unused):
     pose_i, pose_j, V_i, p_i, c_i, V_j, p_j, c_j, x0, *outputs = ctx.saved_tensors
     raw_i, raw_j = ctx.raw
     need = ctx.needs_input_grad
-    needs = (need[0], need[1], need[2], need[4], need[6], need[8])
+    # (the op's inputs, or the Function's: differentiable tensors first)
+    needs = (need[0], need[1], need[2], need[4], need[6], need[8]) if len(need) == 14 else \
+        need[:6]
     inputs = (pose_i, pose_j, V_i, p_i, V_j, p_j)
     if torch.is_grad_enabled():  # create_graph: differentiate the general path
         grads = _differentiable_backward(ctx, inputs, (raw_i, c_i, raw_j, c_j, x0), g_vectors,
                                          g_scalars, needs)
     else:
         grads = gd_pairs_vjp(pose_i, pose_j, V_i, raw_i, p_i, c_i, V_j, raw_j, p_j, c_j,
-                             ctx.deg_rel, ctx.params, outputs, g_vectors, g_scalars, needs)
+                             ctx.deg_rel, ctx.params, outputs, g_vectors, g_scalars, needs,
+                             getattr(ctx, "prepared", None))
     gX, gXj, gV_i, gp_i, gV_j, gp_j = grads
     return (gX, gXj, gV_i, None, gp_i, None, gV_j, None, gp_j, None, None, None, None, None)
 
@@ -573,21 +597,36 @@ torch.library.register_autograd("torchgpe::gd_pairs", _pairs_backward, setup_con
 
 
 class _PairsFunction(torch.autograd.Function):
-    """``torchgpe::gd_pairs`` with its derivative rule (:func:`_pairs_save`,
-    :func:`_pairs_backward`), applied as a Function: ``growth_distance`` calls this, not
-    the op's registered autograd kernel, whose argument handling
-    (``torch._library.utils.fill_defaults``) costs more than one pair's solve
-    (``benchmarks/bench_ops.py``). Both trace under ``torch.compile``."""
+    """``torchgpe::gd_pairs`` with its derivative rule (:func:`_pairs_backward`), applied
+    as a Function: ``growth_distance`` calls this, not the op's registered autograd
+    kernel, whose argument handling (``torch._library.utils.fill_defaults``) costs more
+    than one pair's solve (``benchmarks/bench_ops.py``). Its arguments are the op's,
+    the differentiable tensors first and the constants as one tuple; where the op runs
+    its kernel directly, the backward reuses the forward's kernel arguments. Both trace
+    under ``torch.compile``."""
 
     @staticmethod
-    def forward(ctx, *inputs):
-        outputs = gd_pairs(*inputs)
+    def forward(ctx, X, Xj, V_i, p_i, V_j, p_j, c_i, c_j, x0, consts):
+        raw_i, raw_j, out_shape, deg_rel, params = consts
+        prepared = []
+        outputs = gd_pairs(X, Xj, V_i, raw_i, p_i, c_i, V_j, raw_j, p_j, c_j, x0, out_shape,
+                           deg_rel, params, prepared)
+        vectors, scalars, counts, arms = outputs
         ctx.set_materialize_grads(False)  # unused outputs: no zero cotangents
-        ctx.mark_non_differentiable(outputs[2], outputs[3])
-        _pairs_save(ctx, inputs, outputs)
+        ctx.mark_non_differentiable(counts, arms)
+        # the solution, copied: a user may modify the outputs in place (arms is internal)
+        ctx.save_for_backward(X, Xj, V_i, p_i, c_i, V_j, p_j, c_j, x0, vectors.clone(),
+                              scalars.clone(), counts.clone(), arms)
+        ctx.raw, ctx.out_shape, ctx.deg_rel, ctx.params = (raw_i, raw_j), tuple(out_shape), \
+            deg_rel, params
+        ctx.prepared = prepared
         return outputs
 
-    backward = staticmethod(_pairs_backward)
+    @staticmethod
+    def backward(ctx, g_vectors, g_scalars, *unused):
+        grads = _pairs_backward(ctx, g_vectors, g_scalars)
+        return grads[0], grads[1], grads[2], grads[4], grads[6], grads[8], None, None, None, \
+            None
 
 
 def _differentiable_backward(ctx, inputs, consts, g_vectors, g_scalars, needs):
@@ -680,18 +719,21 @@ def _on_kernel(geom_i, pose_i, geom_j, pose_j, max_iterations, tol, initial_norm
     x0 = None
     if initial_normal is not None:
         x0 = _initial_normals(initial_normal, out_shape, Bo * m_i * m_j, dtype)
-    args = (X, Xj, V_i, raw_i, p_i, c_i, V_j, raw_j, p_j, c_j, x0, list(out_shape),
-            tolerance(dtype, "degenerate"), _params(dtype, max_iterations, tol))
+    deg_rel, params = tolerance(dtype, "degenerate"), _params(dtype, max_iterations, tol)
     try:
         if torch.is_grad_enabled() and (X.requires_grad or Xj.requires_grad or
                                         V_i.requires_grad or p_i.requires_grad or
                                         V_j.requires_grad or p_j.requires_grad):
-            outs = _PairsFunction.apply(*args)
+            outs = _PairsFunction.apply(X, Xj, V_i, p_i, V_j, p_j, c_i, c_j, x0,
+                                        (raw_i, raw_j, list(out_shape), deg_rel, params))
         else:
-            outs = gd_pairs(*args)
+            outs = gd_pairs(X, Xj, V_i, raw_i, p_i, c_i, V_j, raw_j, p_j, c_j, x0,
+                            list(out_shape), deg_rel, params)
     except PairsCheckError:
         _check_args(geom_i, pose_i, geom_j, pose_j, max_iterations, tol)  # its own message
         raise
+    if not torch.compiler.is_compiling():
+        return GrowthDistanceResult._of_buffers(outs[:3])
     f = unpack(*outs[:3])
     return GrowthDistanceResult(sigma=f["sigma"], normal=f["normal"], point=f["point"],
                                 witness_i=f["witness_i"], witness_j=f["witness_j"],

@@ -34,7 +34,7 @@ from .. import _kernels
 from .._kernels import STRUCTS
 from ._library import c_doubles, check_workspace, define, eager, ptr
 
-__all__ = ["PairsCheckError", "gd_pairs", "gd_pairs_vjp", "gd_posed", "gd_solve", "lane_width",
+__all__ = ["FIELDS", "PairsCheckError", "field", "gd_pairs", "gd_pairs_vjp", "gd_posed", "gd_solve", "lane_width",
            "unpack"]
 
 #: tg_gd_pairs' check codes: 10 * argument + check
@@ -69,17 +69,25 @@ GD_PAIRS_VJP = define(f"gd_pairs_vjp({_BODIES}, float deg_rel, float[] params, "
                       "Tensor? g_vectors, Tensor? g_scalars, bool[] needs) -> Tensor")
 
 
+#: each field of a pairs result: (buffer, row) in :data:`GD_PAIRS`' outputs
+FIELDS = {"normal": (0, 0), "point": (0, 1), "witness_i": (0, 2), "witness_j": (0, 3),
+          "sigma": (1, 0), "residual": (1, 1), "iterations": (2, 0), "status": (2, 1)}
+
+
 def unpack(vectors, scalars, counts) -> dict:
     """The result's fields, views of :data:`GD_PAIRS`' buffers: ``sigma``, ``normal``,
     ``point``, ``witness_i``, ``witness_j``, ``residual``, ``iterations``, ``status``
-    (one view each where autograd records them, so that each can be modified in place)."""
-    split = (lambda t: [t.select(0, k) for k in range(t.shape[0])]) if vectors.requires_grad \
-        else torch.Tensor.unbind
-    normal, point, witness_i, witness_j = split(vectors)
-    sigma, residual = split(scalars)
-    iterations, status = counts.unbind(0)
-    return dict(sigma=sigma, normal=normal, point=point, witness_i=witness_i,
-                witness_j=witness_j, residual=residual, iterations=iterations, status=status)
+    (one view each, so that each can be modified in place where autograd records them;
+    :func:`field` makes one alone)."""
+    buffers = (vectors, scalars, counts)
+    return {name: buffers[b].select(0, row) for name, (b, row) in FIELDS.items()}
+
+
+def field(buffers, name: str) -> torch.Tensor:
+    """The field ``name`` of a pairs result, the view of its buffer (``buffers``: the op's
+    first three outputs)."""
+    b, row = FIELDS[name]
+    return buffers[b].select(0, row)
 
 
 def _contiguous(t):
@@ -131,15 +139,17 @@ def _rows(buffer: torch.Tensor | None, rows: int) -> list:
 
 
 def _gd_pairs_cpu(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, out_shape,
-                  deg_rel, params):
+                  deg_rel, params, prepared=None):
     outs = _pairs_outputs(pose_i, out_shape)
-    args, _keep = _leading(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel,
-                           params, outs[3].numel() // 6)
+    leading = _leading(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel, params,
+                       outs[3].numel() // 6)
+    if prepared is not None:
+        prepared.append(leading)
     x0 = _contiguous(x0)
     lib = _kernels.library()
     fn = lib.tg_gd_pairs_f64 if pose_i.dtype == torch.float64 else lib.tg_gd_pairs_f32
     _kernels.calls["growth_distance_pairs"] += 1
-    _raise(fn(*args, ptr(x0), ctypes.byref(_solution(*outs))))
+    _raise(fn(*leading[0], ptr(x0), ctypes.byref(_solution(*outs))))
     return outs
 
 
@@ -164,29 +174,39 @@ def _split_gradients(flat, inputs, needs) -> list:
     return [next(parts).view(t.shape) if need else None for t, need in zip(inputs, needs)]
 
 
+def _run_vjp(args, keep, vectors, scalars, counts, arms, g_vectors, g_scalars, grads):
+    """tg_gd_pairs_vjp into ``grads`` (six tensors or None, contiguous) from the kernel's
+    leading ``args`` (:func:`_leading`). It reads the solution's ``sigma``, ``normal``,
+    ``status`` and ``arms`` (``tg_gd_solution_t``'s other fields NULL) and the cotangents
+    of ``sigma``, ``normal``, ``point`` and the witnesses."""
+    # (every contiguous copy held until the call returns)
+    vectors, scalars, counts, arms, g_vectors, g_scalars = (
+        _contiguous(t) for t in (vectors, scalars, counts, arms, g_vectors, g_scalars))
+    solution = STRUCTS["tg_gd_solution_t"](sigma=scalars.data_ptr(), x=vectors.data_ptr(),
+                                           arms=arms.data_ptr(),
+                                           status=_rows(counts, 2)[1])
+    g_x, g_point, g_wi, g_wj = _rows(g_vectors, 4)
+    g_sigma = ptr(g_scalars)
+    cotangents = STRUCTS["tg_gd_cotangents_t"](sigma=g_sigma, x=g_x, point=g_point,
+                                               wit_i=g_wi, wit_j=g_wj)
+    gX, gXj, gV_i, gp_i, gV_j, gp_j = (None if g is None else g.data_ptr() for g in grads)
+    gradients = STRUCTS["tg_gd_gradients_t"](X=gX, Xj=gXj, V_i=gV_i, p_i=gp_i, V_j=gV_j,
+                                             p_j=gp_j)
+    lib = _kernels.library()
+    fn = lib.tg_gd_pairs_vjp_f64 if keep[0].dtype == torch.float64 else \
+        lib.tg_gd_pairs_vjp_f32
+    _kernels.calls["growth_distance_pairs_vjp"] += 1
+    _raise(fn(*args, ctypes.byref(solution), ctypes.byref(cotangents),
+              ctypes.byref(gradients)))
+
+
 def _gd_pairs_vjp_cpu(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel,
                       params, vectors, scalars, counts, arms, g_vectors, g_scalars, needs):
     args, keep = _leading(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel,
                           params, arms.numel() // 6)
     flat = _vjp_output(keep[:6], needs)
-    at, size = flat.data_ptr(), flat.element_size()
-    pointers = []
-    for t, need in zip(keep[:6], needs):
-        pointers.append(at if need else None)
-        at += t.numel() * size if need else 0
-    vectors, scalars, counts, arms, g_vectors, g_scalars = (
-        _contiguous(t) for t in (vectors, scalars, counts, arms, g_vectors, g_scalars))
-    g_x, g_point, g_wi, g_wj = _rows(g_vectors, 4)
-    cotangents = STRUCTS["tg_gd_cotangents_t"](sigma=_rows(g_scalars, 2)[0], x=g_x,
-                                               point=g_point, wit_i=g_wi, wit_j=g_wj)
-    gX, gXj, gV_i, gp_i, gV_j, gp_j = pointers
-    gradients = STRUCTS["tg_gd_gradients_t"](X=gX, Xj=gXj, V_i=gV_i, p_i=gp_i, V_j=gV_j,
-                                             p_j=gp_j)
-    lib = _kernels.library()
-    fn = lib.tg_gd_pairs_vjp_f64 if pose_i.dtype == torch.float64 else lib.tg_gd_pairs_vjp_f32
-    _kernels.calls["growth_distance_pairs_vjp"] += 1
-    _raise(fn(*args, ctypes.byref(_solution(vectors, scalars, counts, arms)),
-              ctypes.byref(cotangents), ctypes.byref(gradients)))
+    grads = _split_gradients(flat, keep[:6], needs)
+    _run_vjp(args, keep, vectors, scalars, counts, arms, g_vectors, g_scalars, grads)
     return flat
 
 
@@ -200,27 +220,39 @@ def _gd_pairs_vjp_fake(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, d
 
 
 def gd_pairs(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0, out_shape,
-             deg_rel: float, params):
+             deg_rel: float, params, prepared: list | None = None):
     """``torch.ops.torchgpe.gd_pairs`` (module docstring): ``(vectors, scalars, counts,
-    arms)``."""
+    arms)``. Where the call runs its CPU kernel directly, a list ``prepared`` receives the
+    kernel's arguments, which :func:`gd_pairs_vjp` of the same call then reuses (its
+    inputs unchanged: the derivative rule holds them)."""
     if eager(pose_i):
         return _gd_pairs_cpu(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, x0,
-                             out_shape, deg_rel, params)
+                             out_shape, deg_rel, params, prepared)
     return torch.ops.torchgpe.gd_pairs.default(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j,
                                                p_j, c_j, x0, out_shape, deg_rel, params)
 
 
 def gd_pairs_vjp(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel, params,
-                 outputs, g_vectors, g_scalars, needs):
+                 outputs, g_vectors, g_scalars, needs, prepared: list | None = None):
     """``torch.ops.torchgpe.gd_pairs_vjp``: the gradients of (pose_i, pose_j, V_i, p_i,
     V_j, p_j) where ``needs`` (six flags) asks for them, else None, from the
     cotangents of :data:`GD_PAIRS`' ``vectors`` and ``scalars`` (None: zero; the
-    residual's is not read), at the forward's four ``outputs``."""
-    args = (pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel, params, *outputs,
+    residual's is not read), at the forward's four ``outputs`` (``vectors`` and
+    ``scalars`` may be any buffers holding at least ``normal`` and ``sigma``, ``counts``
+    the status). ``prepared``: what :func:`gd_pairs` left there, or None."""
+    inputs = (pose_i, pose_j, V_i, p_i, V_j, p_j)
+    if not eager(pose_i):
+        flat = torch.ops.torchgpe.gd_pairs_vjp.default(
+            pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel, params, *outputs,
             g_vectors, g_scalars, list(needs))
-    flat = _gd_pairs_vjp_cpu(*args) if eager(pose_i) else \
-        torch.ops.torchgpe.gd_pairs_vjp.default(*args)
-    return _split_gradients(flat, (pose_i, pose_j, V_i, p_i, V_j, p_j), needs)
+        return _split_gradients(flat, inputs, needs)
+    args, keep = prepared[0] if prepared else _leading(
+        pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel, params,
+        outputs[3].numel() // 6)
+    grads = [torch.empty_like(t) if need else None for t, need in zip(keep[:6], needs)]
+    _run_vjp(args, keep, *outputs, g_vectors, g_scalars, grads)
+    return [g if g is None or g.shape == t.shape else g.view(t.shape)
+            for g, t in zip(grads, inputs)]
 
 
 # ---- the general path's flat solve (tg_gd_solve) and the posed batches with tangents
