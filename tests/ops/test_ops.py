@@ -211,3 +211,18 @@ def test_force_layer_compiles_in_one_graph():
     w = torch.rand(B, m, generator=gen, dtype=F64) + 0.1
     layer = tg.ContactForceLayer(m, n, 0.5)
     assert _one_graph(lambda P, g: layer(P, g, w).square().sum(), P, gamma) == 0
+
+
+@needs_kernels
+def test_contact_model_compiles_in_one_graph():
+    """ContactModel.forward (its growth distances, sensor maps and force layer) in one
+    graph: the cost, and its gradients to xi and to the readings."""
+    from estimation._problems import XI_TRUE, reference_problem
+
+    _, model, fp, gamma = reference_problem()
+    xi = XI_TRUE[0] + torch.tensor([4e-4, -3e-4, 0.01], dtype=F64)
+
+    def cost(x, g):
+        return model(x, fp, g).residual.square().sum()
+
+    assert _one_graph(cost, xi, gamma) == 0
