@@ -608,18 +608,13 @@ class _PairsFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, X, Xj, V_i, p_i, V_j, p_j, c_i, c_j, x0, consts):
         raw_i, raw_j, out_shape, deg_rel, params = consts
-        prepared = []
-        outputs = gd_pairs(X, Xj, V_i, raw_i, p_i, c_i, V_j, raw_j, p_j, c_j, x0, out_shape,
-                           deg_rel, params, prepared)
-        vectors, scalars, counts, arms = outputs
+        inputs = (X, Xj, V_i, raw_i, p_i, c_i, V_j, raw_j, p_j, c_j, x0, out_shape, deg_rel,
+                  params)
+        ctx.prepared = []
+        outputs = gd_pairs(*inputs, ctx.prepared)
         ctx.set_materialize_grads(False)  # unused outputs: no zero cotangents
-        ctx.mark_non_differentiable(counts, arms)
-        # the solution, copied: a user may modify the outputs in place (arms is internal)
-        ctx.save_for_backward(X, Xj, V_i, p_i, c_i, V_j, p_j, c_j, x0, vectors.clone(),
-                              scalars.clone(), counts.clone(), arms)
-        ctx.raw, ctx.out_shape, ctx.deg_rel, ctx.params = (raw_i, raw_j), tuple(out_shape), \
-            deg_rel, params
-        ctx.prepared = prepared
+        ctx.mark_non_differentiable(outputs[2], outputs[3])
+        _pairs_save(ctx, inputs, outputs)
         return outputs
 
     @staticmethod

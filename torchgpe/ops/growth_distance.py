@@ -34,8 +34,8 @@ from .. import _kernels
 from .._kernels import STRUCTS
 from ._library import c_doubles, check_workspace, define, eager, ptr
 
-__all__ = ["FIELDS", "PairsCheckError", "field", "gd_pairs", "gd_pairs_vjp", "gd_posed", "gd_solve", "lane_width",
-           "unpack"]
+__all__ = ["FIELDS", "PairsCheckError", "field", "gd_pairs", "gd_pairs_vjp", "gd_posed",
+           "gd_solve", "lane_width", "unpack"]
 
 #: tg_gd_pairs' check codes: 10 * argument + check
 PAIRS_ARGUMENTS = {1: "pose_i", 2: "pose_j", 3: "geom_i", 4: "geom_j"}
