@@ -20,10 +20,19 @@ Columns: median post position and yaw errors (yaw modulo the post's 180 deg symm
 median contact-point error against MuJoCo's centres of pressure, and the median time per
 estimate (all of its contacts, 1 thread).
 
-    python experiments/contact_localisation.py            # 30 trials (about 6 min)
-    python experiments/contact_localisation.py --quick    # CI: 3 trials
+**The information bound** (``contact_localisation_bound``): what the readings and the prior
+allow at all. At each trial's true pose, the readings' Fisher information (the model's
+whitened residual Jacobian there, the contact forces profiled out as the estimator fits
+them) plus the prior's, inverted: the error covariance of an efficient estimator. The
+table gives the median position and yaw errors of draws from it (2000 per trial), to set
+beside the estimators' medians.
 
-Writes experiments/results/contact_localisation.{csv,md,png}.
+    python experiments/contact_localisation.py              # 30 trials (about 6 min)
+    python experiments/contact_localisation.py --bound-only # the bound alone (about 2 min)
+    python experiments/contact_localisation.py --quick      # CI: 3 trials
+
+Writes experiments/results/contact_localisation.{csv,md,png} and
+contact_localisation_bound.{csv,md}.
 """
 
 from __future__ import annotations
@@ -46,6 +55,7 @@ import torchgpe as tg  # noqa: E402
 from torchgpe.datasets import localisation as loc  # noqa: E402
 from torchgpe.datasets.panda import panda_chain  # noqa: E402
 from torchgpe.applications import ContactParticleFilter, fit_planar_pose_to_points  # noqa: E402
+from torchgpe.estimation import model_jacobian  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
 from _results import write_results  # noqa: E402
@@ -77,10 +87,42 @@ def ours_contact_points(model, xi, q):
         return tg.pose_apply(sensor.link_pose(q), r.point.reshape(q.shape[:-1] + (3,)))
 
 
-def run(num_trials: int, seed: int = 0):
+def localisation_model(spec, noise: float):
+    """The estimator's model at reading noise ``noise``: the prior as a Gaussian term in
+    the readings' units."""
+    return loc.localisation_model(spec, terms=[tg.PriorTerm(
+        torch.zeros(3, dtype=torch.float64), std=prior_std() / noise)])
+
+
+def information_bound(spec, data, num_trials: int, draws: int = 2000, seed: int = 0):
+    """Rows of the information bound (module docstring) per noise and contact count."""
+    gen = torch.Generator().manual_seed(seed)
+    rows = []
+    for noise in NOISES:
+        model = localisation_model(spec, noise)
+        for k in CONTACTS:
+            pos, rot = [], []
+            for i in range(num_trials):
+                # every row (readings, penetrations, the prior's) is in reading units
+                _, J = model_jacobian(model, data.xi[i], data.q[i, :k], data.gamma[i, :k])
+                cov = torch.linalg.inv(J.T @ J) * noise ** 2
+                e = torch.randn(draws, 3, generator=gen, dtype=torch.float64) @ \
+                    torch.linalg.cholesky(0.5 * (cov + cov.T)).T
+                pos.append(e[:, :2].norm(dim=-1))
+                rot.append(e[:, 2].abs())
+            rows.append(dict(object="box post", noise=noise, contacts=k,
+                             method="information bound",
+                             pos_err_mm=1e3 * float(torch.cat(pos).median()),
+                             rot_err_deg=math.degrees(float(torch.cat(rot).median()))))
+    return rows
+
+
+def run(num_trials: int, seed: int = 0, data=None):
     torch.set_num_threads(1)
     spec = loc.PostSpec()
-    data = loc.generate_localisation_datasets(spec, num_trials, 3, seed=seed, progress=True)
+    if data is None:
+        data = loc.generate_localisation_datasets(spec, num_trials, 3, seed=seed,
+                                                  progress=True)
     prior, bounds = loc.post_prior()
     std_xi = prior_std()
     chain = panda_chain()
@@ -93,8 +135,7 @@ def run(num_trials: int, seed: int = 0):
     bar = tqdm(total=len(NOISES) * len(CONTACTS) * 2, desc="localisation", unit="row")
     for noise in NOISES:
         gamma = data.noisy_gamma(noise, torch.Generator().manual_seed(seed + 11))
-        model = loc.localisation_model(spec, terms=[tg.PriorTerm(
-            torch.zeros(3, dtype=torch.float64), std=std_xi / noise)])
+        model = localisation_model(spec, noise)
         ours = tg.make_estimator(model, prior, bounds=bounds, num_starts=10)
         cpf = ContactParticleFilter(chain, "tool", loc.hand_geometry(), surface_pose=hand_pose,
                                     friction=spec.friction, noise_std=noise)
@@ -155,11 +196,31 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="3 trials (CI)")
     ap.add_argument("--trials", type=int, default=None)
+    ap.add_argument("--bound-only", action="store_true",
+                    help="the information bound alone (no estimators)")
     ap.add_argument("--out", default=OUT)
     args = ap.parse_args(argv)
     n = args.trials or (3 if args.quick else 30)
-    rows, traces = run(n)
     name = "contact_localisation" + ("_quick" if args.quick else "")
+    spec = loc.PostSpec()
+    torch.set_num_threads(1)
+    data = loc.generate_localisation_datasets(spec, n, 3, seed=0, progress=True)
+    bound = information_bound(spec, data, n)
+    write_results(args.out, name + "_bound", bound,
+                  [("object", "object", "s"), ("noise", "noise", "g"),
+                   ("contacts", "contacts", "d"), ("method", "method", "s"),
+                   ("pos_err_mm", "pos_err_mm", ".2f"), ("rot_err_deg", "rot_err_deg", ".2f")],
+                  preamble=f"The information bound of the localisation study ({n} trials, "
+                           "the same as the estimators'): at each true pose the readings' "
+                           "Fisher information, the forces profiled out, plus the prior's, "
+                           "inverted; the median errors of 2000 draws per trial from that "
+                           "covariance.")
+    for r in bound:
+        print(f"noise {r['noise']:<4g} k={r['contacts']} bound: {r['pos_err_mm']:.2f} mm "
+              f"{r['rot_err_deg']:.2f} deg")
+    if args.bound_only:
+        return bound
+    rows, traces = run(n, data=data)
     write_results(args.out, name, rows,
                   [("object", "object", "s"), ("noise", "noise", "g"),
                    ("contacts", "contacts", "d"), ("method", "method", "s"),

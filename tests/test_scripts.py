@@ -210,6 +210,15 @@ def test_contact_localisation_quick(tmp_path):
     three = [r for r in rows if r["contacts"] == "3" and r["method"] == "Ours"]
     assert all(float(r["pos_err_mm"]) < 5.0 for r in three)  # three contacts locate the post
     assert (tmp_path / "contact_localisation_quick.png").stat().st_size > 10_000
+    with open(tmp_path / "contact_localisation_quick_bound.csv") as fh:
+        bound = {(r["noise"], r["contacts"]): (float(r["pos_err_mm"]), float(r["rot_err_deg"]))
+                 for r in csv.DictReader(fh)}
+    assert len(bound) == 6
+    for noise in ("0.05", "0.2"):  # more contacts, more information: a lower bound
+        assert bound[noise, "3"][0] < bound[noise, "1"][0]
+        assert bound[noise, "3"][1] < bound[noise, "1"][1]
+    for k in ("2", "3"):  # more noise, less information (one contact: the prior's)
+        assert bound["0.2", k][1] > bound["0.05", k][1]
 
 
 def test_tracking_quick(tmp_path):
