@@ -48,12 +48,23 @@ the offsets, and the median planning time of one touch. The final covariances' 9
 coverage is calibrated by leave-one-out (each offset's covariance calibrated, with
 :func:`torchgpe.estimation.calibrate_covariance`, on the other offsets' final estimates).
 
+**The bound** (``--bound-only``, the 6-DoF scenes given by ``--scenes``): what the
+touches can tell at all, at the true offset and the scene's own noise (not the effective
+one): from the prior, each touch's posterior as the planner predicts it, with the belief
+centred on the truth, for an oracle (greedy, the plan at the truth) and the fixed plan,
+from the readings alone and with where each move stops (the touching pairs' penetration
+rows, the estimator's own account of a touch: ``plan_next_touch(stop_evidence=True)``);
+the medians of the errors of draws from each posterior (1000 per offset), then over the
+offsets.
+
     python experiments/active_touch.py            # 24 offsets, 8 touches (about 16 min)
+    python experiments/active_touch.py --bound-only --scenes rect6_high hexa6_high
     python experiments/active_touch.py --scenes rect6_high hexa6_high   # some scenes only
     python experiments/active_touch.py --quick    # CI: 2 offsets, 3 touches, 8 candidates,
                                                   # the rect peg, the dish, rect6_high
 
-Writes experiments/results/active_touch.{csv,png} and active_touch_summary.{csv,md}.
+Writes experiments/results/active_touch.{csv,png} and active_touch_summary.{csv,md}
+(``--bound-only``: active_touch_bound.{csv,md}).
 """
 
 from __future__ import annotations
@@ -412,6 +423,45 @@ def loo_coverage(errors, covs, level=0.95):
     return float(np.mean(inside))
 
 
+def bound(scene: Scene, force: float, truths, touches: int, draws: int = 1000,
+          seed: int = 5):
+    """Rows of the bound (module docstring) of a 6-DoF scene: per evidence, strategy and
+    touch count, the median errors over ``truths``."""
+    gen = torch.Generator().manual_seed(seed)
+    mean0, cov0 = prior_gaussian(scene)
+    param = scene.model.parameterization
+    fixed = torch.stack([torch.as_tensor(scene.start(t)) for t in scene.fixed[:touches]])
+    rows = []
+    for evidence in ("readings", "readings and stops"):
+        for strategy in ("oracle", "fixed"):
+            err = np.zeros((len(truths), touches, 2))
+            for i, truth in enumerate(tqdm(truths, desc=f"bound {scene.name} {strategy}",
+                                           leave=False)):
+                cov, unused = cov0.clone(), list(range(len(scene.frames)))
+                for k in range(touches):
+                    frames = scene.frames[unused] if strategy == "oracle" else fixed[k:k + 1]
+                    plan = plan_next_touch(scene.model, (truth, cov), frames,
+                                           _direction(len(frames)), force=force,
+                                           noise_std=scene.noise, travel=scene.travel,
+                                           stop_evidence=evidence != "readings")
+                    best = int(plan.order[0]) if strategy == "oracle" else 0
+                    cov = 0.5 * (plan.covariance[best] + plan.covariance[best].T)
+                    if strategy == "oracle":
+                        unused.pop(best)
+                    E = torch.randn(draws, len(truth), generator=gen, dtype=F64) @ \
+                        torch.linalg.cholesky(cov).T
+                    pos, rot = offset_errors(param, truth + E, truth.expand(draws, len(truth)))
+                    err[i, k] = float(pos.median()), float(rot.median())
+            med = np.median(err, 0)
+            curve = [dict(pos_err_mm=med[k, 0], rot_err_deg=med[k, 1], touches=k + 1)
+                     for k in range(touches)]
+            rows.append(dict(shape=scene.name, noise=scene.noise, evidence=evidence,
+                             strategy=strategy, pos_4=med[3, 0], rot_4=med[3, 1],
+                             pos_8=med[-1, 0], rot_8=med[-1, 1],
+                             to_target=needed(curve, scene.target)))
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--offsets", type=int, default=24)
@@ -421,6 +471,8 @@ def main():
                     help="offsets that measure the readings' effective noise")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
+    ap.add_argument("--bound-only", action="store_true",
+                    help="the bound of the 6-DoF scenes given by --scenes (no loops)")
     ap.add_argument("--quick", action="store_true",
                     help="CI: 2 offsets, 3 touches; the rect peg, the dish, the 6-DoF rect peg")
     ap.add_argument("--out", default=OUT)
@@ -436,6 +488,32 @@ def main():
               "hexa6_high": lambda k: _peg6_scene(k, "hexa", 0.1),
               "rect6_low": lambda k: _peg6_scene(k, "rect", NOISE),
               "hexa6_low": lambda k: _peg6_scene(k, "hexa", NOISE)}
+    if args.bound_only:
+        rows = []
+        for name in [n for n in args.scenes if "6_" in n]:
+            scene = makers[name](args.touches)
+            force = screen(scene, args.candidates)
+            truths = scene.offsets(args.offsets,
+                                   torch.Generator().manual_seed(104729 + args.seed))
+            rows += bound(scene, force, truths, args.touches)
+        for r in rows:
+            r["to_target"] = "-" if r["to_target"] is None else str(r["to_target"])
+        write_results(
+            args.out, "active_touch_bound", rows,
+            [("shape", "shape", "s"), ("noise", "noise", "g"), ("evidence", "evidence", "s"),
+             ("strategy", "strategy", "s"), ("pos err after 4 (mm)", "pos_4", ".2f"),
+             ("rot err after 4 (deg)", "rot_4", ".2f"),
+             (f"pos err after {args.touches} (mm)", "pos_8", ".2f"),
+             (f"rot err after {args.touches} (deg)", "rot_8", ".2f"),
+             ("touches to 1 mm, 1 deg", "to_target", "s")],
+            preamble=f"The bound of the 6-DoF scenes ({args.offsets} offsets, the loops'): "
+                     "at the true offset and the scene's own noise, each touch's posterior "
+                     "as the planner predicts it, from the readings alone or with where "
+                     "each move stops; an oracle (the greedy plan at the truth) and the "
+                     "fixed plan; medians over the offsets of the median errors of 1000 "
+                     "draws from each posterior. `-`: not within the touches.")
+        print(open(os.path.join(args.out, "active_touch_bound.md")).read())
+        return
     for name in args.scenes:
         scene = makers[name](args.touches)
         if args.quick:  # 8 candidates, spread round the scene

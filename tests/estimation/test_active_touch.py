@@ -57,15 +57,22 @@ def test_stops_agree_with_the_guarded_move_of_simulate_readings():
     torch.testing.assert_close(plan.covariance[4], PRIOR[1])
 
 
-def test_posterior_is_the_bayes_update_with_an_independent_jacobian():
+@pytest.mark.parametrize("stop_evidence", [False, True])
+def test_posterior_is_the_bayes_update_with_an_independent_jacobian(stop_evidence):
     """Each sample's posterior (Sigma^-1 + J^T J / s^2)^-1 with J from forward-mode AD
     through the model's forward (the reference path), at the predicted touch and reading;
-    the gain is half the log-determinant ratio, averaged with the sigma points' weights."""
+    the gain is half the log-determinant ratio, averaged with the sigma points' weights.
+    With the stop's evidence, J also has the penetration rows, read just inside the touch
+    (where the touching pair's row is live)."""
+    from torchgpe.applications.active_touch import _INSIDE
+
     model = _floor_model()
     std = 2e-3
     frames = _candidates()[:3]
-    plan = plan_next_touch(model, PRIOR, frames, DOWN, noise_std=std, force=7.0, travel=0.3)
+    plan = plan_next_touch(model, PRIOR, frames, DOWN, noise_std=std, force=7.0, travel=0.3,
+                           stop_evidence=stop_evidence)
     Sigma = PRIOR[1]
+    n, m = model.num_measurements, model.num_contacts
     for k in range(3):
         gains, posts = [], []
         for s in range(plan.samples.shape[0]):
@@ -76,8 +83,15 @@ def test_posterior_is_the_bayes_update_with_an_independent_jacobian():
             f = torch.zeros(1, 3 * model.num_contacts, dtype=F64)
             f[0, 3 * pair] = 7.0
             gamma = tg.simulate_readings(model, xi, fp, forces=f).gamma
-            _, J = model_jacobian(model, xi, fp, gamma, method="forward-ad")
-            Jr = J[:model.num_measurements] / std
+            if stop_evidence:
+                inside = fp.clone()
+                inside[:, :3] += _INSIDE * 0.3 * DOWN
+                _, J = model_jacobian(model, xi, inside, gamma, method="forward-ad")
+                assert bool((J[n:n + m].abs().sum(-1) > 0).any())  # the touching pair's row
+                Jr = J[:n + m] / std
+            else:
+                _, J = model_jacobian(model, xi, fp, gamma, method="forward-ad")
+                Jr = J[:n] / std
             post = torch.linalg.inv(torch.linalg.inv(Sigma) + Jr.T @ Jr)
             posts.append(post)
             gains.append(0.5 * (torch.logdet(Sigma) - torch.logdet(post)))
@@ -157,6 +171,8 @@ def test_bad_input_is_named():
                             kwargs.pop("approach"), **kwargs)
     with pytest.raises(TypeError, match="belief"):
         plan_next_touch(model, "prior", frames, DOWN, noise_std=1e-3)
+    with pytest.raises(TypeError, match="stop_evidence"):
+        plan_next_touch(model, PRIOR, frames, DOWN, noise_std=1e-3, stop_evidence=1)
     whitened = _floor_model(covariance=1e-6 * torch.eye(6, dtype=F64))
     with pytest.raises(ValueError, match="noise_std"):
         plan_next_touch(whitened, PRIOR, frames, DOWN, noise_std=1e-3)

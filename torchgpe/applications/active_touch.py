@@ -199,9 +199,13 @@ def _noise_rows(model: ContactModel, noise_std, dtype):
     return std.expand(n)
 
 
+#: how far inside the predicted touch (a fraction of ``travel``) the stop's evidence is read
+_INSIDE = 1e-6
+
+
 def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force: float = 10.0,
                     noise_std=None, travel: float = 0.05, criterion: str = "information",
-                    weights=None) -> TouchPlan:
+                    weights=None, stop_evidence: bool = False) -> TouchPlan:
     """Score candidate touches by what each is expected to tell about ``xi``.
 
     Args:
@@ -221,6 +225,13 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
             ``"trace"`` (expected reduction of ``trace(W Sigma)``, ``W = diag(weights)``,
             by default ``diag(1 / diag(Sigma))``: every parameter's variance relative).
         weights: (n,) the trace criterion's weights.
+        stop_evidence: also count where the move stops, as the estimator's cost does: the
+            touching pairs' penetration rows (eq. 11's ``sqrt(k1) relu(-g)``, in the
+            readings' units), read just inside the predicted touch, where they are live.
+            It is the model's own account of a touch's evidence, which a smoothed model
+            overstates: in MuJoCo the plan it ranks chose worse touches than the readings
+            alone (``experiments/active_touch.py``), so it is off by default; it serves
+            bounds (the experiment's ``--bound-only``).
 
     Returns:
         :class:`TouchPlan`, the candidates ranked best first.
@@ -237,6 +248,8 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
     if model.sensor.frame_dim != 7:
         raise ValueError("plan_next_touch moves poses: the model's sensor frames are not "
                          f"poses (frame_dim {model.sensor.frame_dim})")
+    if not isinstance(stop_evidence, bool):
+        raise TypeError(f"stop_evidence must be a bool, got {type(stop_evidence).__name__}")
     if criterion not in _CRITERIA:
         raise ValueError(f"criterion must be one of {_CRITERIA}, got {criterion!r}")
     for name, v in (("force", force), ("travel", travel)):
@@ -269,8 +282,17 @@ def plan_next_touch(model: ContactModel, belief, candidates, approach, *, force:
         f = (f * hit[:, None, None]).reshape(K * S, 1, 3 * m)
         P = model.sensor(point[:, None], -normal[:, None], fc[:, None, :])  # (KS, 1, n, 3m)
         gamma = (P @ f.unsqueeze(-1)).squeeze(-1)
-        out, J = model_jacobian(model, xi, fc[:, None, :], gamma)
-        Jr = J[:, :model.num_measurements, :] / std[:, None]  # the reading rows, whitened
+        nm = model.num_measurements
+        if stop_evidence:  # just inside the touch, where the touching pairs' rows are live
+            inside = fc.clone()
+            inside[:, :3] = fc[:, :3] + (_INSIDE * float(travel)) * d
+            out, J = model_jacobian(model, xi, inside[:, None, :], gamma)
+            # the reading rows, whitened, and the penetration rows in the readings' units
+            Jr = torch.cat((J[:, :nm, :] / std[:, None],
+                            J[:, nm:nm + m, :] / std.square().mean().sqrt()), -2)
+        else:
+            out, J = model_jacobian(model, xi, fc[:, None, :], gamma)
+            Jr = J[:, :nm, :] / std[:, None]  # the reading rows, whitened
         ok = ok & out.converged & torch.isfinite(Jr).all(-1).all(-1)
         info = Jr.transpose(-1, -2) @ Jr  # (K S, n, n)
         info = torch.where((hit & ok)[:, None, None], info, torch.zeros_like(info))
