@@ -320,7 +320,7 @@ def estimate(scene: Scene, est, poses, gammas, previous, generator):
                                                else scene.num_starts]
     if previous is not None:
         starts = torch.cat((previous[None], starts))
-    return est(poses, gammas, initial_xi=starts)
+    return est(poses, gammas, initial_xi=starts, generator=generator)
 
 
 def effective_noise(scene: Scene, num: int, seed: int) -> float:
