@@ -428,7 +428,7 @@ def bound(scene: Scene, force: float, truths, touches: int, draws: int = 1000,
     """Rows of the bound (module docstring) of a 6-DoF scene: per evidence, strategy and
     touch count, the median errors over ``truths``."""
     gen = torch.Generator().manual_seed(seed)
-    mean0, cov0 = prior_gaussian(scene)
+    cov0 = prior_gaussian(scene)[1]
     param = scene.model.parameterization
     fixed = torch.stack([torch.as_tensor(scene.start(t)) for t in scene.fixed[:touches]])
     rows = []

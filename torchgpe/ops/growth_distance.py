@@ -240,19 +240,18 @@ def gd_pairs_vjp(pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel
     residual's is not read), at the forward's four ``outputs`` (``vectors`` and
     ``scalars`` may be any buffers holding at least ``normal`` and ``sigma``, ``counts``
     the status). ``prepared``: what :func:`gd_pairs` left there, or None."""
-    inputs = (pose_i, pose_j, V_i, p_i, V_j, p_j)
     if not eager(pose_i):
         flat = torch.ops.torchgpe.gd_pairs_vjp.default(
             pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel, params, *outputs,
             g_vectors, g_scalars, list(needs))
-        return _split_gradients(flat, inputs, needs)
+        return _split_gradients(flat, (pose_i, pose_j, V_i, p_i, V_j, p_j), needs)
     args, keep = prepared[0] if prepared else _leading(
         pose_i, pose_j, V_i, o_i, p_i, c_i, V_j, o_j, p_j, c_j, deg_rel, params,
         outputs[3].numel() // 6)
+    # (each shaped as its input: the contiguous copies keep the shapes)
     grads = [torch.empty_like(t) if need else None for t, need in zip(keep[:6], needs)]
     _run_vjp(args, keep, *outputs, g_vectors, g_scalars, grads)
-    return [g if g is None or g.shape == t.shape else g.view(t.shape)
-            for g, t in zip(grads, inputs)]
+    return grads
 
 
 # ---- the general path's flat solve (tg_gd_solve) and the posed batches with tangents
