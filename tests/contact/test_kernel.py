@@ -541,8 +541,9 @@ def _lanes(mode):
 
 
 def _lane_case(name, gen):
-    """(geom_i, pose_i, geom_j, pose_j, kwargs): one integral p per body (what lanes take),
-    odd batch sizes (a partial last group), and pairs whose iteration counts differ."""
+    """(geom_i, pose_i, geom_j, pose_j, kwargs): integral exponents (what lanes take), one
+    per body or one per piece ("compounds-mixed-p", as a user's mesh pieces have), odd batch
+    sizes (a partial last group), and pairs whose iteration counts differ."""
     if name in ("pairs", "float32"):
         box = tg.SupportGeometry.box([0.05, 0.03, 0.02], p=20.0)
         body = random_body(gen, n=9, p=16.0, elongation=(2.0, 1.0, 0.6))
@@ -555,9 +556,12 @@ def _lane_case(name, gen):
         box = tg.SupportGeometry.box([0.04, 0.03, 0.01], p=400.0)
         return (needle, random_pose((513,), gen, scale=0.02), box,
                 random_pose((513,), gen, scale=0.05), {})
+    mixed = name == "compounds-mixed-p"
     obj = tg.SupportCompound([_piece(gen, 8, 12.0, (0.03, 0.02, 0.015), (0.0, 0.0, 0.02)),
-                              _piece(gen, 8, 12.0, (0.02, 0.03, 0.02), (0.0, 0.0, -0.03))])
-    env = tg.SupportCompound([_piece(gen, 10, 16.0, (0.05, 0.03, 0.03), (0.1 * c - 0.1, 0, 0))
+                              _piece(gen, 8, 31.0 if mixed else 12.0, (0.02, 0.03, 0.02),
+                                     (0.0, 0.0, -0.03))])
+    env = tg.SupportCompound([_piece(gen, 10, (16.0, 180.0, 7.0)[c] if mixed else 16.0,
+                                     (0.05, 0.03, 0.03), (0.1 * c - 0.1, 0, 0))
                               for c in range(3)])
     pose_j = random_pose((), gen, scale=0.05)
     pose_i = random_pose((7, 5), gen, scale=0.1)
@@ -566,7 +570,7 @@ def _lane_case(name, gen):
         _, _, c_j = env.stacked()
         R = tg.quaternion_to_matrix(pose_i[-1, -1, 3:])
         pose_i[-1, -1, :3] = tg.pose_apply(pose_j, c_j[1]) - R @ c_i[0]
-    kw = {"compounds": {}, "compounds-capped": {"max_iterations": 2},
+    kw = {"compounds": {}, "compounds-mixed-p": {}, "compounds-capped": {"max_iterations": 2},
           "compounds-warm": {"initial_normal": torch.randn(7, 5, 2, 3, 3, generator=gen,
                                                           dtype=F64)}}[name]
     return obj, pose_i, env, pose_j, kw
@@ -588,7 +592,7 @@ def test_lane_widths_follow_the_mode():
 
 @needs_kernel
 @pytest.mark.parametrize("name", ["pairs", "float32", "needle-high-p", "compounds",
-                                  "compounds-capped", "compounds-warm"])
+                                  "compounds-mixed-p", "compounds-capped", "compounds-warm"])
 def test_lanes_give_the_one_pair_results_bit_for_bit(name):
     """Every output, status, iteration count and residual, the posed kernel's tangents and
     the flat solve's outputs, with the pairs solved in 16-byte lanes, in the widest lanes
@@ -613,7 +617,7 @@ def test_lanes_give_the_one_pair_results_bit_for_bit(name):
     status, iterations = runs[0][5], runs[0][6]
     if name == "needle-high-p":  # pairs that needed the continuation in p ran beside others
         assert bool((iterations > 40).any()) and bool((iterations < 10).any())
-    if name == "compounds":
+    if name in ("compounds", "compounds-mixed-p"):
         assert int((status == SolverStatus.DEGENERATE).sum()) == 1
     if name == "compounds-capped":
         assert bool((status == SolverStatus.MAX_ITERATIONS).any())

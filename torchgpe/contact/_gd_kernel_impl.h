@@ -827,6 +827,7 @@ typedef struct {
     const double *prm;
     int64_t n_i, n_j, n_max;
     REAL p_i, p_j;
+    int uniform_i, uniform_j; /* one exponent for every pair (else: each lane its own) */
 } FN(lane_batch_t);
 
 /* ---- lock-step lanes (_gd_lanes.h): the vector width without and with AVX2 */
@@ -848,18 +849,22 @@ typedef struct {
 #endif
 
 /* Whether a batch may run in lanes: asked for (prm[P_LANES] 1: 16-byte vectors, 2: the
- * widest the CPU has), and one integral exponent (at least 3, r^p by squaring) for every
- * piece of each body (p_i, m_i values; likewise j) */
+ * widest the CPU has), and an integral exponent (at least 3, r^p by squaring) for every
+ * piece of each body (p_i, m_i values; likewise j); B->uniform_i (_j): whether body i's
+ * pieces (j's) share one. */
 static int FN(lanes_usable)(const double *prm, const REAL *p_i, int64_t m_i, const REAL *p_j,
-                            int64_t m_j) {
+                            int64_t m_j, FN(lane_batch_t) *B) {
     if (!(prm[P_LANES] > 0)) return 0;
     const REAL *ps[2] = {p_i, p_j};
     const int64_t ms[2] = {m_i, m_j};
+    int *uniform[2] = {&B->uniform_i, &B->uniform_j};
     for (int body = 0; body < 2; ++body) {
-        const REAL p = ps[body][0];
-        if (!(p >= 3 && p <= MAX_INT_POWER && p == (REAL)(int64_t)p)) return 0;
-        for (int64_t a = 1; a < ms[body]; ++a)
-            if (ps[body][a] != p) return 0;
+        *uniform[body] = 1;
+        for (int64_t a = 0; a < ms[body]; ++a) {
+            const REAL p = ps[body][a];
+            if (!(p >= 3 && p <= MAX_INT_POWER && p == (REAL)(int64_t)p)) return 0;
+            if (p != ps[body][0]) *uniform[body] = 0;
+        }
     }
     return 1;
 }
@@ -915,19 +920,21 @@ static int FN(run_batch)(const FN(lane_batch_t) *B, int64_t lo, int64_t hi, int 
 static void FN(run_posed)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(posed_t) *J = (const FN(posed_t) *)ctx;
     FN(lane_batch_t) B = {J, FN(posed_begin), FN(posed_end), J->prm,
-                          J->n_i, J->n_j, J->n_max, J->p_i[0], J->p_j[0]};
-    if (FN(run_batch)(&B, lo, hi, FN(lanes_usable)(J->prm, J->p_i, J->m_i, J->p_j, J->m_j)))
+                          J->n_i, J->n_j, J->n_max, J->p_i[0], J->p_j[0], 1, 1};
+    if (FN(run_batch)(&B, lo, hi,
+                      FN(lanes_usable)(J->prm, J->p_i, J->m_i, J->p_j, J->m_j, &B)))
         *failed = 1;
 }
 
-/* flat batches: lanes where the range's pairs have one integral p per body */
+/* flat batches: lanes where the range's pairs have integral exponents */
 static void FN(run)(const void *ctx, int64_t lo, int64_t hi, int *failed) {
     const FN(job_t) *J = (const FN(job_t) *)ctx;
     const REAL *p_i = J->p_i + J->p_i_stride * lo, *p_j = J->p_j + J->p_j_stride * lo;
     const int64_t m_i = J->p_i_stride ? hi - lo : 1, m_j = J->p_j_stride ? hi - lo : 1;
     FN(lane_batch_t) B = {J, FN(run_begin), FN(run_end), J->prm, J->n_i, J->n_j, J->n_max,
-                          p_i[0], p_j[0]};
-    if (FN(run_batch)(&B, lo, hi, FN(lanes_usable)(J->prm, p_i, m_i, p_j, m_j))) *failed = 1;
+                          p_i[0], p_j[0], 1, 1};
+    if (FN(run_batch)(&B, lo, hi, FN(lanes_usable)(J->prm, p_i, m_i, p_j, m_j, &B)))
+        *failed = 1;
 }
 
 /* tg_gd_posed over m_j slots per object pose, slot c of pose o being the environment piece

@@ -7,8 +7,9 @@
  * Every lane does the one-pair path's operations in its order (no fused multiply-add: the
  * kernels build with -ffp-contract=off), and its logarithms and exponentials are the
  * scalar calls, so a pair's result is the one-pair path's bit for bit whatever its
- * neighbours. The supports need one integral exponent per body across the
- * batch (lanes_usable); other batches take the scalar path.
+ * neighbours. The supports need integral exponents (lanes_usable); other batches take the
+ * scalar path. Where a body's pieces share one exponent the powers take it as a number;
+ * else each lane powers by its own pair's (the same products in the same order).
  *
  * Included by _gd_kernel_impl.h once per lane width, with LW (lanes), LSUF (the name
  * suffix) and LTARGET (the functions' attributes: an instruction set) set.
@@ -37,10 +38,37 @@ LTARGET static inline VR LFN(ipow)(VR r, int64_t k) {
     return out;
 }
 
+/* r^k lane by lane, k (each lane's, k_max the largest): the products of FN(ipow) for
+ * each lane's own k, a lane's done once its bits are */
+LTARGET static inline VR LFN(ipow_lanes)(VR r, VM k, int64_t k_max) {
+    VR out = {0}, base = r;
+    out = out + 1;
+    const VM zero = {0};
+    for (int64_t bit = 1; bit <= k_max; bit <<= 1) {
+        out = LFN(vsel)((k & (IREAL)bit) != zero, out * base, out);
+        base = base * base;
+    }
+    return out;
+}
+
+/* A body's exponents in the lanes: one for the batch (e2 >= 0: p - 2), or each lane's own
+ * (e2 < 0: e2v, at most e2_max); p and r_min per lane either way */
+typedef struct {
+    VR p, r_min;
+    VM e2v;
+    int64_t e2, e2_max;
+} LFN(expo_t);
+
+LTARGET static inline VR LFN(pow_e2)(VR r, const LFN(expo_t) *X) {
+    return X->e2 >= 0 ? LFN(ipow)(r, X->e2) : LFN(ipow_lanes)(r, X->e2v, X->e2_max);
+}
+
 /* FN(support) on LW directions x (3) at once, lane l with its own vertices V (n, 3; lane
- * l of each): the support point s (3) and ds/dx H (6). A, RP: scratch (n). */
-LTARGET static void LFN(support)(const VR *V, int64_t n, REAL p, REAL r_min, int64_t e2,
+ * l of each) and exponent (X): the support point s (3) and ds/dx H (6). A, RP: scratch
+ * (n). */
+LTARGET static void LFN(support)(const VR *V, int64_t n, const LFN(expo_t) *X,
                                  const VR *x, VR *A, VR *RP, VR *s, VR *H) {
+    const VR p = X->p, r_min = X->r_min;
     const VR zero = {0}, one = zero + 1;
     VR amax = zero;
     for (int64_t k = 0; k < n; ++k) {
@@ -54,16 +82,16 @@ LTARGET static void LFN(support)(const VR *V, int64_t n, REAL p, REAL r_min, int
     VR S = zero;
     for (int64_t k = 0; k < n; ++k) {
         VR r = A[k] * inv_amax;
-        VR rp = LFN(vsel)(r > r_min, LFN(ipow)(r, e2), zero);
+        VR rp = LFN(vsel)(r > r_min, LFN(pow_e2)(r, X), zero);
         RP[k] = rp;
         S = S + rp * r * r;
     }
     VR h;
     for (int l = 0; l < LW; ++l) /* the scalar calls: h = amax S^(1/p) */
-        h[l] = pos[l] ? amax[l] * EXP(LOG(S[l]) / p) : 1;
+        h[l] = pos[l] ? amax[l] * EXP(LOG(S[l]) / p[l]) : 1;
     const VR inv_h = one / h;
     const VR g = amax * inv_h; /* S^(-1/p) */
-    const VR C = LFN(ipow)(g, e2);
+    const VR C = LFN(pow_e2)(g, X);
     VR s0 = zero, s1 = zero, s2 = zero, M0 = zero, M1 = zero, M2 = zero, M3 = zero,
        M4 = zero, M5 = zero;
     for (int64_t k = 0; k < n; ++k) {
@@ -83,7 +111,7 @@ LTARGET static void LFN(support)(const VR *V, int64_t n, REAL p, REAL r_min, int
         M4 = M4 + e * v[1] * v[2];
         M5 = M5 + e * v[2] * v[2];
     }
-    const VR c = (p - 1) * inv_h;
+    const VR c = (p - one) * inv_h;
     s[0] = LFN(vsel)(pos, s0, zero);
     s[1] = LFN(vsel)(pos, s1, zero);
     s[2] = LFN(vsel)(pos, s2, zero);
@@ -98,9 +126,17 @@ LTARGET static void LFN(support)(const VR *V, int64_t n, REAL p, REAL r_min, int
 /* Lanes' vertices and the bodies' exponents */
 typedef struct {
     VR *Vi, *Vj, *A, *RP; /* (n_i, 3), (n_j, 3) per lane; scratch (n_max) */
-    int64_t n_i, n_j, e2_i, e2_j;
-    REAL p_i, p_j, r_min_i, r_min_j;
+    int64_t n_i, n_j;
+    LFN(expo_t) Xi, Xj;
 } LFN(lanes_t);
+
+/* lane l takes body b's exponent */
+LTARGET static void LFN(set_lane_p)(LFN(expo_t) *X, int l, const FN(body_t) *b) {
+    X->p[l] = b->p;
+    X->r_min[l] = b->r_min;
+    X->e2v[l] = (IREAL)(b->p_int - 2);
+    if (b->p_int - 2 > X->e2_max) X->e2_max = b->p_int - 2;
+}
 
 /* Put pair Q's vertices (body j's in the frame of i) in lane l */
 LTARGET static void LFN(load_lane)(LFN(lanes_t) *L, int l, const FN(batch_pair_t) *Q) {
@@ -142,6 +178,8 @@ LTARGET static void LFN(start_lane)(const FN(lane_batch_t) *B, LFN(lanes_t) *L,
     D->tol[l] = (REAL)prm[P_TOL];
     D->phase[l] = DOGLEG_FIRST;
     D->small_newton[l] = 0;
+    LFN(set_lane_p)(&L->Xi, l, &Q->PS.P.bi);
+    LFN(set_lane_p)(&L->Xj, l, &Q->PS.P.bj);
     LFN(load_lane)(L, l, Q);
 }
 
@@ -160,16 +198,17 @@ LTARGET static void LFN(run_lanes)(const FN(lane_batch_t) *B, int64_t lo, int64_
     L.RP = L.A + n_max;
     const VR zero = {0};
     for (int64_t t = 0; t < 3 * (L.n_i + L.n_j); ++t) L.Vi[t] = zero; /* lanes never filled */
-    {
+    {   /* every lane at the first pair's exponents until it takes a pair */
         FN(body_t) b;
-        FN(set_p)(&b, B->p_i);
-        L.p_i = b.p;
-        L.r_min_i = b.r_min;
-        L.e2_i = b.p_int - 2;
-        FN(set_p)(&b, B->p_j);
-        L.p_j = b.p;
-        L.r_min_j = b.r_min;
-        L.e2_j = b.p_int - 2;
+        LFN(expo_t) *X[2] = {&L.Xi, &L.Xj};
+        const REAL p0[2] = {B->p_i, B->p_j};
+        const int one[2] = {B->uniform_i, B->uniform_j};
+        for (int q = 0; q < 2; ++q) {
+            FN(set_p)(&b, p0[q]);
+            X[q]->e2_max = 0;
+            for (int l = 0; l < LW; ++l) LFN(set_lane_p)(X[q], l, &b);
+            X[q]->e2 = one[q] ? b.p_int - 2 : -1;
+        }
     }
     FN(batch_pair_t) Q[LW];
     for (int l = 0; l < LW; ++l) Q[l].PS.P.bi.p = Q[l].PS.P.bj.p = NAN;
@@ -188,8 +227,8 @@ LTARGET static void LFN(run_lanes)(const FN(lane_batch_t) *B, int64_t lo, int64_
     while (n_live) {
         VR xj[3], si[3], sj[3], Hi[6], Hj[6], yr[3], Hs[6];
         for (int q = 0; q < 3; ++q) xj[q] = -D.xe[q];
-        LFN(support)(L.Vi, L.n_i, L.p_i, L.r_min_i, L.e2_i, D.xe, L.A, L.RP, si, Hi);
-        LFN(support)(L.Vj, L.n_j, L.p_j, L.r_min_j, L.e2_j, xj, L.A, L.RP, sj, Hj);
+        LFN(support)(L.Vi, L.n_i, &L.Xi, D.xe, L.A, L.RP, si, Hi);
+        LFN(support)(L.Vj, L.n_j, &L.Xj, xj, L.A, L.RP, sj, Hj);
         for (int q = 0; q < 3; ++q) yr[q] = si[q] - sj[q];
         for (int q = 0; q < 6; ++q) Hs[q] = Hi[q] + Hj[q];
         const VM stop = LFN(dogleg_step)(&D, live, yr, Hs, si, sj, prm, &out);

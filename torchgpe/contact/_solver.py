@@ -57,9 +57,9 @@ _COMPACT_FRACTION = 0.15  # drop finished elements once they are this share of t
 # cost is per-op overhead, which a second stage only adds to)
 _FLOAT32_PRESOLVE_MIN_BATCH = 2048
 # the compiled solver advances several pairs at once, one per vector lane, where every
-# piece of each body has one integral p (their results are the one-at-a-time path's, bit
-# for bit): 2 in the widest vectors the CPU has (AVX2: 4 float64), 1 in 16-byte vectors
-# (2 float64), 0 one pair at a time
+# piece has an integral p (pieces of one body may differ: a user's mesh pieces; the
+# results are the one-at-a-time path's, bit for bit): 2 in the widest vectors the CPU has
+# (AVX2: 4 float64), 1 in 16-byte vectors (2 float64), 0 one pair at a time
 KERNEL_LANES = 2
 
 
