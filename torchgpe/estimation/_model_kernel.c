@@ -111,6 +111,17 @@ static void mv3(const double *R, const double *x, double *y) {
     for (int a = 0; a < 3; ++a) y[a] = R[3 * a] * x[0] + R[3 * a + 1] * x[1] + R[3 * a + 2] * x[2];
 }
 
+/* A contact's weight at gap g (model.contact_activity) and its derivative (*da): 1 up to
+ * horizon / 2, a quintic smoothstep to 0 at the horizon; 1 for an infinite horizon */
+static double activity(double gap, double horizon, double *da) {
+    *da = 0.0;
+    if (!isfinite(horizon)) return 1.0;
+    double uu = (horizon - gap) / (0.5 * horizon);
+    uu = uu < 0 ? 0 : (uu > 1 ? 1 : uu);
+    *da = (-2.0 / horizon) * 30.0 * (uu * (1.0 - uu)) * (uu * (1.0 - uu));
+    return uu * uu * uu * (10.0 + uu * (-15.0 + 6.0 * uu));
+}
+
 /* ContactModel.linearize in one call: E elements (starts of problems) of T steps each;
  * m = m_i m_j contacts (m_j slots where the model maps pieces, piece_j); nr readings per
  * step; R = T (nr + m) residuals. Inputs: object poses X (E T, 7) and their k tangents dX
@@ -227,13 +238,8 @@ int64_t tg_model_linearize(const tg_model_t *M, int64_t E, int64_t T, int64_t k,
         /* the contacts' activity (model.contact_activity): P A, dP A + P dA */
         for (int64_t q = 0; q < m; ++q) {
             const int64_t b = e * m + q;
-            double ac = 1.0, dac = 0.0;
-            if (isfinite(horizon)) {
-                double uu = (horizon - gaps[b]) / (0.5 * horizon);
-                uu = uu < 0 ? 0 : (uu > 1 ? 1 : uu);
-                ac = uu * uu * uu * (10.0 + uu * (-15.0 + 6.0 * uu));
-                dac = (-2.0 / horizon) * 30.0 * (uu * (1.0 - uu)) * (uu * (1.0 - uu));
-            }
+            double dac;
+            const double ac = activity(gaps[b], horizon, &dac);
             act[b] = ac;
             if (ac != 1.0 || dac != 0.0) {
                 for (int64_t t = 0; t < k; ++t) {
@@ -741,6 +747,19 @@ static int64_t complete_step(const lm_t *L, int64_t e, const double *t_cost,
  * Returns 0, TG_LM_OUT_OF_MEMORY where a workspace could not be allocated, or
  * TG_LM_BAD_SIZE, before anything is read, where n is out of range or a buffer's size
  * (tg_lm_options_t) disagrees with it. */
+/* The force solves' warm start from an iterate's forces f (T, 3m) and gaps (T, m): its
+ * solutions, the forces the readings saw divided by each contact's weight (0 where it had
+ * none: beyond the horizon it was not solved) */
+static void warm_forces(const tg_model_t *M, int64_t T, const double *f, const double *gaps,
+                        double *f0) {
+    const int64_t m = M->m_i * M->m_j;
+    for (int64_t q = 0; q < T * m; ++q) {
+        double da;
+        const double a = activity(gaps[q], M->horizon, &da);
+        for (int c = 0; c < 3; ++c) f0[3 * q + c] = a > 0 ? f[3 * q + c] / a : 0.0;
+    }
+}
+
 static int lm_sizes_ok(const tg_lm_options_t *opt, int64_t P) {
     const int64_t n = opt->num_parameters;
     if (n < 1 || n > TG_LM_MAX_PARAMETERS) return 0;
@@ -853,7 +872,7 @@ int64_t tg_lm_solve(const tg_model_t *M, const tg_lm_options_t *opt, int64_t P, 
                                 tX + (k * T + t) * 7, tdX + (k * T + t) * 7 * n);
                 copy_steps(&ts, k, p);
                 memcpy(tx0 + k * per_nrm, o_normals + e * per_nrm, sizeof(double) * (size_t)per_nrm);
-                memcpy(tf0 + k * per_f, o_forces + e * per_f, sizeof(double) * (size_t)per_f);
+                warm_forces(M, T, o_forces + e * per_f, o_gaps + e * T * m, tf0 + k * per_f);
             }
         }
         if (Et > 0) {
