@@ -15,7 +15,8 @@ from . import _lm
 from .derivatives import cost_gradient, cost_hessian, implicit_estimate, model_jacobian
 from .fit import (FitTest, check_noise, fit_test, noise_known, out_of_reach,
                   readings_at_zero, readings_statistic, tested_status)
-from .model import ContactModel, ModelOutput, _follow, _same_values, grown_within
+from .model import (ContactModel, ModelOutput, _follow, _same_values, grown_within,
+                    one_call)
 from .priors import check_prior, register_bounds
 from .result import EstimationResult, broad_phase_model, estimation_status, full_forces
 from .uncertainty import (_force_dof, check_covariance_option, covariance_from_jacobian,
@@ -200,7 +201,7 @@ class GaussNewtonEstimator(nn.Module):
         """``("compiled" | "torch", reason)``: the path an estimate takes
         (:func:`torchgpe.backend.select`)."""
         model = self.model if model is None else model
-        memo = self.__dict__.get("_path_memo")  # one decision per model within a forward
+        memo = self.__dict__.get("_forward_memo")  # one decision per model within a forward
         if memo is not None and id(model) in memo:
             return memo[id(model)][1]
         backend = model.backend if self.backend is None else self.backend
@@ -336,6 +337,16 @@ class GaussNewtonEstimator(nn.Module):
         live = self.model
         if k == 0:
             return live
+        memo = self.__dict__.get("_forward_memo")  # once per forward
+        if memo is not None and ("stage", k) in memo:
+            return memo["stage", k]
+        sharp = self._sharp_model(k)
+        if memo is not None:
+            memo["stage", k] = sharp
+        return sharp
+
+    def _sharp_model(self, k: int) -> ContactModel:
+        live = self.model
         p_factor, smoothing_factor = self._stages[k - 1]
         geometry = [t for compound in (live.object_geometry, live.environment_geometry)
                     for pc in compound.pieces for t in (pc.vertices, pc.p, pc.center)]
@@ -611,11 +622,12 @@ class GaussNewtonEstimator(nn.Module):
                 prior).
             generator: for the prior's samples (the starts, and the escalation's draws).
         """
-        self.__dict__["_path_memo"] = {}
+        self.__dict__["_forward_memo"] = {}
         try:
-            return self._forward(frame_poses, gamma, initial_xi, generator)
+            with one_call():  # each model's compiled form checked once per estimate
+                return self._forward(frame_poses, gamma, initial_xi, generator)
         finally:
-            self.__dict__["_path_memo"] = None
+            self.__dict__["_forward_memo"] = None
 
     def _forward(self, frame_poses, gamma, initial_xi, generator) -> EstimationResult:
         model = self.model

@@ -19,6 +19,8 @@ the same estimate.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import weakref
 from typing import Callable, NamedTuple
 
@@ -446,37 +448,42 @@ class ContactModel(nn.Module):
         if self.horizon == float("inf") or not hasattr(self.parameterization, "reach"):
             return every
         low, high = _as_box_pair(low, high, self.num_parameters, self.dtype)
-        from ..geometry.pose import pose_apply, quaternion_to_matrix
+        from ..geometry.pose import quaternion_to_matrix
 
-        s = 1.0 + self.horizon  # (on the CPU: every environment piece at once)
-        F = self.sensor.frame_pose(frame_poses.detach().to(self.dtype)).cpu()
+        s = 1.0 + self.horizon  # (float64 on the CPU: every piece of each body at once)
+        f64 = torch.float64
+        V_i, p_i, c_i, V, p, c = (t.cpu() for t in compiled_bodies(
+            self.object_geometry, self.environment_geometry)[:6])
+        n_i, n_j = (torch.tensor([pc.num_vertices for pc in compound.pieces], dtype=f64)
+                    for compound in (self.object_geometry, self.environment_geometry))
+        F = self.sensor.frame_pose(frame_poses.detach().to(self.dtype)).to(f64).cpu()
         F = F.reshape(-1, T, 1, 7)  # (problems, T, 1, 7)
-        E = self.environment_pose.detach().cpu()
+        E = self.environment_pose.detach().to(f64).cpu()
         R_env = quaternion_to_matrix(E[3:])
         axes = torch.cat((R_env.T, -R_env.T))  # (6, 3) the environment frame's axes
-        V, p, c = (t.detach().cpu() for t in self.environment_geometry.stacked())
         c_env = E[:3] + c @ R_env.T  # (m_env, 3) the pieces' centres in the world
         W = V @ R_env.T  # (m_env, n, 3) world-frame arms (zero-padded: exact for a support)
-        counts = torch.tensor([pc.num_vertices for pc in self.environment_geometry.pieces],
-                              dtype=V.dtype)
-        reach_env = s * counts ** (1.0 / p)  # (m_env,) the grown pieces' scale, s beta_j
+        reach_env = s * n_j ** (1.0 / p)  # (m_env,) the grown pieces' scale, s beta_j
+        WT = W.transpose(-1, -2)
+        # the object pieces, grown by s beta_i about their centres, in the holding frame
+        grow = s * n_i ** (1.0 / p_i)  # (m_i,)
+        points = (c_i.unsqueeze(-2) + grow.reshape(-1, 1, 1) * V_i).reshape(-1, 3)
+        mid, r = self.parameterization.reach(low.to(f64), high.to(f64),
+                                             points.to(self.environment_pose.device))
+        mid, r = mid.to(f64).cpu().reshape(V_i.shape), r.to(f64).cpu().reshape(V_i.shape[:2])
+        RF = quaternion_to_matrix(F[..., 3:])  # (problems, T, 1, 3, 3)
         near = torch.zeros(T, n_env, dtype=torch.bool)
-        for pc in self.object_geometry.pieces:
-            grow = s * float(pc.num_vertices) ** (1.0 / float(pc.p.detach()))
-            c_i = pc.center.detach().cpu()
-            mid, r = self.parameterization.reach(
-                low, high, (c_i + grow * pc.centered_vertices.detach().cpu()).to(
-                    self.environment_pose.device))
-            Q = pose_apply(F, mid.cpu())  # (problems, T, n_i, 3) the balls' centres
-            o = pose_apply(F, c_i.unsqueeze(0))  # (problems, T, 1, 3)
+        for a in range(V_i.shape[0]):  # (one object piece at a time: (problems, T, m_env, 7))
+            Q = F[..., :3] + mid[a] @ RF.squeeze(-3).transpose(-1, -2)  # (problems, T, n_i, 3)
+            o = F[..., :3] + c_i[a].unsqueeze(0) @ RF.squeeze(-3).transpose(-1, -2)
             d = c_env - o  # (problems, T, m_env, 3)
             u_c = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-300)
             U = torch.cat((u_c.unsqueeze(-2), axes.expand(d.shape[:-1] + (6, 3))), -2)
-            # (problems, T, m_env, 7) the object piece's reach along each direction, and
-            # the environment piece's least extent along it
-            sup_i = ((U @ Q.transpose(-1, -2).unsqueeze(-3)) + r.cpu()).amax(-1)
+            # the object piece's reach along each direction, and the environment piece's
+            # least extent along it
+            sup_i = ((U @ Q.transpose(-1, -2).unsqueeze(-3)) + r[a]).amax(-1)
             inf_j = (U @ c_env.unsqueeze(-1)).squeeze(-1) - reach_env.unsqueeze(-1) * (
-                -(U @ W.transpose(-1, -2))).amax(-1).clamp_min(0)
+                -(U @ WT)).amax(-1).clamp_min(0)
             near |= ~(sup_i < inf_j).any(-1).all(0)
         return near
 
@@ -959,15 +966,12 @@ def _same_values(saved: list[torch.Tensor], tensors: list[torch.Tensor]) -> bool
 
 
 def _sources(model: ContactModel) -> list[torch.Tensor]:
-    """The tensors :func:`compiled_model` reads."""
+    """The tensors :func:`compiled_model` reads besides the bodies."""
     tensors = [model.environment_pose, model.force_layer.friction]
     if model.whitener is not None:
         tensors.append(model.whitener)
     if model.piece_map is not None:
         tensors.append(model.piece_map)
-    for compound in (model.object_geometry, model.environment_geometry):
-        for pc in compound.pieces:
-            tensors += [pc.vertices, pc.p, pc.center]
     return tensors
 
 
@@ -977,9 +981,80 @@ def _numbers(model: ContactModel) -> tuple:
             layer.max_iterations, model.num_measurements)
 
 
-#: model -> (copies of the source tensors, numbers, CompiledModel); weakly keyed, so that
-#: nothing of it reaches a model's pickle or deep copy
+#: model -> (copies of the source tensors, numbers, bodies, CompiledModel); and the
+#: environment compound -> object compound -> (copies of both bodies' tensors, their
+#: compiled form); weakly keyed, so that nothing of it reaches a model's pickle or copy
 _COMPILED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_BODIES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+#: what was checked in the current call scope (:func:`one_call`): id(model) -> (model,
+#: CompiledModel), (id(object), id(environment)) -> (object, environment, bodies); None
+#: outside one
+_CHECKED: contextvars.ContextVar = contextvars.ContextVar("torchgpe_checked", default=None)
+
+
+@contextlib.contextmanager
+def one_call():
+    """A scope in which no model changes (one estimate: nothing but the estimator runs
+    meanwhile): :func:`compiled_model` compares a model's values once in it, at its first
+    call, instead of at every call. Nested scopes share the outer one."""
+    if _CHECKED.get() is not None:
+        yield
+        return
+    token = _CHECKED.set({})
+    try:
+        yield
+    finally:
+        _CHECKED.reset(token)
+
+
+def _in_scope(key, owners: tuple):
+    """What the current :func:`one_call` scope holds under ``key`` for exactly the objects
+    ``owners``, else None."""
+    checked = _CHECKED.get()
+    hit = None if checked is None else checked.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit, owners)):
+        return hit[-1]
+    return None
+
+
+def _keep_in_scope(key, owners: tuple, value):
+    """``value``, kept in the current :func:`one_call` scope (if any) under ``key`` with
+    its ``owners`` (held, so that their ids are not reused meanwhile)."""
+    checked = _CHECKED.get()
+    if checked is not None:
+        checked[key] = owners + (value,)
+    return value
+
+
+def compiled_bodies(obj, env) -> tuple:
+    """``(V_i, p_i, c_i, V_j, p_j, c_j, scale)``: the object's and the environment's
+    pieces as the compiled kernels take them (float64, checked; ``scale`` the largest
+    vertex coordinate), remembered per pair of compounds while their values are unchanged
+    (compared at each call, or once per :func:`one_call` scope). A model's culled forms,
+    which keep its bodies, share them."""
+    key = (id(obj), id(env))
+    hit = _in_scope(key, (obj, env))
+    if hit is not None:
+        return hit
+    tensors = [t for compound in (obj, env) for pc in compound.pieces
+               for t in (pc.vertices, pc.p, pc.center)]
+    per_object = _BODIES.setdefault(env, weakref.WeakKeyDictionary())
+    cached = per_object.get(obj)
+    with torch.no_grad():
+        if cached is not None and _same_values(cached[0], tensors):
+            built = cached[1]
+        else:
+            from ..contact.growth_distance import _pieces
+
+            # (the bodies' checks, with their messages)
+            V_i, p_i, c_i, _ = _pieces("object_geometry", obj)
+            V_j, p_j, c_j, _ = _pieces("environment_geometry", env)
+            built = tuple(t.detach().to(torch.float64)
+                          for t in (V_i, p_i, c_i, V_j, p_j, c_j))
+            built += (torch.maximum(built[0].abs().amax(), built[3].abs().amax()),)
+            per_object[obj] = ([t.detach().clone() for t in tensors], built)
+    return _keep_in_scope(key, (obj, env), built)
 
 
 def compiled_model(model: ContactModel):
@@ -988,33 +1063,37 @@ def compiled_model(model: ContactModel):
 
     Remembered while the values it comes from are unchanged: building it (the pieces
     stacked, checked and converted) costs about ten times comparing them. The key is
-    the values themselves (copies of every source tensor, compared at each call), not the
-    tensors' identity and version counters, which edits through ``.data``, a numpy view
-    or ``vector_to_parameters`` bypass, and which a deep copy can match."""
+    the values themselves (copies of every source tensor, compared at each call, or once
+    per :func:`one_call` scope), not the tensors' identity and version counters, which
+    edits through ``.data``, a numpy view or ``vector_to_parameters`` bypass, and which a
+    deep copy can match. The bodies are remembered apart (:func:`compiled_bodies`), so
+    that a culled model costs little more than its piece map."""
+    hit = _in_scope(id(model), (model,))
+    if hit is not None:
+        return hit
+    bodies = compiled_bodies(model.object_geometry, model.environment_geometry)
     tensors, numbers = _sources(model), _numbers(model)
     cached = _COMPILED.get(model)
     with torch.no_grad():
-        if cached is not None and cached[1] == numbers and _same_values(cached[0], tensors):
-            return cached[2]
-        built = _build_compiled_model(model)
-        _COMPILED[model] = ([t.detach().clone() for t in tensors], numbers, built)
-    return built
+        if (cached is not None and cached[1] == numbers and cached[2] is bodies
+                and _same_values(cached[0], tensors)):
+            built = cached[3]
+        else:
+            built = _build_compiled_model(model, bodies)
+            _COMPILED[model] = ([t.detach().clone() for t in tensors], numbers, bodies, built)
+    return _keep_in_scope(id(model), (model,), built)
 
 
-def _build_compiled_model(model: ContactModel):
+def _build_compiled_model(model: ContactModel, bodies: tuple):
     from .._validation import tolerance
-    from ..contact.growth_distance import _params, _pieces
+    from ..contact.growth_distance import _params
     from ..forces._native import _EXACT_TAU, _TOLERANCES, _WARM_BUDGET
     from ..ops.model import CompiledModel
 
     f64 = torch.float64
     layer = model.force_layer
-    with torch.no_grad():  # (the bodies' and the friction's checks, with their messages)
-        V_i, p_i, c_i, _ = _pieces("object_geometry", model.object_geometry)
-        V_j, p_j, c_j, _ = _pieces("environment_geometry", model.environment_geometry)
-        V_i, p_i, c_i, V_j, p_j, c_j = (t.detach().to(f64)
-                                       for t in (V_i, p_i, c_i, V_j, p_j, c_j))
-        scale = torch.maximum(V_i.abs().amax(), V_j.abs().amax())
+    V_i, p_i, c_i, V_j, p_j, c_j, scale = bodies
+    with torch.no_grad():  # (the friction's checks, with their messages)
         return CompiledModel(
             V_i, p_i, c_i, model.environment_pose.to(f64), V_j, p_j, c_j, model.piece_map,
             None if model.whitener is None else model.whitener.to(f64),

@@ -103,8 +103,11 @@ def region_model(model: ContactModel, low, high, frame_poses, memo: dict | None 
            fp.numpy().tobytes())
     hit = memo.get(key)
     if hit is None or hit[0] is not source:
-        hit = memo[key] = (source, source.broad_phase(frame_poses, low, high))
-    return model.culled(hit[1])
+        hit = memo[key] = (source, source.broad_phase(frame_poses, low, high), {})
+    done = hit[2].get(id(model))  # (the entry holds the model: its id is not reused)
+    if done is None or done[0] is not model:
+        done = hit[2][id(model)] = (model, model.culled(hit[1]))
+    return done[1]
 
 
 def broad_phase_model(model: ContactModel, lower, upper, frame_poses, points,
