@@ -402,6 +402,39 @@ def test_the_compiled_model_follows_the_model():
     agree()
 
 
+def test_one_call_checks_a_compiled_model_once_and_a_culled_model_shares_its_bodies(
+        monkeypatch):
+    """Within a one_call scope (an estimate) a model's compiled form is compared with its
+    values once, at the first call; after the scope an edit through ``.data`` is seen
+    again. A culled model reuses its source's compiled bodies (no restack), with its own
+    piece map."""
+    from torchgpe.estimation import model as model_module
+    from torchgpe.estimation.model import compiled_bodies, compiled_model, one_call
+
+    spec, model, fp, gamma = reference_problem()
+    compiled_model(model)
+    compares = []
+    real = model_module._same_values
+    monkeypatch.setattr(model_module, "_same_values",
+                        lambda a, b: compares.append(1) or real(a, b))
+    with one_call():
+        a = compiled_model(model)
+        n = len(compares)
+        with one_call():  # nested: the outer scope's
+            assert all(compiled_model(model) is a for _ in range(5))
+        assert len(compares) == n == 2  # (the bodies' values and the model's, once each)
+    with torch.no_grad():
+        model.object_geometry.pieces[0].vertices.data.mul_(1.01)
+    torch.testing.assert_close(compiled_model(model).V_i, 1.01 * a.V_i)
+    near = torch.zeros(fp.shape[-2], len(model.environment_geometry), dtype=torch.bool)
+    near[:, 0] = True
+    culled = model.culled(near)
+    c = compiled_model(culled)
+    bodies = compiled_bodies(model.object_geometry, model.environment_geometry)
+    assert c.V_j is bodies[3] and compiled_model(model).V_j is bodies[3]
+    assert c.piece_j.shape == (fp.shape[-2], 1) and compiled_model(model).piece_j is None
+
+
 def test_a_buffer_that_requires_grad_takes_the_differentiable_path():
     """Geometry set from learned tensors (a buffer holding a tensor that requires grad)
     gets its gradient, the same as a learnable Parameter's: the model must not route it
