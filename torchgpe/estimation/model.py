@@ -471,11 +471,12 @@ class ContactModel(nn.Module):
         mid, r = self.parameterization.reach(low.to(f64), high.to(f64),
                                              points.to(self.environment_pose.device))
         mid, r = mid.to(f64).cpu().reshape(V_i.shape), r.to(f64).cpu().reshape(V_i.shape[:2])
-        RF = quaternion_to_matrix(F[..., 3:])  # (problems, T, 1, 3, 3)
+        t_F = F[..., :3]  # (problems, T, 1, 3) and (problems, T, 3, 3) the frames' rotations'
+        RT = quaternion_to_matrix(F[..., 3:]).squeeze(-3).transpose(-1, -2)  # transposes
         near = torch.zeros(T, n_env, dtype=torch.bool)
         for a in range(V_i.shape[0]):  # (one object piece at a time: (problems, T, m_env, 7))
-            Q = F[..., :3] + mid[a] @ RF.squeeze(-3).transpose(-1, -2)  # (problems, T, n_i, 3)
-            o = F[..., :3] + c_i[a].unsqueeze(0) @ RF.squeeze(-3).transpose(-1, -2)
+            Q = t_F + mid[a] @ RT  # (problems, T, n_i, 3) the balls' centres
+            o = t_F + c_i[a].unsqueeze(0) @ RT  # (problems, T, 1, 3)
             d = c_env - o  # (problems, T, m_env, 3)
             u_c = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-300)
             U = torch.cat((u_c.unsqueeze(-2), axes.expand(d.shape[:-1] + (6, 3))), -2)
