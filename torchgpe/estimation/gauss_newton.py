@@ -15,8 +15,8 @@ from . import _lm
 from .derivatives import cost_gradient, cost_hessian, implicit_estimate, model_jacobian
 from .fit import (FitTest, check_noise, fit_test, noise_known, out_of_reach,
                   readings_at_zero, readings_statistic, tested_status)
-from .model import (ContactModel, ModelOutput, _follow, _same_values, grown_within,
-                    one_call)
+from .model import (ContactModel, ModelOutput, _follow, _in_scope, _keep_in_scope,
+                    _same_values, grown_within, one_call)
 from .priors import check_prior, register_bounds
 from .result import EstimationResult, broad_phase_model, estimation_status, full_forces
 from .uncertainty import (_force_dof, check_covariance_option, covariance_from_jacobian,
@@ -201,13 +201,12 @@ class GaussNewtonEstimator(nn.Module):
         """``("compiled" | "torch", reason)``: the path an estimate takes
         (:func:`torchgpe.backend.select`)."""
         model = self.model if model is None else model
-        memo = self.__dict__.get("_forward_memo")  # one decision per model within a forward
-        if memo is not None and id(model) in memo:
-            return memo[id(model)][1]
-        backend = model.backend if self.backend is None else self.backend
-        decision = select(model, backend=backend, task="estimate")
-        if memo is not None:  # the memo holds the model: its id is not reused meanwhile
-            memo[id(model)] = (model, decision)
+        key = ("estimate path", id(self), id(model))  # one decision per model in a forward
+        decision = _in_scope(key, (self, model))
+        if decision is None:
+            backend = model.backend if self.backend is None else self.backend
+            decision = _keep_in_scope(key, (self, model),
+                                      select(model, backend=backend, task="estimate"))
         return decision
 
     def initial_starts(self, batch, generator=None) -> torch.Tensor:
@@ -337,13 +336,10 @@ class GaussNewtonEstimator(nn.Module):
         live = self.model
         if k == 0:
             return live
-        memo = self.__dict__.get("_forward_memo")  # once per forward
-        if memo is not None and ("stage", k) in memo:
-            return memo["stage", k]
-        sharp = self._sharp_model(k)
-        if memo is not None:
-            memo["stage", k] = sharp
-        return sharp
+        key = ("stage model", id(self), k)  # once per forward
+        sharp = _in_scope(key, (self,))
+        return sharp if sharp is not None else _keep_in_scope(key, (self,),
+                                                              self._sharp_model(k))
 
     def _sharp_model(self, k: int) -> ContactModel:
         live = self.model
@@ -622,12 +618,8 @@ class GaussNewtonEstimator(nn.Module):
                 prior).
             generator: for the prior's samples (the starts, and the escalation's draws).
         """
-        self.__dict__["_forward_memo"] = {}
-        try:
-            with one_call():  # each model's compiled form checked once per estimate
-                return self._forward(frame_poses, gamma, initial_xi, generator)
-        finally:
-            self.__dict__["_forward_memo"] = None
+        with one_call():  # each model checked, each path decided once per estimate
+            return self._forward(frame_poses, gamma, initial_xi, generator)
 
     def _forward(self, frame_poses, gamma, initial_xi, generator) -> EstimationResult:
         model = self.model

@@ -988,8 +988,9 @@ def _numbers(model: ContactModel) -> tuple:
 _COMPILED: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 _BODIES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
-#: what was checked in the current call scope (:func:`one_call`): id(model) -> (model,
-#: CompiledModel), (id(object), id(environment)) -> (object, environment, bodies); None
+#: what was checked or decided in the current call scope (:func:`one_call`), each entry
+#: with the objects it is for: id(model) -> (model, CompiledModel), (id(object),
+#: id(environment)) -> (object, environment, bodies), the estimators' entries; None
 #: outside one
 _CHECKED: contextvars.ContextVar = contextvars.ContextVar("torchgpe_checked", default=None)
 
@@ -998,7 +999,8 @@ _CHECKED: contextvars.ContextVar = contextvars.ContextVar("torchgpe_checked", de
 def one_call():
     """A scope in which no model changes (one estimate: nothing but the estimator runs
     meanwhile): :func:`compiled_model` compares a model's values once in it, at its first
-    call, instead of at every call. Nested scopes share the outer one."""
+    call, instead of at every call, and an estimator decides its path and builds its
+    stage models once. Nested scopes share the outer one."""
     if _CHECKED.get() is not None:
         yield
         return
